@@ -1,0 +1,1 @@
+"""Full-Bayesian SLAM baselines on the common mapper contract (design section 3)."""

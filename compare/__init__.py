@@ -1,0 +1,1 @@
+"""Simulation, datasets, metrics, the comparison harness, plots and the command line."""

@@ -1,0 +1,284 @@
+"""Planar motion and sensor models shared by every method, with Jacobians.
+
+Conventions
+-----------
+* A pose is ``world_T_body = (x, y, phi)``: position in metres (or the
+  dataset's length unit) and heading in radians, shape ``(..., 3)``.
+* An odometry increment ``body_t_next = (dx, dy, dphi)`` is expressed in the
+  body frame of the pose it starts from (the ``gtsam.Pose2`` ``between``).
+* A range-bearing measurement is ``z = (range, bearing)`` with the bearing in
+  the body frame, wrapped to ``(-pi, pi]`` (paper eq. 18).
+* All functions broadcast over leading dimensions; Jacobians have shape
+  ``(..., rows, cols)``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+__all__ = [
+    "wrap_angle",
+    "compose",
+    "compose_jacobians",
+    "between",
+    "range_bearing",
+    "range_bearing_jacobians",
+    "inverse_range_bearing",
+    "inverse_range_bearing_jacobians",
+    "range_only",
+    "range_only_jacobians",
+]
+
+Array = NDArray[np.float64]
+
+
+def wrap_angle(a: ArrayLike) -> Array:
+    """Wrap angles to ``(-pi, pi]``.
+
+    Parameters
+    ----------
+    a : array_like
+        Angles in radians, any shape.
+
+    Returns
+    -------
+    ndarray
+        Same shape, in ``(-pi, pi]``.
+    """
+    a = np.asarray(a, dtype=float)
+    return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+
+
+def compose(pose: ArrayLike, u: ArrayLike) -> Array:
+    """Apply a body-frame odometry increment to a pose.
+
+    Parameters
+    ----------
+    pose : array_like, shape (..., 3)
+        ``world_T_body`` as ``(x, y, phi)``.
+    u : array_like, shape (..., 3)
+        ``body_t_next`` as ``(dx, dy, dphi)``.
+
+    Returns
+    -------
+    ndarray, shape (..., 3)
+        ``world_T_next``, heading wrapped to ``(-pi, pi]``.
+    """
+    pose = np.asarray(pose, dtype=float)
+    u = np.asarray(u, dtype=float)
+    c, s = np.cos(pose[..., 2]), np.sin(pose[..., 2])
+    out = np.empty(np.broadcast_shapes(pose.shape, u.shape))
+    out[..., 0] = pose[..., 0] + c * u[..., 0] - s * u[..., 1]
+    out[..., 1] = pose[..., 1] + s * u[..., 0] + c * u[..., 1]
+    out[..., 2] = wrap_angle(pose[..., 2] + u[..., 2])
+    return out
+
+
+def compose_jacobians(pose: ArrayLike, u: ArrayLike) -> tuple[Array, Array, Array]:
+    """Compose and return the Jacobians with respect to the pose and the increment.
+
+    Returns
+    -------
+    new_pose : ndarray, shape (..., 3)
+    J_pose : ndarray, shape (..., 3, 3)
+        ``d new_pose / d pose``.
+    J_u : ndarray, shape (..., 3, 3)
+        ``d new_pose / d u``.
+    """
+    pose = np.asarray(pose, dtype=float)
+    u = np.asarray(u, dtype=float)
+    new = compose(pose, u)
+    shape = np.broadcast_shapes(pose.shape, u.shape)[:-1]
+    c = np.broadcast_to(np.cos(pose[..., 2]), shape)
+    s = np.broadcast_to(np.sin(pose[..., 2]), shape)
+    dx = np.broadcast_to(u[..., 0], shape)
+    dy = np.broadcast_to(u[..., 1], shape)
+    J_x = np.zeros(shape + (3, 3))
+    J_x[..., 0, 0] = 1.0
+    J_x[..., 1, 1] = 1.0
+    J_x[..., 2, 2] = 1.0
+    J_x[..., 0, 2] = -s * dx - c * dy
+    J_x[..., 1, 2] = c * dx - s * dy
+    J_u = np.zeros(shape + (3, 3))
+    J_u[..., 0, 0] = c
+    J_u[..., 0, 1] = -s
+    J_u[..., 1, 0] = s
+    J_u[..., 1, 1] = c
+    J_u[..., 2, 2] = 1.0
+    return new, J_x, J_u
+
+
+def between(pose_a: ArrayLike, pose_b: ArrayLike) -> Array:
+    """Body-frame increment ``u`` with ``compose(pose_a, u) == pose_b``.
+
+    Parameters
+    ----------
+    pose_a, pose_b : array_like, shape (..., 3)
+
+    Returns
+    -------
+    ndarray, shape (..., 3)
+        ``(dx, dy, dphi)`` in the frame of ``pose_a``, ``dphi`` wrapped.
+    """
+    a = np.asarray(pose_a, dtype=float)
+    b = np.asarray(pose_b, dtype=float)
+    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
+    ddx = b[..., 0] - a[..., 0]
+    ddy = b[..., 1] - a[..., 1]
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = c * ddx + s * ddy
+    out[..., 1] = -s * ddx + c * ddy
+    out[..., 2] = wrap_angle(b[..., 2] - a[..., 2])
+    return out
+
+
+def _offset(pose: Array, landmark: Array) -> tuple[Array, Array, Array]:
+    dx = landmark[..., 0] - pose[..., 0]
+    dy = landmark[..., 1] - pose[..., 1]
+    q = dx * dx + dy * dy
+    if np.any(q <= 0.0):
+        raise ValueError("landmark coincides with the sensor position: range is zero, "
+                         "bearing and Jacobians are undefined")
+    return dx, dy, q
+
+
+def range_bearing(pose: ArrayLike, landmark: ArrayLike) -> Array:
+    """Range and bearing of a landmark seen from a pose (paper eq. 18, noise-free).
+
+    Parameters
+    ----------
+    pose : array_like, shape (..., 3)
+    landmark : array_like, shape (..., 2)
+        World position of the landmark.
+
+    Returns
+    -------
+    ndarray, shape (..., 2)
+        ``(range, bearing)``; bearing in the body frame, in ``(-pi, pi]``.
+    """
+    pose = np.asarray(pose, dtype=float)
+    landmark = np.asarray(landmark, dtype=float)
+    dx, dy, q = _offset(pose, landmark)
+    out = np.empty(np.broadcast_shapes(pose.shape[:-1], landmark.shape[:-1]) + (2,))
+    out[..., 0] = np.sqrt(q)
+    out[..., 1] = wrap_angle(np.arctan2(dy, dx) - pose[..., 2])
+    return out
+
+
+def range_bearing_jacobians(pose: ArrayLike, landmark: ArrayLike) -> tuple[Array, Array, Array]:
+    """Range-bearing measurement with Jacobians.
+
+    Returns
+    -------
+    z : ndarray, shape (..., 2)
+    H_pose : ndarray, shape (..., 2, 3)
+        ``dz / d pose``.
+    H_landmark : ndarray, shape (..., 2, 2)
+        ``dz / d landmark``.
+    """
+    pose = np.asarray(pose, dtype=float)
+    landmark = np.asarray(landmark, dtype=float)
+    dx, dy, q = _offset(pose, landmark)
+    r = np.sqrt(q)
+    shape = r.shape
+    z = np.empty(shape + (2,))
+    z[..., 0] = r
+    z[..., 1] = wrap_angle(np.arctan2(dy, dx) - pose[..., 2])
+    H_l = np.empty(shape + (2, 2))
+    H_l[..., 0, 0] = dx / r
+    H_l[..., 0, 1] = dy / r
+    H_l[..., 1, 0] = -dy / q
+    H_l[..., 1, 1] = dx / q
+    H_x = np.zeros(shape + (2, 3))
+    H_x[..., :, :2] = -H_l
+    H_x[..., 1, 2] = -1.0
+    return z, H_x, H_l
+
+
+def inverse_range_bearing(pose: ArrayLike, z: ArrayLike) -> Array:
+    """Landmark position from a pose and a range-bearing measurement.
+
+    Parameters
+    ----------
+    pose : array_like, shape (..., 3)
+    z : array_like, shape (..., 2)
+        ``(range, bearing)``.
+
+    Returns
+    -------
+    ndarray, shape (..., 2)
+        ``world_t_landmark = (x, y) + range * (cos(bearing + phi), sin(bearing + phi))``.
+    """
+    pose = np.asarray(pose, dtype=float)
+    z = np.asarray(z, dtype=float)
+    a = z[..., 1] + pose[..., 2]
+    out = np.empty(np.broadcast_shapes(pose.shape[:-1], z.shape[:-1]) + (2,))
+    out[..., 0] = pose[..., 0] + z[..., 0] * np.cos(a)
+    out[..., 1] = pose[..., 1] + z[..., 0] * np.sin(a)
+    return out
+
+
+def inverse_range_bearing_jacobians(pose: ArrayLike, z: ArrayLike) -> tuple[Array, Array, Array]:
+    """Inverse observation with Jacobians.
+
+    Returns
+    -------
+    landmark : ndarray, shape (..., 2)
+    G_pose : ndarray, shape (..., 2, 3)
+        ``d landmark / d pose``.
+    G_z : ndarray, shape (..., 2, 2)
+        ``d landmark / d z``.
+    """
+    pose = np.asarray(pose, dtype=float)
+    z = np.asarray(z, dtype=float)
+    lm = inverse_range_bearing(pose, z)
+    shape = lm.shape[:-1]
+    a = np.broadcast_to(z[..., 1] + pose[..., 2], shape)
+    r = np.broadcast_to(z[..., 0], shape)
+    c, s = np.cos(a), np.sin(a)
+    G_x = np.zeros(shape + (2, 3))
+    G_x[..., 0, 0] = 1.0
+    G_x[..., 1, 1] = 1.0
+    G_x[..., 0, 2] = -r * s
+    G_x[..., 1, 2] = r * c
+    G_z = np.empty(shape + (2, 2))
+    G_z[..., 0, 0] = c
+    G_z[..., 0, 1] = -r * s
+    G_z[..., 1, 0] = s
+    G_z[..., 1, 1] = r * c
+    return lm, G_x, G_z
+
+
+def range_only(pose: ArrayLike, landmark: ArrayLike) -> Array:
+    """Range from the pose's position to a landmark.
+
+    Returns
+    -------
+    ndarray, shape (..., 1)
+    """
+    pose = np.asarray(pose, dtype=float)
+    landmark = np.asarray(landmark, dtype=float)
+    _, _, q = _offset(pose, landmark)
+    return np.sqrt(q)[..., None]
+
+
+def range_only_jacobians(pose: ArrayLike, landmark: ArrayLike) -> tuple[Array, Array, Array]:
+    """Range measurement with Jacobians.
+
+    Returns
+    -------
+    z : ndarray, shape (..., 1)
+    H_pose : ndarray, shape (..., 1, 3)
+    H_landmark : ndarray, shape (..., 1, 2)
+    """
+    pose = np.asarray(pose, dtype=float)
+    landmark = np.asarray(landmark, dtype=float)
+    dx, dy, q = _offset(pose, landmark)
+    r = np.sqrt(q)
+    H_l = np.empty(r.shape + (1, 2))
+    H_l[..., 0, 0] = dx / r
+    H_l[..., 0, 1] = dy / r
+    H_x = np.zeros(r.shape + (1, 3))
+    H_x[..., 0, :2] = -H_l[..., 0, :]
+    return r[..., None], H_x, H_l
