@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import StrEnum
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -25,7 +25,7 @@ from hybrid.errors import DataError
 __all__ = ["SensorKind", "Grid", "Step", "DatasetInfo", "Dataset", "check_covariance"]
 
 
-class SensorKind(str, Enum):
+class SensorKind(StrEnum):
     """Which measurement model the dataset's ``z`` follows."""
 
     RANGE_BEARING = "range_bearing"  # z = (range, bearing), shape (2,)
