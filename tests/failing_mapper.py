@@ -1,0 +1,47 @@
+"""Deliberately broken mappers: the harness must record them as failed and go on.
+
+Used through the method spec ``"tests.failing_mapper:FailingMapper"``.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from hybrid.contract import LandmarkEstimates, Mapper, PoseEstimate
+from hybrid.data import Step
+from hybrid.models import compose
+
+
+class FailingMapper(Mapper):
+    """Raises inside ``step`` at step ``fail_at`` (3 by default): the harness must record it."""
+
+    name = "failing"
+    has_pose_covariance = False
+
+    def __init__(self, info, config=None, *, rng=None):
+        super().__init__(info, config, rng=rng)
+        self._pose = np.array(info.initial_pose, dtype=float)
+
+    def step(self, step: Step) -> None:
+        if step.index >= 3:
+            raise RuntimeError(f"deliberate failure at step {step.index}")
+        self._pose = compose(self._pose, step.odometry)
+
+    def pose(self) -> PoseEstimate:
+        return PoseEstimate(self._pose.copy(), None)
+
+    def landmarks(self) -> LandmarkEstimates:
+        return LandmarkEstimates(ids=np.zeros(0, np.int64), mean=np.zeros((0, 2)))
+
+
+class CrashingMapper(FailingMapper):
+    """Kills its own process in ``step`` (as an out-of-memory kill would)."""
+
+    name = "crashing"
+
+    def step(self, step: Step) -> None:
+        if step.index >= 2:
+            os._exit(3)
+        super().step(step)
