@@ -1,0 +1,970 @@
+"""GTSAM smoothing baselines: incremental iSAM2 and batch Levenberg-Marquardt (design section 3).
+
+Both mappers build the same factor graph from the same :class:`~hybrid.data.Step` stream:
+
+* variables ``X(t) = gtsam.symbol('x', t)`` (``Pose2``, ``t = 0..T``) and
+  ``L(id) = gtsam.symbol('l', id)`` (``Point2``, the dataset's landmark id);
+* ``PriorFactorPose2`` on ``X(0)`` from ``info.initial_pose`` / ``info.initial_cov``;
+* one ``BetweenFactorPose2`` per step with the step's odometry covariance;
+* per measurement a ``BearingRangeFactor2D`` (range-bearing data) or a ``RangeFactor2D``
+  (range-only data);
+* when the anchors' positions are known a priori (``info.anchor_positions``), a tight
+  ``PriorFactorPoint2`` (isotropic, ``anchor_sigma``) on each anchor at its first sighting;
+  known anchors are not reported by :meth:`landmarks` (they are not estimated).
+
+Frames of the covariances (gtsam's error conventions, checked by the tests)
+---------------------------------------------------------------------------
+gtsam's ``Pose2`` errors live in a body frame: the prior's error is
+``prior.localCoordinates(x)``, i.e. the position error rotated into the prior's heading, and
+the odometry factor's error is ``measured.localCoordinates(between(x1, x2))``, i.e. rotated
+into the frame at the *end* of the measured increment. Our covariances are world-frame
+``(x, y, phi)`` (initial pose) and covariances of the increment vector ``(dx, dy, dphi)`` in
+the body frame of the starting pose (odometry). Both are therefore rotated, to first order
+exactly: ``J C J^T`` with ``J = blkdiag(R(a)^T, 1)``, ``a = phi0`` for the prior and
+``a = dphi`` for the odometry. Marginal ``Pose2`` covariances come back in the body frame of
+the estimate and are rotated to world-frame ``(x, y, phi)`` by ``blkdiag(R(phi_hat), 1)``.
+``BearingRangeFactor2D`` takes ``(Rot2(bearing), range)`` with a noise model in the order
+(bearing, range); our ``z = (range, bearing)`` covariance is permuted accordingly.
+
+Near-singular covariances
+-------------------------
+The simulated paper scenario's odometry covariance is rank one (a single velocity noise)
+plus a tiny floor, and an initial covariance may be exactly zero (known start). A Gaussian
+noise model needs a positive-definite matrix, and a nearly singular one makes the normal
+equations ill-conditioned, so every prior/odometry covariance's eigenvalues are raised to
+at least ``max(cov_floor_abs, cov_floor_rel * largest eigenvalue)`` (defaults ``1e-10`` in
+squared units and ``1e-6``: a standard deviation of 1e-3 of the largest one in the
+directions the model says are exact). The raise only ever inflates the covariance.
+
+Range-only landmarks (delayed initialisation)
+---------------------------------------------
+One range does not fix a point, so with ``range_only_init="delayed"`` (default) a landmark's
+ranges are buffered until it has at least ``range_only_min_count`` ranges whose observing
+positions spread at least ``range_only_min_spread`` (square root of the smallest eigenvalue
+of their scatter matrix; this rules out the mirror ambiguity of collinear positions); then
+the landmark is initialised by least-squares trilateration (linear solve, then Gauss-Newton
+on the weighted ranges from the current pose estimates) and all of its buffered factors are
+added in that step's update. Until then it has no estimate (:meth:`landmarks` omits it and
+``stats()["pending_landmarks"]`` counts it). ``range_only_init="immediate"`` initialises at
+the first range straight ahead of the vehicle and adds the factor at once; a landmark seen
+only once is then under-determined and gtsam raises (an :class:`EstimationError`).
+
+Failures
+--------
+Every step is validated (:meth:`DatasetInfo.check_step`) before any factor is built, and
+factors are built into a local graph that is only committed after the solver succeeded,
+so bad input (:class:`DataError`) leaves a mapper exactly as it was. A gtsam exception inside
+``ISAM2.update`` (for example an indeterminate linear system) becomes an
+:class:`EstimationError` naming the step and the key (``gtsam.DefaultKeyFormatter``, e.g.
+``"l5"``); iSAM2 may then be left internally inconsistent (gtsam gives no rollback), so the
+mapper refuses further use. The batch mapper's optimisation failures are reported likewise.
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from typing import Literal
+
+import gtsam
+import numpy as np
+from numpy.typing import NDArray
+
+from hybrid.contract import LandmarkEstimates, Mapper, PoseEstimate
+from hybrid.data import Dataset, DatasetInfo, SensorKind, Step
+from hybrid.errors import DataError, EstimationError
+from hybrid.models import compose_jacobians, inverse_range_bearing, wrap_angle
+
+__all__ = [
+    "GraphConfig",
+    "ISAM2Config",
+    "BatchConfig",
+    "ISAM2Mapper",
+    "BatchMapper",
+    "batch_reference",
+    "pose_key",
+    "landmark_key",
+    "format_key",
+]
+
+Array = NDArray[np.float64]
+
+#: ``symbol`` indices must fit in the low 56 bits of a key
+_MAX_INDEX = (1 << 56) - 1
+
+
+def pose_key(t: int) -> int:
+    """gtsam key of pose ``t``: ``gtsam.symbol('x', t)``."""
+    return gtsam.symbol("x", int(t))
+
+
+def landmark_key(landmark_id: int) -> int:
+    """gtsam key of a landmark: ``gtsam.symbol('l', id)``."""
+    return gtsam.symbol("l", int(landmark_id))
+
+
+def format_key(key: int) -> str:
+    """A key as gtsam prints it (``"x12"``, ``"l5"``)."""
+    return gtsam.DefaultKeyFormatter(int(key))
+
+
+# --------------------------------------------------------------------------- configs
+@dataclass(frozen=True)
+class GraphConfig:
+    """How measurements become factors (shared by :class:`ISAM2Config` and :class:`BatchConfig`).
+
+    Attributes
+    ----------
+    cov_floor_rel : float
+        Eigenvalues of prior/odometry covariances are raised to at least this fraction of
+        the largest eigenvalue (see the module notes), in ``[0, 1)``.
+    cov_floor_abs : float
+        ... and to at least this absolute variance (squared world units / rad^2), > 0.
+    anchor_sigma : float
+        Standard deviation (world units) of the prior put on a priori known anchors, > 0.
+    range_only_init : {"delayed", "immediate"}
+        Range-only landmark initialisation strategy (module notes).
+    range_only_min_count : int
+        Delayed init: minimum number of ranges, >= 3.
+    range_only_min_spread : float
+        Delayed init: minimum spread (world units) of the observing positions, > 0.
+    pose_covariance : bool
+        Whether :meth:`pose` computes the marginal covariance of the current pose.
+    landmark_covariance : bool
+        Whether :meth:`landmarks` computes every landmark's marginal covariance (one
+        marginal per landmark: cost grows with the map; switch off for big maps).
+    """
+
+    cov_floor_rel: float = 1e-6
+    cov_floor_abs: float = 1e-10
+    anchor_sigma: float = 1e-4
+    range_only_init: Literal["delayed", "immediate"] = "delayed"
+    range_only_min_count: int = 3
+    range_only_min_spread: float = 0.5
+    pose_covariance: bool = True
+    landmark_covariance: bool = True
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.cov_floor_rel < 1.0:
+            raise ValueError(f"cov_floor_rel must be in [0, 1), got {self.cov_floor_rel}")
+        if not (self.cov_floor_abs > 0 and np.isfinite(self.cov_floor_abs)):
+            raise ValueError(f"cov_floor_abs must be positive, got {self.cov_floor_abs}")
+        if not (self.anchor_sigma > 0 and np.isfinite(self.anchor_sigma)):
+            raise ValueError(f"anchor_sigma must be positive, got {self.anchor_sigma}")
+        if self.range_only_init not in ("delayed", "immediate"):
+            raise ValueError(f"range_only_init must be 'delayed' or 'immediate', got "
+                             f"{self.range_only_init!r}")
+        if int(self.range_only_min_count) != self.range_only_min_count or \
+                self.range_only_min_count < 3:
+            raise ValueError(f"range_only_min_count must be an integer >= 3, got "
+                             f"{self.range_only_min_count}")
+        if not (self.range_only_min_spread > 0 and np.isfinite(self.range_only_min_spread)):
+            raise ValueError(f"range_only_min_spread must be positive, got "
+                             f"{self.range_only_min_spread}")
+
+
+@dataclass(frozen=True)
+class ISAM2Config(GraphConfig):
+    """Parameters of :class:`ISAM2Mapper` (plus the graph options of :class:`GraphConfig`).
+
+    Attributes
+    ----------
+    relinearize_threshold : float
+        ``ISAM2Params.setRelinearizeThreshold``: a variable is relinearised when its linear
+        delta exceeds this (max-abs, tangent-space units), >= 0. gtsam's default is 0.1;
+        0.01 (as in gtsam's examples) keeps the incremental estimate close to the batch one.
+    relinearize_skip : int
+        ``ISAM2Params.relinearizeSkip``: check for relinearisation every this many updates.
+    factorization : {"CHOLESKY", "QR"}
+        ``ISAM2Params.setFactorization``; QR is slower but more robust on ill-conditioned
+        problems.
+    extra_updates : int
+        Extra empty ``update()`` calls per step (more Gauss-Newton iterations), >= 0.
+    finish_relinearize_threshold : float
+        Relinearisation threshold used by :meth:`ISAM2Mapper.finish`, >= 0.
+    finish_max_updates : int
+        :meth:`ISAM2Mapper.finish` calls ``update(force_relinearize=True)`` until no
+        variable is relinearised or this many calls were made, >= 0.
+    """
+
+    relinearize_threshold: float = 0.01
+    relinearize_skip: int = 1
+    factorization: Literal["CHOLESKY", "QR"] = "CHOLESKY"
+    extra_updates: int = 0
+    finish_relinearize_threshold: float = 1e-6
+    finish_max_updates: int = 20
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not (self.relinearize_threshold >= 0 and np.isfinite(self.relinearize_threshold)):
+            raise ValueError(f"relinearize_threshold must be >= 0, got "
+                             f"{self.relinearize_threshold}")
+        if int(self.relinearize_skip) != self.relinearize_skip or self.relinearize_skip < 1:
+            raise ValueError(f"relinearize_skip must be a positive integer, got "
+                             f"{self.relinearize_skip}")
+        if self.factorization not in ("CHOLESKY", "QR"):
+            raise ValueError(f"factorization must be 'CHOLESKY' or 'QR', got "
+                             f"{self.factorization!r}")
+        if int(self.extra_updates) != self.extra_updates or self.extra_updates < 0:
+            raise ValueError(f"extra_updates must be a non-negative integer, got "
+                             f"{self.extra_updates}")
+        if not (self.finish_relinearize_threshold >= 0
+                and np.isfinite(self.finish_relinearize_threshold)):
+            raise ValueError(f"finish_relinearize_threshold must be >= 0, got "
+                             f"{self.finish_relinearize_threshold}")
+        if int(self.finish_max_updates) != self.finish_max_updates or \
+                self.finish_max_updates < 0:
+            raise ValueError(f"finish_max_updates must be a non-negative integer, got "
+                             f"{self.finish_max_updates}")
+
+
+@dataclass(frozen=True)
+class BatchConfig(GraphConfig):
+    """Parameters of :class:`BatchMapper` (plus the graph options of :class:`GraphConfig`).
+
+    Attributes
+    ----------
+    init : {"dead_reckoning", "isam2"}
+        Initial values for the optimiser: dead reckoning plus first sightings (default), or
+        the estimate of an :class:`ISAM2Mapper` run alongside (its graph is then used too).
+    isam2 : ISAM2Config or None
+        iSAM2 parameters for ``init="isam2"`` (its graph options are replaced by this
+        config's so that both build the same graph); None for the defaults.
+    max_iterations : int
+        ``LevenbergMarquardtParams.setMaxIterations``, >= 1.
+    relative_error_tol, absolute_error_tol : float
+        LM stops when the error decreases by less than these (relative / absolute), > 0.
+    """
+
+    init: Literal["dead_reckoning", "isam2"] = "dead_reckoning"
+    isam2: ISAM2Config | None = None
+    max_iterations: int = 100
+    relative_error_tol: float = 1e-9
+    absolute_error_tol: float = 1e-9
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.init not in ("dead_reckoning", "isam2"):
+            raise ValueError(f"init must be 'dead_reckoning' or 'isam2', got {self.init!r}")
+        if self.isam2 is not None and not isinstance(self.isam2, ISAM2Config):
+            raise ValueError(f"isam2 must be an ISAM2Config or None, got {type(self.isam2)}")
+        if int(self.max_iterations) != self.max_iterations or self.max_iterations < 1:
+            raise ValueError(f"max_iterations must be a positive integer, got "
+                             f"{self.max_iterations}")
+        for name in ("relative_error_tol", "absolute_error_tol"):
+            v = getattr(self, name)
+            if not (v > 0 and np.isfinite(v)):
+                raise ValueError(f"{name} must be positive, got {v}")
+
+
+# --------------------------------------------------------------------------- helpers
+def _rot_block(angle: float) -> Array:
+    """``blkdiag(R(angle), 1)``, shape (3, 3)."""
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _floored(cov: Array, rel: float, absolute: float) -> Array:
+    """Symmetrise ``cov`` and raise its eigenvalues to the floor (module notes)."""
+    c = 0.5 * (cov + cov.T)
+    w, V = np.linalg.eigh(c)
+    floor = max(absolute, rel * float(w[-1]))
+    if w[0] >= floor:
+        return c
+    w = np.maximum(w, floor)
+    return (V * w) @ V.T
+
+
+def pose_noise_cov(cov: Array, angle: float, cfg: GraphConfig) -> Array:
+    """Covariance of a ``Pose2`` factor's error from ours (module notes), shape (3, 3).
+
+    Parameters
+    ----------
+    cov : ndarray, shape (3, 3)
+        World-frame covariance (prior, ``angle = phi0``) or covariance of the increment
+        ``(dx, dy, dphi)`` (odometry, ``angle = dphi``).
+    angle : float
+        Rotation from our frame to gtsam's error frame, radians.
+    """
+    J = _rot_block(-angle)
+    return _floored(J @ np.asarray(cov, dtype=float) @ J.T, cfg.cov_floor_rel,
+                    cfg.cov_floor_abs)
+
+
+def pose_cov_to_world(cov_body: Array, phi: float) -> Array:
+    """Rotate a ``Pose2`` marginal (body-frame tangent space) to world ``(x, y, phi)``."""
+    G = _rot_block(phi)
+    out = G @ cov_body @ G.T
+    return 0.5 * (out + out.T)
+
+
+_KEY_RE = re.compile(r"variable\s+(\d+)")
+
+
+def _gtsam_failure(err: Exception, step: int | None, what: str) -> EstimationError:
+    """Translate a gtsam exception into an :class:`EstimationError` naming the key."""
+    text = str(err).strip()
+    m = _KEY_RE.search(text)
+    key = format_key(int(m.group(1))) if m else None
+    first = text.splitlines()[0] if text else type(err).__name__
+    return EstimationError(f"gtsam failed in {what}: {first}", step=step, key=key)
+
+
+def trilaterate(positions: Array, ranges: Array, sigmas: Array,
+                iterations: int = 10) -> tuple[Array, float]:
+    """Least-squares position from ranges to known points.
+
+    Linear solve of the differenced squared ranges, refined by Gauss-Newton on the
+    weighted ranges.
+
+    Parameters
+    ----------
+    positions : ndarray, shape (n, 2)
+        Observer positions, n >= 3.
+    ranges : ndarray, shape (n,)
+    sigmas : ndarray, shape (n,)
+        Range standard deviations.
+
+    Returns
+    -------
+    point : ndarray, shape (2,)
+    min_eig : float
+        Smallest eigenvalue of the Gauss-Newton normal matrix ``H^T W H`` at the solution
+        (information in the weakest direction, 1 / units^2); 0 when degenerate.
+    """
+    p = np.asarray(positions, dtype=float)
+    r = np.asarray(ranges, dtype=float)
+    w = 1.0 / np.asarray(sigmas, dtype=float) ** 2
+    # |x - p_i|^2 = r_i^2; subtracting the mean equation removes |x|^2
+    c = p.mean(axis=0)
+    q = p - c
+    rhs = 0.5 * ((q * q).sum(axis=1) - r * r)
+    rhs = rhs - rhs.mean()
+    x0, *_ = np.linalg.lstsq(q, rhs, rcond=None)
+    x = x0 + c
+    min_eig = 0.0
+    for _ in range(iterations):
+        d = x - p
+        rho = np.sqrt((d * d).sum(axis=1))
+        if np.any(rho <= 0):
+            return x, 0.0
+        H = d / rho[:, None]
+        A = (H * w[:, None]).T @ H
+        b = (H * w[:, None]).T @ (r - rho)
+        eig = np.linalg.eigvalsh(A)
+        min_eig = float(eig[0])
+        if min_eig <= 1e-12 * max(float(eig[-1]), 1e-300):
+            return x, 0.0
+        dx = np.linalg.solve(A, b)
+        x = x + dx
+        if np.abs(dx).max() < 1e-12 * (1.0 + np.abs(x).max()):
+            break
+    return x, min_eig
+
+
+@dataclass
+class _StepBuild:
+    """Factors and values of one step, and the bookkeeping to commit when they succeed."""
+
+    graph: gtsam.NonlinearFactorGraph
+    values: gtsam.Values
+    new_landmarks: list[int] = field(default_factory=list)
+    new_values: dict[int, Array] = field(default_factory=dict)
+    pending: dict[int, list[tuple[int, float, float]]] = field(default_factory=dict)
+
+
+class _GraphBuilder:
+    """Turns steps into factors and initial values; shared by both mappers.
+
+    ``build`` never mutates the builder; ``commit`` applies a build after the solver took
+    it, so that a failed step leaves everything as it was.
+    """
+
+    def __init__(self, info: DatasetInfo, cfg: GraphConfig) -> None:
+        self.info = info
+        self.cfg = cfg
+        self.range_only = SensorKind(info.sensor) is SensorKind.RANGE_ONLY
+        ids = np.asarray(info.landmark_ids, dtype=np.int64)
+        if ids.size and (ids.min() < 0 or ids.max() > _MAX_INDEX):
+            raise DataError(f"landmark ids must be in [0, 2^56) to be gtsam symbols, got "
+                            f"[{ids.min()}, {ids.max()}]")
+        self.anchor_pos: dict[int, Array] = {}
+        if info.anchor_positions is not None:
+            for i, a in enumerate(np.asarray(info.anchor_ids, dtype=np.int64)):
+                self.anchor_pos[int(a)] = np.asarray(info.anchor_positions[i], dtype=float)
+        self.known: set[int] = set()  # landmarks with a variable in the graph
+        # range-only, delayed: id -> [(pose index, range, sigma)]
+        self.pending: dict[int, list[tuple[int, float, float]]] = {}
+        self._noise_cache: dict[bytes, gtsam.noiseModel.Base] = {}
+
+    # ------------------------------------------------------------------ noise models
+    def _meas_noise(self, cov: Array) -> gtsam.noiseModel.Base:
+        key = cov.tobytes()
+        model = self._noise_cache.get(key)
+        if model is None:
+            if self.range_only:
+                model = gtsam.noiseModel.Isotropic.Sigma(1, float(np.sqrt(cov[0, 0])))
+            else:  # ours (range, bearing) -> gtsam's (bearing, range)
+                model = gtsam.noiseModel.Gaussian.Covariance(cov[::-1, ::-1].copy())
+            if len(self._noise_cache) < 4096:
+                self._noise_cache[key] = model
+        return model
+
+    def prior(self) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+        """Prior factor and initial value of ``X(0)``."""
+        x0 = np.asarray(self.info.initial_pose, dtype=float)
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        pose0 = gtsam.Pose2(x0[0], x0[1], x0[2])
+        noise = gtsam.noiseModel.Gaussian.Covariance(
+            pose_noise_cov(self.info.initial_cov, x0[2], self.cfg))
+        graph.add(gtsam.PriorFactorPose2(pose_key(0), pose0, noise))
+        values.insert(pose_key(0), pose0)
+        return graph, values
+
+    # ------------------------------------------------------------------ one step
+    def build(self, step: Step, predicted: gtsam.Pose2,
+              poses_of: Callable[[list[int]], Array]) -> _StepBuild:
+        """Factors and new values of one (already validated) step.
+
+        Parameters
+        ----------
+        step : Step
+        predicted : gtsam.Pose2
+            Initial value of the new pose ``X(step.index + 1)``.
+        poses_of : callable
+            Current estimates ``(n, 3)`` of the listed earlier pose indices (range-only
+            trilateration only).
+        """
+        t = int(step.index)
+        b = _StepBuild(gtsam.NonlinearFactorGraph(), gtsam.Values())
+        u = np.asarray(step.odometry, dtype=float)
+        noise = gtsam.noiseModel.Gaussian.Covariance(
+            pose_noise_cov(np.asarray(step.odometry_cov, dtype=float), u[2], self.cfg))
+        b.graph.add(gtsam.BetweenFactorPose2(pose_key(t), pose_key(t + 1),
+                                             gtsam.Pose2(u[0], u[1], u[2]), noise))
+        b.values.insert(pose_key(t + 1), predicted)
+        ids = np.asarray(step.landmark_ids, dtype=np.int64)
+        if ids.size == 0:
+            return b
+        z = np.asarray(step.z, dtype=float)
+        zc = np.asarray(step.z_cov, dtype=float)
+        xk = pose_key(t + 1)
+        pred = np.array([predicted.x(), predicted.y(), predicted.theta()])
+        if self.range_only:
+            self._build_range_only(b, t, ids, z, zc, xk, pred, poses_of)
+            return b
+        for i in range(ids.size):
+            lid = int(ids[i])
+            lk = landmark_key(lid)
+            if lid not in self.known and lid not in b.new_values:
+                self._new_landmark(b, lid, inverse_range_bearing(pred, z[i]))
+            b.graph.add(gtsam.BearingRangeFactor2D(xk, lk, gtsam.Rot2(float(z[i, 1])),
+                                                   float(z[i, 0]), self._meas_noise(zc[i])))
+        return b
+
+    def _new_landmark(self, b: _StepBuild, lid: int, guess: Array) -> None:
+        lk = landmark_key(lid)
+        if lid in self.anchor_pos:
+            guess = self.anchor_pos[lid]
+            b.graph.add(gtsam.PriorFactorPoint2(
+                lk, guess, gtsam.noiseModel.Isotropic.Sigma(2, self.cfg.anchor_sigma)))
+        guess = np.array(guess, dtype=float)
+        b.values.insert(lk, guess)
+        b.new_values[lid] = guess
+        b.new_landmarks.append(lid)
+
+    def _build_range_only(self, b: _StepBuild, t: int, ids: NDArray[np.int64], z: Array,
+                          zc: Array, xk: int, pred: Array,
+                          poses_of: Callable[[list[int]], Array]) -> None:
+        cfg = self.cfg
+        sig = np.sqrt(zc[:, 0, 0])
+        for i in range(ids.size):
+            lid = int(ids[i])
+            r = float(z[i, 0])
+            in_graph = lid in self.known or lid in b.new_values
+            if in_graph or cfg.range_only_init == "immediate" or lid in self.anchor_pos:
+                if not in_graph:
+                    self._new_landmark(b, lid, pred[:2] + r * np.array(
+                        [np.cos(pred[2]), np.sin(pred[2])]))
+                b.graph.add(gtsam.RangeFactor2D(xk, landmark_key(lid), r,
+                                                self._meas_noise(zc[i])))
+                continue
+            buf = b.pending.get(lid)
+            if buf is None:
+                buf = list(self.pending.get(lid, []))
+                b.pending[lid] = buf
+            buf.append((t + 1, r, float(sig[i])))
+            if len(buf) < cfg.range_only_min_count:
+                continue
+            idx = [k for k, _, _ in buf]
+            earlier = sorted({k for k in idx if k != t + 1})
+            est = dict(zip(earlier, poses_of(earlier), strict=True)) if earlier else {}
+            est[t + 1] = pred
+            pos = np.array([est[k][:2] for k in idx])
+            scatter = np.cov(pos.T, bias=True)
+            if np.sqrt(max(np.linalg.eigvalsh(scatter)[0], 0.0)) < cfg.range_only_min_spread:
+                continue
+            rr = np.array([x for _, x, _ in buf])
+            ss = np.array([s for _, _, s in buf])
+            guess, info_min = trilaterate(pos, rr, ss)
+            if not (info_min > 0 and np.all(np.isfinite(guess))):
+                continue
+            self._new_landmark(b, lid, guess)
+            for k, rk, sk in buf:
+                b.graph.add(gtsam.RangeFactor2D(pose_key(k), landmark_key(lid), rk,
+                                                gtsam.noiseModel.Isotropic.Sigma(1, sk)))
+            b.pending[lid] = []
+
+    def commit(self, b: _StepBuild) -> None:
+        """Apply a build's bookkeeping (after the solver accepted its factors)."""
+        self.known.update(b.new_landmarks)
+        for lid, buf in b.pending.items():
+            if buf:
+                self.pending[lid] = buf
+            else:
+                self.pending.pop(lid, None)
+
+    def reported_ids(self) -> NDArray[np.int64]:
+        """Sorted ids of the estimated landmarks (known anchors excluded)."""
+        ids = np.array(sorted(self.known), dtype=np.int64)
+        if self.anchor_pos and ids.size:
+            ids = ids[~np.isin(ids, np.fromiter(self.anchor_pos, dtype=np.int64))]
+        return ids
+
+
+def _check_sequence(step: Step, expected: int) -> None:
+    if int(step.index) != expected:
+        raise DataError(f"steps out of order: expected step {expected}, got {step.index}",
+                        step=int(step.index))
+
+
+def _points_of(values: gtsam.Values, ids: NDArray[np.int64],
+               all_ids: NDArray[np.int64]) -> Array:
+    """Positions of ``ids`` (a sorted subset of ``all_ids``, the Point2 keys in ``values``)."""
+    pts = gtsam.utilities.extractPoint2(values).reshape(-1, 2)
+    if len(pts) != len(all_ids):
+        raise EstimationError(f"expected {len(all_ids)} landmark values, found {len(pts)}")
+    return pts[np.searchsorted(all_ids, ids)]
+
+
+def _poses_of(values: gtsam.Values) -> Array:
+    out = np.array(gtsam.utilities.extractPose2(values), dtype=float).reshape(-1, 3)
+    out[:, 2] = wrap_angle(out[:, 2])
+    return out
+
+
+# --------------------------------------------------------------------------- iSAM2
+class ISAM2Mapper(Mapper):
+    """Incremental smoothing and mapping with gtsam's iSAM2 (design section 3).
+
+    Each step's new factors and values are handed to ``ISAM2.update`` exactly once (then
+    ``extra_updates`` empty updates), and the local graph is discarded.
+
+    Estimate queries. After each update the mapper queries only the newest pose,
+    ``isam.calculateEstimatePose2(X(t))`` (back-substitution of the changed cliques and one
+    retraction), which it needs for the next prediction. ``calculateEstimate()`` (every
+    variable) costs time linear in the graph and can exceed the update itself; it is only
+    called by :meth:`landmarks` and :meth:`trajectory` (see the benchmarks).
+    :meth:`pose`'s covariance is ``isam.marginalCovariance(X(t))``, rotated to world
+    ``(x, y, phi)``; :meth:`landmarks` computes one marginal per landmark.
+
+    Parameters
+    ----------
+    info : DatasetInfo
+    config : ISAM2Config, optional
+    rng : numpy.random.Generator, optional
+        Unused (the method is deterministic).
+    """
+
+    name = "isam2"
+    has_pose_covariance = True
+
+    def __init__(self, info: DatasetInfo, config: ISAM2Config | None = None, *,
+                 rng: np.random.Generator | None = None) -> None:
+        cfg = config if config is not None else ISAM2Config()
+        if not isinstance(cfg, ISAM2Config):
+            raise ValueError(f"config must be an ISAM2Config, got {type(cfg).__name__}")
+        super().__init__(info, cfg, rng=rng)
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(float(cfg.relinearize_threshold))
+        params.relinearizeSkip = int(cfg.relinearize_skip)
+        params.setFactorization(cfg.factorization)
+        self._isam = gtsam.ISAM2(params)
+        self._builder = _GraphBuilder(info, cfg)
+        self._t = 0
+        x0 = np.asarray(info.initial_pose, dtype=float)
+        self._current = gtsam.Pose2(x0[0], x0[1], x0[2])
+        self._cov_cache: Array | None = None
+        self._broken: str | None = None
+        self._counts = {"updates": 0, "extra_updates": 0, "relinearized": 0,
+                        "finish_updates": 0}
+        self._finish_seconds = 0.0
+
+    # ------------------------------------------------------------------ helpers
+    def _check_usable(self) -> None:
+        if self._broken is not None:
+            raise EstimationError(f"mapper unusable after an earlier gtsam failure "
+                                  f"({self._broken}); iSAM2 may be inconsistent")
+
+    def _estimates_of(self, idx: list[int]) -> Array:
+        out = np.empty((len(idx), 3))
+        for j, k in enumerate(idx):
+            p = self._isam.calculateEstimatePose2(pose_key(k))
+            out[j] = (p.x(), p.y(), p.theta())
+        return out
+
+    def _update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                step: int | None, what: str,
+                params: gtsam.ISAM2UpdateParams | None = None) -> gtsam.ISAM2Result:
+        try:
+            if params is None:
+                res = self._isam.update(graph, values)
+            else:
+                res = self._isam.update(graph, values, params)
+        except RuntimeError as err:
+            e = _gtsam_failure(err, step, what)
+            self._broken = str(e)
+            raise e from err
+        self._counts["relinearized"] += int(res.getVariablesRelinearized())
+        return res
+
+    # ------------------------------------------------------------------ contract
+    def step(self, step: Step) -> None:
+        """Add one step's factors and update iSAM2 (see the class notes)."""
+        self._check_usable()
+        self.info.check_step(step)
+        _check_sequence(step, self._t)
+        t = self._t
+        u = np.asarray(step.odometry, dtype=float)
+        predicted = self._current.compose(gtsam.Pose2(u[0], u[1], u[2]))
+        b = self._builder.build(step, predicted, self._estimates_of)
+        if t == 0:
+            g0, v0 = self._builder.prior()
+            g0.push_back(b.graph)
+            v0.insert(b.values)
+            b.graph, b.values = g0, v0
+        self._update(b.graph, b.values, t, "ISAM2.update")
+        self._counts["updates"] += 1
+        empty_g, empty_v = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        for _ in range(self.config.extra_updates):
+            self._update(empty_g, empty_v, t, "ISAM2.update (extra)")
+            self._counts["extra_updates"] += 1
+        self._builder.commit(b)
+        self._t = t + 1
+        try:
+            self._current = self._isam.calculateEstimatePose2(pose_key(self._t))
+        except RuntimeError as err:
+            e = _gtsam_failure(err, t, "calculateEstimatePose2")
+            self._broken = str(e)
+            raise e from err
+        self._cov_cache = None
+
+    def pose(self) -> PoseEstimate:
+        """Newest pose; covariance from ``isam.marginalCovariance`` when configured."""
+        self._check_usable()
+        p = self._current
+        mean = np.array([p.x(), p.y(), float(wrap_angle(p.theta()))])
+        if not self.config.pose_covariance:
+            return PoseEstimate(mean, None)
+        if self._t == 0:
+            return PoseEstimate(mean, np.array(self.info.initial_cov, dtype=float))
+        if self._cov_cache is None:
+            try:
+                body = self._isam.marginalCovariance(pose_key(self._t))
+            except RuntimeError as err:
+                raise _gtsam_failure(err, self._t - 1, "marginalCovariance") from err
+            self._cov_cache = pose_cov_to_world(np.asarray(body), p.theta())
+        return PoseEstimate(mean, self._cov_cache.copy())
+
+    def landmarks(self) -> LandmarkEstimates:
+        """Every estimated landmark (``calculateEstimate()``, plus one marginal each)."""
+        self._check_usable()
+        ids = self._builder.reported_ids()
+        if ids.size == 0:
+            return LandmarkEstimates(ids, np.zeros((0, 2)),
+                                     np.zeros((0, 2, 2)) if self.config.landmark_covariance
+                                     else None)
+        step = self._t - 1
+        try:
+            values = self._isam.calculateEstimate()
+            all_ids = np.array(sorted(self._builder.known), dtype=np.int64)
+            mean = _points_of(values, ids, all_ids)
+            cov = None
+            if self.config.landmark_covariance:
+                cov = np.empty((ids.size, 2, 2))
+                for j, lid in enumerate(ids):
+                    cov[j] = self._isam.marginalCovariance(landmark_key(int(lid)))
+                cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+        except RuntimeError as err:
+            raise _gtsam_failure(err, step, "landmark estimates") from err
+        return LandmarkEstimates(ids, mean, cov)
+
+    def finish(self) -> None:
+        """Final relinearisation: forced relinearising updates with a fine threshold.
+
+        The relinearisation threshold is lowered to ``finish_relinearize_threshold`` (the
+        python binding's ``ISAM2.params()`` returns a reference, so this changes the
+        running solver) and ``update(force_relinearize=True)`` is called until no variable
+        is relinearised (then the estimate cannot move any more) or ``finish_max_updates``
+        calls were made; the original threshold is restored afterwards.
+        """
+        self._check_usable()
+        if self._t == 0:
+            return
+        start = time.perf_counter()
+        params = self._isam.params()
+        params.setRelinearizeThreshold(float(self.config.finish_relinearize_threshold))
+        up = gtsam.ISAM2UpdateParams()
+        up.force_relinearize = True
+        empty_g, empty_v = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        try:
+            for _ in range(self.config.finish_max_updates):
+                res = self._update(empty_g, empty_v, self._t - 1, "final relinearisation", up)
+                self._counts["finish_updates"] += 1
+                if res.getVariablesRelinearized() == 0:
+                    break
+        finally:
+            if self._broken is None:
+                params.setRelinearizeThreshold(float(self.config.relinearize_threshold))
+        self._current = self._isam.calculateEstimatePose2(pose_key(self._t))
+        self._cov_cache = None
+        self._finish_seconds = time.perf_counter() - start
+
+    def trajectory(self) -> Array:
+        """Smoothed trajectory ``X(0..T)``, shape (T + 1, 3) (``calculateEstimate()``)."""
+        self._check_usable()
+        if self._t == 0:
+            return np.asarray(self.info.initial_pose, dtype=float)[None, :].copy()
+        return _poses_of(self._isam.calculateEstimate())
+
+    def stats(self) -> dict[str, float]:
+        """Update counts, relinearised variables, pending range-only landmarks."""
+        out = {k: float(v) for k, v in self._counts.items()}
+        out["landmarks"] = float(len(self._builder.reported_ids()))
+        out["pending_landmarks"] = float(len(self._builder.pending))
+        out["finish_seconds"] = float(self._finish_seconds)
+        return out
+
+    # ------------------------------------------------------------------ extras
+    @property
+    def isam(self) -> gtsam.ISAM2:
+        """The underlying ``gtsam.ISAM2`` (read-only use: benchmarks, batch init)."""
+        return self._isam
+
+    @property
+    def n_steps(self) -> int:
+        """Number of steps consumed."""
+        return self._t
+
+    def estimate_values(self) -> gtsam.Values:
+        """``isam.calculateEstimate()``: every variable (linear cost in the graph size)."""
+        self._check_usable()
+        return self._isam.calculateEstimate()
+
+
+# --------------------------------------------------------------------------- batch
+class BatchMapper(Mapper):
+    """Whole-graph Levenberg-Marquardt (the offline reference; design section 3).
+
+    :meth:`step` only accumulates factors and initial values (dead reckoning plus first
+    sightings, or an :class:`ISAM2Mapper` run alongside with ``init="isam2"``); the
+    optimisation runs in :meth:`finish`. Before :meth:`finish` (and after a step that
+    follows it) :meth:`pose` and :meth:`landmarks` return the current initial values: the
+    dead-reckoned pose with its linearly propagated covariance, and first-sighting
+    landmark positions without covariance (or iSAM2's estimates with ``init="isam2"``).
+    After :meth:`finish` they return the optimum with ``gtsam.Marginals`` covariances.
+    A step after :meth:`finish` keeps the optimum as the initial values of the old
+    variables.
+
+    Parameters
+    ----------
+    info : DatasetInfo
+    config : BatchConfig, optional
+    rng : numpy.random.Generator, optional
+        Unused (the method is deterministic).
+    """
+
+    name = "batch"
+    has_pose_covariance = True
+
+    def __init__(self, info: DatasetInfo, config: BatchConfig | None = None, *,
+                 rng: np.random.Generator | None = None) -> None:
+        cfg = config if config is not None else BatchConfig()
+        if not isinstance(cfg, BatchConfig):
+            raise ValueError(f"config must be a BatchConfig, got {type(cfg).__name__}")
+        super().__init__(info, cfg, rng=rng)
+        self._t = 0
+        self._isam: ISAM2Mapper | None = None
+        if cfg.init == "isam2":
+            base = cfg.isam2 if cfg.isam2 is not None else ISAM2Config()
+            graph_fields = {f: getattr(cfg, f) for f in GraphConfig.__dataclass_fields__}
+            self._isam = ISAM2Mapper(info, replace(base, **graph_fields), rng=rng)
+            self._builder = self._isam._builder
+        else:
+            self._builder = _GraphBuilder(info, cfg)
+            self._graph, self._initial = self._builder.prior()
+        x0 = np.asarray(info.initial_pose, dtype=float)
+        self._dr = [x0.copy()]  # initial values of the poses (dead reckoning)
+        self._dr_cov = np.array(info.initial_cov, dtype=float)
+        self._result: gtsam.Values | None = None
+        self._warm: gtsam.Values | None = None
+        self._marginals: gtsam.Marginals | None = None
+        self._lm: dict[str, float] = {}
+
+    # ------------------------------------------------------------------ contract
+    def step(self, step: Step) -> None:
+        """Accumulate one step's factors and initial values (no optimisation)."""
+        self.info.check_step(step)
+        _check_sequence(step, self._t)
+        if self._isam is not None:
+            self._isam.step(step)
+        else:
+            u = np.asarray(step.odometry, dtype=float)
+            last = self._dr[-1]
+            new, Jx, Ju = compose_jacobians(last, u)
+            predicted = gtsam.Pose2(new[0], new[1], new[2])
+            dr = self._dr
+            b = self._builder.build(step, predicted, lambda idx: np.array([dr[k] for k in idx]))
+            cov = Jx @ self._dr_cov @ Jx.T + Ju @ np.asarray(step.odometry_cov) @ Ju.T
+            self._graph.push_back(b.graph)
+            self._initial.insert(b.values)
+            self._builder.commit(b)
+            self._dr.append(new)
+            self._dr_cov = 0.5 * (cov + cov.T)
+        if self._result is not None:  # warm start: keep the optimum for the old variables
+            self._warm = self._result
+            self._result = None
+            self._marginals = None
+        self._t += 1
+
+    def _graph_and_initial(self) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+        if self._isam is not None:
+            return self._isam.isam.getFactorsUnsafe(), self._isam.estimate_values()
+        initial = gtsam.Values(self._initial)
+        if self._warm is not None:
+            initial.update(self._warm)
+        return self._graph, initial
+
+    def finish(self) -> None:
+        """Run Levenberg-Marquardt on the whole graph; compute marginals if configured."""
+        if self._t == 0:
+            return
+        cfg = self.config
+        graph, initial = self._graph_and_initial()
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(int(cfg.max_iterations))
+        params.setRelativeErrorTol(float(cfg.relative_error_tol))
+        params.setAbsoluteErrorTol(float(cfg.absolute_error_tol))
+        params.setVerbosity("SILENT")
+        params.setVerbosityLM("SILENT")
+        start = time.perf_counter()
+        try:
+            err0 = graph.error(initial)
+            opt = gtsam.LevenbergMarquardtOptimizer(graph, initial, params)
+            result = opt.optimize()
+            err1 = graph.error(result)
+        except RuntimeError as err:
+            raise _gtsam_failure(err, self._t - 1, "Levenberg-Marquardt") from err
+        seconds = time.perf_counter() - start
+        if not (np.isfinite(err0) and np.isfinite(err1)):
+            raise EstimationError(f"Levenberg-Marquardt gave a non-finite error "
+                                  f"({err0} -> {err1})", step=self._t - 1)
+        marginals = None
+        if cfg.pose_covariance or cfg.landmark_covariance:
+            try:
+                marginals = gtsam.Marginals(graph, result)
+            except RuntimeError as err:
+                raise _gtsam_failure(err, self._t - 1, "Marginals") from err
+        self._result = result
+        self._marginals = marginals
+        self._warm = None
+        self._lm = {"lm_iterations": float(opt.iterations()), "lm_initial_error": float(err0),
+                    "lm_final_error": float(err1), "lm_seconds": seconds,
+                    "lm_converged": float(opt.iterations() < cfg.max_iterations)}
+
+    def pose(self) -> PoseEstimate:
+        """Last pose: optimum after :meth:`finish`, else the initial value (class notes)."""
+        if self._result is None:
+            if self._isam is not None:
+                return self._isam.pose()
+            mean = np.array(self._dr[-1], dtype=float)
+            return PoseEstimate(mean, self._dr_cov.copy() if self.config.pose_covariance
+                                else None)
+        p = self._result.atPose2(pose_key(self._t))
+        mean = np.array([p.x(), p.y(), float(wrap_angle(p.theta()))])
+        cov = None
+        if self._marginals is not None and self.config.pose_covariance:
+            body = self._marginals.marginalCovariance(pose_key(self._t))
+            cov = pose_cov_to_world(np.asarray(body), p.theta())
+        return PoseEstimate(mean, cov)
+
+    def landmarks(self) -> LandmarkEstimates:
+        """Every estimated landmark: optimum and marginals after :meth:`finish`."""
+        if self._result is None and self._isam is not None:
+            return self._isam.landmarks()
+        ids = self._builder.reported_ids()
+        with_cov = self._result is not None and self._marginals is not None and \
+            self.config.landmark_covariance
+        if ids.size == 0:
+            return LandmarkEstimates(ids, np.zeros((0, 2)),
+                                     np.zeros((0, 2, 2)) if with_cov else None)
+        values = self._result if self._result is not None else self._graph_and_initial()[1]
+        all_ids = np.array(sorted(self._builder.known), dtype=np.int64)
+        mean = _points_of(values, ids, all_ids)
+        cov = None
+        if with_cov:
+            cov = np.empty((ids.size, 2, 2))
+            for j, lid in enumerate(ids):
+                cov[j] = self._marginals.marginalCovariance(landmark_key(int(lid)))
+            cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+        return LandmarkEstimates(ids, mean, cov)
+
+    def trajectory(self) -> Array:
+        """Whole trajectory, shape (T + 1, 3): the optimum after :meth:`finish`."""
+        if self._result is not None:
+            return _poses_of(self._result)
+        if self._isam is not None:
+            return self._isam.trajectory()
+        return _poses_of(self._graph_and_initial()[1])
+
+    def stats(self) -> dict[str, float]:
+        """LM iterations, errors and time; pending range-only landmarks."""
+        out = dict(self._lm)
+        out["landmarks"] = float(len(self._builder.reported_ids()))
+        out["pending_landmarks"] = float(len(self._builder.pending))
+        return out
+
+    @property
+    def graph(self) -> gtsam.NonlinearFactorGraph:
+        """The accumulated factor graph (read-only use)."""
+        return self._graph_and_initial()[0]
+
+
+def batch_reference(dataset: Dataset, config: BatchConfig | None = None
+                    ) -> tuple[Array, NDArray[np.int64], Array]:
+    """Batch LM solution of a whole dataset: the reference where ground truth is missing.
+
+    Parameters
+    ----------
+    dataset : Dataset
+    config : BatchConfig, optional
+        Marginals are skipped unless the config asks for them explicitly.
+
+    Returns
+    -------
+    trajectory : ndarray, shape (T + 1, 3)
+    ids : ndarray of int64, shape (n,)
+        Sorted ids of the estimated landmarks.
+    positions : ndarray, shape (n, 2)
+    """
+    cfg = config if config is not None else BatchConfig(pose_covariance=False,
+                                                        landmark_covariance=False)
+    mapper = BatchMapper(dataset.info, cfg)
+    for s in dataset.steps():
+        mapper.step(s)
+    mapper.finish()
+    est = mapper.landmarks()
+    return mapper.trajectory(), est.ids, est.mean
