@@ -103,7 +103,7 @@ class AnchorEKF:
         self._seen_at: dict[int, int] = {}  # anchor id -> last step it was measured
         self.n_updates = 0
         self._warned = False
-        self.cov_trace_history: list[float] = []
+        self._min_trace = float("inf")  # smallest position-covariance trace after an update
         min_needed = 2 if self.sensor is SensorKind.RANGE_BEARING else 3
         if len(self.anchor_ids) < min_needed:
             self._warn(f"only {len(self.anchor_ids)} anchor(s) for {self.sensor.value} sensing: "
@@ -150,9 +150,21 @@ class AnchorEKF:
         w = self.config.observability_window
         recent = sum(1 for t in self._seen_at.values() if step - t < w)
         tr = float(np.trace(self.P[:2, :2]))
-        hist = self.cov_trace_history
+        lo = self._min_trace
         return {"anchors_recent": float(recent), "pose_cov_trace": tr,
-                "pose_cov_growth": tr / min(hist) if hist and min(hist) > 0 else 1.0}
+                "pose_cov_growth": tr / lo if 0 < lo < float("inf") else 1.0}
+
+    def snapshot(self) -> tuple:
+        """The filter's mutable state, for :meth:`restore` (cheap: O(K^2))."""
+        return (self.x.copy(), self.P.copy(), dict(self.slot),
+                {k: list(v) for k, v in self._pending.items()}, dict(self._seen_at),
+                self.n_updates, self._warned, self._min_trace)
+
+    def restore(self, snap: tuple) -> None:
+        """Return to a state taken by :meth:`snapshot`."""
+        (x, P, slot, pending, seen, n, warned, lo) = snap
+        self.x, self.P, self.slot, self._pending = x.copy(), P.copy(), dict(slot), dict(pending)
+        self._seen_at, self.n_updates, self._warned, self._min_trace = dict(seen), n, warned, lo
 
     # ---------------------------------------------------------------- filter
     def predict(self, u: NDArray[np.float64], Q: NDArray[np.float64]) -> None:
@@ -202,7 +214,7 @@ class AnchorEKF:
                                   key=f"anchor {ids[i]}") from exc
         self.n_updates += used
         tr = float(np.trace(self.P[:2, :2]))
-        self.cov_trace_history.append(tr)
+        self._min_trace = min(self._min_trace, tr)
         diag = self.diagnostics(step)
         needed = 2 if self.sensor is SensorKind.RANGE_BEARING else 3
         if step >= self.config.observability_window and diag["anchors_recent"] < needed:
