@@ -64,6 +64,7 @@ from __future__ import annotations
 
 import re
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Literal
@@ -78,6 +79,7 @@ from hybrid.errors import DataError, EstimationError
 from hybrid.models import compose_jacobians, inverse_range_bearing, wrap_angle
 
 __all__ = [
+    "ConvergenceWarning",
     "GraphConfig",
     "ISAM2Config",
     "BatchConfig",
@@ -108,6 +110,10 @@ def landmark_key(landmark_id: int) -> int:
 def format_key(key: int) -> str:
     """A key as gtsam prints it (``"x12"``, ``"l5"``)."""
     return gtsam.DefaultKeyFormatter(int(key))
+
+
+class ConvergenceWarning(UserWarning):
+    """Levenberg-Marquardt stopped at its iteration limit before meeting its tolerances."""
 
 
 # --------------------------------------------------------------------------- configs
@@ -173,10 +179,12 @@ class ISAM2Config(GraphConfig):
     ----------
     relinearize_threshold : float
         ``ISAM2Params.setRelinearizeThreshold``: a variable is relinearised when its linear
-        delta exceeds this (max-abs, tangent-space units), >= 0. gtsam's default is 0.1;
-        0.01 (as in gtsam's examples) keeps the incremental estimate close to the batch one.
+        delta exceeds this (max-abs, tangent-space units), >= 0. Default: gtsam's 0.1.
     relinearize_skip : int
         ``ISAM2Params.relinearizeSkip``: check for relinearisation every this many updates.
+        Default: gtsam's 10. (Threshold 0.01 with skip 1 costs about twice as much per step
+        on Victoria Park and Plaza1 prefixes and moves the per-step estimates by 1-2 mm
+        towards the batch optimum; :meth:`ISAM2Mapper.finish` closes the gap anyway.)
     factorization : {"CHOLESKY", "QR"}
         ``ISAM2Params.setFactorization``; QR is slower but more robust on ill-conditioned
         problems.
@@ -189,8 +197,8 @@ class ISAM2Config(GraphConfig):
         variable is relinearised or this many calls were made, >= 0.
     """
 
-    relinearize_threshold: float = 0.01
-    relinearize_skip: int = 1
+    relinearize_threshold: float = 0.1
+    relinearize_skip: int = 10
     factorization: Literal["CHOLESKY", "QR"] = "CHOLESKY"
     extra_updates: int = 0
     finish_relinearize_threshold: float = 1e-6
@@ -229,6 +237,9 @@ class BatchConfig(GraphConfig):
     init : {"dead_reckoning", "isam2"}
         Initial values for the optimiser: dead reckoning plus first sightings (default), or
         the estimate of an :class:`ISAM2Mapper` run alongside (its graph is then used too).
+        Dead reckoning is cheap and fine on short or well-conditioned runs; on long runs with
+        poor odometry (Victoria Park) LM from it can stall in a bad local minimum, see
+        :func:`batch_reference`.
     isam2 : ISAM2Config or None
         iSAM2 parameters for ``init="isam2"`` (its graph options are replaced by this
         config's so that both build the same graph); None for the defaults.
@@ -881,9 +892,14 @@ class BatchMapper(Mapper):
         self._result = result
         self._marginals = marginals
         self._warm = None
+        converged = opt.iterations() < cfg.max_iterations
         self._lm = {"lm_iterations": float(opt.iterations()), "lm_initial_error": float(err0),
                     "lm_final_error": float(err1), "lm_seconds": seconds,
-                    "lm_converged": float(opt.iterations() < cfg.max_iterations)}
+                    "lm_converged": float(converged)}
+        if not converged:
+            warnings.warn(f"Levenberg-Marquardt hit max_iterations={cfg.max_iterations} "
+                          f"(error {err0:.6g} -> {err1:.6g}) without meeting its tolerances; "
+                          f"init={cfg.init!r}", ConvergenceWarning, stacklevel=2)
 
     def pose(self) -> PoseEstimate:
         """Last pose: optimum after :meth:`finish`, else the initial value (class notes)."""
@@ -947,11 +963,17 @@ def batch_reference(dataset: Dataset, config: BatchConfig | None = None
                     ) -> tuple[Array, NDArray[np.int64], Array]:
     """Batch LM solution of a whole dataset: the reference where ground truth is missing.
 
+    The default initialises LM from an iSAM2 run (``init="isam2"``), not from dead
+    reckoning: on Victoria Park, LM from dead reckoning stops at its 100-iteration limit at
+    error 1.05e5 with the trajectory up to 126 m away, while from iSAM2's estimate it
+    converges in 3 iterations to error 2.34e3 (already on the 2000-step prefix dead
+    reckoning leads LM to a worse local minimum, 1773 against 920).
+
     Parameters
     ----------
     dataset : Dataset
     config : BatchConfig, optional
-        Marginals are skipped unless the config asks for them explicitly.
+        Default ``BatchConfig(init="isam2")`` without marginals.
 
     Returns
     -------
@@ -960,7 +982,7 @@ def batch_reference(dataset: Dataset, config: BatchConfig | None = None
         Sorted ids of the estimated landmarks.
     positions : ndarray, shape (n, 2)
     """
-    cfg = config if config is not None else BatchConfig(pose_covariance=False,
+    cfg = config if config is not None else BatchConfig(init="isam2", pose_covariance=False,
                                                         landmark_covariance=False)
     mapper = BatchMapper(dataset.info, cfg)
     for s in dataset.steps():

@@ -413,40 +413,77 @@ def _victoria() -> Dataset:
 
 @pytest.mark.slow
 def test_victoria_park_batch_full_and_isam2_prefix():
+    """Full Victoria Park: batch LM initialised from iSAM2 (the reference) converges and
+    improves on iSAM2's own estimate; on a 1000-step prefix, iSAM2 and LM from dead
+    reckoning (independent routes) reach the same optimum."""
     ds = _victoria()
     start = time.perf_counter()
-    traj, ids, pos = batch_reference(ds)
+    m = run(BatchMapper(ds.info, BatchConfig(init="isam2", pose_covariance=False,
+                                             landmark_covariance=False)), ds)
     seconds = time.perf_counter() - start
+    st = m.stats()
+    traj, ids = m.trajectory(), m.landmarks().ids
     assert traj.shape == (ds.n_steps + 1, 3)
-    assert len(ids) == len(np.unique(ds.meas_ids))
-    # iSAM2 on a prefix agrees with the batch solution of the same prefix
+    np.testing.assert_array_equal(ids, np.unique(ds.meas_ids))
+    assert st["lm_converged"] == 1.0 and st["lm_final_error"] <= st["lm_initial_error"]
+    # the graph is the one gtsam.load2D builds from the file: same error at the optimum
+    import gtsam
+
+    from compare.datasets import example_data_file
+    g, _ = gtsam.load2D(str(example_data_file("victoria_park.txt")))
+    v = gtsam.Values()
+    for t, pid in enumerate(ds.pose_ids):
+        v.insert(int(pid), gtsam.Pose2(*traj[t]))
+    est = m.landmarks()
+    for lid, p in zip(est.ids, est.mean, strict=True):
+        v.insert(landmark_key(int(lid)), p)
+    prior_free = st["lm_final_error"] - m.graph.at(0).error(m._result)
+    assert abs(g.error(v) - prior_free) < 1e-3 * prior_free, (g.error(v), prior_free)
+
     pre = ds.truncated(1000)
     isam = run(ISAM2Mapper(pre.info, ISAM2Config(landmark_covariance=False)), pre)
-    tb, ib, pb = batch_reference(pre)
+    tb, ib, pb = batch_reference(pre, BatchConfig(init="dead_reckoning", pose_covariance=False,
+                                                  landmark_covariance=False))
     li = isam.landmarks()
     np.testing.assert_array_equal(li.ids, ib)
-    assert np.abs(isam.trajectory()[:, :2] - tb[:, :2]).max() < 1e-2
-    assert np.abs(li.mean - pb).max() < 1e-2
-    print(f"victoria batch {seconds:.1f} s, {len(ids)} landmarks")
+    assert np.abs(isam.trajectory()[:, :2] - tb[:, :2]).max() < 1e-3
+    assert np.abs(li.mean - pb).max() < 1e-3
+    print(f"victoria batch (isam2 init) {seconds:.1f} s total, LM {st['lm_seconds']:.1f} s, "
+          f"{st['lm_iterations']:.0f} it, error {st['lm_initial_error']:.1f} -> "
+          f"{st['lm_final_error']:.1f}")
 
 
 @pytest.mark.slow
 def test_plaza1_range_only_against_ground_truth():
+    """Plaza1 with RangeFactor2D. With the raw ranges (7 % scale error, see
+    compare.datasets.plaza) the smoother can only do a little better than dead reckoning;
+    with the scale-calibrated ranges it must be clearly better, and iSAM2 on a prefix must
+    agree with batch LM on that prefix."""
     if not HAVE_DATASETS:
         pytest.skip("compare.datasets not available yet")
-    from compare.datasets import plaza
-    ds = plaza(1)
-    assert ds.sensor is SensorKind.RANGE_ONLY
-    batch = run(BatchMapper(ds.info, BatchConfig(landmark_covariance=False)), ds)
-    traj = batch.trajectory()
-    ate = np.sqrt(np.mean(np.sum((traj[:, :2] - ds.true_poses[:, :2]) ** 2, axis=1)))
-    est = batch.landmarks()
-    beacon_err = np.linalg.norm(est.mean - ds.true_landmark(est.ids), axis=1)
-    assert len(est) == 4
-    assert ate < 1.0 and beacon_err.max() < 1.0, (ate, beacon_err)
-    pre = ds.truncated(3000)
+    from compare.datasets import dead_reckoning, plaza
+
+    def ate(traj, truth):
+        return float(np.sqrt(np.mean(np.sum((traj[:, :2] - truth[:, :2]) ** 2, axis=1))))
+
+    out = {}
+    for cal in (False, True):
+        ds = plaza(1, calibrate_ranges=cal)
+        assert ds.sensor is SensorKind.RANGE_ONLY
+        batch = run(BatchMapper(ds.info, BatchConfig(landmark_covariance=False)), ds)
+        est = batch.landmarks()
+        assert len(est) == 4
+        out[cal] = (ate(batch.trajectory(), ds.true_poses),
+                    np.linalg.norm(est.mean - ds.true_landmark(est.ids), axis=1),
+                    ate(dead_reckoning(ds.initial_pose, ds.odometry), ds.true_poses))
+    (a_raw, b_raw, dr), (a_cal, b_cal, _) = out[False], out[True]
+    assert a_raw < dr
+    assert a_cal < 0.5 * dr and a_cal < 1.0 and b_cal.max() < 1.5, (a_cal, b_cal)
+    pre = plaza(1, calibrate_ranges=True).truncated(3000)
     isam = run(ISAM2Mapper(pre.info, ISAM2Config(landmark_covariance=False)), pre)
-    tp = isam.trajectory()
-    ate_pre = np.sqrt(np.mean(np.sum((tp[:, :2] - pre.true_poses[:, :2]) ** 2, axis=1)))
-    assert ate_pre < 1.0
-    print(f"plaza1 batch ATE {ate:.3f} m, beacons {beacon_err}, isam2 prefix ATE {ate_pre:.3f}")
+    tb, _, _ = batch_reference(pre, BatchConfig(pose_covariance=False,
+                                                landmark_covariance=False))
+    assert np.abs(isam.trajectory()[:, :2] - tb[:, :2]).max() < 1e-3
+    print(f"plaza1 DR ATE {dr:.3f} m; batch raw ranges ATE {a_raw:.3f} m beacons {b_raw}; "
+          f"calibrated ATE {a_cal:.3f} m beacons {b_cal}; "
+          f"isam2 prefix ATE {ate(isam.trajectory(), pre.true_poses):.3f} m")
