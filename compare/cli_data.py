@@ -82,15 +82,9 @@ def simulate_from_args(args: argparse.Namespace) -> Dataset:
         kw: dict[str, Any] = {"anchors_known": not args.anchors_unknown}
         if args.anchors is not None:
             kw["n_anchors"] = args.anchors
-        base = sim.PaperScenarioConfig(**kw)
         if args.steps is not None:
-            # n_steps = ceil(n_laps 2 pi r / (u dt)); pick the laps that give exactly --steps
-            laps = args.steps * base.u * base.dt / (2.0 * math.pi * base.radius)
-            base = sim.PaperScenarioConfig(**kw, n_laps=laps)
-        ds = sim.paper_scenario(base, rng=rng)
-        if args.steps is not None and ds.n_steps != args.steps:
-            ds = ds.truncated(args.steps)
-        return ds
+            kw["n_steps"] = args.steps
+        return sim.paper_scenario(sim.PaperScenarioConfig(**kw), rng=rng)
     over: dict[str, Any] = {"anchors_known": not args.anchors_unknown}
     if args.steps is not None:
         over["n_steps"] = args.steps

@@ -156,6 +156,28 @@ class _GraphScan:
     sight_is_br: NDArray[np.bool_]  # (S,)
 
 
+def _check_edge_noise(v: list[float], path: str, line: int) -> None:
+    """The six noise values of an edge in a layout ``gtsam.load2D`` auto-detects.
+
+    gtsam recognises a diagonal covariance written as the upper triangle
+    ``(c11 0 0 c22 0 c33)`` or in the "graph" order ``(c11 0 c22 c33 0 0)``; anything else
+    makes it throw. The diagonal must be positive (a negative variance would become a NaN
+    standard deviation).
+    """
+    nz = [x != 0.0 for x in v]
+    if nz == [True, False, False, True, False, True]:
+        diag = (v[0], v[3], v[5])
+    elif nz == [True, False, True, True, False, False]:
+        diag = (v[0], v[2], v[3])
+    else:
+        raise FileFormatError(f"odometry noise {v} is not a diagonal covariance in a layout "
+                              f"gtsam.load2D recognises ((c11 0 0 c22 0 c33) or "
+                              f"(c11 0 c22 c33 0 0))", path=path, line=line)
+    if min(diag) <= 0:
+        raise FileFormatError(f"odometry variances must be positive, got {list(diag)}",
+                              path=path, line=line)
+
+
 def _scan_graph_file(path: Path) -> _GraphScan:
     """Validate a gtsam ``load2D`` text file line by line.
 
@@ -163,9 +185,10 @@ def _scan_graph_file(path: Path) -> _GraphScan:
     ------
     FileFormatError
         Naming the file and line of: an unknown tag, a wrong number of fields, a
-        non-numeric or non-finite value, a negative id, a negative range or a non-positive
-        standard deviation in a ``BR`` line, a non-positive variance in a ``LANDMARK`` line,
-        or a sighting whose pose id no edge or vertex defines.
+        non-numeric or non-finite value, a negative id, an odometry noise that is not a
+        positive diagonal covariance in a layout gtsam recognises, a negative range or a
+        non-positive standard deviation in a ``BR`` line, a non-positive variance in a
+        ``LANDMARK`` line, or a sighting whose pose id no edge or vertex defines.
     """
     p = str(path)
     edge_lines: list[int] = []
@@ -209,6 +232,7 @@ def _scan_graph_file(path: Path) -> _GraphScan:
             raise FileFormatError(f"{tag} line has a non-finite value in {vals}", path=p,
                                   line=lineno)
         if tag in _EDGE_TAGS:
+            _check_edge_noise(vals[3:], p, lineno)
             edge_lines.append(lineno)
             edge_ids.append((ids[0], ids[1]))
         elif tag.startswith("VERTEX"):
@@ -634,7 +658,8 @@ def plaza(which: int, path: str | Path | None = None, *, calibrate_ranges: bool 
       {0, 1, 5, 6}; column 3 is the range (5.2-75.0 / 4.2-88.7 m). Plaza1's TD has two
       places where time jumps back (rows 1989 and 2867, by 64 s and 50 s); both overlapping
       segments agree with GT at their own time stamps (range residual std 0.54 vs 0.53 m),
-      so TD rows are sorted by time (stable) rather than rejected.
+      so TD rows are sorted by time (stable) rather than rejected. Where they overlap, a
+      step can hold two ranges to the same beacon (33 times in Plaza1, never in Plaza2).
     * ``TL`` (4, 3): ``(beacon id, x m, y m)``, surveyed beacon positions.
 
     Ranges against GT-to-TL distances: the measured range is 1.070 times the true distance
@@ -789,6 +814,8 @@ def plaza(which: int, path: str | Path | None = None, *, calibrate_ranges: bool 
         "source": p, "which": int(which), "gt_heading_offset": offset,
         "gt_clock_offset_s": gt_clock_offset,
         "td_rows_out_of_order": n_back, "ranges_moved_from_pose0": moved,
+        "same_beacon_repeats_in_step": int(meas_ids.size - np.unique(
+            np.column_stack([step_of, meas_ids]), axis=0).shape[0]),
         "max_range_time_gap_s": float(gap.max()) if gap.size else 0.0,
         "range_scale": scale, "ranges_calibrated": bool(calibrate_ranges),
         "range_sigma_m": sigma_r,

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import subprocess
 import sys
 from pathlib import Path
@@ -58,9 +57,7 @@ def test_simulate_paper_bit_identical_to_library(tmp_path, capsys):
     assert ds.n_steps == 50
     assert text.strip().startswith(f"wrote {out}: ")
     assert f"51 poses, 50 steps, 13 landmarks, {ds.n_measurements} sightings, 1 anchors" in text
-    laps = 50 * 1.0 * 0.1 / (2 * math.pi * 4.0)
-    ref = sim.paper_scenario(sim.PaperScenarioConfig(n_laps=laps),
-                             rng=np.random.default_rng(3))
+    ref = sim.paper_scenario(sim.PaperScenarioConfig(n_steps=50), rng=np.random.default_rng(3))
     _assert_same(ds, ref)
     # the same seed again: the same file contents; another seed: different noise
     again = tmp_path / "again.npz"
@@ -78,7 +75,7 @@ def test_simulate_paper_defaults_and_anchors(tmp_path, capsys):
                         "-o", out], capsys)
     assert rc == 0
     ds = load_dataset(out)
-    assert ds.n_steps == sim.PaperScenarioConfig().n_steps == 1006
+    assert ds.n_steps == sim.PaperScenarioConfig().run_steps == 1006
     assert ds.anchor_ids.tolist() == [0, 1, 6] and ds.anchor_positions is None
     assert "3 anchors (estimated)" in text
 
@@ -201,11 +198,15 @@ def test_console_script(tmp_path):
     assert "31 poses, 30 steps, 13 landmarks" in s.stdout
     info = _parse(_splam("dataset", "info", out).stdout)
     assert (info["poses"], info["steps"], info["landmarks"]) == ("31", "30", "13")
-    for name, expected in REAL.items():
-        r = _splam("dataset", "info", name)
-        assert r.returncode == 0, r.stderr
-        got = _parse(r.stdout)
-        for key, value in expected.items():
-            assert got[key] == value, (name, key)
     bad = _splam("dataset", "info", tmp_path / "missing.npz")
     assert bad.returncode == 2 and "not found" in bad.stderr
+
+
+@pytest.mark.slow  # three more interpreter start-ups (gtsam, scipy imports): ~1-3 s each
+@pytest.mark.parametrize("name", list(REAL))
+def test_console_script_real_names(name):
+    r = _splam("dataset", "info", name)
+    assert r.returncode == 0, r.stderr
+    got = _parse(r.stdout)
+    for key, value in REAL[name].items():
+        assert got[key] == value, (name, key)

@@ -187,6 +187,11 @@ def test_small_copy_parses(tmp_path):
     ("ODOMETRY 8 10 abc 0 0 0.0001 0 0 4e-06 0 4e-06", 11, "non-numeric"),
     ("ODOMETRY 8 10 nan 0 0 0.0001 0 0 4e-06 0 4e-06", 11, "non-finite"),
     ("LANDMARK 8 9 inf 4.6 0.4 0 0.4", 11, "non-finite"),
+    ("LANDMARK 8 9 15.2 4.6 0 0 0.4", 11, "variances must be positive"),
+    ("BR 8 9 0.3 2.0 0.0 0.2", 11, "standard deviations must be positive"),
+    ("ODOMETRY 8 10 0.19 0 0 -1e-4 0 0 4e-06 0 4e-06", 11, "variances must be positive"),
+    ("ODOMETRY 8 10 0.19 0 0 1e-4 5 0 4e-06 0 4e-06", 11, "layout"),
+    ("ODOMETRY 8 10 0.19 0 0 0 0 0 0 0 0", 11, "layout"),
     ("LANDMARK 8.5 9 15.2 4.6 0.4 0 0.4", 11, "integers"),
     ("BR 8 9 0.3 -2.0 0.1 0.2", 11, "negative range"),
     ("LANDMARK 999 9 15.2 4.6 0.4 0 0.4", 11, "999"),  # pose 999 is never defined
@@ -362,6 +367,9 @@ def test_plaza1_td_out_of_order_rows_are_sorted(plazas, raw_plaza):
     td = raw_plaza[1]["TD"]
     assert np.flatnonzero(np.diff(td[:, 0]) < 0).tolist() == [1987, 2865]
     assert plazas[1].meta["td_rows_out_of_order"] == 2
+    assert plazas[1].meta["same_beacon_repeats_in_step"] == 33
+    assert plazas[2].meta["same_beacon_repeats_in_step"] == 0
+    assert plazas[2].meta["ranges_moved_from_pose0"] == 1
 
 
 # ----------------------------------------------------------------------------- bad .mat files
@@ -490,3 +498,15 @@ def test_describe_small():
     assert d["sightings_per_step_mean"] == pytest.approx(5 / 3)
     assert d["duration_s"] == pytest.approx(3.0)
     assert d["ground_truth"] is False and d["anchors"] == 1 and d["anchors_known"] is True
+
+
+def test_graph_noise_layout_is_accepted(tmp_path):
+    """The second layout gtsam.load2D auto-detects, (c11 0 c22 c33 0 0), is read as a
+    diagonal covariance, like the upper-triangle layout."""
+    lines = list(HEAD)
+    assert lines[9].startswith("ODOMETRY 8 10 ")
+    f = lines[9].split()
+    lines[9] = " ".join(f[:6] + ["2e-4", "0", "3e-6", "5e-6", "0", "0"])
+    ds = victoria_park(_write(tmp_path, lines), n_anchors=0)
+    t = int(np.flatnonzero(ds.pose_ids == 8)[0])
+    np.testing.assert_allclose(ds.odometry_cov[t], np.diag([2e-4, 3e-6, 5e-6]), rtol=1e-12)
