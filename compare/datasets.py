@@ -694,7 +694,8 @@ def plaza(which: int, path: str | Path | None = None, *, calibrate_ranges: bool 
     * Range noise: ``sigma`` is the rms of the range minus the true distance from the
       attached pose's GT position (so it includes the time-attachment error); with
       ``calibrate_ranges`` the ranges are first divided by the fitted scale (an oracle
-      calibration that uses GT, recorded in ``meta["range_scale"]``).
+      calibration that uses GT, recorded in ``meta["range_scale"]``). Chosen: sigma = 3.02 /
+      3.33 m raw, 0.51 / 0.53 m calibrated (``meta["range_sigma_m"]``).
     * Landmarks: the 4 beacons, with ``TL`` as ``true_landmarks``. All 4 are anchors;
       ``anchor_positions`` is None (estimated jointly) unless ``anchors_known``, then ``TL``.
     * Initial pose: the GT start pose, covariance ``diag(1e-4, 1e-4, 1e-6)``, so estimates
