@@ -424,10 +424,11 @@ class DiscreteComponentEstimator:
         if dk.min() < d or sk.min() < s:  # ragged: padding is ignored
             ymask = np.arange(s) < sk[:, None]  # (n, S)
             A = np.where(ymask[:, :, None] & smask[:, None, :], A, 0.0)
-        finite = np.all(np.isfinite(A), axis=(1, 2))
+        amin, amax = A.min(axis=(1, 2)), A.max(axis=(1, 2))  # NaN / inf propagate
+        finite = np.isfinite(amin) & np.isfinite(amax)
         if not finite.all():
             A = np.where(finite[:, None, None], A, 0.0)
-        amin = A.min(axis=(1, 2))
+            amin = np.where(finite, amin, 0.0)
         nonneg = amin >= -cfg.model_tol
         if amin.min() < 0.0:
             A = np.maximum(A, 0.0)  # tiny negatives (rounding) clipped; larger ones flagged
@@ -453,17 +454,24 @@ class DiscreteComponentEstimator:
         cnt = self._accepted[ia] + 1
         self._accepted[ia] = cnt
         g = cfg.step_sizes(cnt)
-        Aa, sa, ma = A[accept], sym[accept], smask[accept]
-        e = one_hot(sa, s)  # eq. 9
-        if self._is_e1:  # eqs. 11-12
+        if accept.all():
+            Aa, sa, ma = A, sym, smask
+        else:
+            Aa, sa, ma = A[accept], sym[accept], smask[accept]
+        rows = np.arange(ia.size)
+        if self._is_e1:  # eqs. 11-12: X <- (1 - g) X + g X_new, written X += g (X_new - X)
             Ar = self._A[ia]
-            Ar += g[:, None, None] * (Aa - Ar)  # (1 - g) A + g A^(k)
+            step_ = Aa - Ar
+            step_ *= g[:, None, None]
+            Ar += step_
             self._A[ia] = Ar
             br = self._b[ia]
-            br += g[:, None] * (e - br)
+            br *= 1.0 - g[:, None]
+            br[rows, sa] += g  # b^(k) = e_s, eq. 9
             self._b[ia] = br
             self._dirty[ia] = True
             return status
+        e = one_hot(sa, s)  # eq. 9
         P = self._P[ia]
         gg = g[:, None]
         if cfg.estimator == "E2_lsq":
