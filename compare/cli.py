@@ -5,10 +5,10 @@ from __future__ import annotations
 import argparse
 import sys
 
-from compare import cli_data
+from compare import cli_data, cli_harness
 
 #: modules that contribute sub-commands through ``register(subparsers)``
-COMMAND_MODULES = [cli_data]
+COMMAND_MODULES = [cli_data, cli_harness]
 
 
 def build_parser() -> argparse.ArgumentParser:

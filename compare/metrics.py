@@ -164,9 +164,10 @@ def landmark_accuracy(estimates: LandmarkEstimates, ref_ids: ArrayLike, ref_xy: 
     -------
     dict
         ``lm_rmse, lm_median, lm_max, lm_mean, lm_n`` (point estimate), ``lm_coverage``
-        (fraction of reference landmarks with an estimate), ``lm_nees_mean`` when
-        covariances exist; for discrete methods also ``lm_argmax_*`` (argmax cell
-        centre) and ``p_true_cell_mean`` / ``p_true_cell_min``. Per-landmark arrays are
+        (fraction of reference landmarks with an estimate), ``lm_nees_mean`` and
+        ``lm_nees_n`` (landmarks with a finite NEES) when covariances exist; for
+        discrete methods also ``lm_argmax_*`` (argmax cell centre) and
+        ``p_true_cell_mean`` / ``p_true_cell_min``. Per-landmark arrays are
         under ``"per_landmark"`` (ids, error, argmax error, P(true cell), NEES).
     """
     ref_ids = np.asarray(ref_ids, dtype=np.int64)
@@ -184,6 +185,7 @@ def landmark_accuracy(estimates: LandmarkEstimates, ref_ids: ArrayLike, ref_xy: 
     if estimates.cov is not None:
         ne = nees(estimates.mean[i] - truth, estimates.cov[i])
         out["lm_nees_mean"] = float(np.nanmean(ne)) if np.isfinite(ne).any() else float("nan")
+        out["lm_nees_n"] = int(np.isfinite(ne).sum())
         per["nees"] = ne
     if estimates.argmax is not None:
         ea = landmark_errors(estimates.argmax[i], truth)
@@ -324,10 +326,14 @@ def nees_bounds(dof: int, n_runs: int, alpha: float = 0.05) -> tuple[float, floa
     if dof < 1 or n_runs < 1 or not (0 < alpha < 1):
         raise ValueError(f"need dof >= 1, n_runs >= 1 and 0 < alpha < 1, got {dof}, {n_runs}, "
                          f"{alpha}")
-    from scipy.stats import chi2  # imported here: scipy.stats is slow to import in workers
+    # chdtri(k, q) is the inverse survival function of chi-square with k dof, i.e.
+    # scipy.stats.chi2.ppf(p, k) == chdtri(k, 1 - p) (the same routine; scipy.stats itself
+    # takes seconds to import)
+    from scipy.special import chdtri
 
-    lo, hi = chi2.ppf([alpha / 2, 1 - alpha / 2], n_runs * dof) / n_runs
-    return float(lo), float(hi)
+    k = n_runs * dof
+    lo, hi = chdtri(k, 1 - alpha / 2), chdtri(k, alpha / 2)
+    return float(lo) / n_runs, float(hi) / n_runs
 
 
 def anees_test(nees_runs: ArrayLike, dof: int, alpha: float = 0.05) -> dict[str, float]:

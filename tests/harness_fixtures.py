@@ -18,7 +18,8 @@ def tiny_dataset(rng: np.random.Generator, *, n_steps: int = 30, n_landmarks: in
                  z_sigma=(0.05, 0.02), init_sigma=(0.01, 0.01, 0.005), radius: float = 3.0,
                  step_length: float = 0.4, max_range: float = float("inf"),
                  n_anchors: int = 1, noise_free: bool = False,
-                 duplicate_first: bool = False) -> Dataset:
+                 duplicate_first: bool = False, size: int | None = None,
+                 family: str | None = None) -> Dataset:
     """A robot on a circle of ``radius`` around (5, 5) seeing landmarks within ``max_range``.
 
     The true path is the commanded increment plus Gaussian noise with the
@@ -27,7 +28,11 @@ def tiny_dataset(rng: np.random.Generator, *, n_steps: int = 30, n_landmarks: in
     drawn from the declared initial covariance. ``noise_free`` keeps the
     declared covariances but draws no noise. ``duplicate_first`` repeats each
     step's first measurement (with fresh noise), to exercise repeated sightings.
+    ``size`` (if given) replaces ``n_landmarks`` and ``family`` is only a label, so that
+    the harness's scaling-sweep logic can be tested on this generator.
     """
+    if size is not None:
+        n_landmarks = int(size)
     sk = SensorKind(sensor)
     d = sk.dim
     init_cov = np.diag(np.square(init_sigma))
@@ -68,5 +73,6 @@ def tiny_dataset(rng: np.random.Generator, *, n_steps: int = 30, n_landmarks: in
         meas_cov=np.tile(R, (N, 1, 1)), landmark_ids=ids, anchor_ids=ids[:n_anchors],
         domain=Grid(0.0, 0.0, 10.0, 10.0, 20, 20), max_range=max_range,
         times=0.1 * np.arange(n_steps + 1), true_poses=truth, true_landmarks=landmarks,
-        meta={"generator": "tests.harness_fixtures.tiny_dataset", "n_steps": n_steps},
+        meta={"generator": "tests.harness_fixtures.tiny_dataset", "n_steps": n_steps,
+              "family": family or ""},
     )

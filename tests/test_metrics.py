@@ -46,6 +46,11 @@ def test_nees_bounds_closed_form():
     assert lo2 == pytest.approx(-np.log(0.975)) and hi2 == pytest.approx(-np.log(0.025))
     with pytest.raises(ValueError, match="dof"):
         M.nees_bounds(0, 3)
+    from scipy.stats import chi2
+
+    for dof, runs in ((3, 1), (2, 50), (3, 20)):
+        np.testing.assert_allclose(M.nees_bounds(dof, runs, 0.01),
+                                   chi2.ppf([0.005, 0.995], dof * runs) / runs, rtol=1e-12)
 
 
 def test_anees_detects_consistent_and_overconfident():
