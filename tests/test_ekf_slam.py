@@ -1,0 +1,582 @@
+"""EKF-SLAM: Monte Carlo checks of prediction and initialisation, a dense Joseph-form
+reference, NEES consistency over Monte Carlo runs, invariants, bad input, range-only."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import scipy.stats
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from baselines.ekf_slam import (
+    EKFSLAM,
+    EKFSLAMConfig,
+    RangeOnlyInitConfig,
+    _range_init_jacobians,
+    fuse_duplicates,
+    gauss_newton_trilateration,
+    linear_trilateration,
+    locate_from_ranges,
+    symmetric_rank_downdate,
+    symmetrize_inplace,
+)
+from hybrid.data import DatasetInfo, Grid, SensorKind, Step
+from hybrid.errors import DataError, EstimationError
+from hybrid.models import (
+    compose,
+    compose_jacobians,
+    inverse_range_bearing,
+    inverse_range_bearing_jacobians,
+    range_bearing,
+    range_bearing_jacobians,
+    range_only,
+    range_only_jacobians,
+    wrap_angle,
+)
+from tests._simdata import circle_dataset
+
+RB, RO = SensorKind.RANGE_BEARING, SensorKind.RANGE_ONLY
+
+
+def _run(ds, config=None, n=None):
+    f = EKFSLAM(ds.info, config)
+    for step in ds.steps(0, n):
+        f.step(step)
+    return f
+
+
+def _state(f):
+    est = f.landmarks()
+    return [f.state_mean(), f.full_covariance(), est.ids, est.mean, est.cov,
+            f.pose().mean, f.pose().cov, dict(f.stats())]
+
+
+def _assert_same_state(a, b):
+    for x, y in zip(a[:-1], b[:-1], strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert a[-1] == b[-1]
+
+
+def _step(index, u, Q, ids, z, R):
+    return Step(index=index, odometry=np.asarray(u, float), odometry_cov=np.asarray(Q, float),
+                landmark_ids=np.asarray(ids, dtype=np.int64),
+                z=np.asarray(z, float), z_cov=np.asarray(R, float))
+
+
+def _random_spd(rng, n, scale=1.0):
+    A = rng.standard_normal((n, n))
+    return scale * (A @ A.T / n + 0.1 * np.eye(n))
+
+
+# --------------------------------------------------------------------- configs
+class TestConfig:
+    @pytest.mark.parametrize("kw", [dict(anchor_std=0.0), dict(anchor_std=np.nan),
+                                    dict(initial_capacity=0), dict(chunk_rows=1.5),
+                                    dict(symmetrize_every=0), dict(range_only=3)])
+    def test_rejects(self, kw):
+        with pytest.raises(ValueError):
+            EKFSLAMConfig(**kw)
+
+    @pytest.mark.parametrize("kw", [dict(min_poses=2), dict(max_poses=2),
+                                    dict(min_spacing=-1.0), dict(mirror_margin=np.inf),
+                                    dict(min_conditioning=0.0), dict(gate_probability=1.0),
+                                    dict(iterations=0)])
+    def test_range_only_rejects(self, kw):
+        with pytest.raises(ValueError):
+            RangeOnlyInitConfig(**kw)
+
+    def test_wrong_config_type(self):
+        ds = circle_dataset(rng=np.random.default_rng(0), n_steps=2)
+        with pytest.raises(TypeError):
+            EKFSLAM(ds.info, RangeOnlyInitConfig())
+
+
+# --------------------------------------------------------------------- helpers
+class TestLinearAlgebraHelpers:
+    def test_rank_downdate_matches_dense(self):
+        rng = np.random.default_rng(0)
+        cap, n = 50, 37
+        P = np.zeros((cap, cap))
+        P[:n, :n] = _random_spd(rng, n)
+        Wt = rng.standard_normal((4, n)) * 0.1
+        ref = P[:n, :n] - Wt.T @ Wt
+        symmetric_rank_downdate(P, n, Wt, np.empty((8, cap)))
+        np.testing.assert_allclose(P[:n, :n], ref, atol=1e-14)
+        assert not P[n:].any() and not P[:, n:].any()
+
+    def test_symmetrize_inplace(self):
+        rng = np.random.default_rng(1)
+        P = rng.standard_normal((30, 30))
+        ref = 0.5 * (P[:23, :23] + P[:23, :23].T)
+        outside = P[23:].copy()
+        symmetrize_inplace(P, 23, chunk=5)
+        np.testing.assert_array_equal(P[:23, :23], P[:23, :23].T)
+        np.testing.assert_allclose(P[:23, :23], ref, atol=1e-15)
+        np.testing.assert_array_equal(P[23:], outside)
+
+    def test_fuse_duplicates_is_information_weighted(self):
+        ids = np.array([5, 7, 5])
+        z = np.array([[2.0, np.pi - 0.01], [1.0, 0.3], [2.2, -np.pi + 0.03]])
+        R = np.array([np.diag([0.01, 0.001]), np.diag([0.02, 0.002]), np.diag([0.03, 0.003])])
+        uid, zf, Rf = fuse_duplicates(ids, z, R, RB)
+        np.testing.assert_array_equal(uid, [5, 7])
+        np.testing.assert_array_equal(zf[1], z[1])
+        np.testing.assert_array_equal(Rf[1], R[1])
+        np.testing.assert_allclose(zf[0, 0], (2.0 / 0.01 + 2.2 / 0.03) / (1 / 0.01 + 1 / 0.03))
+        b = (np.pi - 0.01) * 0.75 + (np.pi + 0.03) * 0.25   # unwrapped around the first
+        np.testing.assert_allclose(zf[0, 1], wrap_angle(b))
+        np.testing.assert_allclose(Rf[0], np.diag([1 / (100 + 1 / 0.03), 1 / (1000 + 1 / 0.003)]))
+
+    def test_fuse_no_duplicates_is_identity(self):
+        z = np.ones((2, 1))
+        R = np.ones((2, 1, 1))
+        uid, zf, Rf = fuse_duplicates(np.array([3, 1]), z, R, RO)
+        np.testing.assert_array_equal(uid, [3, 1])
+        assert zf is z or np.array_equal(zf, z)
+
+
+# --------------------------------------------------------------------- Monte Carlo
+class TestMonteCarlo:
+    """Jacobian-independent checks: moments of the sampled generative model."""
+
+    def _filter_with_landmarks(self):
+        ds = circle_dataset(rng=np.random.default_rng(3), n_steps=20, n_landmarks=4,
+                            odo_sigma=(0.02, 0.02, 0.01), initial_sigma=0.02,
+                            max_range=6.0)
+        f = _run(ds)
+        assert f.stats()["landmarks"] >= 2
+        return f
+
+    def test_prediction_matches_monte_carlo(self):
+        f = self._filter_with_landmarks()
+        x, P = f.state_mean(), f.full_covariance()
+        n = x.size
+        u = np.array([0.5, 0.1, 0.2])
+        Q = np.array([[4e-4, 1e-4, 0], [1e-4, 2e-4, 0], [0, 0, 1e-4]])
+        f.step(_step(20, u, Q, [], np.zeros((0, 2)), np.zeros((0, 2, 2))))
+        xp, Pp = f.state_mean(), f.full_covariance()
+        rng = np.random.default_rng(11)
+        N = 200_000
+        X = rng.multivariate_normal(x, P, size=N, method="eigh")
+        U = rng.multivariate_normal(u, Q, size=N)
+        Y = X.copy()
+        Y[:, :3] = compose(X[:, :3], U)
+        d = Y - xp
+        d[:, 2] = wrap_angle(d[:, 2])
+        C = d.T @ d / N
+        se = np.sqrt((np.outer(np.diag(C), np.diag(C)) + C ** 2) / N)
+        # 6 standard errors of the sample moment, plus second-order (linearisation) slack
+        tol = 6 * se + 0.02 * np.sqrt(np.outer(np.diag(C), np.diag(C)))
+        assert np.all(np.abs(Pp - C) <= tol), np.max(np.abs(Pp - C) / tol)
+        bias = np.abs(d.mean(axis=0))
+        assert np.all(bias <= 6 * np.sqrt(np.diag(C) / N) + 0.02 * np.sqrt(np.diag(C))), bias
+        assert n == xp.size
+
+    def test_landmark_initialisation_matches_monte_carlo(self):
+        f = self._filter_with_landmarks()
+        x, P = f.state_mean(), f.full_covariance()
+        n = x.size
+        seen = set(f.landmarks().ids.tolist())
+        new_id = next(i for i in f.info.landmark_ids if i not in seen)
+        z = np.array([2.0, 0.4])
+        R = np.diag([0.05 ** 2, 0.03 ** 2])
+        zero = np.zeros((3, 3))
+        f.step(_step(20, [0, 0, 0], zero, [new_id], z[None], R[None]))
+        xa, Pa = f.state_mean(), f.full_covariance()
+        assert xa.size == n + 2
+        np.testing.assert_array_equal(xa[:n], x)  # nothing else changed
+        np.testing.assert_allclose(Pa[:n, :n], P, atol=1e-15)
+        rng = np.random.default_rng(12)
+        N = 200_000
+        X = rng.multivariate_normal(x, P, size=N, method="eigh")
+        Z = rng.multivariate_normal(z, R, size=N)
+        Lm = inverse_range_bearing(X[:, :3], Z)
+        Y = np.column_stack([X, Lm])
+        d = Y - xa
+        d[:, 2] = wrap_angle(d[:, 2])
+        C = d.T @ d / N
+        scale = np.sqrt(np.outer(np.diag(C), np.diag(C)))
+        se = np.sqrt((scale ** 2 + C ** 2) / N)
+        tol = 6 * se + 0.02 * scale
+        assert np.all(np.abs(Pa - C) <= tol), np.max(np.abs(Pa - C) / tol)
+
+    def test_range_only_initialisation_matches_monte_carlo(self):
+        """The linearised trilateration (G_c, G_r) against sampled clones and ranges."""
+        rng = np.random.default_rng(5)
+        m = 5
+        lm = np.array([3.0, 4.0])
+        ang = np.linspace(0.2, 2.0, m)
+        clones = np.column_stack([lm[0] + 6 * np.cos(ang), lm[1] + 6 * np.sin(ang),
+                                  rng.uniform(-1, 1, m)])
+        state = np.concatenate([clones.ravel(), [0.7]])  # plus one correlated extra state
+        Pst = _random_spd(rng, 3 * m + 1, 0.01)
+        var = np.full(m, 0.05 ** 2)
+        r = np.hypot(*(lm - clones[:, :2]).T)
+        cfg = RangeOnlyInitConfig()
+        pos_cov = np.stack([Pst[3 * k:3 * k + 2, 3 * k:3 * k + 2] for k in range(m)])
+        found = locate_from_ranges(clones[:, :2], r, var, pos_cov, cfg)
+        assert found is not None
+        l_hat, u, info = found
+        np.testing.assert_allclose(l_hat, lm, atol=1e-9)
+        Gc, noise = _range_init_jacobians(u, var, info)
+        P_ll = Gc @ Pst[:3 * m, :3 * m] @ Gc.T + noise
+        P_ls = Gc @ Pst[:3 * m, :]
+        N = 40_000
+        S = rng.multivariate_normal(state, Pst, size=N, method="eigh")
+        Rn = r + rng.standard_normal((N, m)) * 0.05
+        pos = S[:, :3 * m].reshape(N, m, 3)[:, :, :2]
+        L, *_ = gauss_newton_trilateration(pos, Rn, var, np.broadcast_to(lm, (N, 2)), 10)
+        dl = L - lm
+        ds = S - state
+        C_ll = dl.T @ dl / N
+        C_ls = dl.T @ ds / N
+        np.testing.assert_allclose(C_ll, P_ll, rtol=0.06, atol=0.03 * np.abs(P_ll).max())
+        sc = np.sqrt(np.outer(np.diag(P_ll), np.diag(Pst)))
+        assert np.all(np.abs(C_ls - P_ls) <= 6 * sc / np.sqrt(N) + 0.03 * sc)
+
+
+# --------------------------------------------------------------------- dense reference
+def _dense_step(x, P, step, known_dims, sensor, new_order):
+    """Dense EKF step: full F, full H, Joseph form, sequential augmentation."""
+    n = x.size
+    d = sensor.dim
+    xp, F, G = compose_jacobians(x[:3], step.odometry)
+    Ff = np.eye(n)
+    Ff[:3, :3] = F
+    Gf = np.zeros((n, 3))
+    Gf[:3] = G
+    x1 = x.copy()
+    x1[:3] = xp
+    P1 = Ff @ P @ Ff.T + Gf @ step.odometry_cov @ Gf.T
+    rows = [i for i, lid in enumerate(step.landmark_ids) if int(lid) in known_dims]
+    if rows:
+        H = np.zeros((d * len(rows), n))
+        nu = np.zeros(d * len(rows))
+        Rb = np.zeros((d * len(rows),) * 2)
+        jac = range_bearing_jacobians if d == 2 else range_only_jacobians
+        for k, i in enumerate(rows):
+            dims = known_dims[int(step.landmark_ids[i])]
+            zh, Hx, Hl = jac(xp, x1[dims])
+            H[k * d:(k + 1) * d, :3] = Hx
+            H[k * d:(k + 1) * d, dims] = Hl
+            e = step.z[i] - zh
+            if d == 2:
+                e[1] = wrap_angle(e[1])
+            nu[k * d:(k + 1) * d] = e
+            Rb[k * d:(k + 1) * d, k * d:(k + 1) * d] = step.z_cov[i]
+        S = H @ P1 @ H.T + Rb
+        K = P1 @ H.T @ np.linalg.inv(S)
+        x1 = x1 + K @ nu
+        x1[2] = wrap_angle(x1[2])
+        IKH = np.eye(n) - K @ H
+        P1 = IKH @ P1 @ IKH.T + K @ Rb @ K.T
+    for lid in new_order:
+        i = int(np.flatnonzero(step.landmark_ids == lid)[0])
+        lm, Gx, Gz = inverse_range_bearing_jacobians(x1[:3], step.z[i])
+        m = x1.size
+        Gfull = np.zeros((2, m))
+        Gfull[:, :3] = Gx
+        Pl = Gfull @ P1 @ Gfull.T + Gz @ step.z_cov[i] @ Gz.T
+        P1 = np.block([[P1, P1 @ Gfull.T], [Gfull @ P1, Pl]])
+        x1 = np.concatenate([x1, lm])
+    return x1, P1
+
+
+class TestDenseReference:
+    @pytest.mark.parametrize("sensor", [RB, RO])
+    @pytest.mark.parametrize("duplicate", [False, True])
+    def test_inplace_update_equals_dense_joseph(self, sensor, duplicate):
+        ds = circle_dataset(rng=np.random.default_rng(8), n_steps=40, n_landmarks=7,
+                            sensor=sensor, max_range=5.0)
+        f = _run(ds, EKFSLAMConfig(chunk_rows=3))
+        assert f.stats()["landmarks"] >= 3
+        rng = np.random.default_rng(9)
+        n = f.state_dim
+        # a random problem: random SPD covariance on the existing state
+        f._P[:n, :n] = _random_spd(rng, n, 0.01)
+        x, P = f.state_mean(), f.full_covariance()
+        est = f.landmarks()
+        known_dims = {int(i): f.landmark_dims(int(i)) for i in est.ids}
+        true = ds.true_poses[40]
+        ids = list(est.ids[:3])
+        new_order = []
+        if sensor is RB:
+            unseen = [i for i in ds.landmark_ids[:7] if i not in known_dims]
+            assert unseen
+            ids += unseen[:2]
+            new_order = unseen[:2]
+        if duplicate:
+            ids.append(ids[0])
+        lms = ds.true_landmark(ids)
+        z = (range_bearing(true, lms) if sensor is RB else range_only(true, lms))
+        z = z + rng.standard_normal(z.shape) * 0.02
+        Rm = np.diag([0.03 ** 2, 0.02 ** 2])[:sensor.dim, :sensor.dim]
+        R = np.stack([Rm * (1 + k) for k in range(len(ids))])
+        u = ds.odometry[39] + [0.01, -0.01, 0.005]
+        Q = np.diag([1e-3, 2e-3, 5e-4])
+        step = _step(40, u, Q, ids, z, R)
+        f.step(step)
+        # with a repeated landmark the dense reference stacks both rows (no fusion)
+        x_ref, P_ref = _dense_step(x, P, step, known_dims, sensor, new_order)
+        np.testing.assert_allclose(f.state_mean(), x_ref, atol=1e-10, rtol=0)
+        np.testing.assert_allclose(f.full_covariance(), P_ref, atol=1e-10, rtol=0)
+
+
+# --------------------------------------------------------------------- consistency
+def _nees_runs(n_runs, q_scale=1.0, sensor=RB, n_steps=150, initial_sigma=0.0):
+    """Pose NEES per run and step, joint landmark NEES per run (2 M dof), M.
+
+    The map frame is the (exactly known) initial pose, as usual in SLAM: with an
+    uncertain start the global rotation is unobservable and EKF-SLAM is known to
+    gain spurious information along it (Huang et al. 2010), which is not what this
+    test is about (see test_uncertain_start_is_overconfident).
+    """
+    pose_nees = np.zeros((n_runs, n_steps))
+    lm_nees = np.zeros(n_runs)
+    lms = np.array([[2.0, 2.5], [5.0, 8.5], [8.0, 2.0], [6.5, 5.5], [3.0, 7.0]])
+    for k in range(n_runs):
+        ds = circle_dataset(rng=np.random.default_rng(1000 + k), n_steps=n_steps,
+                            landmarks=lms, sensor=sensor, odo_sigma=(0.01, 0.01, 0.004),
+                            sigma_r=0.05, sigma_b=0.01, max_range=4.5,
+                            initial_sigma=initial_sigma)
+        if q_scale != 1.0:
+            ds = dataclasses.replace(ds, odometry_cov=ds.odometry_cov * q_scale)
+        f = EKFSLAM(ds.info)
+        for step in ds.steps():
+            f.step(step)
+            mean, cov = f.pose()
+            e = mean - ds.true_poses[step.index + 1]
+            e[2] = wrap_angle(e[2])
+            pose_nees[k, step.index] = e @ np.linalg.solve(cov, e)
+        est = f.landmarks()
+        dims = np.concatenate([f.landmark_dims(int(i)) for i in est.ids])
+        e = (est.mean - ds.true_landmark(est.ids)).ravel()
+        Pl = f.full_covariance()[np.ix_(dims, dims)]
+        assert len(est.ids) == len(lms)
+        lm_nees[k] = e @ np.linalg.solve(Pl, e)
+    return pose_nees, lm_nees, len(lms)
+
+
+class TestConsistency:
+    R = 50
+
+    def test_pose_nees_within_chi2_bounds(self):
+        nees, lm_nees, M = _nees_runs(self.R)
+        anees = nees.mean(axis=0)
+        lo, hi = scipy.stats.chi2.ppf([0.025, 0.975], 3 * self.R) / self.R
+        inside = np.mean((anees >= lo) & (anees <= hi))
+        assert inside >= 0.9, (inside, anees.min(), anees.max())
+        assert lo <= anees.mean() <= hi
+        # landmarks: joint NEES of all M landmarks per run (2M dof), averaged over runs
+        lo_l, hi_l = scipy.stats.chi2.ppf([0.025, 0.975], 2 * M * self.R) / self.R
+        assert lo_l <= lm_nees.mean() <= hi_l, lm_nees.mean()
+
+    def test_overconfident_odometry_is_detected(self):
+        """The check has teeth: odometry covariance understated 20 times fails it."""
+        R = 20
+        nees, _, _ = _nees_runs(R, q_scale=0.05, n_steps=100)
+        hi = scipy.stats.chi2.ppf(0.975, 3 * R) / R
+        assert np.mean(nees.mean(axis=0) > hi) > 0.5
+
+    def test_uncertain_start_is_overconfident(self):
+        """Documented EKF-SLAM behaviour, not a target: with an uncertain start pose the
+        unobservable global rotation gains spurious information (ANEES above 3)."""
+        R = 20
+        nees, _, _ = _nees_runs(R, initial_sigma=0.01)
+        assert nees.mean() > 3.3
+
+
+# --------------------------------------------------------------------- invariants
+class TestInvariants:
+    def test_deterministic(self):
+        ds = circle_dataset(rng=np.random.default_rng(4), n_steps=80)
+        a = _state(_run(ds))
+        b = _state(_run(ds))
+        _assert_same_state(a, b)
+
+    def test_estimates_for_seen_only(self):
+        ds = circle_dataset(rng=np.random.default_rng(4), n_steps=80, extra_ids=2)
+        f = _run(ds)
+        est = f.landmarks()
+        seen = np.unique(ds.meas_ids)
+        np.testing.assert_array_equal(est.ids, seen)
+        assert est.cov.shape == (len(seen), 2, 2)
+        never = ds.landmark_ids[-1]
+        assert never not in est.ids and f.landmark_dims(int(never)) is None
+        err = np.hypot(*(est.mean - ds.true_landmark(est.ids)).T)
+        assert err.max() < 0.3
+
+    def test_capacity_growth_gives_same_result(self):
+        ds = circle_dataset(rng=np.random.default_rng(6), n_steps=120, n_landmarks=12)
+        small = _run(ds, EKFSLAMConfig(initial_capacity=1, chunk_rows=4))
+        big = _run(ds, EKFSLAMConfig(initial_capacity=64))
+        assert small.stats()["grown"] >= 3 and big.stats()["grown"] == 0
+        np.testing.assert_allclose(small.state_mean(), big.state_mean(), atol=1e-12)
+        np.testing.assert_allclose(small.full_covariance(), big.full_covariance(), atol=1e-12)
+
+    @settings(max_examples=15, deadline=None)
+    @given(seed=st.integers(0, 2 ** 31 - 1), sensor=st.sampled_from([RB, RO]))
+    def test_random_sequences_keep_covariance_symmetric_psd(self, seed, sensor):
+        rng = np.random.default_rng(seed)
+        L = 6
+        lms = rng.uniform(-5, 5, (L, 2))
+        info = DatasetInfo(sensor=sensor, initial_pose=rng.uniform(-1, 1, 3),
+                           initial_cov=np.diag(rng.uniform(0, 0.01, 3)),
+                           landmark_ids=np.arange(L, dtype=np.int64),
+                           anchor_ids=np.zeros(0, dtype=np.int64), anchor_positions=None,
+                           domain=Grid(-10, -10, 10, 10, 4, 4))
+        f = EKFSLAM(info, EKFSLAMConfig(symmetrize_every=7, chunk_rows=2,
+                                        range_only=RangeOnlyInitConfig(min_spacing=0.1)))
+        x = info.initial_pose.copy()
+        for t in range(40):
+            u = rng.normal([0.3, 0.0, 0.3], [0.2, 0.1, 0.3])
+            A = rng.standard_normal((3, 2)) * rng.uniform(0.001, 0.1)
+            x = compose(x, u)
+            k = rng.integers(0, 4)
+            ids = rng.choice(L, size=k, replace=True)
+            d = sensor.dim
+            z = (range_bearing(x, lms[ids]) if d == 2 else range_only(x, lms[ids])
+                 ).reshape(k, d)
+            z[:, 0] = np.abs(z[:, 0] + rng.normal(0, 0.05, k))
+            R = np.array([_random_spd(rng, d, 0.01) for _ in range(k)]).reshape(k, d, d)
+            f.step(_step(t, u, A @ A.T, ids, z, R))
+            P = f.full_covariance()
+            scale = np.abs(P).max()
+            assert np.abs(P - P.T).max() <= 1e-12 * scale
+            assert np.linalg.eigvalsh(P)[0] >= -1e-9 * scale
+            _, pc = f.pose()
+            np.testing.assert_array_equal(pc, pc.T)
+            est = f.landmarks()
+            if len(est):
+                np.testing.assert_array_equal(est.cov, np.swapaxes(est.cov, 1, 2))
+                assert np.all(np.linalg.eigvalsh(est.cov) > 0)
+
+    def test_known_anchor_positions_option(self):
+        ds = circle_dataset(rng=np.random.default_rng(4), n_steps=30, n_anchors=2)
+        f = EKFSLAM(ds.info, EKFSLAMConfig(use_anchor_positions=True, anchor_std=1e-3))
+        est = f.landmarks()
+        np.testing.assert_array_equal(est.ids, ds.anchor_ids)
+        np.testing.assert_array_equal(est.mean, ds.anchor_positions)
+        np.testing.assert_allclose(est.cov, 1e-6 * np.eye(2)[None].repeat(2, 0))
+        default = EKFSLAM(ds.info)
+        assert len(default.landmarks()) == 0
+        for step in ds.steps():
+            f.step(step)
+        est = f.landmarks()
+        i = np.searchsorted(est.ids, ds.anchor_ids)
+        np.testing.assert_allclose(est.mean[i], ds.anchor_positions, atol=1e-2)
+
+
+# --------------------------------------------------------------------- bad input
+class TestBadInput:
+    @pytest.fixture
+    def warm(self):
+        ds = circle_dataset(rng=np.random.default_rng(4), n_steps=40)
+        return ds, _run(ds, n=30)
+
+    @pytest.mark.parametrize("kind", ["nan", "unknown", "negative", "odo_nan", "cov"])
+    def test_data_error_leaves_state_unchanged(self, warm, kind):
+        ds, f = warm
+        good = ds.step(30)
+        before = _state(f)
+        ids = np.array(good.landmark_ids)
+        z = np.array(good.z)
+        R = np.array(good.z_cov)
+        u = np.array(good.odometry)
+        if kind == "nan":
+            z[-1, 1] = np.nan
+        elif kind == "unknown":
+            ids[-1] = 12345
+        elif kind == "negative":
+            z[-1, 0] = -0.5
+        elif kind == "odo_nan":
+            u[0] = np.nan
+        elif kind == "cov":
+            R[-1] = np.diag([1.0, -1.0])
+        bad = Step(index=30, odometry=u, odometry_cov=good.odometry_cov, landmark_ids=ids,
+                   z=z, z_cov=R)
+        with pytest.raises(DataError) as err:
+            f.step(bad)
+        assert "step 30" in str(err.value)
+        if kind in ("nan", "unknown", "negative", "cov"):
+            assert f"landmark {ids[-1]}" in str(err.value)
+        _assert_same_state(before, _state(f))
+        f.step(good)  # still usable
+
+    def test_numerical_failure_leaves_state_unchanged(self):
+        info = DatasetInfo(sensor=RB, initial_pose=np.zeros(3), initial_cov=np.zeros((3, 3)),
+                           landmark_ids=np.array([1, 2], dtype=np.int64),
+                           anchor_ids=np.array([1], dtype=np.int64),
+                           anchor_positions=np.array([[1.0, 0.0]]),
+                           domain=Grid(-5, -5, 5, 5, 2, 2))
+        f = EKFSLAM(info, EKFSLAMConfig(use_anchor_positions=True))
+        f.step(_step(0, [0.5, 0, 0], np.eye(3) * 1e-4, [2], [[1.0, 0.5]], [np.eye(2) * 1e-2]))
+        before = _state(f)
+        # the predicted pose lands exactly on the anchor's estimate: range zero
+        x = f.state_mean()
+        u = [1.0 - x[0], 0.0, 0.0] if abs(x[2]) < 1e-15 else None
+        assert u is not None
+        bad = _step(1, u, np.zeros((3, 3)), [1, 2], [[0.1, 0.0], [1.0, 0.3]],
+                    [np.eye(2) * 1e-2] * 2)
+        with pytest.raises(EstimationError) as err:
+            f.step(bad)
+        assert "step 1" in str(err.value) and "key 1" in str(err.value)
+        _assert_same_state(before, _state(f))
+
+
+# --------------------------------------------------------------------- range-only
+class TestRangeOnly:
+    def test_trilateration_helpers(self):
+        rng = np.random.default_rng(2)
+        lm = np.array([1.5, -2.0])
+        pos = rng.uniform(-5, 5, (6, 2))
+        r = np.hypot(*(lm - pos).T)
+        np.testing.assert_allclose(linear_trilateration(pos, r), lm, atol=1e-9)
+        l, u, e, info = gauss_newton_trilateration(pos, r, np.ones(6), lm + 0.5)
+        np.testing.assert_allclose(l, lm, atol=1e-10)
+        np.testing.assert_allclose(e, 0, atol=1e-10)
+        np.testing.assert_allclose(info, u.T @ u)
+        # batched over leading dims
+        pb = np.stack([pos, pos + 1])
+        np.testing.assert_allclose(linear_trilateration(pb, np.stack([r, r])), [lm, lm + 1],
+                                   atol=1e-9)
+
+    def test_mirror_ambiguity_rejected(self):
+        cfg = RangeOnlyInitConfig()
+        lm = np.array([2.0, 3.0])
+        pos = np.column_stack([np.linspace(-4, 4, 6), np.zeros(6)])  # collinear
+        r = np.hypot(*(lm - pos).T)
+        cov = np.zeros((6, 2, 2))
+        assert locate_from_ranges(pos, r, np.full(6, 0.01), cov, cfg) is None
+        pos2 = pos.copy()
+        pos2[::2, 1] = 3.0                                              # two-dimensional spread
+        r2 = np.hypot(*(lm - pos2).T)
+        found = locate_from_ranges(pos2, r2, np.full(6, 0.01), cov, cfg)
+        assert found is not None
+        np.testing.assert_allclose(found[0], lm, atol=1e-8)
+        # inconsistent ranges fail the chi-square gate
+        assert locate_from_ranges(pos2, r2 + [0, 1, 0, -1, 0, 1], np.full(6, 0.01), cov,
+                                  cfg) is None
+
+    def test_simulated_range_only_run(self):
+        ds = circle_dataset(rng=np.random.default_rng(21), n_steps=300, n_landmarks=8,
+                            sensor=RO, sigma_r=0.05, extra_ids=1)
+        f = _run(ds)
+        s = f.stats()
+        est = f.landmarks()
+        seen = np.unique(ds.meas_ids)
+        assert s["pending"] == 0 and s["initialised"] == len(seen)
+        np.testing.assert_array_equal(est.ids, seen)
+        assert f.state_dim == 3 + 2 * len(seen)          # every clone marginalised
+        err = np.hypot(*(est.mean - ds.true_landmark(est.ids)).T)
+        assert err.max() < 0.4, err
+        assert s["clones"] > 0
+
+    def test_range_only_pose_nees_reasonable(self):
+        nees, lm_nees, M = _nees_runs(20, sensor=RO, n_steps=200)
+        lo, hi = scipy.stats.chi2.ppf([0.025, 0.975], 3 * 20) / 20
+        anees = nees.mean(axis=0)
+        assert lo <= anees[-100:].mean() <= hi, anees[-100:].mean()
