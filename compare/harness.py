@@ -64,6 +64,7 @@ import tempfile
 import time
 import traceback
 import typing
+import warnings
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -564,9 +565,24 @@ class _Tracker:
         self.last_bad_p = np.full(L, -1, dtype=np.int64)
         self.discrete = False
 
-    def record(self, step_count: int, est) -> None:
+    def record(self, step_count: int, est, *, replace_last: bool = False) -> None:
+        """Record the estimates after ``step_count`` steps (``replace_last``: overwrite the
+        last checkpoint, used for the state after ``finish()``)."""
+        if replace_last and self.steps:
+            self.steps.pop()
+            self.rmse.pop()
+            self.coverage.pop()
+            if self.discrete:
+                self.p_mean.pop()
+                if self.keep:
+                    self.p_curves.pop()
+            if self.keep:
+                self.curves.pop()
+            self.last_bad, self.last_bad_p = self._prev_bad, self._prev_bad_p
         L = len(self.ids)
         j = len(self.steps)
+        self._prev_bad = self.last_bad.copy()
+        self._prev_bad_p = self.last_bad_p.copy()
         err = np.full(L, np.nan)
         pos = np.searchsorted(self.ids, est.ids)
         posc = np.minimum(pos, max(L - 1, 0))
@@ -599,6 +615,56 @@ class _Tracker:
         first = last + 1
         return np.where(first < S, steps[np.minimum(first, max(S - 1, 0))], -1) if S else \
             np.full(len(last), -1, dtype=np.int64)
+
+
+def _drive(cls, cfg, ds: Dataset, seed: int, tracker: _Tracker | None, every: int,
+           progress: str | None):
+    """Construct the mapper, feed every step (timing only ``step``), finish, final estimates."""
+    T = ds.n_steps
+    t0 = time.perf_counter()
+    mapper = cls(ds.info, cfg, rng=_mapper_rng(seed))
+    construct_s = time.perf_counter() - t0
+    has_cov = bool(getattr(cls, "has_pose_covariance", True))
+    poses = np.empty((T + 1, 3))
+    covs = np.full((T + 1, 3, 3), np.nan) if has_cov else None
+    pe = mapper.pose()
+    poses[0] = pe.mean
+    if covs is not None and pe.cov is not None:
+        covs[0] = pe.cov
+    step_ns = np.zeros(T, dtype=np.int64)
+    clock = time.perf_counter_ns
+    bar = None
+    if progress is not None:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=T, desc=progress, unit="step", leave=False)
+    for t in range(T):
+        step = ds.step(t)
+        a = clock()
+        try:
+            mapper.step(step)
+        except Exception as exc:
+            exc.splam_step = t  # type: ignore[attr-defined]
+            exc.add_note(f"(splam harness: raised by {cls.__name__}.step at step {t})")
+            raise
+        step_ns[t] = clock() - a
+        pe = mapper.pose()
+        poses[t + 1] = pe.mean
+        if covs is not None and pe.cov is not None:
+            covs[t + 1] = pe.cov
+        if tracker is not None and ((t + 1) % every == 0 or t == T - 1):
+            tracker.record(t + 1, mapper.landmarks())
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    t0 = time.perf_counter()
+    mapper.finish()
+    finish_s = time.perf_counter() - t0
+    final = mapper.landmarks()
+    if tracker is not None and T > 0:
+        tracker.record(T, final, replace_last=True)  # smoothers change estimates at finish
+    return mapper, construct_s, finish_s, poses, covs, step_ns, final
 
 
 def run_method(method: str, dataset: Dataset | DatasetSpec, *, seed: int = 0,
@@ -674,41 +740,13 @@ def run_method(method: str, dataset: Dataset | DatasetSpec, *, seed: int = 0,
     reset = _reset_peak_rss()
     baseline_mb = (_status_kb("VmRSS") or 0) / 1024.0 if reset else _ru_maxrss_mb()
 
-    t0 = time.perf_counter()
-    mapper = cls(ds.info, cfg, rng=_mapper_rng(seed))
-    construct_s = time.perf_counter() - t0
-    has_cov = bool(getattr(cls, "has_pose_covariance", True))
-    poses = np.empty((T + 1, 3))
-    covs = np.full((T + 1, 3, 3), np.nan) if has_cov else None
-    pe = mapper.pose()
-    poses[0] = pe.mean
-    if covs is not None and pe.cov is not None:
-        covs[0] = pe.cov
-    step_ns = np.zeros(T, dtype=np.int64)
-    clock = time.perf_counter_ns
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=T, desc=spec.display, unit="step", leave=False)
-    for t in range(T):
-        step = ds.step(t)
-        a = clock()
-        mapper.step(step)
-        step_ns[t] = clock() - a
-        pe = mapper.pose()
-        poses[t + 1] = pe.mean
-        if covs is not None and pe.cov is not None:
-            covs[t + 1] = pe.cov
-        if tracker is not None and ((t + 1) % every == 0 or t == T - 1):
-            tracker.record(t + 1, mapper.landmarks())
-        if bar is not None:
-            bar.update(1)
-    if bar is not None:
-        bar.close()
-    t0 = time.perf_counter()
-    mapper.finish()
-    finish_s = time.perf_counter() - t0
+    with warnings.catch_warnings(record=True) as caught:  # diagnostics go to the result
+        mapper, construct_s, finish_s, poses, covs, step_ns, final = _drive(
+            cls, cfg, ds, seed, tracker, every, spec.display if progress else None)
+    seen_w: dict[str, None] = {}
+    for w in caught:
+        seen_w.setdefault(f"{w.category.__name__}: {w.message}", None)
+    diagnostics = list(seen_w)[:20]
     if reset:
         peak_mb = (_status_kb("VmHWM") or 0) / 1024.0
         mem_method = "VmHWM since reset via /proc/self/clear_refs (Linux), worker process"
@@ -718,7 +756,6 @@ def run_method(method: str, dataset: Dataset | DatasetSpec, *, seed: int = 0,
 
     smoothed = mapper.trajectory()
     traj = poses if smoothed is None else np.asarray(smoothed, dtype=float)
-    final = mapper.landmarks()
     stats = {str(k): (float(v) if isinstance(v, int | float | np.number) else v)
              for k, v in (mapper.stats() or {}).items()}
 
@@ -796,7 +833,7 @@ def run_method(method: str, dataset: Dataset | DatasetSpec, *, seed: int = 0,
                 else float("nan")
     info = {"dataset": ds.name, "dataset_label": spec_ds.label(), "n_steps": T,
             "sensor": ds.sensor.value, "memory_method": mem_method, "host": platform.node(),
-            "pid": os.getpid(), "record_every": every,
+            "pid": os.getpid(), "record_every": every, "diagnostics": diagnostics,
             "grid": ds.domain.as_array().tolist(),
             "map_grid": None if mapper.map_grid is None else mapper.map_grid.as_array().tolist()}
     metrics["wall_s"] = time.perf_counter() - t_wall
@@ -846,7 +883,8 @@ def execute(spec: RunSpec | Mapping[str, Any]) -> dict[str, Any]:
         err = RunResult(spec=spec, status=STATUS_FAILED, error=f"{type(exc).__name__}: {exc}",
                         traceback=traceback.format_exc(),
                         info={"host": platform.node(), "pid": os.getpid(),
-                              "failed_step": getattr(exc, "step", None)})
+                              "failed_step": getattr(exc, "splam_step",
+                                                     getattr(exc, "step", None))})
         return err.to_dict()
 
 

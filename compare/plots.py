@@ -225,7 +225,7 @@ def plot_convergence(ax: Axes, steps: ArrayLike, values: ArrayLike, *,
     threshold : float, optional
         Drawn as a dashed line.
     ids : array_like, shape (n,), optional
-        Landmark ids for the legend (only when n <= 15).
+        Landmark ids for the legend (only when n <= 6).
     """
     v = np.asarray(values, dtype=float)
     if logy:
@@ -233,7 +233,7 @@ def plot_convergence(ax: Axes, steps: ArrayLike, values: ArrayLike, *,
     s = np.asarray(steps)
     cmap = matplotlib.colormaps["tab20"]
     for k in range(v.shape[1]):
-        lab = f"lm {int(ids[k])}" if ids is not None and v.shape[1] <= 15 else None
+        lab = f"lm {int(ids[k])}" if ids is not None and v.shape[1] <= 6 else None
         ax.plot(s, v[:, k], lw=0.9, color=cmap(k % 20), label=lab)
     if threshold is not None:
         ax.axhline(threshold, ls="--", color="k", lw=0.8, label="threshold")
@@ -242,7 +242,7 @@ def plot_convergence(ax: Axes, steps: ArrayLike, values: ArrayLike, *,
     ax.set_xlabel("step")
     ax.set_ylabel(ylabel)
     ax.grid(True, alpha=0.3)
-    if ids is not None and v.shape[1] <= 15:
+    if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize="x-small", ncol=2)
     return ax
 

@@ -261,6 +261,7 @@ def summary_table(results: Sequence[RunResult]) -> list[dict[str, Any]]:
                 m, s, n = _mean_std([r.metrics.get(k) for r in ok])
                 row[k] = m
                 row[f"{k}_std"] = s
+            row["has_truth"] = any(bool(r.metrics.get("has_truth")) for r in ok)
             row.update(consistency(rs))
             rows.append(row)
     return rows
@@ -415,29 +416,33 @@ def _dataset_figures(out: Path, dkey: str, by_m: Mapping[str, list[RunResult]],
         figs.append(("Error against time", f"figures/error_vs_time__{dkey}.png"))
 
     # convergence curves: each landmark's error (and P(true cell)) at checkpoints
-    conv = {m: r for m, r in firsts.items() if "ckpt_lm_error" in r.arrays
-            and np.size(r.arrays["ckpt_lm_error"])}
-    if conv:
-        n = len(conv)
-        has_p = [m for m, r in conv.items() if "ckpt_p_true" in r.arrays]
-        fig, axes = plots.new_figure(2 if has_p else 1, n, width=4.5, height=3.6)
-        for k, (m, r) in enumerate(conv.items()):
-            err = np.asarray(r.arrays["ckpt_lm_error"], dtype=float)
-            plots.plot_convergence(axes[0, k], r.arrays["checkpoints"], err,
-                                   threshold=r.metrics.get("error_threshold"),
-                                   ids=r.arrays.get("curve_ids"), logy=True)
-            axes[0, k].set_title(f"{m}: landmark error")
-            if has_p:
-                if m in has_p:
-                    plots.plot_convergence(axes[1, k], r.arrays["checkpoints"],
-                                           np.asarray(r.arrays["ckpt_p_true"], dtype=float),
-                                           threshold=r.metrics.get("p_threshold"),
-                                           ylabel="P(true cell)")
-                    axes[1, k].set_title(f"{m}: P(true cell)")
-                else:
-                    axes[1, k].set_visible(False)
+    panels = []
+    for m, r in firsts.items():
+        if "ckpt_lm_error" in r.arrays and np.size(r.arrays["ckpt_lm_error"]):
+            panels.append((m, r, "ckpt_lm_error"))
+            if "ckpt_p_true" in r.arrays:
+                panels.append((m, r, "ckpt_p_true"))
+    if panels:
+        ncols = min(3, len(panels))
+        nrows = math.ceil(len(panels) / ncols)
+        fig, axes = plots.new_figure(nrows, ncols, width=4.6, height=3.6)
+        for ax in axes.ravel()[len(panels):]:
+            ax.set_visible(False)
+        for ax, (m, r, key) in zip(axes.ravel(), panels, strict=False):
+            v = np.asarray(r.arrays[key], dtype=float)
+            if key == "ckpt_lm_error":
+                plots.plot_convergence(ax, r.arrays["checkpoints"], v,
+                                       threshold=r.metrics.get("error_threshold"),
+                                       ids=r.arrays.get("curve_ids"), logy=True)
+                ax.set_title(f"{m}: landmark error")
+            else:
+                plots.plot_convergence(ax, r.arrays["checkpoints"], v,
+                                       threshold=r.metrics.get("p_threshold"),
+                                       ids=r.arrays.get("curve_ids"), ylabel="P(true cell)")
+                ax.set_title(f"{m}: P(true cell)")
         plots.save_figure(fig, out / "figures" / f"convergence__{dkey}")
-        figs.append(("Convergence of each landmark's estimate", f"figures/convergence__{dkey}.png"))
+        figs.append(("Convergence of each landmark's estimate (one line per landmark; the "
+                     "last checkpoint is after finish())", f"figures/convergence__{dkey}.png"))
 
     # per-step time distributions (all seeds)
     times = {m: np.concatenate([np.asarray(r.arrays["step_ns"], dtype=float) / 1e3
@@ -538,6 +543,13 @@ def write_report(out_dir: str | Path, results: Sequence[RunResult],
             lines.append(_md_table(["method", "pose ANEES (3 dof) [bounds]",
                                     "steps inside bounds", "landmark ANEES (2 dof) [bounds]"],
                                    body))
+        diag = {m: sorted({d for r in _ok(rs) for d in r.info.get("diagnostics") or []})
+                for m, rs in by_m.items()}
+        if any(diag.values()):
+            lines += ["Diagnostics the methods reported (warnings raised during the runs):", ""]
+            for m, ds_ in diag.items():
+                lines += [f"- {m}: {d}" for d in ds_]
+            lines.append("")
         if figures:
             for cap, path in _dataset_figures(out, dkey, by_m, colours):
                 lines += [f"**{cap}**", "", f"![{cap}]({path})", ""]

@@ -45,3 +45,18 @@ class CrashingMapper(FailingMapper):
         if step.index >= 2:
             os._exit(3)
         super().step(step)
+
+
+class WarningMapper(FailingMapper):
+    """Never fails; warns once at construction (a diagnostic the report must show)."""
+
+    name = "warning"
+
+    def __init__(self, info, config=None, *, rng=None):
+        import warnings
+
+        super().__init__(info, config, rng=rng)
+        warnings.warn("test diagnostic: only one anchor", UserWarning, stacklevel=2)
+
+    def step(self, step: Step) -> None:
+        self._pose = compose(self._pose, step.odometry)

@@ -140,6 +140,22 @@ def test_failing_method_is_recorded_and_others_complete(compare_out):
         assert r.status == "failed"
         assert "RuntimeError: deliberate failure at step 3" in r.error
         assert "failing_mapper.py" in r.traceback
+        assert "raised by FailingMapper.step at step 3" in r.traceback
+        assert r.info["failed_step"] == 3
+
+
+def test_convergence_bookkeeping_matches_metrics(compare_out):
+    """The harness's O(L) convergence tracking equals compare.metrics.convergence_step
+    applied to the stored per-landmark curves."""
+    from compare.metrics import convergence_step
+
+    for r in load_results(compare_out).values():
+        if r.status != "ok":
+            continue
+        a = r.arrays
+        ref = convergence_step(a["checkpoints"], a["ckpt_lm_error"], r.metrics["error_threshold"])
+        np.testing.assert_array_equal(a["conv_step"], ref)
+        assert a["checkpoints"][-1] == r.metrics["n_steps"]
 
 
 def test_same_seed_same_results(compare_out):
@@ -305,6 +321,29 @@ def test_run_method_on_noise_free_data():
     assert len(r.arrays["step_ns"]) == 20 and (r.arrays["step_ns"] > 0).all()
     assert m["n_estimated"] == len(ds.landmark_ids)  # anchors unknown a priori: estimated
     assert m["anchor_rmse"] < 1e-9 and m["lm_n"] == len(ds.landmark_ids) - 1
+
+
+def test_diagnostics_are_recorded_and_reported(tmp_path):
+    spec = RunSpec("tests.failing_mapper:WarningMapper", DatasetSpec.make(TINY, n_steps=5))
+    res = run_sweep([spec], tmp_path, jobs=0, quiet=True)[0]
+    assert res.status == "ok"
+    assert res.info["diagnostics"] == ["UserWarning: test diagnostic: only one anchor"]
+    from compare.report import write_report
+
+    text = write_report(tmp_path, [res], figures=False).read_text()
+    assert "test diagnostic: only one anchor" in text
+
+
+def test_smoother_checkpoint_after_finish():
+    """The last checkpoint holds the estimates after finish() (batch optimises only there)."""
+    pytest.importorskip("gtsam")
+    ds = tiny_dataset(np.random.default_rng(2), n_steps=12)
+    r = run_method("batch", ds, record_every=4)
+    last = r.arrays["ckpt_lm_error"][-1]
+    ids = r.arrays["curve_ids"]
+    sel = np.isin(ids, r.arrays["final_error_ids"])
+    np.testing.assert_allclose(last[sel], r.arrays["final_error"])
+    assert r.metrics["smoothed"] is True
 
 
 def test_to_tum_hand_values():
