@@ -26,7 +26,7 @@ def _fresh_rng():
 @pytest.mark.benchmark
 def test_bench_scaling_100k_density(benchmark):
     cfg = scaling_family("density", 100_000)
-    ds = benchmark.pedantic(scaling_scenario, args=(cfg,), setup=None,
+    ds = benchmark.pedantic(scaling_scenario, args=(cfg,),
                             kwargs={"rng": np.random.default_rng(2026)}, rounds=1,
                             iterations=1)
     assert len(ds.landmark_ids) == 100_000
