@@ -8,6 +8,8 @@ import time
 import gtsam
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from baselines.gtsam_smoothers import (
     BatchConfig,
@@ -92,12 +94,18 @@ def small_rb() -> Dataset:
 
 
 # --------------------------------------------------------------------------- conventions
-@pytest.mark.parametrize("seed", range(5))
-def test_bearing_range_factor_zero_at_truth(seed):
+coord = st.floats(-20, 20, allow_nan=False)
+angle = st.floats(-np.pi, np.pi, allow_nan=False)
+
+
+@settings(max_examples=60, deadline=None)
+@given(coord, coord, angle, coord, coord)
+def test_bearing_range_factor_zero_at_truth(x, y, phi, lx, ly):
     """Our noise-free (range, bearing) built into the factor has zero error at the truth."""
-    rng = np.random.default_rng(seed)
-    pose = np.array([rng.uniform(-5, 5), rng.uniform(-5, 5), rng.uniform(-np.pi, np.pi)])
-    lm = rng.uniform(-10, 10, 2)
+    pose = np.array([x, y, phi])
+    lm = np.array([lx, ly])
+    if np.hypot(lx - x, ly - y) < 0.1:
+        return
     z = models.range_bearing(pose, lm)
     f = gtsam.BearingRangeFactor2D(pose_key(0), landmark_key(7), gtsam.Rot2(z[1]), z[0],
                                    gtsam.noiseModel.Diagonal.Sigmas([0.01, 0.1]))
@@ -105,13 +113,28 @@ def test_bearing_range_factor_zero_at_truth(seed):
     v.insert(pose_key(0), gtsam.Pose2(*pose))
     v.insert(landmark_key(7), lm)
     np.testing.assert_allclose(f.unwhitenedError(v), 0.0, atol=1e-9)
-    # and it is not zero for a swapped measurement (guards the argument order)
-    f_bad = gtsam.BearingRangeFactor2D(pose_key(0), landmark_key(7), gtsam.Rot2(z[0]), z[1],
-                                       gtsam.noiseModel.Diagonal.Sigmas([0.01, 0.1]))
-    assert np.abs(f_bad.unwhitenedError(v)).max() > 1e-3
     fr = gtsam.RangeFactor2D(pose_key(0), landmark_key(7), float(models.range_only(pose, lm)[0]),
                              gtsam.noiseModel.Isotropic.Sigma(1, 0.1))
     np.testing.assert_allclose(fr.unwhitenedError(v), 0.0, atol=1e-9)
+    # and the error is not zero for a perturbed measurement: the bearing error is the
+    # measured-minus-predicted difference with the sign gtsam uses (predicted - measured)
+    f2 = gtsam.BearingRangeFactor2D(pose_key(0), landmark_key(7), gtsam.Rot2(z[1] + 0.01),
+                                    z[0] + 0.02, gtsam.noiseModel.Diagonal.Sigmas([0.01, 0.1]))
+    np.testing.assert_allclose(f2.unwhitenedError(v), [-0.01, -0.02], atol=1e-9)
+
+
+@settings(max_examples=40, deadline=None)
+@given(angle, st.integers(0, 2**32 - 1))
+def test_pose_noise_frame_round_trip(a, seed):
+    """The factor-frame covariance rotated back is the original (floors off), PSD always."""
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(3, 3))
+    C = A @ A.T + 1e-3 * np.eye(3)
+    cfg = GraphConfig(cov_floor_rel=0.0, cov_floor_abs=1e-300)
+    out = pose_noise_cov(C, a, cfg)
+    J = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    np.testing.assert_allclose(J @ out @ J.T, C, rtol=1e-9, atol=1e-12)
+    assert np.linalg.eigvalsh(pose_noise_cov(C, a, GraphConfig()))[0] > 0
 
 
 def test_measurement_noise_order_is_bearing_then_range():
@@ -280,6 +303,16 @@ def test_known_anchors_are_held_and_not_reported():
         np.testing.assert_allclose(vals.atPoint2(landmark_key(int(a))), pos, atol=1e-3)
 
 
+def test_isam2_options_qr_and_extra_updates_reach_the_same_optimum(small_rb):
+    ds = small_rb.truncated(60)
+    ref = run(ISAM2Mapper(ds.info), ds).trajectory()
+    for cfg in (ISAM2Config(factorization="QR"), ISAM2Config(extra_updates=2),
+                ISAM2Config(relinearize_threshold=0.01, relinearize_skip=1)):
+        m = run(ISAM2Mapper(ds.info, cfg), ds)
+        np.testing.assert_allclose(m.trajectory(), ref, atol=1e-6)
+    assert m.stats()["updates"] == ds.n_steps
+
+
 # --------------------------------------------------------------------------- contract
 @pytest.mark.parametrize("cls", [ISAM2Mapper, BatchMapper])
 def test_contract_determinism_psd_and_seen_landmarks(cls):
@@ -409,6 +442,22 @@ def _victoria() -> Dataset:
         from compare.datasets import victoria_park
         return victoria_park()
     pytest.skip("compare.datasets not available yet")
+
+
+@pytest.mark.skipif(not HAVE_DATASETS, reason="compare.datasets not available yet")
+def test_real_data_prefixes_isam2_equals_batch():
+    """Shortened prefixes for CI: Victoria Park (300 steps) and Plaza1 (600 steps)."""
+    from compare.datasets import plaza, victoria_park
+    for ds in (victoria_park().truncated(300), plaza(1, calibrate_ranges=True).truncated(600)):
+        isam = run(ISAM2Mapper(ds.info), ds)
+        batch = run(BatchMapper(ds.info, BatchConfig(landmark_covariance=False)), ds)
+        li, lb = isam.landmarks(), batch.landmarks()
+        assert len(li) > 0
+        np.testing.assert_array_equal(li.ids, lb.ids)
+        assert np.abs(isam.trajectory()[:, :2] - batch.trajectory()[:, :2]).max() < 1e-4
+        assert np.abs(li.mean - lb.mean).max() < 1e-4
+        for c in li.cov:
+            assert np.linalg.eigvalsh(c)[0] > 0
 
 
 @pytest.mark.slow
