@@ -579,14 +579,24 @@ class Dataset:
 
 def _bad_cov_steps(cov: NDArray[np.float64], definite: bool = False) -> NDArray[np.int64]:
     """Indices of the matrices in a stack (shape (n, d, d)) that are not symmetric PSD
-    (PD when ``definite``), checked with batched eigenvalues."""
+    (PD when ``definite``). Closed form for d <= 2, batched eigenvalues otherwise."""
     c = np.asarray(cov, dtype=float)
     if c.shape[0] == 0:
         return np.zeros(0, dtype=np.int64)
     fin = np.isfinite(c).all(axis=(1, 2))
     c = np.where(fin[:, None, None], c, 0.0)
     scale = np.maximum(np.abs(c).max(axis=(1, 2)), 1e-300)
-    sym = (np.abs(c - np.swapaxes(c, 1, 2)).max(axis=(1, 2)) <= 1e-9 * scale)
-    lo = np.linalg.eigvalsh(0.5 * (c + np.swapaxes(c, 1, 2)))[:, 0]
+    d = c.shape[1]
+    if d == 1:
+        lo = c[:, 0, 0]
+        sym = np.ones(len(c), dtype=bool)
+    elif d == 2:
+        a, b, e = c[:, 0, 0], 0.5 * (c[:, 0, 1] + c[:, 1, 0]), c[:, 1, 1]
+        sym = np.abs(c[:, 0, 1] - c[:, 1, 0]) <= 1e-9 * scale
+        half_tr, det = 0.5 * (a + e), a * e - b * b
+        lo = half_tr - np.sqrt(np.maximum(half_tr * half_tr - det, 0.0))  # smaller eigenvalue
+    else:
+        sym = (np.abs(c - np.swapaxes(c, 1, 2)).max(axis=(1, 2)) <= 1e-9 * scale)
+        lo = np.linalg.eigvalsh(0.5 * (c + np.swapaxes(c, 1, 2)))[:, 0]
     psd = lo > 1e-9 * scale if definite else lo >= -1e-9 * scale
     return np.flatnonzero(~(fin & sym & psd))
