@@ -108,12 +108,21 @@ class FastSLAMConfig:
         Standard deviation of the a-priori anchor positions (> 0).
     initial_capacity : int
         Landmark slots preallocated; doubles when exceeded.
+    odometry_cov_scale : float
+        Factor (> 0) applied to the odometry covariance in the proposal. FastSLAM
+        1.0 samples from the motion model only, so a dataset whose stated
+        odometry covariance is overconfident starves it of hypotheses near the
+        truth: Victoria Park's file states a heading std of 0.002 rad per step
+        (0.06 rad over 1000 steps) while dead reckoning drifts 1.4 rad from the
+        batch solution; there 10 brings the 1000-step landmark RMSE against
+        batch LM from 26 m to 3 m. Default 1: the data's own covariance.
     range_only : RangeOnlyInitConfig
         Delayed-initialisation settings for range-only data.
     """
 
     n_particles: int = 100
     resample_threshold: float = 0.5
+    odometry_cov_scale: float = 1.0
     use_anchor_positions: bool = False
     anchor_std: float = 1e-3
     initial_capacity: int = 16
@@ -129,6 +138,9 @@ class FastSLAMConfig:
                              f"{self.resample_threshold}")
         if not (np.isfinite(self.anchor_std) and self.anchor_std > 0):
             raise ValueError(f"anchor_std must be finite and > 0, got {self.anchor_std}")
+        if not (np.isfinite(self.odometry_cov_scale) and self.odometry_cov_scale > 0):
+            raise ValueError(f"odometry_cov_scale must be finite and > 0, got "
+                             f"{self.odometry_cov_scale}")
         if not isinstance(self.range_only, RangeOnlyInitConfig):
             raise ValueError(f"range_only must be a RangeOnlyInitConfig, got "
                              f"{type(self.range_only).__name__}")
@@ -341,7 +353,7 @@ class FastSLAM(Mapper):
     def _plan(self, t: int, u: Array, Q: Array, keys: NDArray[np.int64], z: Array,
               R: Array) -> dict:
         N, d = self._N, self._sensor.dim
-        Fq = psd_factor(Q)
+        Fq = psd_factor(Q * self.config.odometry_cov_scale)
         poses = compose(self._poses, u + self.rng.standard_normal((N, 3)) @ Fq.T)
         slots = self._slot_of[keys] if len(keys) else np.zeros(0, dtype=np.int64)
         known = np.flatnonzero(slots >= 0)

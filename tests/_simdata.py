@@ -14,6 +14,8 @@ consistency tests can be exact:
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from hybrid.data import Dataset, Grid, SensorKind
@@ -108,3 +110,19 @@ def circle_dataset(*, rng: np.random.Generator, n_steps: int = 150,
         true_poses=np.asarray(poses), true_landmarks=true_lm,
         anchor_positions=landmarks[:n_anchors].copy(),
     )
+
+
+@functools.lru_cache(maxsize=2)
+def victoria_prefix_reference(n_steps: int):
+    """Victoria Park's first ``n_steps`` steps and their batch-LM reference (cached).
+
+    Returns
+    -------
+    dataset, trajectory (T + 1, 3), landmark ids (n,), landmark positions (n, 2)
+    """
+    from baselines.gtsam_smoothers import batch_reference
+    from compare.datasets import victoria_park
+
+    ds = victoria_park().truncated(n_steps)
+    traj, ids, pos = batch_reference(ds)
+    return ds, traj, ids, pos

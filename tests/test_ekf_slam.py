@@ -580,3 +580,47 @@ class TestRangeOnly:
         lo, hi = scipy.stats.chi2.ppf([0.025, 0.975], 3 * 20) / 20
         anees = nees.mean(axis=0)
         assert lo <= anees[-100:].mean() <= hi, anees[-100:].mean()
+
+
+# --------------------------------------------------------------------- real data
+@pytest.mark.slow
+def test_victoria_park_prefix_against_batch():
+    """1000 steps; landmarks against batch LM (no ground truth). Measured: landmark RMSE
+    1.10 m (max 2.65 m), pose RMSE 2.45 m."""
+    from tests._simdata import victoria_prefix_reference
+
+    ds, traj, ids, pos = victoria_prefix_reference(1000)
+    f = EKFSLAM(ds.info)
+    poses = []
+    for step in ds.steps():
+        f.step(step)
+        poses.append(f.pose().mean)
+    est = f.landmarks()
+    np.testing.assert_array_equal(est.ids, ids)
+    d = np.hypot(*(est.mean - pos).T)
+    assert np.sqrt(np.mean(d ** 2)) < 2.5, d
+    pe = np.hypot(*(np.asarray(poses)[:, :2] - traj[1:, :2]).T)
+    assert np.sqrt(np.mean(pe ** 2)) < 4.0
+    P = f.full_covariance()
+    assert np.linalg.eigvalsh(P)[0] > -1e-9 * np.abs(P).max()
+
+
+@pytest.mark.slow
+def test_plaza1_prefix_against_ground_truth():
+    """1000 steps of range-only data. Measured: all 4 beacons, errors 4.1 / 2.5 / 3.6 /
+    2.5 m (raw ranges are 7 % long), pose RMSE 1.05 m, every clone marginalised."""
+    from compare.datasets import plaza
+
+    ds = plaza(1).truncated(1000)
+    f = EKFSLAM(ds.info)
+    poses = []
+    for step in ds.steps():
+        f.step(step)
+        poses.append(f.pose().mean)
+    est = f.landmarks()
+    np.testing.assert_array_equal(est.ids, ds.landmark_ids)
+    assert f.state_dim == 3 + 2 * 4
+    err = np.hypot(*(est.mean - ds.true_landmark(est.ids)).T)
+    assert err.max() < 6.0, err
+    pe = np.hypot(*(np.asarray(poses)[:, :2] - ds.true_poses[1:, :2]).T)
+    assert np.sqrt(np.mean(pe ** 2)) < 2.0

@@ -385,29 +385,42 @@ class TestPaperScenario:
 
 # ----------------------------------------------------------------- real data
 @pytest.mark.slow
-def test_victoria_park_prefix():
-    from compare.datasets import victoria_park
+def test_victoria_park_prefix_against_batch():
+    """1000 steps; landmarks against batch LM (no ground truth). Measured (seeds 0, 1):
+    landmark RMSE 3.2 / 2.8 m, pose RMSE 2.5 m, with odometry_cov_scale = 10 (the file's
+    odometry covariance is far too small for a motion-only proposal: 26 m with 1)."""
+    from tests._simdata import victoria_prefix_reference
 
-    ds = victoria_park().truncated(1000)
-    f = _run(ds, 0)
-    est = f.landmarks()
-    assert len(est) == len(np.unique(ds.meas_ids))
-    e = EKFSLAM(ds.info)
+    ds, traj, ids, pos = victoria_prefix_reference(1000)
+    f = FastSLAM(ds.info, FastSLAMConfig(odometry_cov_scale=10.0),
+                 rng=np.random.default_rng(0))
+    poses = []
     for step in ds.steps():
-        e.step(step)
-    d = np.hypot(*(est.mean - e.landmarks().mean).T)
-    assert np.sqrt(np.mean(d ** 2)) < 5.0, d
+        f.step(step)
+        poses.append(f.pose().mean)
+    est = f.landmarks()
+    np.testing.assert_array_equal(est.ids, ids)
+    d = np.hypot(*(est.mean - pos).T)
+    assert np.sqrt(np.mean(d ** 2)) < 6.0, d
+    pe = np.hypot(*(np.asarray(poses)[:, :2] - traj[1:, :2]).T)
+    assert np.sqrt(np.mean(pe ** 2)) < 5.0
 
 
 @pytest.mark.slow
-def test_plaza1_prefix():
+def test_plaza1_prefix_against_ground_truth():
+    """1000 steps of range-only data. Measured: all 4 beacons, errors 4.2 / 2.5 / 3.5 /
+    2.4 m (raw ranges are 7 % long, see compare.datasets.plaza), pose RMSE 1.1 m."""
     from compare.datasets import plaza
 
-    ds = plaza(1).truncated(2000)
-    f = _run(ds, 0, FastSLAMConfig(n_particles=100))
+    ds = plaza(1).truncated(1000)
+    f = FastSLAM(ds.info, FastSLAMConfig(n_particles=100), rng=np.random.default_rng(0))
+    poses = []
+    for step in ds.steps():
+        f.step(step)
+        poses.append(f.pose().mean)
     est = f.landmarks()
-    assert len(est) >= 3
+    np.testing.assert_array_equal(est.ids, ds.landmark_ids)
     err = np.hypot(*(est.mean - ds.true_landmark(est.ids)).T)
-    assert err.max() < 8.0, err
-    pe = np.hypot(*(f.pose().mean[:2] - ds.true_poses[-1, :2]))
-    assert pe < 8.0
+    assert err.max() < 6.0, err
+    pe = np.hypot(*(np.asarray(poses)[:, :2] - ds.true_poses[1:, :2]).T)
+    assert np.sqrt(np.mean(pe ** 2)) < 2.0
