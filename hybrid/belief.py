@@ -338,9 +338,16 @@ def _second_diff(F: Array) -> Array:
 
 
 def _window(m: float, half: float, lo: float, w: float, n: int) -> tuple[int, int]:
-    """Cell index range ``[i0, i1)`` meeting ``[m - half, m + half]``, clipped to ``[0, n]``."""
-    a = np.floor((m - half - lo) / w)
-    b = np.floor((m + half - lo) / w) + 1
+    """Cell index range ``[i0, i1)`` meeting ``[m - half, m + half]``, clipped to ``[0, n]``.
+
+    A relative margin of 1e-12 cell keeps a neighbouring cell when ``half`` is
+    below the resolution of ``m`` (a mean on a cell edge with a tiny spread).
+    """
+    f = (m - lo) / w
+    hf = half / w
+    eps = 1e-12 * max(1.0, abs(f))
+    a = np.floor(f - hf - eps)
+    b = np.floor(f + hf + eps) + 1
     return int(np.clip(a, 0, n)), int(np.clip(b, 0, n))
 
 
@@ -453,3 +460,4 @@ def cell_moments(mean_xy: ArrayLike, cov_xy: ArrayLike, grid: Grid, cells: Array
         out_cov = np.where(good[:, None, None], out_cov, u)
     mass = np.clip(F, 0.0, 1.0)
     return mass, out_mean, out_cov
+

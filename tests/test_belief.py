@@ -301,3 +301,12 @@ def test_cell_moments_fallback_for_cells_small_against_the_gaussian():
     assert np.all(np.abs(m - c) < 0.05 * 0.01)
     ref = scipy_cell_masses(mean, cov, g, cells)
     np.testing.assert_allclose(mass, ref, atol=1e-12)
+
+
+def test_window_keeps_both_sides_of_an_edge_for_tiny_spread():
+    # Mean exactly on a cell edge with a spread far below its floating-point resolution:
+    # half the mass lies on each side and the window must keep both rows.
+    for cov in (np.diag([1.0, 1e-288]), np.diag([1e-30, 1e-30])):
+        b = pose_belief([1.0, 1.0], cov, GRID, n_sigma=3.0)
+        assert b.pruned <= b.pruned_bound
+        assert b.mass.sum() + b.outside + b.pruned == pytest.approx(1.0, abs=1e-13)

@@ -1,0 +1,747 @@
+"""Observed symbols and the belief-averaged observation model ``A^(k)`` (design 2.4-2.5, eq. 8).
+
+Symbols
+-------
+The observation of component ``k`` is the map cell ``qhat`` holding the
+measurement projected from the pose *estimate* ``mu = (mu_x, mu_y, mu_phi)``::
+
+    p = mu_xy + rho * (cos(beta + mu_phi), sin(beta + mu_phi)).
+
+Its symbol is the position of that cell in the candidate row ``C_k`` (0..D-1),
+or ``D`` ("other") when the cell is not a valid candidate (or ``p`` is off the
+grid). The alphabet has ``D + 1`` symbols.
+
+Model
+-----
+``A^(k)[i, j] = sum_s b_t(s) p(qhat = i | q_k = j, s)`` (eq. 8): the probability
+that ``p`` falls in candidate cell ``i`` (row ``D``: anywhere else) when the
+landmark is uniformly distributed in candidate cell ``j`` and the true pose is
+distributed as the EKF belief. Generative process modelled (and checked
+against Monte Carlo in ``tests/test_obsmodel.py``): true pose
+``x ~ N(mu, P)`` (3-D, heading included), landmark ``l`` uniform in cell
+``j``, ``z = h(x, l) + n`` with ``n ~ N(0, R)``, ``p`` projected from ``mu``.
+
+Derivation. Write ``delta = x_xy - mu_xy``, ``eps = n_beta - (phi - mu_phi)``
+(the error of the world bearing used for the projection), ``v = l - mu_xy``.
+Exactly, ``p = mu_xy + R(eps) (v - delta + n_r u)`` with ``u`` the unit
+vector from the true position to the landmark. Given ``eps`` this is *linear*
+in the Gaussian ``(delta, n_r)``, so conditionally on ``eps`` the error
+``e = p - l`` is Gaussian with closed-form moments (``eps`` is Gaussian and
+correlated with ``delta`` through the EKF's ``P_xy,phi``; the regression of
+``(delta, n_r)`` on ``eps`` is exact). The heading error's nonlinearity
+(``R(eps)``: radial shrinkage ``r (1 - cos eps)``, tangential ``r sin eps``) is
+integrated by Gauss-Legendre quadrature over ``eps``, split into
+``heading_kernels`` equal-probability slabs; each slab gives one Gaussian with
+the slab's exact mean and covariance (moment matching), so the banana-shaped
+error at long range and large heading uncertainty becomes a mixture of
+Gaussians. The landmark's position inside cell ``j`` is integrated *exactly*
+(convolution of the uniform cell with each Gaussian): with ``Psi(X, Y) =
+E[(X - e_x)^+ (Y - e_y)^+]`` (closed form below),
+
+    P(p in cell i | l uniform in cell j) =
+        sum_{a, b in {-1, 0, 1}} c_a c_b Psi(d_x + a w_x, d_y + b w_y) / (w_x w_y),
+    c = (1, -2, 1),  d = lower corner of i - lower corner of j.
+
+Standardised (``h = (X - m_x)/s_x`` etc., correlation ``r``, ``q = sqrt(1-r^2)``)::
+
+    Psi / (s_x s_y) = (h k + r) Phi2(h, k; r) + h phi(k) Phi((h - r k)/q)
+                      + k phi(h) Phi((k - r h)/q) + q phi(h) phi((k - r h)/q).
+
+Approximations (each is small and the Monte Carlo tests bound the total):
+the direction ``u`` of the range noise is taken from the (pose-cell) mean
+position; the rotation ``(R(eps) - I) xi`` of the landmark's offset ``xi``
+inside its cell is moment-matched (its covariance is added), not integrated;
+the mixture components are Gaussian.
+
+Two versions
+------------
+* :func:`observation_models_fast` folds the whole pose belief into the error
+  Gaussian (``delta ~ N(0, P_xy)`` jointly with the heading): exact for the
+  linear part, and no sum over pose cells. With ``geometry="block"`` one
+  geometry (the candidates' centroid) serves every column, so ``A[i, j]``
+  depends only on the integer offset ``c_i - c_j`` and one lattice of
+  ``(2E + 1)^2`` ``Psi`` values per component serves all ``(i, j)`` pairs
+  (Toeplitz structure; ``E`` = block extent in cells). ``geometry="column"``
+  uses each column's own cell centre (``(E + 2)^2`` values per column).
+* :func:`observation_models_faithful` is eq. 8 literally: a sum over the
+  pruned pose cells ``s`` of the pose belief, the vehicle distributed inside
+  cell ``s`` as the belief restricted to it (exact truncated moments,
+  :func:`hybrid.belief.cell_moments`), the heading conditioned on the position
+  (``phi | xy`` Gaussian, mean shifted by ``P_phi,xy P_xy^-1 (xbar_s - mu)``),
+  the range-noise direction from ``xbar_s``; per-column geometry by default.
+  The pose-cell weights are the belief masses renormalised over the retained
+  cells (mass outside the domain / pruned is reported by the belief).
+
+Padding
+-------
+``A`` has shape ``(n, D + 1, D)``; row ``D`` is "other". For a padded
+candidate position ``p`` (``cells[k, p] == -1``), column ``p`` and row ``p``
+are all zero, so valid columns still sum to one and a padded state can never
+explain an observation; estimators must restrict their simplex to ``valid``
+(a zero column leaves that state's probability undetermined otherwise). A
+component without any valid candidate gets an all-zero ``A``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.special import ndtr
+
+from hybrid.belief import PoseBelief, _bvn_cdf_regular, _npdf, cell_moments
+from hybrid.cells import cell_coords
+from hybrid.data import Grid, check_covariance
+from hybrid.errors import DataError
+
+__all__ = [
+    "ObservationModels",
+    "project_measurements",
+    "observed_symbols",
+    "observation_models_fast",
+    "observation_models_faithful",
+]
+
+Array = NDArray[np.float64]
+Geometry = Literal["block", "column"]
+
+_JITTER = 1e-7          # covariance regulariser: (1e-7 cell)^2 on the diagonal
+_Z_MAX = 8.0            # heading quadrature range, standard units (tail mass 1e-15)
+_CHUNK_NODES = 1 << 20  # lattice nodes evaluated per chunk (memory bound)
+
+
+@dataclass(frozen=True, eq=False)
+class ObservationModels:
+    """Belief-averaged observation models of ``n`` components (eq. 8).
+
+    Attributes
+    ----------
+    A : ndarray, shape (n, D + 1, D)
+        ``A[k, i, j] = P(qhat_k = i | q_k = j)``; row ``D`` is "other". Valid
+        columns sum to one (to 1e-12); padded rows and columns are zero.
+    valid : ndarray of bool, shape (n, D)
+        Which candidate positions are real cells.
+    """
+
+    A: Array
+    valid: NDArray[np.bool_]
+
+    @property
+    def n_states(self) -> int:
+        """Padded state count ``D``; the "other" symbol is ``D``."""
+        return int(self.valid.shape[1])
+
+    def diagonal(self) -> Array:
+        """``A[k, j, j]`` for every component and state, shape (n, D); 0 where padded."""
+        d = self.n_states
+        return self.A[:, np.arange(d), np.arange(d)]
+
+
+# ----------------------------------------------------------------------------- symbols
+def project_measurements(pose_mean: ArrayLike, z: ArrayLike) -> Array:
+    """Project range-bearing measurements from the pose estimate (design 2.4).
+
+    Parameters
+    ----------
+    pose_mean : array_like, shape (3,)
+        ``(x, y, phi)``.
+    z : array_like, shape (n, 2)
+        ``(range, bearing)``, bearing in the body frame.
+
+    Returns
+    -------
+    ndarray, shape (n, 2)
+        ``mu_xy + range * (cos(bearing + mu_phi), sin(bearing + mu_phi))``.
+    """
+    mu = np.asarray(pose_mean, dtype=float)
+    z = np.asarray(z, dtype=float)
+    a = z[:, 1] + mu[2]
+    return np.stack([mu[0] + z[:, 0] * np.cos(a), mu[1] + z[:, 0] * np.sin(a)], axis=-1)
+
+
+def observed_symbols(map_grid: Grid, pose_mean: ArrayLike, z: ArrayLike,
+                     candidates: ArrayLike) -> NDArray[np.int64]:
+    """Observed symbol of each component: candidate position of the projected cell, or D.
+
+    Parameters
+    ----------
+    map_grid : Grid
+    pose_mean : array_like, shape (3,)
+    z : array_like, shape (n, 2)
+    candidates : array_like of int64, shape (n, D)
+        Flat map cells, ``-1`` padding.
+
+    Returns
+    -------
+    ndarray of int64, shape (n,)
+        In ``0..D``; ``D`` is "other" (off the candidate set or off the grid).
+    """
+    cand = np.asarray(candidates, dtype=np.int64)
+    cell = map_grid.cell_index(project_measurements(pose_mean, z))
+    hit = (cand == cell[:, None]) & (cand >= 0)
+    return np.where(hit.any(axis=1), np.argmax(hit, axis=1), cand.shape[1]).astype(np.int64)
+
+
+# ----------------------------------------------------------------------------- validation
+def _check_inputs(map_grid: Grid, pose_mean: ArrayLike, pose_cov: ArrayLike,
+                  candidates: ArrayLike, z_cov: ArrayLike, step: int | None,
+                  landmark_ids: ArrayLike | None):
+    mu = np.asarray(pose_mean, dtype=float)
+    if mu.shape != (3,) or not np.all(np.isfinite(mu)):
+        raise DataError(f"pose mean must be finite with shape (3,), got {mu}", step=step)
+    P = check_covariance(np.asarray(pose_cov, dtype=float), "pose covariance", step=step)
+    if P.shape != (3, 3):
+        raise DataError(f"pose covariance must have shape (3, 3), got {P.shape}", step=step)
+    cand = np.asarray(candidates, dtype=np.int64)
+    if cand.ndim != 2 or cand.shape[1] < 1:
+        raise DataError(f"candidates must have shape (n, D), got {cand.shape}", step=step)
+    n = cand.shape[0]
+    ids = None if landmark_ids is None else np.asarray(landmark_ids)
+    if np.any((cand < -1) | (cand >= map_grid.n_cells)):
+        i = int(np.argmax(np.any((cand < -1) | (cand >= map_grid.n_cells), axis=1)))
+        raise DataError("candidate cell index out of range", step=step,
+                        landmark=None if ids is None else int(ids[i]))
+    zc = np.asarray(z_cov, dtype=float)
+    if zc.shape != (n, 2, 2):
+        raise DataError(f"z_cov must have shape ({n}, 2, 2), got {zc.shape}", step=step)
+    if n:
+        a, b, c = zc[:, 0, 0], zc[:, 1, 1], 0.5 * (zc[:, 0, 1] + zc[:, 1, 0])
+        bad = ~(np.isfinite(zc).all(axis=(1, 2)) & (a > 0) & (b > 0) & (a * b - c * c > 0)
+                & np.isclose(zc[:, 0, 1], zc[:, 1, 0]))
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise DataError(f"measurement covariance is not symmetric positive definite: "
+                            f"{zc[i].tolist()}", step=step,
+                            landmark=None if ids is None else int(ids[i]))
+    return mu, P, cand, zc
+
+
+# ----------------------------------------------------------------------------- heading slabs
+def _kernel_nodes(n_kernels: int, n_quad: int) -> tuple[Array, Array, Array]:
+    """Heading-kernel layout and Gauss-Hermite quadrature (standard normal).
+
+    Returns
+    -------
+    idx : ndarray, shape (M,)
+        Kernel indices centred on zero, ``m - (M - 1) / 2``.
+    z, w : ndarray, shape (Q,)
+        Probabilists' Gauss-Hermite nodes and weights (``sum w = 1``).
+    """
+    z, w = np.polynomial.hermite_e.hermegauss(n_quad)
+    return np.arange(n_kernels) - 0.5 * (n_kernels - 1), z, w / w.sum()
+
+
+def _kernel_grid(sd: Array, n_kernels: int) -> tuple[Array, Array]:
+    """Kernel standard deviation ``tau`` and grid spacing for ``M`` kernels covering ``N(0, sd^2)``.
+
+    ``eps = a + b`` with ``b ~ N(0, tau^2)`` kept inside each kernel and
+    ``a ~ N(0, sd^2 - tau^2)`` discretised on a uniform grid of ``M`` points
+    over ``+-4 sd_a`` (weights ``N(a_m; 0, sd_a^2)``, renormalised). The
+    Riemann sum of the Gaussian integrand (width ``s_p = tau sd_a / sd``) with
+    spacing ``1.5 s_p`` reproduces ``N(0, sd^2)`` to a relative ripple of
+    ``exp(-2 pi^2 / 1.5^2) = 1.5e-4`` (Poisson summation), which fixes
+    ``tau = 16 sd / (3 (M - 1))``; below 7 kernels ``tau = sd`` (one kernel).
+
+    Returns
+    -------
+    tau, spacing : ndarray, shape of ``sd``
+    """
+    if n_kernels == 1:
+        return sd, np.zeros(np.shape(sd))
+    tau = np.minimum(sd, 16.0 * sd / (3.0 * (n_kernels - 1)))
+    sd_a = np.sqrt(np.maximum(sd * sd - tau * tau, 0.0))
+    return tau, 8.0 * sd_a / (n_kernels - 1)
+
+
+def _direction_moments(r: Array, wx: float, wy: float) -> tuple[Array, Array]:
+    """Mean and second moment of the unit vector ``(r + xi) / |r + xi|``, ``xi`` uniform
+    in a ``wx x wy`` cell (3 x 3 Gauss-Legendre), shape (..., 2) and (..., 2, 2).
+
+    The range noise acts along this direction; near the vehicle it varies
+    across the landmark's cell and its second moment is no longer rank one.
+    """
+    x, w = np.polynomial.legendre.leggauss(3)
+    gx, gy = np.meshgrid(0.5 * wx * x, 0.5 * wy * x, indexing="ij")
+    ww = (np.outer(w, w) / 4.0).ravel()
+    pts = r[..., None, :] + np.stack([gx.ravel(), gy.ravel()], -1)       # (..., 9, 2)
+    u = _unit(pts)
+    eu = np.einsum("q,...qi->...i", ww, u)
+    euu = np.einsum("q,...qi,...qj->...ij", ww, u, u)
+    return eu, euu
+
+
+def _error_moments(v: Array, nhat: Array, d: Array, V: Array, m_phi: Array, v_phi: Array,
+                   c_dphi: Array, zc: Array, box: Array, kernels: tuple[Array, Array, Array],
+                   nn: Array | None = None) -> tuple[Array, Array, Array]:
+    """Mean and covariance of ``e = p - l`` per heading kernel (module docstring).
+
+    Parameters (all broadcast over leading unit dims ``...``)
+    ----------
+    v : (..., 2)      landmark reference minus the estimate, ``c - mu_xy``.
+    nhat : (..., 2)   mean direction of the range noise.
+    d : (..., 2)      mean of ``delta = x_xy - mu_xy``.
+    V : (..., 2, 2)   covariance of ``delta``.
+    m_phi : (...)     mean of ``phi - mu_phi``.
+    v_phi : (...)     variance of ``phi - mu_phi``.
+    c_dphi : (..., 2) ``Cov(delta, phi)``.
+    zc : (..., 2, 2)  sensor noise covariance of ``(n_r, n_beta)``.
+    box : (2,)        ``(w_x^2, w_y^2) / 12`` (landmark offset inside its cell).
+    kernels : (M,), (Q,), (Q,)  kernel layout and quadrature (:func:`_kernel_nodes`).
+    nn : (..., 2, 2)  second moment of the range-noise direction (default
+                      ``nhat nhat^T``).
+
+    Returns
+    -------
+    mean : (..., M, 2), cov : (..., M, 2, 2), weight : (..., M)
+        One Gaussian per heading kernel ``eps ~ N(mu_eps + c_m, tau^2)``
+        (:func:`_kernel_grid`); ``(delta, n_r)`` given ``eps`` by exact regression.
+    """
+    lead = np.broadcast_shapes(v.shape[:-1], nhat.shape[:-1], d.shape[:-1], V.shape[:-2],
+                               np.shape(m_phi), np.shape(v_phi), c_dphi.shape[:-1],
+                               zc.shape[:-2])
+    v = np.broadcast_to(v, lead + (2,))
+    nhat = np.broadcast_to(nhat, lead + (2,))
+    d = np.broadcast_to(d, lead + (2,))
+    V = np.broadcast_to(V, lead + (2, 2))
+    m_phi = np.broadcast_to(m_phi, lead)
+    v_phi = np.broadcast_to(v_phi, lead)
+    c_dphi = np.broadcast_to(c_dphi, lead + (2,))
+    zc = np.broadcast_to(zc, lead + (2, 2))
+    mu_e = -m_phi                                             # eps = n_beta - dphi
+    var_e = zc[..., 1, 1] + v_phi
+    sd_e = np.sqrt(var_e)
+    # w = (delta_x, delta_y, n_r); its covariance with eps and its own covariance.
+    s_we = np.concatenate([-c_dphi, zc[..., 0, 1, None]], axis=-1)          # (..., 3)
+    S_ww = np.zeros(lead + (3, 3))
+    S_ww[..., :2, :2] = V
+    S_ww[..., 2, 2] = zc[..., 0, 0]
+    S_cond = S_ww - s_we[..., :, None] * s_we[..., None, :] / var_e[..., None, None]
+    gain = s_we / var_e[..., None]                                           # (..., 3)
+    # y = v + L w with L = [-I, nhat]; y | eps = mu_y0 + b_y (eps - mu_e) + N(0, S_y).
+    L = np.zeros(lead + (2, 3))
+    L[..., 0, 0] = L[..., 1, 1] = -1.0
+    L[..., :, 2] = nhat
+    mu_y0 = v - d
+    b_y = np.einsum("...ij,...j->...i", L, gain)
+    S_y = np.einsum("...ij,...jk,...lk->...il", L, S_cond, L)
+    if nn is not None:
+        S_y = S_y + S_cond[..., 2, 2, None, None] * (
+            nn - nhat[..., :, None] * nhat[..., None, :])
+    # Kernels over eps, each integrated by Gauss-Hermite: nodes (..., M, Q).
+    idx, zq, wq = kernels
+    M = idx.size
+    tau, spacing = _kernel_grid(sd_e, M)
+    off = spacing[..., None] * idx                                           # (..., M)
+    var_a = np.maximum(var_e - tau * tau, 0.0)[..., None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        kw = np.where(var_a > 0, np.exp(-0.5 * off ** 2 / np.where(var_a > 0, var_a, 1.0)),
+                      1.0)
+    kw = kw / kw.sum(axis=-1, keepdims=True)
+    t = off[..., None] + tau[..., None, None] * zq                           # eps - mu_e
+    eps = mu_e[..., None, None] + t
+    c, s = np.cos(eps), np.sin(eps)
+    my = mu_y0[..., None, None, :] + b_y[..., None, None, :] * t[..., None]  # (..., G, Q, 2)
+    rx = c * my[..., 0] - s * my[..., 1]
+    ry = s * my[..., 0] + c * my[..., 1]
+    Ex = (rx * wq).sum(-1)
+    Ey = (ry * wq).sum(-1)
+    # E[R S_y R^T] entries, with S_y broadcast over (G, Q).
+    sxx = S_y[..., 0, 0][..., None, None]
+    syy = S_y[..., 1, 1][..., None, None]
+    sxy = S_y[..., 0, 1][..., None, None]
+    cc, ss, cs = c * c, s * s, c * s
+    r_xx = cc * sxx - 2 * cs * sxy + ss * syy
+    r_yy = ss * sxx + 2 * cs * sxy + cc * syy
+    r_xy = cs * (sxx - syy) + (cc - ss) * sxy
+    # Rotation of the in-cell offset: (R - I) diag(box) (R - I)^T.
+    cm = c - 1.0
+    b_xx = cm * cm * box[0] + ss * box[1]
+    b_yy = ss * box[0] + cm * cm * box[1]
+    b_xy = cm * s * (box[0] - box[1])
+    Mxx = ((r_xx + rx * rx + b_xx) * wq).sum(-1) - Ex * Ex
+    Myy = ((r_yy + ry * ry + b_yy) * wq).sum(-1) - Ey * Ey
+    Mxy = ((r_xy + rx * ry + b_xy) * wq).sum(-1) - Ex * Ey
+    mean = np.stack([Ex - v[..., 0, None], Ey - v[..., 1, None]], axis=-1)
+    cov = np.stack([np.stack([Mxx, Mxy], -1), np.stack([Mxy, Myy], -1)], -2)
+    return mean, cov, kw
+
+
+# ----------------------------------------------------------------------------- lattice
+def _psi(X: Array, Y: Array, mx: Array, my: Array, sx: Array, sy: Array, r: Array,
+         q: Array) -> Array:
+    """``E[(X - e_x)^+ (Y - e_y)^+]`` for ``e ~ N((mx, my), [[sx^2, r sx sy], ...])``.
+
+    ``X, Y`` broadcast to (U, NY, NX); ``mx, my, sx, sy, r, q`` have shape (U, 1, 1).
+    """
+    dx, dy = X - mx, Y - my
+    h, k = dx / sx, dy / sy
+    h, k = np.broadcast_arrays(h, k)
+    F = _bvn_cdf_regular(h, k, r, q)
+    ph, pk = _npdf(h), _npdf(k)
+    ub = (k - r * h) / q
+    return ((dx * dy + r * sx * sy) * F + dx * sy * pk * ndtr((h - r * k) / q)
+            + dy * sx * ph * ndtr(ub) + sx * sy * q * ph * _npdf(ub))
+
+
+def _std_params(C: Array, jitter2: float) -> tuple[Array, Array, Array, Array]:
+    cxx = C[..., 0, 0] + jitter2
+    cyy = C[..., 1, 1] + jitter2
+    cxy = C[..., 0, 1]
+    sx, sy = np.sqrt(cxx), np.sqrt(cyy)
+    r = np.clip(cxy / (sx * sy), -1.0 + 1e-15, 1.0 - 1e-15)
+    q = np.sqrt((1.0 - r) * (1.0 + r))
+    return sx, sy, r, q
+
+
+def _stencil(Psi: Array, wx: float, wy: float) -> Array:
+    """Second differences along the last two axes (y, x), divided by the cell area."""
+    a = Psi[..., :, :-2] - 2.0 * Psi[..., :, 1:-1] + Psi[..., :, 2:]
+    b = a[..., :-2, :] - 2.0 * a[..., 1:-1, :] + a[..., 2:, :]
+    return np.clip(b / (wx * wy), 0.0, 1.0)
+
+
+def _probs_block(mean: Array, cov: Array, ex: int, ey: int, wx: float, wy: float,
+                 jitter2: float) -> Array:
+    """Offset probabilities of a shared-geometry unit, shape (..., 2ey-1, 2ex-1).
+
+    Entry ``[oy + ey - 1, ox + ex - 1]`` is ``P(p in cell c + (ox, oy) | l in cell c)``.
+    """
+    lead = mean.shape[:-1]
+    mean, cov = mean.reshape(-1, 2), cov.reshape(-1, 2, 2)
+    sx, sy, r, q = (a[:, None, None] for a in _std_params(cov, jitter2))
+    X = (np.arange(-ex, ex + 1) * wx)[None, None, :]
+    Y = (np.arange(-ey, ey + 1) * wy)[None, :, None]
+    Psi = _psi(X, Y, mean[:, 0, None, None], mean[:, 1, None, None], sx, sy, r, q)
+    P = _stencil(Psi, wx, wy)
+    return P.reshape(lead + P.shape[1:])
+
+
+def _probs_column(mean: Array, cov: Array, rx: NDArray[np.int64], ry: NDArray[np.int64],
+                  ex: int, ey: int, wx: float, wy: float, jitter2: float) -> Array:
+    """Row probabilities of per-column units, shape (..., ey, ex).
+
+    ``mean``/``cov`` have shape (..., 2) / (..., 2, 2) with the column axis last
+    among ``...``; ``rx, ry`` (broadcast to ``...``) are the column's cell
+    coordinates inside the bounding box. Entry ``[by, bx]`` is the probability
+    of landing in the box cell ``(bx, by)``.
+    """
+    lead = mean.shape[:-1]
+    rx = np.broadcast_to(rx, lead).reshape(-1)
+    ry = np.broadcast_to(ry, lead).reshape(-1)
+    mean, cov = mean.reshape(-1, 2), cov.reshape(-1, 2, 2)
+    sx, sy, r, q = (a[:, None, None] for a in _std_params(cov, jitter2))
+    X = ((np.arange(ex + 2) - 1)[None, None, :] - rx[:, None, None]) * wx    # (U, 1, ex+2)
+    Y = ((np.arange(ey + 2) - 1)[None, :, None] - ry[:, None, None]) * wy    # (U, ey+2, 1)
+    Psi = _psi(X, Y, mean[:, 0, None, None], mean[:, 1, None, None], sx, sy, r, q)
+    P = _stencil(Psi, wx, wy)
+    return P.reshape(lead + P.shape[1:])
+
+
+# ----------------------------------------------------------------------------- assembly
+@dataclass(frozen=True)
+class _Layout:
+    """Candidate geometry of a batch: bounding-box coordinates and extents."""
+
+    valid: NDArray[np.bool_]
+    rx: NDArray[np.int64]     # (n, D) column within the component's bounding box (0 if pad)
+    ry: NDArray[np.int64]
+    ex: int                   # batch-maximum box extent in cells
+    ey: int
+    centres: Array            # (n, D, 2) cell centres (0 where padded)
+    centroid: Array           # (n, 2) centroid of the valid candidates
+
+
+def _layout(map_grid: Grid, cand: NDArray[np.int64]) -> _Layout:
+    valid = cand >= 0
+    ix, iy = cell_coords(map_grid, cand)
+    big = np.iinfo(np.int64).max
+    x0 = np.where(valid, ix, big).min(axis=1)
+    y0 = np.where(valid, iy, big).min(axis=1)
+    has = valid.any(axis=1)
+    x0, y0 = np.where(has, x0, 0), np.where(has, y0, 0)
+    rx = np.where(valid, ix - x0[:, None], 0)
+    ry = np.where(valid, iy - y0[:, None], 0)
+    ex = int(rx.max(initial=0)) + 1
+    ey = int(ry.max(initial=0)) + 1
+    wx, wy = map_grid.cell_size
+    centres = np.stack([map_grid.x_min + (ix + 0.5) * wx, map_grid.y_min + (iy + 0.5) * wy],
+                       axis=-1)
+    centres = np.where(valid[..., None], centres, 0.0)
+    cnt = np.maximum(valid.sum(axis=1), 1)[:, None]
+    centroid = centres.sum(axis=1) / cnt
+    return _Layout(valid, rx, ry, ex, ey, centres, centroid)
+
+
+def _unit(v: Array) -> Array:
+    nrm = np.linalg.norm(v, axis=-1, keepdims=True)
+    return np.where(nrm > 0, v / np.where(nrm > 0, nrm, 1.0), np.array([1.0, 0.0]))
+
+
+def _finish(P_rows: Array, lay: _Layout) -> ObservationModels:
+    """Build ``A`` from ``P_rows[k, i, j]`` (rows/cols = candidate positions), add "other"."""
+    n, D = lay.valid.shape
+    vv = lay.valid[:, :, None] & lay.valid[:, None, :]
+    P = np.where(vv, P_rows, 0.0)
+    col = P.sum(axis=1)                                        # (n, D)
+    over = col > 1.0
+    if np.any(over):                                           # round-off only (~1e-13)
+        P = P / np.where(over, col, 1.0)[:, None, :]
+        col = np.minimum(col, 1.0)
+    A = np.zeros((n, D + 1, D))
+    A[:, :D, :] = P
+    A[:, D, :] = np.where(lay.valid, 1.0 - col, 0.0)
+    return ObservationModels(A=A, valid=lay.valid.copy())
+
+
+def _gather_block(Pb: Array, lay: _Layout) -> Array:
+    """``P_rows[k, i, j] = Pb[k, ry_i - ry_j + ey - 1, rx_i - rx_j + ex - 1]``."""
+    n = Pb.shape[0]
+    oy = lay.ry[:, :, None] - lay.ry[:, None, :] + lay.ey - 1
+    ox = lay.rx[:, :, None] - lay.rx[:, None, :] + lay.ex - 1
+    return Pb[np.arange(n)[:, None, None], oy, ox]
+
+
+def _gather_column(Pc: Array, lay: _Layout) -> Array:
+    """``P_rows[k, i, j] = Pc[k, j, ry_i, rx_i]``."""
+    n, D = lay.valid.shape
+    k = np.arange(n)[:, None, None]
+    j = np.arange(D)[None, None, :]
+    return Pc[k, j, lay.ry[:, :, None], lay.rx[:, :, None]]
+
+
+def _chunks(n: int, per_item: int) -> list[slice]:
+    size = max(1, _CHUNK_NODES // max(per_item, 1))
+    return [slice(a, min(a + size, n)) for a in range(0, n, size)]
+
+
+def _n_kernels(heading_kernels: int | Literal["auto"], ratio: float, max_kernels: int) -> int:
+    """Resolve ``heading_kernels``.
+
+    ``"auto"``: the fewest (odd) kernels such that every kernel's tangential
+    spread ``tau * reach`` is at most the allowed spread (``ratio`` is the
+    batch's largest ``sd(eps) * reach / allowed``, see :func:`_kernel_ratio`);
+    1 when ``ratio <= 1``; at most ``max_kernels``.
+    """
+    if heading_kernels != "auto":
+        return int(heading_kernels)
+    if ratio <= 1.0:
+        return 1
+    m = max(7, 1 + int(np.ceil(16.0 * ratio / 3.0)))      # tau = 16 sd / (3 (M - 1))
+    m += 1 - m % 2
+    return int(min(m, max_kernels))
+
+
+def _kernel_ratio(reach: Array, var_eps: Array, max_spread: float, max_bend: float) -> float:
+    """Largest ``sd(eps) * reach / allowed`` over a batch (all lengths in cells).
+
+    A kernel of tangential spread ``s`` bends by ``~2 s^2 / reach`` over its
+    +-2 sd (the arc's radial sagitta); the allowed spread is
+    ``min(max_spread, sqrt(max_bend * reach / 2))``.
+    """
+    reach = np.maximum(reach, 1e-12)
+    allowed = np.minimum(max_spread, np.sqrt(0.5 * max_bend * reach))
+    return float(np.max(np.sqrt(var_eps) * reach / allowed, initial=0.0))
+
+
+def _common(map_grid, pose_mean, pose_cov, candidates, z_cov, geometry, heading_kernels,
+            quad_nodes, step, landmark_ids):
+    mu, P, cand, zc = _check_inputs(map_grid, pose_mean, pose_cov, candidates, z_cov, step,
+                                    landmark_ids)
+    _check_options(geometry, heading_kernels, quad_nodes)
+    lay = _layout(map_grid, cand)
+    wx, wy = map_grid.cell_size
+    return mu, P, cand, zc, lay, wx, wy
+
+
+def _reach_cells(lay: _Layout, mu: Array, wx: float, wy: float) -> Array:
+    """Distance from the estimate to each component's farthest candidate, in cells (n,)."""
+    d = np.linalg.norm(lay.centres - mu[:2], axis=-1)
+    return np.where(lay.valid, d, 0.0).max(axis=1) / min(wx, wy)
+
+
+def observation_models_fast(map_grid: Grid, pose_mean: ArrayLike, pose_cov: ArrayLike,
+                            candidates: ArrayLike, z_cov: ArrayLike, *,
+                            geometry: Geometry = "column",
+                            heading_kernels: int | Literal["auto"] = "auto",
+                            max_spread: float = 1.0, max_bend: float = 0.05,
+                            max_kernels: int = 31,
+                            quad_nodes: int = 16, step: int | None = None,
+                            landmark_ids: ArrayLike | None = None,
+                            heading_slabs: int | None = None) -> ObservationModels:
+    """``A^(k)`` with the pose belief folded into one Gaussian (fast version).
+
+    Parameters
+    ----------
+    map_grid : Grid
+        The map grid the candidates index.
+    pose_mean : array_like, shape (3,)
+        EKF pose mean ``(x, y, phi)``.
+    pose_cov : array_like, shape (3, 3)
+        EKF pose covariance (symmetric PSD); its position block, heading
+        variance and position-heading covariance all enter.
+    candidates : array_like of int64, shape (n, D)
+        Candidate cells per component, ``-1`` padding.
+    z_cov : array_like, shape (n, 2, 2)
+        Range-bearing noise covariance per component (positive definite).
+    geometry : {"column", "block"}
+        ``"column"``: each column uses its own cell centre (``D (E+2)^2``
+        ``Psi`` evaluations per component and slab). ``"block"``: one geometry
+        per component (the candidates' centroid) and the Toeplitz lattice,
+        ``(2E+1)^2`` evaluations; accurate only while the heading spread
+        across the block (``sd(eps) * w`` cells) and the range variation
+        across it are small.
+    heading_kernels : int or "auto"
+        Number of Gaussian kernels the heading error is split into (one error
+        Gaussian each; :func:`_n_kernels`).
+    max_spread, max_bend : float
+        ``"auto"`` keeps each kernel's tangential spread below ``max_spread``
+        cells and its arc's bend (``2 spread^2 / range``) below ``max_bend``
+        cells.
+    max_kernels : int
+        Cap for ``"auto"``.
+    quad_nodes : int
+        Gauss-Hermite nodes per kernel for the heading moments.
+    step : int, optional
+        Step index for error messages.
+    landmark_ids : array_like, shape (n,), optional
+        Ids for error messages.
+    heading_slabs : int, optional
+        Deprecated alias of ``heading_kernels`` (an earlier name).
+
+    Returns
+    -------
+    ObservationModels
+        ``A`` of shape (n, D + 1, D); see the module docstring for padding.
+    """
+    if heading_slabs is not None:
+        heading_kernels = heading_slabs
+    mu, P, cand, zc, lay, wx, wy = _common(map_grid, pose_mean, pose_cov, candidates, z_cov,
+                                           geometry, heading_kernels, quad_nodes, step,
+                                           landmark_ids)
+    n, D = cand.shape
+    if n == 0:
+        return ObservationModels(np.zeros((0, D + 1, D)), lay.valid)
+    box = np.array([wx * wx, wy * wy]) / 12.0
+    jit2 = (_JITTER * min(wx, wy)) ** 2
+    V, c_dphi, v_phi = P[:2, :2], P[:2, 2], P[2, 2]
+    G = _n_kernels(heading_kernels, _kernel_ratio(_reach_cells(lay, mu, wx, wy),
+                                                  zc[:, 1, 1] + v_phi, max_spread, max_bend),
+                   max_kernels)
+    kern = _kernel_nodes(G, quad_nodes)
+    if geometry == "block":
+        v = lay.centroid - mu[:2]                                  # (n, 2)
+        mean, cov, kw = _error_moments(v, _unit(v), np.zeros(2), V, np.zeros(()), v_phi,
+                                       c_dphi, zc, box, kern)      # (n, G, ...)
+        Pb = np.empty((n, 2 * lay.ey - 1, 2 * lay.ex - 1))
+        per = G * (2 * lay.ex + 1) * (2 * lay.ey + 1)
+        for sl in _chunks(n, per):
+            pr = _probs_block(mean[sl], cov[sl], lay.ex, lay.ey, wx, wy, jit2)
+            Pb[sl] = np.einsum("cg,cgyx->cyx", kw[sl], pr)
+        return _finish(_gather_block(Pb, lay), lay)
+    v = lay.centres - mu[:2]                                       # (n, D, 2)
+    eu, euu = _direction_moments(v, wx, wy)
+    Pc = np.empty((n, D, lay.ey, lay.ex))
+    per = D * G * (lay.ex + 2) * (lay.ey + 2)
+    for sl in _chunks(n, per):
+        mean, cov, kw = _error_moments(v[sl], eu[sl], np.zeros(2), V, np.zeros(()), v_phi,
+                                       c_dphi, zc[sl, None], box, kern, euu[sl])  # (c, D, G)
+        pr = _probs_column(mean, cov, lay.rx[sl, :, None], lay.ry[sl, :, None],
+                           lay.ex, lay.ey, wx, wy, jit2)               # (c, D, G, ey, ex)
+        Pc[sl] = np.einsum("cdg,cdgyx->cdyx", kw, pr)
+    return _finish(_gather_column(Pc, lay), lay)
+
+
+def observation_models_faithful(map_grid: Grid, pose_mean: ArrayLike, pose_cov: ArrayLike,
+                                belief: PoseBelief, candidates: ArrayLike, z_cov: ArrayLike,
+                                *, geometry: Geometry = "column",
+                                heading_kernels: int | Literal["auto"] = "auto",
+                                max_spread: float = 1.0, max_bend: float = 0.05,
+                                max_kernels: int = 31,
+                                quad_nodes: int = 16, step: int | None = None,
+                                landmark_ids: ArrayLike | None = None,
+                                heading_slabs: int | None = None) -> ObservationModels:
+    """``A^(k) = sum_s b_t(s) p(i | j, s)`` over the pruned pose cells (eq. 8, faithful).
+
+    Parameters
+    ----------
+    map_grid, pose_mean, pose_cov, candidates, z_cov, geometry, heading_kernels,
+    max_spread, max_bend, max_kernels, quad_nodes, step, landmark_ids, heading_slabs
+        As in :func:`observation_models_fast`.
+    belief : PoseBelief
+        The pose belief of ``N(pose_mean[:2], pose_cov[:2, :2])`` on its pose
+        grid (:func:`hybrid.belief.pose_belief`); its masses, renormalised
+        over the retained cells, are the weights ``b_t(s)``. Cost is linear in
+        the number of retained cells: prune with ``min_mass``.
+
+    Returns
+    -------
+    ObservationModels
+    """
+    if heading_slabs is not None:
+        heading_kernels = heading_slabs
+    mu, P, cand, zc, lay, wx, wy = _common(map_grid, pose_mean, pose_cov, candidates, z_cov,
+                                           geometry, heading_kernels, quad_nodes, step,
+                                           landmark_ids)
+    if belief.mass.size == 0 or not belief.total > 0:
+        raise DataError("pose belief has no retained mass", step=step)
+    n, D = cand.shape
+    if n == 0:
+        return ObservationModels(np.zeros((0, D + 1, D)), lay.valid)
+    box = np.array([wx * wx, wy * wy]) / 12.0
+    jit2 = (_JITTER * min(wx, wy)) ** 2
+    # Vehicle inside pose cell s: exact truncated moments of the belief (PD: tiny jitter).
+    pg = belief.grid
+    Pxy = P[:2, :2] + (_JITTER * min(pg.cell_size)) ** 2 * np.eye(2)
+    _, xbar, Vs = cell_moments(mu[:2], Pxy, pg, belief.cells)        # (S, 2), (S, 2, 2)
+    b = belief.mass / belief.mass.sum()                               # (S,)
+    ds = xbar - mu[:2]
+    # Heading given position: phi | xy ~ N(mu_phi + K delta, P_phi|xy).
+    K = np.linalg.solve(Pxy, P[:2, 2])                                # (2,)
+    v_cond = max(P[2, 2] - P[:2, 2] @ K, 0.0)
+    m_phi = ds @ K                                                    # (S,)
+    c_dphi = Vs @ K                                                   # (S, 2)
+    v_phi = v_cond + np.einsum("i,sij,j->s", K, Vs, K)                # (S,)
+    S = b.size
+    var_eps = zc[:, 1, 1] + float(np.max(v_phi + m_phi ** 2))
+    G = _n_kernels(heading_kernels, _kernel_ratio(_reach_cells(lay, mu, wx, wy), var_eps,
+                                                  max_spread, max_bend), max_kernels)
+    kern = _kernel_nodes(G, quad_nodes)
+    if geometry == "block":
+        v = lay.centroid - mu[:2]                                     # (n, 2)
+        Pb = np.zeros((n, 2 * lay.ey - 1, 2 * lay.ex - 1))
+        per = S * G * (2 * lay.ex + 1) * (2 * lay.ey + 1)
+        for sl in _chunks(n, per):
+            vk = v[sl, None, :]                                       # (c, 1, 2)
+            mean, cov, kw = _error_moments(vk, _unit(vk - ds), ds, Vs, m_phi, v_phi, c_dphi,
+                                           zc[sl, None], box, kern)  # (c, S, G, ...)
+            pr = _probs_block(mean, cov, lay.ex, lay.ey, wx, wy, jit2)
+            Pb[sl] = np.einsum("s,csg,csgyx->cyx", b, kw, pr)
+        return _finish(_gather_block(Pb, lay), lay)
+    v = lay.centres - mu[:2]                                          # (n, D, 2)
+    Pc = np.zeros((n, D, lay.ey, lay.ex))
+    per = S * D * G * (lay.ex + 2) * (lay.ey + 2)
+    dsx = ds[None, :, None, :]                                        # (1, S, 1, 2)
+    for sl in _chunks(n, per):
+        vk = v[sl, None, :, :]                                        # (c, 1, D, 2)
+        eu, euu = _direction_moments(vk - dsx, wx, wy)                # (c, S, D, ...)
+        mean, cov, kw = _error_moments(vk, eu, dsx, Vs[None, :, None], m_phi[None, :, None],
+                                       v_phi[None, :, None], c_dphi[None, :, None],
+                                       zc[sl, None, None], box, kern, euu)
+        pr = _probs_column(mean, cov, lay.rx[sl, None, :, None], lay.ry[sl, None, :, None],
+                           lay.ex, lay.ey, wx, wy, jit2)             # (c, S, D, G, ey, ex)
+        Pc[sl] = np.einsum("s,csdg,csdgyx->cdyx", b, kw, pr)
+    return _finish(_gather_column(Pc, lay), lay)
+
+
+def _check_options(geometry: str, heading_kernels, quad_nodes: int) -> None:
+    if geometry not in ("block", "column"):
+        raise ValueError(f"geometry must be 'block' or 'column', got {geometry!r}")
+    if heading_kernels != "auto" and (isinstance(heading_kernels, str)
+                                    or int(heading_kernels) != heading_kernels
+                                    or heading_kernels < 1):
+        raise ValueError(f"heading_kernels must be a positive integer or 'auto', "
+                         f"got {heading_kernels!r}")
+    if int(quad_nodes) != quad_nodes or quad_nodes < 2:
+        raise ValueError(f"quad_nodes must be an integer >= 2, got {quad_nodes}")
