@@ -609,6 +609,7 @@ class ISAM2Mapper(Mapper):
         x0 = np.asarray(info.initial_pose, dtype=float)
         self._current = gtsam.Pose2(x0[0], x0[1], x0[2])
         self._cov_cache: Array | None = None
+        self._lm_cache: LandmarkEstimates | None = None  # valid until the next update
         self._broken: str | None = None
         self._counts = {"updates": 0, "extra_updates": 0, "relinearized": 0,
                         "finish_updates": 0}
@@ -639,6 +640,9 @@ class ISAM2Mapper(Mapper):
             e = _gtsam_failure(err, step, what)
             self._broken = str(e)
             raise e from err
+        except Exception as err:  # not a solver failure, but iSAM2 may still be half-updated
+            self._broken = f"step {step}: {type(err).__name__}: {err}"
+            raise
         self._counts["relinearized"] += int(res.getVariablesRelinearized())
         return res
 
@@ -672,6 +676,7 @@ class ISAM2Mapper(Mapper):
             self._broken = str(e)
             raise e from err
         self._cov_cache = None
+        self._lm_cache = None
 
     def pose(self) -> PoseEstimate:
         """Newest pose; covariance from ``isam.marginalCovariance`` when configured."""
@@ -691,8 +696,18 @@ class ISAM2Mapper(Mapper):
         return PoseEstimate(mean, self._cov_cache.copy())
 
     def landmarks(self) -> LandmarkEstimates:
-        """Every estimated landmark (``calculateEstimate()``, plus one marginal each)."""
+        """Every estimated landmark (``calculateEstimate()``, plus one marginal each).
+
+        The result is cached until the next update, so repeated calls are free.
+        """
         self._check_usable()
+        if self._lm_cache is None:
+            self._lm_cache = self._compute_landmarks()
+        c = self._lm_cache
+        return LandmarkEstimates(c.ids.copy(), c.mean.copy(),
+                                 None if c.cov is None else c.cov.copy())
+
+    def _compute_landmarks(self) -> LandmarkEstimates:
         ids = self._builder.reported_ids()
         if ids.size == 0:
             return LandmarkEstimates(ids, np.zeros((0, 2)),
@@ -742,6 +757,7 @@ class ISAM2Mapper(Mapper):
                 params.setRelinearizeThreshold(float(self.config.relinearize_threshold))
         self._current = self._isam.calculateEstimatePose2(pose_key(self._t))
         self._cov_cache = None
+        self._lm_cache = None
         self._finish_seconds = time.perf_counter() - start
 
     def trajectory(self) -> Array:
@@ -819,6 +835,7 @@ class BatchMapper(Mapper):
             self._graph, self._initial = self._builder.prior()
         x0 = np.asarray(info.initial_pose, dtype=float)
         self._dr = [x0.copy()]  # initial values of the poses (dead reckoning)
+        self._lm_init: dict[int, Array] = {}  # initial values of the landmarks
         self._dr_cov = np.array(info.initial_cov, dtype=float)
         self._result: gtsam.Values | None = None
         self._warm: gtsam.Values | None = None
@@ -843,6 +860,7 @@ class BatchMapper(Mapper):
             self._graph.push_back(b.graph)
             self._initial.insert(b.values)
             self._builder.commit(b)
+            self._lm_init.update(b.new_values)
             self._dr.append(new)
             self._dr_cov = 0.5 * (cov + cov.T)
         if self._result is not None:  # warm start: keep the optimum for the old variables
@@ -927,9 +945,12 @@ class BatchMapper(Mapper):
         if ids.size == 0:
             return LandmarkEstimates(ids, np.zeros((0, 2)),
                                      np.zeros((0, 2, 2)) if with_cov else None)
-        values = self._result if self._result is not None else self._graph_and_initial()[1]
-        all_ids = np.array(sorted(self._builder.known), dtype=np.int64)
-        mean = _points_of(values, ids, all_ids)
+        if self._result is None and self._warm is None:
+            mean = np.array([self._lm_init[int(i)] for i in ids], dtype=float)
+        else:
+            values = self._result if self._result is not None else self._graph_and_initial()[1]
+            all_ids = np.array(sorted(self._builder.known), dtype=np.int64)
+            mean = _points_of(values, ids, all_ids)
         cov = None
         if with_cov:
             cov = np.empty((ids.size, 2, 2))
@@ -944,6 +965,10 @@ class BatchMapper(Mapper):
             return _poses_of(self._result)
         if self._isam is not None:
             return self._isam.trajectory()
+        if self._warm is None:
+            out = np.array(self._dr, dtype=float)
+            out[:, 2] = wrap_angle(out[:, 2])
+            return out
         return _poses_of(self._graph_and_initial()[1])
 
     def stats(self) -> dict[str, float]:

@@ -313,6 +313,37 @@ def test_isam2_options_qr_and_extra_updates_reach_the_same_optimum(small_rb):
     assert m.stats()["updates"] == ds.n_steps
 
 
+def test_batch_before_finish_returns_initial_values_and_warm_starts(small_rb):
+    ds = small_rb.truncated(40)
+    m = run(BatchMapper(ds.info), ds, finish=False)
+    dr = [ds.initial_pose]
+    P = ds.initial_cov
+    for s in ds.steps():
+        new, Jx, Ju = models.compose_jacobians(dr[-1], s.odometry)
+        P = Jx @ P @ Jx.T + Ju @ s.odometry_cov @ Ju.T
+        dr.append(new)
+    dr = np.array(dr)
+    np.testing.assert_allclose(m.trajectory(), dr, atol=1e-12)
+    mean, cov = m.pose()
+    np.testing.assert_allclose(mean, dr[-1], atol=1e-12)
+    np.testing.assert_allclose(cov, P, rtol=1e-10)
+    est = m.landmarks()
+    assert est.cov is None
+    first = {}
+    for s in ds.steps():
+        for lid, z in zip(s.landmark_ids, s.z, strict=True):
+            first.setdefault(int(lid), models.inverse_range_bearing(dr[s.index + 1], z))
+    np.testing.assert_allclose(est.mean, [first[int(i)] for i in est.ids], atol=1e-12)
+    m.finish()
+    opt = m.landmarks().mean
+    m.step(small_rb.step(40))  # back to initial values, with the optimum kept for old ones
+    again = m.landmarks()
+    np.testing.assert_allclose(again.mean[np.isin(again.ids, est.ids)], opt, atol=1e-12)
+    m.finish()
+    full = run(BatchMapper(ds.info), small_rb.truncated(41))
+    np.testing.assert_allclose(m.trajectory(), full.trajectory(), atol=1e-6)
+
+
 # --------------------------------------------------------------------------- contract
 @pytest.mark.parametrize("cls", [ISAM2Mapper, BatchMapper])
 def test_contract_determinism_psd_and_seen_landmarks(cls):
