@@ -18,8 +18,8 @@ from typing import Any
 
 from compare.harness import DatasetSpec, RunSpec, run_sweep, scaling_specs
 
-__all__ = ["register", "compare_specs", "cmd_compare", "cmd_scale", "cmd_main",
-           "parse_assignments", "print_summary"]
+__all__ = ["register", "compare_specs", "paper_specs", "cmd_compare", "cmd_scale",
+           "cmd_paper", "cmd_main", "parse_assignments", "print_summary"]
 
 REAL = ("victoria", "plaza1", "plaza2")
 
@@ -110,6 +110,31 @@ def compare_specs(scenario: str, methods: Sequence[str], seeds: Sequence[int], *
             for d in datasets for m in methods]
 
 
+def paper_specs(seeds: Sequence[int], *, anchors: Sequence[int] = (1, 3),
+                steps: int | None = None, estimator: str = "E1",
+                baselines: Sequence[str] = (), record_every: int | None = None
+                ) -> list[RunSpec]:
+    """Run specs of ``splam paper``: the hybrid mapper without and with the reliable-sensor
+    gate (the paper's Figs. 1 and 2) on the paper scenario for each K, plus optional
+    baselines on the same data."""
+    from compare.report import PAPER_LABELS
+
+    out = []
+    for seed in seeds:
+        for k in anchors:
+            p: dict[str, Any] = {"n_anchors": int(k)}
+            if steps is not None:
+                p["n_steps"] = int(steps)
+            ds = DatasetSpec.make("paper", seed=seed, **p)
+            for gate in (False, True):
+                out.append(RunSpec("hybrid", ds, seed=seed, label=PAPER_LABELS[gate],
+                                   config={"estimator": {"gate": gate, "estimator": estimator}},
+                                   record_every=record_every))
+            out.extend(RunSpec(m, ds, seed=seed, record_every=record_every)
+                       for m in baselines)
+    return out
+
+
 def print_summary(results, out: Path, *, stream=None) -> None:
     """A compact table of the results on stdout, and where the report is."""
     stream = stream or sys.stdout
@@ -192,6 +217,32 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     _common(s)
     s.set_defaults(func=cmd_scale)
 
+    pp = subparsers.add_parser(
+        "paper", help="the paper's section 3: Figs. 1 (no gate) and 2 (gate), K = 1 and 3",
+        description="The hybrid mapper on the paper's scenario without and with the "
+                    "reliable-sensor gate, for K = 1 (the paper) and K = 3 anchors: map, "
+                    "convergence of each landmark, which converged and when, and the "
+                    "observability diagnostic.")
+    pp.add_argument("--anchors", type=int, nargs="+", default=[1, 3], metavar="K",
+                    help="numbers of anchors (default 1 3)")
+    pp.add_argument("--estimator", default="E1", choices=("E1", "E2", "E2_printed", "E2_lsq"),
+                    help="the hybrid's estimator (default E1, as in the paper's section 3)")
+    pp.add_argument("--baselines", nargs="*", default=[], metavar="METHOD",
+                    help="also run these methods on the same data (e.g. discrete_bayes)")
+    pp.add_argument("--seeds", type=int, default=1, help="number of seeds")
+    pp.add_argument("--seed-base", type=int, default=0, help="first seed (default 0)")
+    pp.add_argument("--steps", type=int, default=None,
+                    help="number of steps (default: the scenario's 4 laps)")
+    pp.add_argument("--record-every", type=int, default=None,
+                    help="checkpoint interval (default: ~100 checkpoints)")
+    pp.add_argument("--jobs", type=int, default=2, help="local worker processes (default 2)")
+    pp.add_argument("--scheduler", default=None, metavar="ADDR", help="Dask scheduler")
+    pp.add_argument("--out", type=Path, default=None,
+                    help="results folder (default results/paper-<time>)")
+    pp.add_argument("--resume", action="store_true", help="keep runs already in --out")
+    pp.add_argument("--quiet", action="store_true", help="no progress bars")
+    pp.set_defaults(func=cmd_paper)
+
     m = subparsers.add_parser(
         "main", help="the README main job: compare on the paper scenario + a small scaling "
                      "sweep",
@@ -208,8 +259,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     m.set_defaults(func=cmd_main)
 
 
-def _sweep_and_report(specs, out: Path, args, config: dict, title: str) -> int:
-    from compare.report import write_report
+def _sweep_and_report(specs, out: Path, args, config: dict, title: str,
+                      paper: bool = False) -> int:
+    from compare.report import FIGURE_KINDS, paper_sections, write_report
 
     results = run_sweep(specs, out, jobs=args.jobs, scheduler=getattr(args, "scheduler", None),
                         resume=getattr(args, "resume", False),
@@ -217,7 +269,10 @@ def _sweep_and_report(specs, out: Path, args, config: dict, title: str) -> int:
                         budget=getattr(args, "budget", None),
                         prior_slope=getattr(args, "prior_slope", 2.0), sweep_config=config)
     write_report(out, results, config, title=title,
-                 figures=not getattr(args, "no_figures", False))
+                 figures=not getattr(args, "no_figures", False),
+                 preamble=paper_sections(out, results) if paper else None,
+                 # the paper's figures already show the map and the convergence curves
+                 figure_kinds=("error_vs_time", "step_times") if paper else FIGURE_KINDS)
     print_summary(results, out)
     return 0
 
@@ -253,6 +308,16 @@ def cmd_scale(args: argparse.Namespace) -> int:
     out = _out_dir(args, "scale")
     return _sweep_and_report(specs, out, args, _config(args, "scale"),
                              title=f"splam scale: family {args.family}")
+
+
+def cmd_paper(args: argparse.Namespace) -> int:
+    """``splam paper``."""
+    specs = paper_specs(_seeds(args), anchors=args.anchors, steps=args.steps,
+                        estimator=args.estimator, baselines=args.baselines,
+                        record_every=args.record_every)
+    out = _out_dir(args, "paper")
+    return _sweep_and_report(specs, out, args, _config(args, "paper"),
+                             title="splam paper: the paper's section 3", paper=True)
 
 
 #: The main job's settings (a few minutes on 2 cores with every method).

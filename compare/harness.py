@@ -769,6 +769,8 @@ def run_method(method: str, dataset: Dataset | DatasetSpec, *, seed: int = 0,
                    has_truth=bool(truth), error_threshold=thr, p_threshold=p_threshold,
                    smoothed=smoothed is not None)
     arrays: dict[str, Any] = {"step_ns": step_ns, "trajectory": traj, "online_poses": poses}
+    if covs is not None:  # growth of the position uncertainty (observability diagnostic)
+        arrays["pose_std_xy"] = np.sqrt(np.maximum(covs[:, 0, 0] + covs[:, 1, 1], 0.0))
     if ds.times is not None:
         arrays["times"] = np.asarray(ds.times, dtype=float)
     _final_arrays(arrays, final, len(final) <= CURVE_CAP)
@@ -807,6 +809,7 @@ def run_method(method: str, dataset: Dataset | DatasetSpec, *, seed: int = 0,
                                        else np.zeros((0, len(map_ids))))
             if tracker.discrete:
                 arrays["ckpt_p_true"] = np.stack(tracker.p_curves)
+                arrays["conv_p_step"] = tracker.convergence(p=True)
             arrays["conv_step"] = conv
     if len(ds.landmark_ids) <= CURVE_CAP and ds.true_landmarks is not None:
         arrays["truth_ids"] = np.asarray(ds.landmark_ids, dtype=np.int64)

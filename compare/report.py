@@ -336,8 +336,11 @@ def _first_seed(rs: Sequence[RunResult]) -> RunResult | None:
     return ok[0] if ok else None
 
 
+FIGURE_KINDS = ("map", "cells", "error_vs_time", "convergence", "step_times")
+
+
 def _dataset_figures(out: Path, dkey: str, by_m: Mapping[str, list[RunResult]],
-                     colours) -> list[tuple[str, str]]:
+                     colours, kinds: Sequence[str] = FIGURE_KINDS) -> list[tuple[str, str]]:
     from compare import plots
     from hybrid.data import Grid
 
@@ -355,27 +358,29 @@ def _dataset_figures(out: Path, dkey: str, by_m: Mapping[str, list[RunResult]],
     true_path = any_r.arrays.get("true_poses")
 
     # map: one panel per method
-    n = len(firsts)
-    ncols = min(3, n)
-    nrows = math.ceil(n / ncols)
-    fig, axes = plots.new_figure(nrows, ncols, width=4.5, height=4.2)
-    for ax in axes.ravel()[n:]:
-        ax.set_visible(False)
-    for ax, (m, r) in zip(axes.ravel(), firsts.items(), strict=False):
-        plots.plot_map(ax, truth=truth_xy, true_path=true_path,
-                       path=r.arrays.get("trajectory"), estimate=r.arrays.get("lm_mean"),
-                       cov=r.arrays.get("lm_cov"), argmax=r.arrays.get("lm_argmax"),
-                       anchors=anchor_xy, grid=grid, colour=colours[m], label=m)
-        ax.set_title(f"{m} (seed {r.spec.seed})")
-    axes.ravel()[0].legend(fontsize="x-small", loc="upper right")
-    fig.suptitle(f"Map: truth and final estimates, 2-sigma ellipses ({any_r.spec.dataset.label()})")
-    plots.save_figure(fig, out / "figures" / f"map__{dkey}")
-    figs.append(("Map (truth, trajectories, final estimates with 2-sigma ellipses)",
-                 f"figures/map__{dkey}.png"))
+    if "map" in kinds:
+        n = len(firsts)
+        ncols = min(3, n)
+        nrows = math.ceil(n / ncols)
+        fig, axes = plots.new_figure(nrows, ncols, width=4.5, height=4.2)
+        for ax in axes.ravel()[n:]:
+            ax.set_visible(False)
+        for ax, (m, r) in zip(axes.ravel(), firsts.items(), strict=False):
+            plots.plot_map(ax, truth=truth_xy, true_path=true_path,
+                           path=r.arrays.get("trajectory"), estimate=r.arrays.get("lm_mean"),
+                           cov=r.arrays.get("lm_cov"), argmax=r.arrays.get("lm_argmax"),
+                           anchors=anchor_xy, grid=grid, colour=colours[m], label=m)
+            ax.set_title(f"{m} (seed {r.spec.seed})")
+        axes.ravel()[0].legend(fontsize="x-small", loc="upper right")
+        fig.suptitle("Map: truth and final estimates, 2-sigma ellipses "
+                     f"({any_r.spec.dataset.label()})")
+        plots.save_figure(fig, out / "figures" / f"map__{dkey}")
+        figs.append(("Map (truth, trajectories, final estimates with 2-sigma ellipses)",
+                     f"figures/map__{dkey}.png"))
 
     # per-landmark cell distributions of discrete methods
     disc = {m: r for m, r in firsts.items() if "cells_offsets" in r.arrays}
-    if disc:
+    if disc and "cells" in kinds:
         fig, axes = plots.new_figure(1, len(disc), width=4.8, height=4.2)
         for ax, (m, r) in zip(axes.ravel(), disc.items(), strict=True):
             g = Grid.from_array(r.arrays["cells_grid"])
@@ -404,7 +409,7 @@ def _dataset_figures(out: Path, dkey: str, by_m: Mapping[str, list[RunResult]],
                             if any(np.isfinite(np.asarray(r.arrays["ckpt_lm_rmse"],
                                                           dtype=float)).any() for r in ck)
                             else np.full(len(ck[0].arrays["checkpoints"]), np.nan))
-    if pose_series or lm_series:
+    if (pose_series or lm_series) and "error_vs_time" in kinds:
         fig, axes = plots.new_figure(1, 2, width=6.0, height=4.2)
         plots.plot_series(axes[0, 0], pose_series, band=pose_band, ylabel="position error",
                           logy=True, colours=colours)
@@ -422,7 +427,7 @@ def _dataset_figures(out: Path, dkey: str, by_m: Mapping[str, list[RunResult]],
             panels.append((m, r, "ckpt_lm_error"))
             if "ckpt_p_true" in r.arrays:
                 panels.append((m, r, "ckpt_p_true"))
-    if panels:
+    if panels and "convergence" in kinds:
         ncols = min(3, len(panels))
         nrows = math.ceil(len(panels) / ncols)
         fig, axes = plots.new_figure(nrows, ncols, width=4.6, height=3.6)
@@ -448,7 +453,7 @@ def _dataset_figures(out: Path, dkey: str, by_m: Mapping[str, list[RunResult]],
     times = {m: np.concatenate([np.asarray(r.arrays["step_ns"], dtype=float) / 1e3
                                 for r in _ok(rs) if "step_ns" in r.arrays] or [np.zeros(0)])
              for m, rs in by_m.items()}
-    if any(len(t) for t in times.values()):
+    if any(len(t) for t in times.values()) and "step_times" in kinds:
         fig, axes = plots.new_figure(1, 1, width=max(5.0, 1.2 * len(times)), height=4.0)
         plots.plot_step_times(axes[0, 0], times, colours=colours)
         axes[0, 0].set_title("Wall time per step call (5-95 % whiskers, all seeds)")
@@ -486,8 +491,13 @@ def _scaling_figures(out: Path, results: Sequence[RunResult], colours) -> list[t
 
 def write_report(out_dir: str | Path, results: Sequence[RunResult],
                  config: Mapping[str, Any] | None = None, *, title: str | None = None,
-                 figures: bool = True) -> Path:
-    """Write every output of a results folder; returns the path of ``report.md``."""
+                 figures: bool = True, preamble: Sequence[str] | None = None,
+                 figure_kinds: Sequence[str] = FIGURE_KINDS) -> Path:
+    """Write every output of a results folder; returns the path of ``report.md``.
+
+    ``preamble`` lines (Markdown) are placed after the header, before the tables;
+    ``figure_kinds`` selects the per-dataset figures (a subset of :data:`FIGURE_KINDS`).
+    """
     out = Path(out_dir)
     config = dict(config or {})
     write_aggregates(out, results, config)
@@ -509,6 +519,7 @@ def write_report(out_dir: str | Path, results: Sequence[RunResult],
     lines.append(f"Runs: {counts[STATUS_OK]} ok, {counts[STATUS_FAILED]} failed, "
                  f"{counts[STATUS_SKIPPED]} skipped.")
     lines.append("")
+    lines += list(preamble or [])
     summary = summary_table(results)
     by_dm = _by_dataset_method(results)
     for dkey, by_m in by_dm.items():
@@ -551,7 +562,7 @@ def write_report(out_dir: str | Path, results: Sequence[RunResult],
                 lines += [f"- {m}: {d}" for d in ds_]
             lines.append("")
         if figures:
-            for cap, path in _dataset_figures(out, dkey, by_m, colours):
+            for cap, path in _dataset_figures(out, dkey, by_m, colours, figure_kinds):
                 lines += [f"**{cap}**", "", f"![{cap}]({path})", ""]
     fits = scaling_fits(results)
     for fam, by_m in fits.items():
@@ -619,3 +630,140 @@ def write_report(out_dir: str | Path, results: Sequence[RunResult],
     path = out / "report.md"
     _atomic_write(path, text)
     return path
+
+
+# ============================================================================ paper
+#: Display names of the two hybrid runs of ``splam paper`` (the paper's Figs. 1 and 2).
+PAPER_LABELS = {False: "hybrid, no gate (Fig. 1)", True: "hybrid, gate (Fig. 2)"}
+
+
+def _conv_text(steps: np.ndarray, seen: np.ndarray) -> str:
+    done = steps[(steps >= 0) & seen]
+    n_seen = int(seen.sum())
+    if not len(done):
+        return f"none of {n_seen} seen landmarks converged"
+    return (f"{len(done)} of {n_seen} seen landmarks converged (median step "
+            f"{int(np.median(done))}, last {int(done.max())})")
+
+
+def paper_sections(out_dir: str | Path, results: Sequence[RunResult]) -> list[str]:
+    """The paper's section 3 figures and caption-level summaries (``splam paper``).
+
+    For every dataset recipe (K = 1 and K = 3 anchors) and both hybrid runs
+    (reliable-sensor gate off: Fig. 1; on: Fig. 2): (a) the map with the true and
+    estimated trajectories, the landmarks and their estimates, (b) each landmark's
+    error over time, (c) its probability on the true cell over time; a summary of
+    which landmarks converged and when; the gate's acceptance counts; and the
+    observability diagnostic (pose uncertainty growth, warnings).
+    """
+    from compare import plots
+    from hybrid.data import Grid
+
+    out = Path(out_dir)
+    lines = ["## The paper's section 3 (Figs. 1 and 2)", ""]
+    groups: dict[str, dict[bool, RunResult]] = {}
+    labels = {v: k for k, v in PAPER_LABELS.items()}
+    for r in sorted(_ok(results), key=lambda r: r.spec.seed, reverse=True):
+        if r.spec.display in labels:
+            groups.setdefault(_dataset_group(r), {})[labels[r.spec.display]] = r
+    if not groups:
+        return lines + ["No successful hybrid run: see the failures below.", ""]
+    obs_series: dict[str, tuple] = {}
+    for dkey, by_gate in groups.items():
+        any_r = next(iter(by_gate.values()))
+        label = any_r.spec.dataset.label()
+        K = len(any_r.arrays.get("anchor_ids", []))
+        lines += [f"### {label}: K = {K} anchor(s), seed {any_r.spec.seed}", ""]
+        grid = Grid.from_array(any_r.info["grid"]) if any_r.info.get("grid") else None
+        truth_xy = any_r.arrays.get("truth_xy")
+        anchors = None
+        if truth_xy is not None:
+            anchors = np.asarray(truth_xy)[np.isin(any_r.arrays["truth_ids"],
+                                                   any_r.arrays["anchor_ids"])]
+        rows: dict[int, list[str]] = {}
+        for gate in (False, True):
+            r = by_gate.get(gate)
+            if r is None:
+                continue
+            fig_no = 2 if gate else 1
+            a = r.arrays
+            fig, axes = plots.new_figure(1, 3, width=4.8, height=4.4)
+            plots.plot_map(axes[0, 0], truth=truth_xy, true_path=a.get("true_poses"),
+                           path=a.get("trajectory"), estimate=a.get("lm_mean"),
+                           argmax=a.get("lm_argmax"), anchors=anchors, grid=grid,
+                           colour="C0", label="hybrid")
+            axes[0, 0].legend(fontsize="x-small", loc="upper right")
+            axes[0, 0].set_title("(a) map, trajectory, landmarks")
+            if "ckpt_lm_error" in a:
+                plots.plot_convergence(axes[0, 1], a["checkpoints"], a["ckpt_lm_error"],
+                                       threshold=r.metrics.get("error_threshold"),
+                                       ids=a.get("curve_ids"), logy=True)
+            axes[0, 1].set_title("(b) landmark error over time")
+            if "ckpt_p_true" in a:
+                plots.plot_convergence(axes[0, 2], a["checkpoints"], a["ckpt_p_true"],
+                                       threshold=r.metrics.get("p_threshold"),
+                                       ids=a.get("curve_ids"), ylabel="P(true cell)")
+            axes[0, 2].set_title("(c) probability of the true cell")
+            fig.suptitle(f"Fig. {fig_no}: {'with' if gate else 'without'} the reliable-sensor "
+                         f"gate, K = {K}")
+            stem = f"paper_fig{fig_no}__{dkey}"
+            plots.save_figure(fig, out / "figures" / stem)
+            ids = np.asarray(a.get("curve_ids", []), dtype=np.int64)
+            seen = np.isin(ids, a.get("lm_ids", []))
+            conv = np.asarray(a.get("conv_step", np.full(len(ids), -1)), dtype=np.int64)
+            convp = np.asarray(a.get("conv_p_step", np.full(len(ids), -1)), dtype=np.int64)
+            st = r.stats
+            acc, rej = st.get("updates_accepted", float("nan")), \
+                st.get("updates_rejected_gate", float("nan"))
+            m = r.metrics
+            lines += [f"**Fig. {fig_no} ({'with' if gate else 'without'} the gate), K = {K}.** "
+                      f"Error below {m.get('error_threshold', float('nan')):.3g} for good: "
+                      f"{_conv_text(conv, seen)}. P(true cell) above "
+                      f"{m.get('p_threshold', 0.5):g} for good: {_conv_text(convp, seen)}. "
+                      f"Final landmark RMSE {_fmt(m.get('lm_rmse'), '.3g')}, argmax RMSE "
+                      f"{_fmt(m.get('lm_argmax_rmse'), '.3g')}, mean P(true cell) "
+                      f"{_fmt(m.get('p_true_cell_mean'), '.2f')}; pose ATE "
+                      f"{_fmt(m.get('ate_rmse'), '.3g')}. Updates accepted "
+                      f"{_fmt(acc, '.0f')}, rejected by the gate {_fmt(rej, '.0f')}.", "",
+                      f"![Fig. {fig_no}, K = {K}](figures/{stem}.png)", ""]
+            fin = dict(zip(np.asarray(a.get("final_error_ids", []), dtype=np.int64).tolist(),
+                           np.asarray(a.get("final_error", []), dtype=float).tolist(),
+                           strict=True))
+            finp = dict(zip(np.asarray(a.get("final_error_ids", []), dtype=np.int64).tolist(),
+                            np.asarray(a.get("final_p_true_cell", []), dtype=float).tolist(),
+                            strict=False))
+            for i, lid in enumerate(ids.tolist()):
+                row = rows.setdefault(lid, [str(lid)] + ["-"] * 8)
+                o = 0 if not gate else 4
+                row[1 + o] = ("not seen" if not seen[i] else
+                              str(int(conv[i])) if conv[i] >= 0 else "never")
+                row[2 + o] = ("-" if not seen[i] else
+                              str(int(convp[i])) if convp[i] >= 0 else "never")
+                row[3 + o] = _fmt(fin.get(lid), ".3g")
+                row[4 + o] = _fmt(finp.get(lid), ".2f")
+            if "pose_std_xy" in a and gate:
+                obs_series[f"K = {K}"] = (np.arange(len(a["pose_std_xy"])), a["pose_std_xy"])
+        if rows:
+            lines.append(_md_table(
+                ["landmark", "no gate: conv. step", "no gate: P-conv. step", "no gate: error",
+                 "no gate: P(true)", "gate: conv. step", "gate: P-conv. step", "gate: error",
+                 "gate: P(true)"], [rows[k] for k in sorted(rows)]))
+        r = by_gate.get(True) or by_gate.get(False)
+        obs = {k[len("observability_"):]: v for k, v in r.stats.items()
+               if k.startswith("observability_")}
+        diag = r.info.get("diagnostics") or []
+        lines += [f"Observability (design 2.10), K = {K}: "
+                  + (", ".join(f"{k} = {_fmt(v, '.3g')}" for k, v in obs.items()) or
+                     "no diagnostic reported") + "."
+                  + (" Warnings: " + "; ".join(diag) if diag else " No warning."), ""]
+    if obs_series:
+        fig, axes = plots.new_figure(1, 1, width=6.0, height=4.0)
+        plots.plot_series(axes[0, 0], obs_series, ylabel="sqrt(trace of position covariance)",
+                          logy=True)
+        axes[0, 0].set_title("Pose uncertainty of the anchor EKF (observability)")
+        plots.save_figure(fig, out / "figures" / "paper_observability")
+        lines += ["**Observability: position uncertainty of the anchor EKF over time for each "
+                  "K** (design 2.10: with one range-bearing anchor, rotation of the trajectory "
+                  "about it is unobservable).", "",
+                  "![observability](figures/paper_observability.png)", ""]
+    return lines

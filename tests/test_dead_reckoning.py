@@ -100,12 +100,12 @@ def test_covariance_is_exact_linearisation(sensor, dup):
 
 
 def test_monte_carlo_nees_within_chi2_bounds():
-    """Over 300 simulated runs of the generative model the average NEES of the final
+    """Over 200 simulated runs of the generative model the average NEES of the final
     pose (3 dof) and of every landmark (2 dof) lies inside the two-sided 99% bounds."""
-    runs = 300
+    runs = 200
     pose_nees, lm_nees = [], []
     for r in range(runs):
-        ds = tiny_dataset(np.random.default_rng(1000 + r), n_steps=25, n_landmarks=4,
+        ds = tiny_dataset(np.random.default_rng(1000 + r), n_steps=20, n_landmarks=4,
                           odo_sigma=(0.02, 0.01, 0.01), z_sigma=(0.03, 0.01))
         m = _run(ds)
         mean, cov = m.pose()

@@ -270,6 +270,35 @@ def test_project_time_hand_values():
     assert np.isnan(project_time([], [], 10)[0])
 
 
+# ---------------------------------------------------------------- end to end: paper
+@pytest.mark.slow
+def test_paper_cli_figures_and_summary(tmp_path):
+    """``splam paper`` on a short run: Figs. 1 and 2 for K = 1 and K = 3, the per-landmark
+    summary table and the observability diagnostic (in-process runs to keep it quick)."""
+    pytest.importorskip("hybrid.mapper")
+    out = tmp_path / "paper"
+    rc = _cli(["paper", "--steps", "40", "--record-every", "5", "--jobs", "0", "--out",
+               str(out), "--quiet"])
+    assert rc == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["counts"]["ok"] == 4, [r["error"] for r in res["runs"]]
+    gates = sorted((r["spec"]["dataset"]["params"]["n_anchors"],
+                    r["spec"]["config"]["estimator"]["gate"]) for r in res["runs"])
+    assert gates == [(1, False), (1, True), (3, False), (3, True)]
+    figs = {p.name for p in (out / "figures").iterdir()}
+    for n in (1, 2):
+        for k in (1, 3):
+            assert any(f.startswith(f"paper_fig{n}__paper-n_anchors={k}") and f.endswith(".png")
+                       for f in figs), (n, k, figs)
+    assert "paper_observability.png" in figs and "paper_observability.svg" in figs
+    report = (out / "report.md").read_text()
+    assert report.count("**Fig. 1 (without the gate)") == 2
+    assert report.count("**Fig. 2 (with the gate)") == 2
+    assert "rejected by the gate" in report and "Observability (design 2.10), K = 1" in report
+    assert "ObservabilityWarning" in report  # K = 1 fires the diagnostic
+    assert "| landmark | no gate: conv. step |" in report
+
+
 # ---------------------------------------------------------------- units
 def test_specs_round_trip_and_ids():
     ds = DatasetSpec.make(TINY, seed=3, steps=7, n_steps=20, z_sigma=[0.1, 0.2])
@@ -380,3 +409,16 @@ def test_worker_death_is_isolated(tmp_path):
     results = run_sweep(specs, tmp_path, jobs=2, quiet=True)
     assert results[0].status == "failed" and "worker process died" in results[0].error
     assert results[1].status == "ok"
+
+
+@pytest.mark.slow
+def test_main_quick(tmp_path, capsys):
+    """The README main job in its quick form: both reports exist and the paths are printed."""
+    rc = _cli(["main", "--quick", "--out", str(tmp_path), "--quiet", "--methods",
+               "dead_reckoning", "ekf_slam"])
+    assert rc == 0
+    for part in ("compare", "scale"):
+        assert (tmp_path / part / "report.md").is_file()
+        assert (tmp_path / part / "runs.csv").is_file()
+    printed = capsys.readouterr().out
+    assert str(tmp_path / "compare" / "report.md") in printed
