@@ -182,9 +182,10 @@ class ISAM2Config(GraphConfig):
         delta exceeds this (max-abs, tangent-space units), >= 0. Default: gtsam's 0.1.
     relinearize_skip : int
         ``ISAM2Params.relinearizeSkip``: check for relinearisation every this many updates.
-        Default: gtsam's 10. (Threshold 0.01 with skip 1 costs about twice as much per step
-        on Victoria Park and Plaza1 prefixes and moves the per-step estimates by 1-2 mm
-        towards the batch optimum; :meth:`ISAM2Mapper.finish` closes the gap anyway.)
+        Default: gtsam's 10. (Threshold 0.01 with skip 1 costs 2-2.4 times as much per step
+        on 2000-step Victoria Park and Plaza1 prefixes; on Plaza1 it brings the per-step
+        trajectory 1.7 mm closer to the batch optimum (3.3 -> 1.6 mm at worst);
+        :meth:`ISAM2Mapper.finish` closes the gap anyway.)
     factorization : {"CHOLESKY", "QR"}
         ``ISAM2Params.setFactorization``; QR is slower but more robust on ill-conditioned
         problems.
