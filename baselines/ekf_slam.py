@@ -43,7 +43,11 @@ inside, rows and columns of ``I - K H_full`` restricted to ``idx`` only touch
 ``idx``, so the block is computed by the Joseph form itself.
 ``tests/test_ekf_slam.py`` checks the result against a dense Joseph update to
 1e-10. Per-update cost is O(n (md)) for ``W`` plus O(n^2 md) for the rank
-update (memory bound: one read and one write of ``P``).
+update (memory bound: one read and one write of ``P``). Measured medians of one
+step with one range-bearing update (``tests/benchmarks/test_bench_ekf_fastslam.py``,
+2 shared cores): 0.6 ms with 100 landmarks in the state, about 5-11 ms with
+1,000 and 30-34 ms with 2,000 (n = 4003, the 128 MB covariance read and
+written once).
 
 Symmetry: the pose/landmark blocks written here are symmetrised explicitly;
 the BLAS rank update may leave rounding-level (~1e-18 relative) asymmetry,
@@ -225,6 +229,11 @@ class EKFSLAMConfig:
         Rows per block of the in-place rank update (buffer ``chunk_rows x cap``).
     symmetrize_every : int
         Steps between in-place symmetrisations of the whole covariance (>= 1).
+    odometry_cov_scale : float
+        Factor (> 0) applied to every step's odometry covariance (process-noise
+        tuning for data whose stated covariance is overconfident; on the whole
+        of Victoria Park 1 / 10 / 30 give a landmark RMSE against batch LM of
+        19 / 13 / 10 m). Default 1: the data's own covariance.
     range_only : RangeOnlyInitConfig
         Delayed-initialisation settings for range-only data.
     """
@@ -234,11 +243,15 @@ class EKFSLAMConfig:
     initial_capacity: int = 16
     chunk_rows: int = 64
     symmetrize_every: int = 50
+    odometry_cov_scale: float = 1.0
     range_only: RangeOnlyInitConfig = field(default_factory=RangeOnlyInitConfig)
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.anchor_std) and self.anchor_std > 0):
             raise ValueError(f"anchor_std must be finite and > 0, got {self.anchor_std}")
+        if not (np.isfinite(self.odometry_cov_scale) and self.odometry_cov_scale > 0):
+            raise ValueError(f"odometry_cov_scale must be finite and > 0, got "
+                             f"{self.odometry_cov_scale}")
         for name in ("initial_capacity", "chunk_rows", "symmetrize_every"):
             v = getattr(self, name)
             if int(v) != v or v < 1:
@@ -639,7 +652,8 @@ class EKFSLAM(Mapper):
                                     np.asarray(step.z_cov, dtype=float), self._sensor)
         keys = np.searchsorted(self.info.landmark_ids, ids)
         plan = self._plan(step.index, np.asarray(step.odometry, dtype=float),
-                          _sym(np.asarray(step.odometry_cov, dtype=float)), keys, z, R)
+                          self.config.odometry_cov_scale
+                          * _sym(np.asarray(step.odometry_cov, dtype=float)), keys, z, R)
         self._commit(plan)
 
     def pose(self) -> PoseEstimate:

@@ -74,6 +74,7 @@ def _random_spd(rng, n, scale=1.0):
 # --------------------------------------------------------------------- configs
 class TestConfig:
     @pytest.mark.parametrize("kw", [dict(anchor_std=0.0), dict(anchor_std=np.nan),
+                                    dict(odometry_cov_scale=0.0),
                                     dict(initial_capacity=0), dict(chunk_rows=1.5),
                                     dict(symmetrize_every=0), dict(range_only=3)])
     def test_rejects(self, kw):
@@ -453,6 +454,14 @@ class TestInvariants:
             if len(est):
                 np.testing.assert_array_equal(est.cov, np.swapaxes(est.cov, 1, 2))
                 assert np.all(np.linalg.eigvalsh(est.cov) > 0)
+
+    def test_odometry_cov_scale_equals_scaled_data(self):
+        ds = circle_dataset(rng=np.random.default_rng(4), n_steps=50)
+        a = _run(ds, EKFSLAMConfig(odometry_cov_scale=4.0))
+        b = _run(dataclasses.replace(ds, odometry_cov=4.0 * ds.odometry_cov))
+        np.testing.assert_allclose(a.full_covariance(), b.full_covariance(), rtol=1e-12,
+                                   atol=1e-18)
+        np.testing.assert_allclose(a.state_mean(), b.state_mean(), atol=1e-12)
 
     def test_known_anchor_positions_option(self):
         ds = circle_dataset(rng=np.random.default_rng(4), n_steps=30, n_anchors=2)

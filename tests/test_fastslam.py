@@ -4,6 +4,8 @@ scenario, invariants and bad input."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import scipy.stats
@@ -65,7 +67,8 @@ class TestConfig:
     @pytest.mark.parametrize("kw", [dict(n_particles=0), dict(n_particles=2.5),
                                     dict(resample_threshold=0.0),
                                     dict(resample_threshold=1.5), dict(anchor_std=-1.0),
-                                    dict(initial_capacity=0), dict(range_only=None)])
+                                    dict(initial_capacity=0), dict(range_only=None),
+                                    dict(odometry_cov_scale=np.inf)])
     def test_rejects(self, kw):
         with pytest.raises(ValueError):
             FastSLAMConfig(**kw)
@@ -272,6 +275,13 @@ class TestInvariants:
         b = _run(ds, 1, FastSLAMConfig(initial_capacity=64, n_particles=30))
         assert a.stats()["grown"] >= 3
         np.testing.assert_array_equal(a.landmarks().mean, b.landmarks().mean)
+
+    def test_odometry_cov_scale_equals_scaled_data(self):
+        ds = circle_dataset(rng=np.random.default_rng(4), n_steps=50)
+        a = _run(ds, 3, FastSLAMConfig(odometry_cov_scale=4.0, n_particles=20))
+        b = _run(dataclasses.replace(ds, odometry_cov=4.0 * ds.odometry_cov), 3,
+                 FastSLAMConfig(n_particles=20))
+        np.testing.assert_allclose(a.particle_poses(), b.particle_poses(), atol=1e-12)
 
     def test_known_anchor_option(self):
         ds = circle_dataset(rng=np.random.default_rng(4), n_steps=30, n_anchors=2)
