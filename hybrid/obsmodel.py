@@ -29,12 +29,17 @@ in the Gaussian ``(delta, n_r)``, so conditionally on ``eps`` the error
 ``e = p - l`` is Gaussian with closed-form moments (``eps`` is Gaussian and
 correlated with ``delta`` through the EKF's ``P_xy,phi``; the regression of
 ``(delta, n_r)`` on ``eps`` is exact). The heading error's nonlinearity
-(``R(eps)``: radial shrinkage ``r (1 - cos eps)``, tangential ``r sin eps``) is
-integrated by Gauss-Legendre quadrature over ``eps``, split into
-``heading_kernels`` equal-probability slabs; each slab gives one Gaussian with
-the slab's exact mean and covariance (moment matching), so the banana-shaped
-error at long range and large heading uncertainty becomes a mixture of
-Gaussians. The landmark's position inside cell ``j`` is integrated *exactly*
+(``R(eps)``: radial shrinkage ``r (1 - cos eps)``, tangential ``r sin eps``:
+a banana at long range and large heading uncertainty) is handled by writing
+``eps = a + b`` with ``b ~ N(0, tau^2)`` narrow and ``a`` on a uniform grid
+of ``heading_kernels`` points (a Gaussian sum that reproduces ``N(0, sd^2)``
+to 1.5e-4, :func:`_kernel_grid`); within each kernel the exact mean and
+covariance of ``e`` are computed by Gauss-Hermite quadrature over ``eps``
+(moment matching), so the error distribution is a mixture of Gaussians whose
+pieces are short, nearly straight arcs. ``"auto"`` picks the fewest kernels
+keeping each piece under ``max_spread`` cells and its bend under
+``max_bend`` cells (one kernel in the reliable-sensor regime).
+The landmark's position inside cell ``j`` is integrated *exactly*
 (convolution of the uniform cell with each Gaussian): with ``Psi(X, Y) =
 E[(X - e_x)^+ (Y - e_y)^+]`` (closed form below),
 
@@ -49,9 +54,23 @@ Standardised (``h = (X - m_x)/s_x`` etc., correlation ``r``, ``q = sqrt(1-r^2)``
 
 Approximations (each is small and the Monte Carlo tests bound the total):
 the direction ``u`` of the range noise is taken from the (pose-cell) mean
-position; the rotation ``(R(eps) - I) xi`` of the landmark's offset ``xi``
-inside its cell is moment-matched (its covariance is added), not integrated;
-the mixture components are Gaussian.
+position, with its second moment averaged over the landmark's cell; the
+rotation ``(R(eps) - I) xi`` of the landmark's offset ``xi`` inside its cell
+is moment-matched (its covariance is added), not integrated; the mixture
+components are Gaussian.
+
+Accuracy (``tests/test_obsmodel.py``, 10^5 Monte Carlo draws per column, 11
+geometries: ranges 1-24 cells, heading sd 0.01-0.2 rad, correlated pose and
+pose-heading covariances, a 2x finer map grid, a clipped corner block): with
+``geometry="column"`` both versions stay within 0.008 of Monte Carlo beyond
+5 binomial standard errors. With 10^6 draws per column (standard error
+2e-4 to 5e-4) the largest entry error is 0.0012-0.0030 at ranges of 8-24
+cells (heading sd up to 0.2 rad, finer map grid) and 0.005-0.0075 in the
+near field, for the columns within about one cell of the vehicle (there the
+range-noise direction sweeps across the landmark's cell and the error is
+far from Gaussian). ``geometry="block"`` is within 0.03 only while ``sd(eps)`` times the
+block radius is small (heading sd ~0.01 rad); at heading sd 0.1-0.2 rad its
+entries are off by up to 0.17.
 
 Two versions
 ------------
@@ -62,7 +81,10 @@ Two versions
   depends only on the integer offset ``c_i - c_j`` and one lattice of
   ``(2E + 1)^2`` ``Psi`` values per component serves all ``(i, j)`` pairs
   (Toeplitz structure; ``E`` = block extent in cells). ``geometry="column"``
-  uses each column's own cell centre (``(E + 2)^2`` values per column).
+  (the default) uses each column's own cell centre (``(E + 2)^2`` values per
+  column, about 10x the cost for 5 x 5 blocks); this is what makes the model
+  accurate at short range and under heading uncertainty, because the whole
+  candidate block rotates about the vehicle with the heading error.
 * :func:`observation_models_faithful` is eq. 8 literally: a sum over the
   pruned pose cells ``s`` of the pose belief, the vehicle distributed inside
   cell ``s`` as the belief restricted to it (exact truncated moments,
@@ -369,6 +391,28 @@ def _error_moments(v: Array, nhat: Array, d: Array, V: Array, m_phi: Array, v_ph
 
 
 # ----------------------------------------------------------------------------- lattice
+_TAIL = 9.0   # |standardised limit| beyond which Phi2 is a marginal or 0 (error < 1e-19)
+
+
+def _bvn_tail_cut(h: Array, k: Array, r: Array, q: Array) -> Array:
+    """``Phi2(h, k; r)`` with the far tails short-cut (absolute error ``< Phi(-9) = 1e-19``).
+
+    ``h < -9`` or ``k < -9`` gives 0; ``h > 9`` gives ``Phi(k)``, ``k > 9`` gives
+    ``Phi(h)``; only the remaining nodes go through Owen's T. On lattices
+    around narrow Gaussians most nodes are in these tails.
+    """
+    h, k, r, q = np.broadcast_arrays(h, k, r, q)
+    out = np.zeros(h.shape)
+    zero = (h < -_TAIL) | (k < -_TAIL)
+    hh = ~zero & (h > _TAIL)
+    kk = ~zero & ~hh & (k > _TAIL)
+    out[hh] = ndtr(k[hh])
+    out[kk] = ndtr(h[kk])
+    rest = ~(zero | hh | kk)
+    out[rest] = _bvn_cdf_regular(h[rest], k[rest], r[rest], q[rest])
+    return out
+
+
 def _psi(X: Array, Y: Array, mx: Array, my: Array, sx: Array, sy: Array, r: Array,
          q: Array) -> Array:
     """``E[(X - e_x)^+ (Y - e_y)^+]`` for ``e ~ N((mx, my), [[sx^2, r sx sy], ...])``.
@@ -378,7 +422,7 @@ def _psi(X: Array, Y: Array, mx: Array, my: Array, sx: Array, sy: Array, r: Arra
     dx, dy = X - mx, Y - my
     h, k = dx / sx, dy / sy
     h, k = np.broadcast_arrays(h, k)
-    F = _bvn_cdf_regular(h, k, r, q)
+    F = _bvn_tail_cut(h, k, r, q)
     ph, pk = _npdf(h), _npdf(k)
     ub = (k - r * h) / q
     return ((dx * dy + r * sx * sy) * F + dx * sy * pk * ndtr((h - r * k) / q)

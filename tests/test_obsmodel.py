@@ -275,3 +275,42 @@ def test_bad_input_raises_naming_step_and_landmark():
         observation_models_fast(mg, mu, P, bad, R, step=1, landmark_ids=[7])
     with pytest.raises(ValueError):
         observation_models_fast(mg, mu, P, cand, R, geometry="diagonal")
+
+
+# ----------------------------------------------------------------------------- properties
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+@settings(max_examples=25, deadline=None)
+@given(x=st.floats(0.2, 9.8), y=st.floats(0.2, 9.8), phi=st.floats(-np.pi, np.pi),
+       lx=st.floats(-1.0, 11.0), ly=st.floats(-1.0, 11.0), pos=st.floats(1e-4, 1.0),
+       corr=st.floats(-0.95, 0.95), sphi=st.floats(0.0, 0.3), pcorr=st.floats(-0.9, 0.9),
+       sr=st.floats(1e-3, 0.5), sb=st.floats(1e-3, 0.1), w=st.integers(0, 2),
+       faithful=st.booleans(), geometry=st.sampled_from(["block", "column"]))
+def test_property_models_are_column_stochastic(x, y, phi, lx, ly, pos, corr, sphi, pcorr, sr,
+                                               sb, w, faithful, geometry):
+    mu = np.array([x, y, phi])
+    L = np.array([[pos, 0.0, 0.0], [pos * corr, pos * np.sqrt(1 - corr ** 2), 0.0],
+                  [sphi * pcorr, 0.0, sphi * np.sqrt(1 - pcorr ** 2)]])
+    P = L @ L.T
+    R = np.diag([sr ** 2, sb ** 2])[None]
+    cand, mask = candidate_blocks(POSE_GRID, np.array([[lx, ly]]), w)
+    if faithful:
+        b = pose_belief(mu[:2], P[:2, :2], POSE_GRID, min_mass=1e-6)
+        om = observation_models_faithful(POSE_GRID, mu, P, b, cand, R, geometry=geometry,
+                                         max_kernels=9)
+    else:
+        om = observation_models_fast(POSE_GRID, mu, P, cand, R, geometry=geometry,
+                                     max_kernels=9)
+    A = om.A[0]
+    assert np.all(np.isfinite(A)) and np.all(A >= 0) and np.all(A <= 1)
+    np.testing.assert_allclose(A.sum(axis=0)[mask[0]], 1.0, rtol=0, atol=1e-12)
+    assert np.all(A[:, ~mask[0]] == 0)
+
+
+def test_heading_slabs_alias():
+    mg, mu, P, cand, R = make_case(r_cells=6, sig_phi=0.05)
+    a = observation_models_fast(mg, mu, P, cand, R, heading_slabs=3).A
+    b = observation_models_fast(mg, mu, P, cand, R, heading_kernels=3).A
+    assert np.array_equal(a, b)
