@@ -455,6 +455,35 @@ class TestInvariants:
                 np.testing.assert_array_equal(est.cov, np.swapaxes(est.cov, 1, 2))
                 assert np.all(np.linalg.eigvalsh(est.cov) > 0)
 
+    def test_update_allocates_no_full_size_temporary(self):
+        """Peak memory allocated inside one update step stays far below n^2 doubles."""
+        import tracemalloc
+
+        rng = np.random.default_rng(0)
+        L = 500
+        lms = rng.uniform(-20, 20, (L, 2))
+        info = DatasetInfo(sensor=RB, initial_pose=np.zeros(3),
+                           initial_cov=np.diag([1e-4, 1e-4, 1e-6]),
+                           landmark_ids=np.arange(L, dtype=np.int64),
+                           anchor_ids=np.zeros(0, dtype=np.int64), anchor_positions=None,
+                           domain=Grid(-20, -20, 20, 20, 4, 4))
+        f = EKFSLAM(info, EKFSLAMConfig(initial_capacity=L))
+        Q, R = np.diag([1e-4, 1e-4, 1e-5]), np.diag([0.01, 1e-4])
+        for t, a in enumerate(range(0, L, 100)):
+            ids = np.arange(a, a + 100)
+            z = range_bearing(f.pose().mean, lms[ids])
+            f.step(_step(t, np.zeros(3), Q, ids, z, np.broadcast_to(R, (100, 2, 2)).copy()))
+        n = f.state_dim
+        ids = np.array([7, 300])
+        z = range_bearing(f.pose().mean, lms[ids])
+        step = _step(10, [0.1, 0, 0.01], Q, ids, z, np.stack([R, R]))
+        tracemalloc.start()
+        f.step(step)
+        _, peak = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
+        assert f.stats()["updates"] == 1 and n == 3 + 2 * L
+        assert peak < 0.05 * n * n * 8, (peak, n * n * 8)   # measured: 0.19 MB vs 8 MB
+
     def test_odometry_cov_scale_equals_scaled_data(self):
         ds = circle_dataset(rng=np.random.default_rng(4), n_steps=50)
         a = _run(ds, EKFSLAMConfig(odometry_cov_scale=4.0))
