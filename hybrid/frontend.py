@@ -1,0 +1,296 @@
+"""The discretisation shared by the hybrid mapper and its Bayesian counterpart.
+
+Per step, :class:`DiscreteFrontEnd` runs the Bayesian part (the anchor EKF,
+eq. 3), forms the pose belief on the grid (design 2.2), registers landmarks
+seen for the first time with their candidate cells (design 2.3), and turns
+the step's other measurements into observed symbols (design 2.4) with their
+belief-averaged observation models ``A^(k)`` (eq. 8, design 2.5). What is
+done with them is the back end's business: stochastic approximation E1/E2
+(:class:`hybrid.mapper.HybridMapper`) or a discrete Bayes posterior
+(:class:`baselines.discrete_bayes.DiscreteBayesMapper`).
+
+Components are stored with their valid candidate cells first (padding ``-1``
+last), so that component ``k`` has states ``0..D_k-1`` and symbols
+``0..D_k`` where symbol ``D_k`` is "other": the layout
+:class:`hybrid.estimators.DiscreteComponentEstimator` expects.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from hybrid.belief import pose_belief
+from hybrid.cells import candidate_blocks
+from hybrid.data import DatasetInfo, Grid, SensorKind, Step
+from hybrid.errors import DataError
+from hybrid.localization import AnchorEKF, LocalizationConfig
+from hybrid.obsmodel import (
+    observation_models_faithful,
+    observation_models_fast,
+    observed_symbols,
+    project_measurements,
+)
+
+__all__ = ["DiscretisationConfig", "StepObservations", "DiscreteFrontEnd"]
+
+MODELS = ("faithful", "fast")
+
+
+@dataclass(frozen=True)
+class DiscretisationConfig:
+    """How the hybrid method discretises the problem.
+
+    Attributes
+    ----------
+    map_refine : int
+        The map grid is the domain's pose grid with each cell split
+        ``map_refine x map_refine`` times (1: the same 20 x 20 grid as the paper).
+    candidate_halfwidth : int
+        ``w``: a landmark's candidate set is the ``(2w+1) x (2w+1)`` block of map
+        cells around the cell its first observation points to (design 2.3).
+    model : {"faithful", "fast"}
+        ``"faithful"``: eq. 8 summed over the pose cells of the belief.
+        ``"fast"``: the pose belief folded into one Gaussian (no sum over cells).
+    heading_slabs : int
+        Gaussian mixture slabs for the heading error in the observation model
+        (more slabs: better at long range with large heading uncertainty).
+    belief_n_sigma : float
+        Window of the pose belief, in standard deviations (neglected mass is
+        bounded by ``4 Phi(-n_sigma)``).
+    belief_min_mass : float
+        Pose cells with at most this mass are dropped from the faithful sum.
+    localization : LocalizationConfig
+        The anchor EKF's parameters.
+    """
+
+    map_refine: int = 1
+    candidate_halfwidth: int = 1
+    model: str = "faithful"
+    heading_slabs: int = 1
+    belief_n_sigma: float = 4.0
+    belief_min_mass: float = 1e-9
+    localization: LocalizationConfig = field(default_factory=LocalizationConfig)
+
+    def __post_init__(self) -> None:
+        if int(self.map_refine) != self.map_refine or self.map_refine < 1:
+            raise ValueError(f"map_refine must be a positive integer, got {self.map_refine}")
+        if int(self.candidate_halfwidth) != self.candidate_halfwidth or \
+                self.candidate_halfwidth < 0:
+            raise ValueError("candidate_halfwidth must be a non-negative integer, got "
+                             f"{self.candidate_halfwidth}")
+        if self.model not in MODELS:
+            raise ValueError(f"model must be one of {MODELS}, got {self.model!r}")
+        if int(self.heading_slabs) != self.heading_slabs or self.heading_slabs < 1:
+            raise ValueError(f"heading_slabs must be a positive integer, got "
+                             f"{self.heading_slabs}")
+        if not self.belief_n_sigma > 0:
+            raise ValueError(f"belief_n_sigma must be positive, got {self.belief_n_sigma}")
+        if not 0 <= self.belief_min_mass < 1e-3:
+            raise ValueError(f"belief_min_mass must be in [0, 1e-3), got "
+                             f"{self.belief_min_mass}")
+
+
+@dataclass(frozen=True, eq=False)
+class StepObservations:
+    """What one step gives the back end.
+
+    Attributes
+    ----------
+    components : ndarray of intp, shape (n,)
+        Front-end component indices observed at this step (distinct).
+    new : ndarray of intp, shape (m,)
+        Components registered at this step (their first sighting defines the
+        candidate set and is not among ``components``).
+    A : ndarray, shape (n, D + 1, D)
+        ``A^(k)`` in the estimator layout: states ``0..D_k-1``, symbol ``D_k`` is
+        "other"; zero padding beyond.
+    symbols : ndarray of int64, shape (n,)
+        Observed symbols in ``0..D_k``.
+    """
+
+    components: NDArray[np.intp]
+    new: NDArray[np.intp]
+    A: NDArray[np.float64]
+    symbols: NDArray[np.int64]
+
+
+class DiscreteFrontEnd:
+    """Anchor EKF, pose belief, candidate sets and ``A^(k)`` for a stream of steps.
+
+    Parameters
+    ----------
+    info : DatasetInfo
+    config : DiscretisationConfig, optional
+    """
+
+    def __init__(self, info: DatasetInfo, config: DiscretisationConfig | None = None) -> None:
+        self.info = info
+        self.config = config or DiscretisationConfig()
+        self.ekf = AnchorEKF(info, self.config.localization)
+        self.map_grid: Grid = info.domain.refine(self.config.map_refine)
+        w = self.config.candidate_halfwidth
+        self.D = (2 * w + 1) ** 2
+        self._lids = np.asarray(info.landmark_ids, dtype=np.int64)
+        self._is_anchor = np.isin(self._lids, info.anchor_ids)
+        if info.sensor is not SensorKind.RANGE_BEARING and not self._is_anchor.all():
+            raise ValueError("the hybrid mapper's observation symbols need range-bearing "
+                             "measurements; with range-only data every landmark must be an "
+                             "anchor (localization only)")
+        self._comp_of = np.full(len(self._lids), -1, dtype=np.intp)  # by landmark position
+        self._cand = np.zeros((0, self.D), dtype=np.int64)
+        self._ncand = np.zeros(0, dtype=np.int64)
+        self._comp_lid = np.zeros(0, dtype=np.int64)
+        self.n_components = 0
+        self.n_outside = 0  # non-anchor sightings whose first projection fell off the domain
+        self.n_anchor_measurements = 0
+
+    # ------------------------------------------------------------------ access
+    @property
+    def component_ids(self) -> NDArray[np.int64]:
+        """Landmark id of each component, shape (M,)."""
+        return self._comp_lid[:self.n_components].copy()
+
+    @property
+    def candidates(self) -> NDArray[np.int64]:
+        """Candidate map cells per component, valid first, shape (M, D), ``-1`` padding."""
+        return self._cand[:self.n_components].copy()
+
+    @property
+    def n_states(self) -> NDArray[np.int64]:
+        """``D_k`` per component, shape (M,)."""
+        return self._ncand[:self.n_components].copy()
+
+    # ------------------------------------------------------------------ step
+    def process(self, step: Step) -> StepObservations:
+        """Consume one step; return the observations for the back end.
+
+        The front end's state is changed only if the whole step succeeds.
+
+        Raises
+        ------
+        DataError
+            Bad input (naming step and landmark) or a pose belief entirely
+            outside the domain.
+        hybrid.errors.EstimationError
+            A singular anchor update.
+        """
+        info = self.info
+        info.check_step(step)
+        t = step.index
+        ids = np.asarray(step.landmark_ids, dtype=np.int64)
+        if len(np.unique(ids)) != len(ids):
+            dup = ids[np.flatnonzero(np.diff(np.sort(ids)) == 0)[0]]
+            raise DataError("landmark measured twice in one step", step=t, landmark=int(dup))
+        pos = np.searchsorted(self._lids, ids)
+        anchor = self._is_anchor[pos]
+        ekf_backup = self.ekf.snapshot()
+        try:
+            # Bayesian part (eq. 3): predict, then anchor measurements only
+            self.ekf.predict(np.asarray(step.odometry, float), np.asarray(step.odometry_cov))
+            if anchor.any():
+                self.ekf.update(t, ids[anchor], step.z[anchor], step.z_cov[anchor])
+            obs = self._observations(t, ids[~anchor], pos[~anchor], step.z[~anchor],
+                                     step.z_cov[~anchor])
+        except Exception:
+            self.ekf.restore(ekf_backup)
+            raise
+        self.n_anchor_measurements += int(anchor.sum())
+        return obs
+
+    def _observations(self, t: int, ids: NDArray[np.int64], pos: NDArray[np.intp],
+                      z: NDArray[np.float64], R: NDArray[np.float64]) -> StepObservations:
+        mu, P = self.ekf.pose_mean, self.ekf.pose_cov
+        D = self.D
+        comp = self._comp_of[pos]
+        fresh = comp < 0
+        # design 2.3: candidate block around the cell the first observation points to
+        new_cand = np.zeros((0, D), dtype=np.int64)
+        new_n = np.zeros(0, dtype=np.int64)
+        n_out = 0
+        if fresh.any():
+            xy = project_measurements(mu, z[fresh])
+            inside = self.map_grid.contains(xy)
+            n_out = int((~inside).sum())
+            keep = np.flatnonzero(fresh)[inside]
+            fresh = np.zeros_like(fresh)
+            fresh[keep] = True
+            cells, mask = candidate_blocks(self.map_grid, xy[inside],
+                                           self.config.candidate_halfwidth, step=t,
+                                           landmark_ids=ids[keep])
+            order = np.argsort(~mask, axis=1, kind="stable")  # valid cells first
+            new_cand = np.take_along_axis(cells, order, axis=1)
+            new_n = mask.sum(axis=1)
+        m0 = self.n_components
+        comp = comp.copy()
+        comp[fresh] = m0 + np.arange(int(fresh.sum()))
+        # The sighting that defines C_k is not also counted as an observation of it (it
+        # always falls in the centre cell: counting it would bias the estimate towards
+        # that cell); updates start from the second sighting.
+        sel = np.flatnonzero(comp >= 0)
+        sel = sel[~fresh[sel]]
+        comps = comp[sel]
+        cand = self._cand[comps]
+        zs, Rs, lids = z[sel], R[sel], ids[sel]
+        if len(sel):
+            if self.config.model == "faithful":
+                belief = pose_belief(mu[:2], P[:2, :2], self.info.domain,
+                                     n_sigma=self.config.belief_n_sigma,
+                                     min_mass=self.config.belief_min_mass, step=t)
+                models = observation_models_faithful(
+                    self.map_grid, mu, P, belief, cand, Rs,
+                    heading_slabs=self.config.heading_slabs, step=t, landmark_ids=lids)
+            else:
+                models = observation_models_fast(
+                    self.map_grid, mu, P, cand, Rs, heading_slabs=self.config.heading_slabs,
+                    step=t, landmark_ids=lids)
+            sym = observed_symbols(self.map_grid, mu, zs, cand)
+            A, sym = _to_estimator_layout(models.A, sym, (cand >= 0).sum(axis=1))
+        else:
+            A = np.zeros((0, D + 1, D))
+            sym = np.zeros(0, dtype=np.int64)
+        # commit (nothing above changed the front end's arrays)
+        n_new = len(new_n)
+        if n_new:
+            self._grow(m0 + n_new)
+            self._cand[m0:m0 + n_new] = new_cand
+            self._ncand[m0:m0 + n_new] = new_n
+            self._comp_lid[m0:m0 + n_new] = ids[fresh]
+            self._comp_of[pos[fresh]] = comp[fresh]
+            self.n_components += n_new
+        self.n_outside += n_out
+        return StepObservations(components=comps.astype(np.intp),
+                                new=np.arange(m0, m0 + n_new, dtype=np.intp), A=A, symbols=sym)
+
+    def _grow(self, need: int) -> None:
+        cap = len(self._ncand)
+        if need <= cap:
+            return
+        new = max(need, 2 * cap, 16)
+        for name, fill in (("_cand", -1), ("_ncand", 0), ("_comp_lid", -1)):
+            old = getattr(self, name)
+            arr = np.full((new,) + old.shape[1:], fill, dtype=old.dtype)
+            arr[:cap] = old
+            setattr(self, name, arr)
+
+
+def _to_estimator_layout(A: NDArray[np.float64], sym: NDArray[np.int64],
+                         n_valid: NDArray[np.int64]) -> tuple[NDArray[np.float64],
+                                                              NDArray[np.int64]]:
+    """Move the "other" row from index D to index D_k for components with D_k < D.
+
+    ``A`` has valid states first (columns ``0..D_k-1``); symbols ``D`` become ``D_k``.
+    """
+    n, S, D = A.shape
+    ragged = n_valid < D
+    if not ragged.any():
+        return A, sym
+    out = A.copy()
+    k = np.flatnonzero(ragged)
+    other = A[k, D, :].copy()
+    out[k, D, :] = 0.0
+    out[k, n_valid[k], :] = other
+    sym = np.where(sym == D, n_valid, sym)
+    return out, sym

@@ -1,0 +1,167 @@
+"""``HybridMapper``: the paper's hybrid Bayesian/frequentist mapper on the common contract.
+
+Bayesian part: an EKF over the pose and the anchors (eq. 3). Frequentist part:
+every other landmark is a discrete component whose state is the map cell that
+holds it; its stationary distribution ``p*_k`` (a point mass on the true cell)
+is estimated by E1 (eqs. 10-12, the paper's choice in section 3) or E2 (the
+corrected eq. 13) from the observed cells and the belief-averaged observation
+models ``A^(k)`` (eq. 8), behind the reliable-sensor gate (assumption A1).
+
+Per step the work is proportional to the number of landmarks measured in that
+step: nothing loops over the map in Python, and the total map size enters only
+through array look-ups.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+import numpy as np
+from numpy.typing import NDArray
+
+from hybrid.contract import CellDistribution, LandmarkEstimates, Mapper, PoseEstimate
+from hybrid.data import DatasetInfo, Grid, Step
+from hybrid.estimators import DiscreteComponentEstimator, EstimatorConfig
+from hybrid.frontend import DiscreteFrontEnd, DiscretisationConfig
+
+__all__ = ["HybridConfig", "HybridMapper", "cell_distribution_estimates"]
+
+
+@dataclass(frozen=True)
+class HybridConfig:
+    """Parameters of :class:`HybridMapper`.
+
+    Attributes
+    ----------
+    discretisation : DiscretisationConfig
+        Map grid, candidate sets, observation model and the anchor EKF.
+    estimator : EstimatorConfig
+        E1 / E2 variant, step sizes and the reliable-sensor gate
+        (``gate=True``, ``gate_epsilon`` by default).
+    """
+
+    discretisation: DiscretisationConfig = field(default_factory=DiscretisationConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+
+
+def cell_distribution_estimates(ids: NDArray[np.int64], P: NDArray[np.float64],
+                                cand: NDArray[np.int64], n_valid: NDArray[np.int64],
+                                grid: Grid) -> LandmarkEstimates:
+    """Landmark estimates from distributions over candidate cells.
+
+    Parameters
+    ----------
+    ids : ndarray of int64, shape (n,)
+        Landmark ids (any order; the result is sorted by id).
+    P : ndarray, shape (n, D)
+        Probabilities over the candidates (valid first, zero on padding).
+    cand : ndarray of int64, shape (n, D)
+        Candidate map cells, valid first, ``-1`` padding.
+    n_valid : ndarray of int64, shape (n,)
+    grid : Grid
+        The map grid.
+
+    Returns
+    -------
+    LandmarkEstimates
+        ``mean``: probability-weighted mean of cell centres; ``argmax``: centre
+        of the most probable cell; ``cov``: covariance of the landmark position
+        under "cell drawn from P, position uniform in the cell" (spread of the
+        centres plus ``w^2 / 12`` per axis); ``cells``: the distribution.
+    """
+    order = np.argsort(ids, kind="stable")
+    ids, P, cand, n_valid = ids[order], P[order], cand[order], n_valid[order]
+    n, D = cand.shape
+    valid = cand >= 0
+    centres = np.zeros((n, D, 2))
+    if n:
+        centres[valid] = grid.centres(cand[valid])
+    w = P / np.maximum(P.sum(axis=1, keepdims=True), 1e-300)
+    mean = np.einsum("nd,ndk->nk", w, centres)
+    best = np.argmax(np.where(valid, w, -1.0), axis=1)
+    argmax = centres[np.arange(n), best]
+    d = centres - mean[:, None, :]
+    cov = np.einsum("nd,ndi,ndj->nij", w, d, d)
+    wx, wy = grid.cell_size
+    cov[:, 0, 0] += wx * wx / 12.0
+    cov[:, 1, 1] += wy * wy / 12.0
+    offsets = np.concatenate([[0], np.cumsum(n_valid)]).astype(np.int64)
+    dist = CellDistribution(grid=grid, offsets=offsets, cells=cand[valid], probs=w[valid])
+    return LandmarkEstimates(ids=ids.astype(np.int64), mean=mean, cov=cov, argmax=argmax,
+                             cells=dist)
+
+
+class HybridMapper(Mapper):
+    """The hybrid Bayesian/frequentist mapper (paper section 2).
+
+    Parameters
+    ----------
+    info : DatasetInfo
+    config : HybridConfig, optional
+    rng : numpy.random.Generator, optional
+        Unused (the method is deterministic given the data); accepted for the contract.
+    """
+
+    name: ClassVar[str] = "hybrid"
+
+    def __init__(self, info: DatasetInfo, config: HybridConfig | None = None, *,
+                 rng: np.random.Generator | None = None) -> None:
+        config = config or HybridConfig()
+        super().__init__(info, config, rng=rng)
+        self.front = DiscreteFrontEnd(info, config.discretisation)
+        D = self.front.D
+        self.estimator = DiscreteComponentEstimator(D, D + 1, config.estimator)
+        self._last_step = -1
+
+    # ------------------------------------------------------------------ contract
+    def step(self, step: Step) -> None:
+        """Consume one step (EKF on the anchors, then E1/E2 on the other landmarks)."""
+        obs = self.front.process(step)
+        if len(obs.new):
+            n = self.front.n_states[obs.new]
+            idx = self.estimator.add_components(n, n + 1)
+            if not np.array_equal(idx, obs.new):
+                raise AssertionError("front-end and estimator component indices diverged")
+        self.estimator.update(obs.components, obs.A, obs.symbols, step=step.index)
+        self._last_step = step.index
+
+    def pose(self) -> PoseEstimate:
+        """EKF pose mean (3,) and covariance (3, 3)."""
+        return PoseEstimate(self.front.ekf.pose_mean, self.front.ekf.pose_cov)
+
+    def landmarks(self) -> LandmarkEstimates:
+        """Every mapped landmark: distribution over its candidate cells and point estimates.
+
+        Anchors estimated jointly by the EKF are not included (known anchors are
+        not estimated at all); see :meth:`anchors`.
+        """
+        f = self.front
+        P = self.estimator.estimate() if f.n_components else np.zeros((0, f.D))
+        return cell_distribution_estimates(f.component_ids, P, f.candidates, f.n_states,
+                                           f.map_grid)
+
+    def anchors(self) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
+        """Anchor ids, positions (n, 2) and covariances (n, 2, 2) from the EKF."""
+        return self.front.ekf.anchor_estimates()
+
+    @property
+    def map_grid(self) -> Grid:
+        """The map grid of the cell distributions."""
+        return self.front.map_grid
+
+    def stats(self) -> dict[str, float]:
+        """Gate and update counters, and the observability diagnostic."""
+        f = self.front
+        c = self.estimator.counters() if f.n_components else None
+        out = {
+            "components": float(f.n_components),
+            "updates_accepted": float(c.accepted.sum()) if c else 0.0,
+            "updates_rejected_gate": float(c.rejected.sum()) if c else 0.0,
+            "updates_degenerate": float(c.degenerate.sum()) if c else 0.0,
+            "first_sightings_outside_domain": float(f.n_outside),
+            "anchor_measurements": float(f.n_anchor_measurements),
+        }
+        out.update({f"observability_{k}": v
+                    for k, v in f.ekf.diagnostics(max(self._last_step, 0)).items()})
+        return out

@@ -1,0 +1,72 @@
+"""HybridMapper step cost: the paper scenario, and 100 / 1,000 / 10,000 landmarks seen per step.
+
+Per-step work must grow with the number of landmarks *seen in the step*, not
+with the map. Each round builds a mapper, registers every landmark with one
+step (untimed) and times the next step, in which every landmark is observed
+and updated. Report: median time per step and component updates per second
+(``n / median``).
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from compare.simulate import PaperScenarioConfig, ScalingConfig, paper_scenario, scaling_scenario
+from hybrid.frontend import DiscretisationConfig
+from hybrid.mapper import HybridConfig, HybridMapper
+
+pytestmark = pytest.mark.benchmark
+
+
+def _dense_dataset(n_seen: int):
+    """A small square with a long-range sensor, so that ~n_seen landmarks are seen per step."""
+    side = 40.0
+    ds = scaling_scenario(ScalingConfig(n_landmarks=int(n_seen * 1.15) + 9, side=side,
+                                        max_range=side * 1.5, trajectory="circle",
+                                        n_steps=3, n_anchors=9),
+                          rng=np.random.default_rng(1))
+    return ds
+
+
+@pytest.mark.parametrize("model", ["fast", "faithful"])
+@pytest.mark.parametrize("n_seen", [100, 1000, 10000])
+def test_bench_step_n_seen(benchmark, n_seen, model):
+    if model == "faithful" and n_seen > 1000:
+        pytest.skip("faithful model benchmarked up to 1,000 per step (cost x pose cells)")
+    ds = _dense_dataset(n_seen)
+    cfg = HybridConfig(discretisation=DiscretisationConfig(model=model))
+
+    def setup():
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            m = HybridMapper(ds.info, cfg)
+            m.step(ds.step(0))
+        return (m, ds.step(1)), {}
+
+    def target(m, step):
+        m.step(step)
+        return m
+
+    m = benchmark.pedantic(target, setup=setup, rounds=3, iterations=1)
+    n = int(m.stats()["updates_accepted"] + m.stats()["updates_rejected_gate"])
+    benchmark.extra_info["components_updated"] = n
+    assert n >= 0.8 * n_seen
+
+
+@pytest.mark.parametrize("model", ["fast", "faithful"])
+@pytest.mark.parametrize("anchors", [1, 3])
+def test_bench_paper_step(benchmark, anchors, model):
+    ds = paper_scenario(PaperScenarioConfig(n_anchors=anchors), rng=np.random.default_rng(0))
+    cfg = HybridConfig(discretisation=DiscretisationConfig(model=model))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        m = HybridMapper(ds.info, cfg)
+    steps = iter(list(ds.steps()))
+
+    def target():
+        m.step(next(steps))
+
+    benchmark.pedantic(target, rounds=min(300, ds.n_steps), iterations=1)
