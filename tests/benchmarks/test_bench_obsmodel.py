@@ -44,7 +44,8 @@ def test_bench_fast(benchmark, geometry, n):
 
 
 @pytest.mark.benchmark
-@pytest.mark.parametrize("geometry,n", [("block", 100), ("block", 1000), ("column", 100)])
+@pytest.mark.parametrize("geometry,n", [("block", 100), ("block", 1000), ("column", 100),
+                                        ("column", 1000)])
 def test_bench_faithful(benchmark, geometry, n):
     cand, Rn = _problem(n)
     b = pose_belief(MU[:2], P[:2, :2], GRID, min_mass=1e-4)
