@@ -131,7 +131,7 @@ Geometry = Literal["block", "column"]
 
 _JITTER = 1e-7          # covariance regulariser: (1e-7 cell)^2 on the diagonal
 _Z_MAX = 8.0            # heading quadrature range, standard units (tail mass 1e-15)
-_CHUNK_NODES = 1 << 20  # lattice nodes evaluated per chunk (memory bound)
+_CHUNK_NODES = 1 << 18  # lattice nodes evaluated per chunk (bounds memory to ~50 MB)
 
 
 @dataclass(frozen=True, eq=False)
@@ -631,14 +631,15 @@ def observation_models_fast(map_grid: Grid, pose_mean: ArrayLike, pose_cov: Arra
         Range-bearing noise covariance per component (positive definite).
     geometry : {"column", "block"}
         ``"column"``: each column uses its own cell centre (``D (E+2)^2``
-        ``Psi`` evaluations per component and slab). ``"block"``: one geometry
+        ``Psi`` evaluations per component and heading kernel). ``"block"``: one geometry
         per component (the candidates' centroid) and the Toeplitz lattice,
         ``(2E+1)^2`` evaluations; accurate only while the heading spread
         across the block (``sd(eps) * w`` cells) and the range variation
         across it are small.
     heading_kernels : int or "auto"
         Number of Gaussian kernels the heading error is split into (one error
-        Gaussian each; :func:`_n_kernels`).
+        Gaussian each; :func:`_n_kernels`). Counts 2-6 give the same model as 1
+        (the kernel grid needs at least 7 points, :func:`_kernel_grid`).
     max_spread, max_bend : float
         ``"auto"`` keeps each kernel's tangential spread below ``max_spread``
         cells and its arc's bend (``2 spread^2 / range``) below ``max_bend``
