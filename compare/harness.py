@@ -811,10 +811,10 @@ def run_method(method: str, dataset: Dataset | DatasetSpec, *, seed: int = 0,
                 arrays["ckpt_p_true"] = np.stack(tracker.p_curves)
                 arrays["conv_p_step"] = tracker.convergence(p=True)
             arrays["conv_step"] = conv
+    arrays["anchor_ids"] = np.asarray(ds.anchor_ids, dtype=np.int64)
     if len(ds.landmark_ids) <= CURVE_CAP and ds.true_landmarks is not None:
         arrays["truth_ids"] = np.asarray(ds.landmark_ids, dtype=np.int64)
         arrays["truth_xy"] = np.asarray(ds.true_landmarks, dtype=float)
-        arrays["anchor_ids"] = np.asarray(ds.anchor_ids, dtype=np.int64)
     if ds.true_poses is not None:
         tp = ds.true_poses
         arrays["true_poses"] = np.asarray(tp, dtype=float)

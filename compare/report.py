@@ -53,18 +53,22 @@ TABLE = [
     ("lm_rmse", "lm RMSE", ".3g"), ("lm_median", "lm median", ".3g"),
     ("lm_max", "lm max", ".3g"), ("lm_coverage", "mapped", ".2f"),
     ("lm_argmax_rmse", "argmax RMSE", ".3g"), ("p_true_cell_mean", "P(true cell)", ".2f"),
-    ("ate_rmse", "ATE RMSE", ".3g"), ("heading_rmse", "heading RMSE (rad)", ".3g"),
+    ("anchor_rmse", "anchor RMSE", ".3g"),
+    ("ate_rmse", "ATE RMSE", ".3g"), ("ate_rmse_se2", "ATE (SE(2)-aligned)", ".3g"),
+    ("heading_rmse", "heading RMSE (rad)", ".3g"),
     ("conv_step_median", "conv. step (median)", ".0f"), ("conv_frac", "converged", ".2f"),
     ("conv_p_step_median", "P-conv. step", ".0f"),
     ("step_median_us", "step median (us)", ".4g"), ("step_p95_us", "step p95 (us)", ".4g"),
-    ("step_total_s", "total (s)", ".3g"), ("peak_rss_mb", "peak RSS (MB)", ".4g"),
+    ("step_total_s", "total (s)", ".3g"), ("finish_s", "finish (s)", ".3g"),
+    ("peak_rss_mb", "peak RSS (MB)", ".4g"),
 ]
 REF_TABLE = [
     ("ref_lm_rmse", "lm RMSE vs batch", ".3g"), ("ref_lm_median", "lm median vs batch", ".3g"),
     ("ref_lm_coverage", "mapped", ".2f"), ("ref_ate_rmse_se2", "ATE vs batch (SE(2))", ".3g"),
     ("ref_heading_rmse_se2", "heading vs batch", ".3g"),
     ("step_median_us", "step median (us)", ".4g"), ("step_p95_us", "step p95 (us)", ".4g"),
-    ("step_total_s", "total (s)", ".3g"), ("peak_rss_mb", "peak RSS (MB)", ".4g"),
+    ("step_total_s", "total (s)", ".3g"), ("finish_s", "finish (s)", ".3g"),
+    ("peak_rss_mb", "peak RSS (MB)", ".4g"),
 ]
 
 
@@ -571,12 +575,16 @@ def write_report(out_dir: str | Path, results: Sequence[RunResult],
                   "seed's run (per-step time is the median of the run's step calls).", ""]
         body = [[m, ", ".join(map(str, e["sizes"])) or "-", str(e["n_seeds"]),
                  _fmt(e["slope_step_median_us"], ".2f"), _fmt(e["r2_step_median_us"], ".3f"),
-                 _fmt(e["slope_lm_rmse"], ".2f"), _fmt(e["slope_mapper_rss_mb"], ".2f"),
+                 _fmt(e["slope_wall_s"], ".2f"), _fmt(e["slope_lm_rmse"], ".2f"),
+                 _fmt(e["slope_mapper_rss_mb"], ".2f"),
                  ", ".join(map(str, e["skipped_sizes"])) or "-",
                  ", ".join(map(str, e["failed_sizes"])) or "-"] for m, e in by_m.items()]
         lines.append(_md_table(["method", "sizes run", "seeds", "slope: time/step", "R^2",
-                                "slope: lm RMSE", "slope: memory", "skipped sizes",
-                                "failed sizes"], body))
+                                "slope: run wall", "slope: lm RMSE", "slope: memory",
+                                "skipped sizes", "failed sizes"], body))
+        lines += ["(`run wall` includes construction, `finish()` and the harness's checkpoint "
+                  "queries; for the batch smoother the optimisation happens in `finish()`.)",
+                  ""]
         per_size = defaultdict(list)
         for r in _ok(results):
             if r.spec.dataset.family == fam:
