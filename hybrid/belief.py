@@ -76,8 +76,9 @@ def _bvn_cdf_regular(h: Array, k: Array, rho: Array, s: Array) -> Array:
     # side the beta rule below assumes).
     t_h = np.where(hz, 0.25 * np.sign(k), owens_t(h, a_h))
     t_k = np.where(kz, 0.25 * np.sign(h), owens_t(k, a_k))
-    hk = h * k
-    beta = np.where((hk < 0.0) | ((hk == 0.0) & (h + k < 0.0)), 0.5, 0.0)
+    # Signs, not the product h * k (which underflows to 0 for tiny h, k).
+    sgn = np.sign(h) * np.sign(k)
+    beta = np.where((sgn < 0.0) | ((sgn == 0.0) & (h + k < 0.0)), 0.5, 0.0)
     ph, pk = ndtr(h), ndtr(k)
     out = 0.5 * (ph + pk) - t_h - t_k - beta
     both0 = hz & kz

@@ -310,3 +310,16 @@ def test_window_keeps_both_sides_of_an_edge_for_tiny_spread():
         b = pose_belief([1.0, 1.0], cov, GRID, n_sigma=3.0)
         assert b.pruned <= b.pruned_bound
         assert b.mass.sum() + b.outside + b.pruned == pytest.approx(1.0, abs=1e-13)
+
+
+def test_bvn_cdf_tiny_arguments_do_not_underflow():
+    # h * k underflows to 0 here; the branch of Owen's formula must use the signs.
+    t = 2.6e-275
+    for r in (0.0, 0.5, -0.5):
+        ref = 0.25 + np.arcsin(r) / (2 * np.pi)
+        assert bvn_cdf(-t, -t, r) == pytest.approx(ref, abs=1e-15)
+        assert bvn_cdf(t, t, r) == pytest.approx(ref, abs=1e-15)
+        assert bvn_cdf(-t, t, r) == pytest.approx(ref, abs=1e-15)
+    b = pose_belief([t, t], np.eye(2), GRID, n_sigma=3.0)
+    assert b.mass.sum() + b.outside + b.pruned == pytest.approx(1.0, abs=1e-13)
+    assert b.outside == pytest.approx(0.75, abs=1e-12)
