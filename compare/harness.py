@@ -713,7 +713,12 @@ def run_method(method: str, dataset: Dataset | DatasetSpec, *, seed: int = 0,
         dataset_s = time.perf_counter() - t0
     else:
         spec_ds, ds, dataset_s = DatasetSpec(source=f"<in-memory {dataset.name}>"), dataset, 0.0
-    cfg_items = dict(config) if isinstance(config, Mapping | tuple) else {}
+    if isinstance(config, Mapping | tuple):
+        cfg_items = dict(config)
+    elif dataclasses.is_dataclass(config) and not isinstance(config, type):
+        cfg_items = dataclasses.asdict(config)  # recorded so that run ids tell configs apart
+    else:
+        cfg_items = {}
     spec = RunSpec(method=method, dataset=spec_ds, seed=seed,
                    config=cfg_items, label=label, record_every=record_every,
                    error_threshold=error_threshold, p_threshold=p_threshold)

@@ -3,20 +3,16 @@
 from __future__ import annotations
 
 import dataclasses
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy import stats
 from scipy.linalg import block_diag
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from baselines.dead_reckoning import DeadReckoning, DeadReckoningConfig  # noqa: E402
-from hybrid.data import Dataset, DatasetInfo, Grid, SensorKind, Step  # noqa: E402
-from hybrid.errors import DataError  # noqa: E402
-from tests.harness_fixtures import tiny_dataset  # noqa: E402
+from baselines.dead_reckoning import DeadReckoning, DeadReckoningConfig
+from hybrid.data import Dataset, DatasetInfo, Grid, SensorKind, Step
+from hybrid.errors import DataError
+from tests.harness_fixtures import tiny_dataset
 
 
 def _run(ds: Dataset, config=None) -> DeadReckoning:
