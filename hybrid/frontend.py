@@ -51,12 +51,21 @@ class DiscretisationConfig:
     candidate_halfwidth : int
         ``w``: a landmark's candidate set is the ``(2w+1) x (2w+1)`` block of map
         cells around the cell its first observation points to (design 2.3).
-    model : {"faithful", "fast"}
+    model : {"fast", "faithful"}
         ``"faithful"``: eq. 8 summed over the pose cells of the belief.
-        ``"fast"``: the pose belief folded into one Gaussian (no sum over cells).
-    heading_slabs : int
-        Gaussian mixture slabs for the heading error in the observation model
-        (more slabs: better at long range with large heading uncertainty).
+        ``"fast"`` (default): the pose belief folded into one Gaussian (no sum
+        over cells). Both agree with Monte Carlo to 0.008 per entry; on the paper
+        scenario their final cell distributions differ by at most 0.026 (K = 1)
+        and 0 (K = 3), and fast is 2x (K = 3) to 13x (K = 1) cheaper per step.
+    heading_kernels : int or "auto"
+        Gaussian-sum kernels for the heading error in the observation model;
+        ``"auto"`` picks enough for the current range and heading uncertainty.
+    geometry : {"column", "block"}
+        ``"column"``: each candidate column with its own geometry (validated
+        against Monte Carlo to 0.008 per entry up to heading sd 0.2 rad).
+        ``"block"``: one geometry per landmark, Toeplitz structure, ~10x cheaper,
+        accurate only for small heading uncertainty (error up to 0.03 at heading
+        sd 0.01-0.05 rad); meant for very large scaling runs.
     belief_n_sigma : float
         Window of the pose belief, in standard deviations (neglected mass is
         bounded by ``4 Phi(-n_sigma)``).
@@ -68,8 +77,9 @@ class DiscretisationConfig:
 
     map_refine: int = 1
     candidate_halfwidth: int = 1
-    model: str = "faithful"
-    heading_slabs: int = 1
+    model: str = "fast"
+    heading_kernels: int | str = "auto"
+    geometry: str = "column"
     belief_n_sigma: float = 4.0
     belief_min_mass: float = 1e-9
     localization: LocalizationConfig = field(default_factory=LocalizationConfig)
@@ -83,9 +93,13 @@ class DiscretisationConfig:
                              f"{self.candidate_halfwidth}")
         if self.model not in MODELS:
             raise ValueError(f"model must be one of {MODELS}, got {self.model!r}")
-        if int(self.heading_slabs) != self.heading_slabs or self.heading_slabs < 1:
-            raise ValueError(f"heading_slabs must be a positive integer, got "
-                             f"{self.heading_slabs}")
+        if self.heading_kernels != "auto" and (
+                isinstance(self.heading_kernels, str) or int(self.heading_kernels) !=
+                self.heading_kernels or self.heading_kernels < 1):
+            raise ValueError(f"heading_kernels must be a positive integer or 'auto', got "
+                             f"{self.heading_kernels!r}")
+        if self.geometry not in ("column", "block"):
+            raise ValueError(f"geometry must be 'column' or 'block', got {self.geometry!r}")
         if not self.belief_n_sigma > 0:
             raise ValueError(f"belief_n_sigma must be positive, got {self.belief_n_sigma}")
         if not 0 <= self.belief_min_mass < 1e-3:
@@ -240,12 +254,12 @@ class DiscreteFrontEnd:
                                      n_sigma=self.config.belief_n_sigma,
                                      min_mass=self.config.belief_min_mass, step=t)
                 models = observation_models_faithful(
-                    self.map_grid, mu, P, belief, cand, Rs,
-                    heading_slabs=self.config.heading_slabs, step=t, landmark_ids=lids)
+                    self.map_grid, mu, P, belief, cand, Rs, geometry=self.config.geometry,
+                    heading_kernels=self.config.heading_kernels, step=t, landmark_ids=lids)
             else:
                 models = observation_models_fast(
-                    self.map_grid, mu, P, cand, Rs, heading_slabs=self.config.heading_slabs,
-                    step=t, landmark_ids=lids)
+                    self.map_grid, mu, P, cand, Rs, geometry=self.config.geometry,
+                    heading_kernels=self.config.heading_kernels, step=t, landmark_ids=lids)
             sym = observed_symbols(self.map_grid, mu, zs, cand)
             A, sym = _to_estimator_layout(models.A, sym, (cand >= 0).sum(axis=1))
         else:

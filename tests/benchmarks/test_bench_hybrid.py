@@ -23,21 +23,26 @@ pytestmark = pytest.mark.benchmark
 
 def _dense_dataset(n_seen: int):
     """A small square with a long-range sensor, so that ~n_seen landmarks are seen per step."""
-    side = 40.0
-    ds = scaling_scenario(ScalingConfig(n_landmarks=int(n_seen * 1.15) + 9, side=side,
-                                        max_range=side * 1.5, trajectory="circle",
+    side = 12.0  # ranges up to 17 m = 34 map cells, as in a long-range sensor
+    ds = scaling_scenario(ScalingConfig(n_landmarks=int(n_seen * 1.05) + 9, side=side,
+                                        boundary_margin=0.0, max_range=side * 1.42,
+                                        min_range=0.0, trajectory="circle",
                                         n_steps=3, n_anchors=9),
                           rng=np.random.default_rng(1))
     return ds
 
 
-@pytest.mark.parametrize("model", ["fast", "faithful"])
-@pytest.mark.parametrize("n_seen", [100, 1000, 10000])
-def test_bench_step_n_seen(benchmark, n_seen, model):
+VARIANTS = [("fast", "column"), ("fast", "block"), ("faithful", "column")]
+
+
+@pytest.mark.parametrize("variant", VARIANTS, ids=["-".join(v) for v in VARIANTS])
+@pytest.mark.parametrize("n_seen", [100, 1000, pytest.param(10000, marks=pytest.mark.slow)])
+def test_bench_step_n_seen(benchmark, n_seen, variant):
+    model, geometry = variant
     if model == "faithful" and n_seen > 1000:
         pytest.skip("faithful model benchmarked up to 1,000 per step (cost x pose cells)")
     ds = _dense_dataset(n_seen)
-    cfg = HybridConfig(discretisation=DiscretisationConfig(model=model))
+    cfg = HybridConfig(discretisation=DiscretisationConfig(model=model, geometry=geometry))
 
     def setup():
         with warnings.catch_warnings():
