@@ -74,6 +74,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from compare import metrics as M
+from compare.methods import COMPARISON_DEFAULTS
 from hybrid.contract import Mapper
 from hybrid.data import Dataset
 
@@ -713,6 +714,8 @@ def run_method(method: str, dataset: Dataset | DatasetSpec, *, seed: int = 0,
         dataset_s = time.perf_counter() - t0
     else:
         spec_ds, ds, dataset_s = DatasetSpec(source=f"<in-memory {dataset.name}>"), dataset, 0.0
+    if config is None or isinstance(config, Mapping | tuple):
+        config = {**COMPARISON_DEFAULTS.get(method, {}), **dict(config or {})}
     if isinstance(config, Mapping | tuple):
         cfg_items = dict(config)
     elif dataclasses.is_dataclass(config) and not isinstance(config, type):

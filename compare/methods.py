@@ -21,6 +21,16 @@ METHODS: dict[str, str] = {
 }
 
 
+#: Configuration the harness applies unless the user overrides it, so that every method in
+#: a comparison has the same prior information: the a-priori anchor positions the hybrid
+#: mapper and the gtsam smoothers use are also handed to EKF-SLAM and FastSLAM (whose own
+#: defaults keep every landmark unknown, the textbook full-Bayesian set-up).
+COMPARISON_DEFAULTS: dict[str, dict] = {
+    "ekf_slam": {"use_anchor_positions": True},
+    "fastslam": {"use_anchor_positions": True},
+}
+
+
 def get_method(name: str) -> type[Mapper]:
     """The mapper class registered under ``name``.
 
