@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from hybrid.belief import pose_belief
+from hybrid.belief import gaussian_rect_prob, pose_belief
 from hybrid.cells import candidate_blocks
 from hybrid.data import DatasetInfo, Grid, SensorKind, Step
 from hybrid.errors import DataError
@@ -160,6 +160,8 @@ class DiscreteFrontEnd:
         self.n_components = 0
         self.n_outside = 0  # non-anchor sightings whose first projection fell off the domain
         self.n_anchor_measurements = 0
+        self.last_outside_mass = 0.0  # pose-belief mass outside the domain, last step mapped
+        self.max_outside_mass = 0.0
 
     # ------------------------------------------------------------------ access
     @property
@@ -195,11 +197,14 @@ class DiscreteFrontEnd:
         info.check_step(step)
         t = step.index
         ids = np.asarray(step.landmark_ids, dtype=np.int64)
-        if len(np.unique(ids)) != len(ids):
-            dup = ids[np.flatnonzero(np.diff(np.sort(ids)) == 0)[0]]
-            raise DataError("landmark measured twice in one step", step=t, landmark=int(dup))
         pos = np.searchsorted(self._lids, ids)
         anchor = self._is_anchor[pos]
+        mapped = np.sort(ids[~anchor])
+        if len(mapped) > 1 and np.any(np.diff(mapped) == 0):
+            # anchors may repeat (sequential EKF updates); a mapped landmark is one
+            # observation symbol per step (eq. 9)
+            dup = mapped[np.flatnonzero(np.diff(mapped) == 0)[0]]
+            raise DataError("landmark measured twice in one step", step=t, landmark=int(dup))
         ekf_backup = self.ekf.snapshot()
         try:
             # Bayesian part (eq. 3): predict, then anchor measurements only
@@ -248,6 +253,16 @@ class DiscreteFrontEnd:
         comps = comp[sel]
         cand = self._cand[comps]
         zs, Rs, lids = z[sel], R[sel], ids[sel]
+        if len(ids):
+            # design 2.2: the belief's mass outside the domain is reported, never dropped
+            d = self.info.domain
+            p_dom = float(gaussian_rect_prob(mu[:2], P[:2, :2], np.array([d.x_min, d.y_min]),
+                                             np.array([d.x_max, d.y_max])))
+            if not p_dom > 1e-12:
+                raise DataError(f"pose belief entirely outside the domain (mean "
+                                f"{mu[:2].tolist()}, mass inside {p_dom:.3g})", step=t,
+                                landmark=int(ids[0]))
+            outside_mass = 1.0 - p_dom
         if len(sel):
             if self.config.model == "faithful":
                 belief = pose_belief(mu[:2], P[:2, :2], self.info.domain,
@@ -275,6 +290,9 @@ class DiscreteFrontEnd:
             self._comp_of[pos[fresh]] = comp[fresh]
             self.n_components += n_new
         self.n_outside += n_out
+        if len(ids):
+            self.last_outside_mass = outside_mass
+            self.max_outside_mass = max(self.max_outside_mass, outside_mass)
         return StepObservations(components=comps.astype(np.intp),
                                 new=np.arange(m0, m0 + n_new, dtype=np.intp), A=A, symbols=sym)
 

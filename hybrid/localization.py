@@ -10,8 +10,10 @@ Range-only anchors with unknown positions cannot be initialised from one
 range; they use delayed initialisation: ranges are buffered with the pose
 estimate they were taken from until ``range_only_min_sightings`` of them span
 a baseline of at least ``range_only_min_baseline``, then the anchor is placed
-by Gauss-Newton trilateration and its covariance is taken from the
-trilateration's Jacobian with the buffered poses' position covariance added.
+by Gauss-Newton trilateration (accepted only if the directions to it span
+the plane and the range residuals pass a chi-square test); its covariance is
+the fit's (from the range noise) plus the buffered poses' mean position
+covariance, which is mostly common drift and so moves the fix as a whole.
 The buffered ranges are used for initialisation only (their poses are no
 longer in the state), a documented approximation.
 """
@@ -23,12 +25,17 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.special import chdtri
 
 from hybrid import models
 from hybrid.data import DatasetInfo, SensorKind, check_covariance
 from hybrid.errors import EstimationError
 
 __all__ = ["LocalizationConfig", "AnchorEKF", "ObservabilityWarning"]
+
+
+_MAX_PENDING = 50  # buffered ranges per range-only anchor awaiting initialisation
+_MIN_DIRECTION_SPREAD = 0.05  # smallest eigenvalue of the mean u u^T of unit directions
 
 
 class ObservabilityWarning(UserWarning):
@@ -56,7 +63,7 @@ class LocalizationConfig:
 
     joint_anchors: bool | None = None
     observability_window: int = 50
-    range_only_min_sightings: int = 3
+    range_only_min_sightings: int = 5
     range_only_min_baseline: float = 1.0
 
     def __post_init__(self) -> None:
@@ -287,6 +294,8 @@ class AnchorEKF:
             return False
         buf = self._pending.setdefault(a, [])
         buf.append((self.x[:2].copy(), self.P[:2, :2].copy(), float(z[0]), float(R[0, 0])))
+        if len(buf) > _MAX_PENDING:  # keep the most recent sightings only
+            del buf[0]
         pts = np.array([b[0] for b in buf])
         spread = float(np.max(np.linalg.norm(pts - pts.mean(axis=0), axis=1))) * 2
         if len(buf) < self.config.range_only_min_sightings or \
@@ -311,7 +320,7 @@ def _trilaterate(buf: list[tuple[NDArray, NDArray, float, float]]
     """
     pts = np.array([b[0] for b in buf])
     ranges = np.array([b[2] for b in buf])
-    var = np.array([b[3] + float(np.trace(b[1])) / 2 for b in buf])
+    var = np.array([b[3] for b in buf])
     # linear initial guess: subtract the first circle equation from the others
     A = 2 * (pts[1:] - pts[0])
     rhs = (ranges[0] ** 2 - ranges[1:] ** 2 + np.sum(pts[1:] ** 2, axis=1)
@@ -321,22 +330,31 @@ def _trilaterate(buf: list[tuple[NDArray, NDArray, float, float]]
         return None, np.full((2, 2), np.nan)
     p = np.linalg.lstsq(A, rhs, rcond=None)[0]
     W = 1.0 / var
-    for _ in range(20):
+    for it in range(21):
         d = p - pts
         r = np.linalg.norm(d, axis=1)
         if np.any(r < 1e-9):
             return None, np.full((2, 2), np.nan)
         J = d / r[:, None]
         H = J.T @ (W[:, None] * J)
-        g = J.T @ (W * (ranges - r))
-        dp = np.linalg.solve(H, g)
+        if np.linalg.cond(H) > 1e10:  # poses (nearly) collinear with the anchor: ambiguous
+            return None, np.full((2, 2), np.nan)
+        if it == 20:
+            break
+        dp = np.linalg.solve(H, J.T @ (W * (ranges - r)))
         p = p + dp
         if np.linalg.norm(dp) < 1e-10:
             break
-    d = p - pts
-    r = np.linalg.norm(d, axis=1)
-    J = d / r[:, None]
-    H = J.T @ (W[:, None] * J)
-    if np.linalg.cond(H) > 1e10:
+    # geometry: the directions to the anchor must span the plane (smallest eigenvalue of
+    # their scatter), otherwise the fix is ill-conditioned along one axis
+    if np.linalg.eigvalsh(J.T @ J / len(J))[0] < _MIN_DIRECTION_SPREAD:
         return None, np.full((2, 2), np.nan)
-    return p, np.linalg.inv(H)
+    # consistency: the fit's residuals must pass a chi-square test (rejects the mirror
+    # solution and wrong local minima)
+    chi2 = float(np.sum(W * (ranges - r) ** 2))
+    if chi2 > float(chdtri(len(ranges) - 2, 1e-3)):
+        return None, np.full((2, 2), np.nan)
+    # range noise through the fit, plus the buffered poses' position error, which is
+    # mostly common to all of them (drift) and so moves the fix as a whole
+    common = np.mean([b[1] for b in buf], axis=0)
+    return p, np.linalg.inv(H) + common

@@ -161,6 +161,8 @@ class HybridMapper(Mapper):
             "updates_degenerate": float(c.degenerate.sum()) if c else 0.0,
             "first_sightings_outside_domain": float(f.n_outside),
             "anchor_measurements": float(f.n_anchor_measurements),
+            "belief_outside_mass_last": float(f.last_outside_mass),
+            "belief_outside_mass_max": float(f.max_outside_mass),
         }
         out.update({f"observability_{k}": v
                     for k, v in f.ekf.diagnostics(max(self._last_step, 0)).items()})

@@ -141,15 +141,29 @@ def test_bad_steps_leave_state_unchanged(paper_k3):
         m.step(step)
     before = (m.pose().mean.copy(), m.landmarks().mean.copy(), m.stats())
     good = ds.step(30)
-    dup_ids = np.concatenate([good.landmark_ids, good.landmark_ids[:1]])
+    k = int(np.flatnonzero(~np.isin(good.landmark_ids, ds.anchor_ids))[0])  # a mapped one
+    dup_ids = np.concatenate([good.landmark_ids, good.landmark_ids[k:k + 1]])
     bad = Step(index=30, odometry=good.odometry, odometry_cov=good.odometry_cov,
-               landmark_ids=dup_ids, z=np.vstack([good.z, good.z[:1]]),
-               z_cov=np.concatenate([good.z_cov, good.z_cov[:1]]))
+               landmark_ids=dup_ids, z=np.vstack([good.z, good.z[k:k + 1]]),
+               z_cov=np.concatenate([good.z_cov, good.z_cov[k:k + 1]]))
     with pytest.raises(DataError, match="step 30, landmark .*measured twice"):
         m.step(bad)
     np.testing.assert_array_equal(m.pose().mean, before[0])
     np.testing.assert_array_equal(m.landmarks().mean, before[1])
     assert m.stats() == before[2]
+
+
+@pytest.mark.parametrize("model", ["fast", "faithful"])
+def test_belief_entirely_outside_domain_raises(paper_k3, model):
+    import dataclasses
+
+    from hybrid.data import Grid
+    far = dataclasses.replace(paper_k3.info, domain=Grid(100, 100, 110, 110, 20, 20))
+    m = HybridMapper(far, HybridConfig(discretisation=DiscretisationConfig(model=model)))
+    step = next(s for s in paper_k3.steps()
+                if len(np.setdiff1d(s.landmark_ids, paper_k3.anchor_ids)))
+    with pytest.raises(DataError, match=rf"step {step.index}.*entirely outside the domain"):
+        m.step(step)
 
 
 def test_range_only_needs_all_anchors():
