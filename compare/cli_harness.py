@@ -247,8 +247,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "main", help="the README main job: compare on the paper scenario + a small scaling "
                      "sweep",
         description="splam compare on the paper scenario (K = 1 and K = 3, 2 seeds, every "
-                    "available method) and a small density scaling sweep (M = 100, 300, 1000; "
-                    "200 steps; 2 seeds; budget 120 s per run); prints where the reports are.")
+                    "available method) and a small density scaling sweep in a 30 m square "
+                    "(M = 100, 300, 1000; 200 steps; 2 seeds; budget 120 s per run); prints "
+                    "where the reports are.")
     m.add_argument("--out", type=Path, default=None,
                    help="results folder (default results/main-<time>)")
     m.add_argument("--jobs", type=int, default=2, help="local worker processes (default 2)")
@@ -323,7 +324,7 @@ def cmd_paper(args: argparse.Namespace) -> int:
 #: The main job's settings (a few minutes on 2 cores with every method).
 MAIN_COMPARE = {"anchors": [1, 3], "seeds": 2}
 MAIN_SCALE = {"family": "density", "sizes": [100, 300, 1000], "seeds": 2, "steps": 200,
-              "budget": 120.0, "prior_slope": 1.0}
+              "budget": 120.0, "prior_slope": 1.0, "side": 30.0}
 MAIN_QUICK = {"compare_steps": 150, "anchors": [3], "seeds": 1, "sizes": [50, 100],
               "scale_steps": 60, "budget": 20.0}
 
@@ -351,8 +352,10 @@ def cmd_main(args: argparse.Namespace) -> int:
     # per-step cost is linear in them grows with slope 1 (measured slopes replace it after
     # the second size)
     ns.prior_slope = sc["prior_slope"]
+    # a 30 m square that 200 lawnmower steps cover: every landmark enters the map, so the
+    # full-Bayesian methods' cost shows its growth with M
     specs = scaling_specs(methods, sc["family"], sc["sizes"], list(range(sc["seeds"])),
-                          steps=sc["steps"])
+                          steps=sc["steps"], overrides={"side": sc["side"]})
     cfg = {"command": cfg["command"], "part": "scale", "methods": methods, **sc}
     _sweep_and_report(specs, base / "scale", ns, cfg,
                       title=f"splam main: scaling family {sc['family']}")
