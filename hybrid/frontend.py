@@ -56,7 +56,8 @@ class DiscretisationConfig:
         ``"fast"`` (default): the pose belief folded into one Gaussian (no sum
         over cells). Both agree with Monte Carlo to 0.008 per entry; on the paper
         scenario their final cell distributions differ by at most 0.026 (K = 1)
-        and 0 (K = 3), and fast is 2x (K = 3) to 13x (K = 1) cheaper per step.
+        and 0 (K = 3), and fast is 1.8x (K = 3) to 10x (K = 1) cheaper per step
+        (tests/benchmarks/test_bench_hybrid.py).
     heading_kernels : int or "auto"
         Gaussian-sum kernels for the heading error in the observation model;
         ``"auto"`` picks enough for the current range and heading uncertainty.
