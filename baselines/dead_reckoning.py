@@ -45,7 +45,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hybrid.contract import LandmarkEstimates, Mapper, PoseEstimate
-from hybrid.data import DatasetInfo, SensorKind, Step, check_covariance
+from hybrid.data import DatasetInfo, SensorKind, Step, check_covariance, symmetric_part
 from hybrid.models import compose_jacobians, inverse_range_bearing_jacobians, wrap_angle
 
 __all__ = ["DeadReckoningConfig", "DeadReckoning"]
@@ -104,9 +104,6 @@ def _phi_t(c: NDArray[np.float64]) -> NDArray[np.float64]:
     return out
 
 
-def _sym(a: NDArray[np.float64]) -> NDArray[np.float64]:
-    return 0.5 * (a + np.swapaxes(a, -1, -2))
-
 
 class DeadReckoning(Mapper):
     """Odometry integration with covariance propagation; landmarks placed from it.
@@ -155,7 +152,7 @@ class DeadReckoning(Mapper):
         self.info.check_step(step)
         new, J_x, J_u = compose_jacobians(self._mean, step.odometry)
         Q = np.asarray(step.odometry_cov, dtype=float)
-        P = _sym(J_x @ self._cov @ J_x.T + J_u @ Q @ J_u.T)
+        P = symmetric_part(J_x @ self._cov @ J_x.T + J_u @ Q @ J_u.T)
         c = self._c + J_x[:2, 2]
         ids = np.asarray(step.landmark_ids, dtype=np.int64)
         idx = np.searchsorted(self._ids, ids)
@@ -214,7 +211,7 @@ class DeadReckoning(Mapper):
             sel = np.flatnonzero((self._count > 0) & ~self._known_anchor)
             n = self._count[sel].astype(float)
             mean = self._sum[sel] / n[:, None]
-            cov = _sym((self._D[sel] + self._Rz[sel]) / (n * n)[:, None, None])
+            cov = symmetric_part((self._D[sel] + self._Rz[sel]) / (n * n)[:, None, None])
             return LandmarkEstimates(ids=self._ids[sel].copy(), mean=mean, cov=cov)
         return self._range_only_landmarks()
 
@@ -240,6 +237,20 @@ class DeadReckoning(Mapper):
         out = LandmarkEstimates(ids=self._ids[ok].copy(), mean=mean[ok], cov=cov[ok])
         self._ro_cache = (len(self._ro), out)
         return out
+
+
+def _range_information(l: NDArray[np.float64], k: NDArray[np.int64], q: NDArray[np.float64],
+                       var: NDArray[np.float64], Pxy: NDArray[np.float64]
+                       ) -> tuple[NDArray[np.float64], ...]:
+    """Predicted ranges, unit directions, weights and per-landmark information (GN normal
+    matrix) of the range sightings ``k`` from positions ``q`` to landmark estimates ``l``."""
+    d = l[k] - q
+    rho = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)
+    u = d / rho[:, None]
+    w = 1.0 / (var + np.einsum("ni,nij,nj->n", u, Pxy, u))
+    info = np.zeros((len(l), 2, 2))
+    np.add.at(info, k, w[:, None, None] * u[:, :, None] * u[:, None, :])
+    return rho, u, w, info
 
 
 def _trilaterate(k, p, P, c, r, var, *, n_landmarks: int, config: DeadReckoningConfig):
@@ -297,12 +308,7 @@ def _trilaterate(k, p, P, c, r, var, *, n_landmarks: int, config: DeadReckoningC
     l[sel] = np.linalg.solve(AtA[sel], Atb[sel][..., None])[..., 0][:, :2]
     Pxy = P[:, :2, :2]
     for _ in range(config.gn_iterations):
-        d = l[k] - q
-        rho = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)
-        u = d / rho[:, None]
-        w = 1.0 / (var + np.einsum("ni,nij,nj->n", u, Pxy, u))
-        info = np.zeros((L, 2, 2))
-        np.add.at(info, k, w[:, None, None] * u[:, :, None] * u[:, None, :])
+        rho, u, w, info = _range_information(l, k, q, var, Pxy)
         g = np.zeros((L, 2))
         np.add.at(g, k, (w * (r - rho))[:, None] * u)
         delta = np.zeros((L, 2))
@@ -311,12 +317,7 @@ def _trilaterate(k, p, P, c, r, var, *, n_landmarks: int, config: DeadReckoningC
         if np.all(np.abs(delta[sel]) <= config.gn_tol * (1.0 + np.abs(l[sel]))):
             break
     # linearised covariance at the solution
-    d = l[k] - q
-    rho = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)
-    u = d / rho[:, None]
-    w = 1.0 / (var + np.einsum("ni,nij,nj->n", u, Pxy, u))
-    info = np.zeros((L, 2, 2))
-    np.add.at(info, k, w[:, None, None] * u[:, :, None] * u[:, None, :])
+    rho, u, w, info = _range_information(l, k, q, var, Pxy)
     inv_info = np.full((L, 2, 2), np.nan)
     good = np.linalg.det(info[sel]) > 0
     inv_info[sel[good]] = np.linalg.inv(info[sel[good]])
@@ -340,5 +341,5 @@ def _trilaterate(k, p, P, c, r, var, *, n_landmarks: int, config: DeadReckoningC
     ok = ok & np.isfinite(l).all(1) & np.isfinite(C).all((1, 2))
     ok[sel[~good]] = False
     mean[ok] = l[ok] + centre[ok]
-    cov[ok] = _sym(C[ok])
+    cov[ok] = symmetric_part(C[ok])
     return ok, mean, cov

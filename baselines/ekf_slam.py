@@ -116,7 +116,7 @@ import scipy.stats
 from numpy.typing import NDArray
 
 from hybrid.contract import LandmarkEstimates, Mapper, PoseEstimate
-from hybrid.data import DatasetInfo, SensorKind, Step
+from hybrid.data import DatasetInfo, SensorKind, Step, symmetric_part
 from hybrid.errors import EstimationError
 from hybrid.models import (
     compose_jacobians,
@@ -262,9 +262,6 @@ class EKFSLAMConfig:
 
 
 # ---------------------------------------------------------------------- helpers
-def _sym(a: Array) -> Array:
-    return 0.5 * (a + np.swapaxes(a, -1, -2))
-
 
 def _block_diag(*blocks: Array) -> Array:
     sizes = [b.shape[0] for b in blocks]
@@ -316,7 +313,7 @@ def fuse_duplicates(ids: NDArray[np.int64], z: Array, R: Array,
     ys = np.zeros((len(uniq), z.shape[1]))
     np.add.at(Ys, inverse, Y)
     np.add.at(ys, inverse, y)
-    Rf = _sym(np.linalg.inv(Ys))
+    Rf = symmetric_part(np.linalg.inv(Ys))
     zf = np.einsum("nij,nj->ni", Rf, ys)
     if sensor is SensorKind.RANGE_BEARING:
         zf[:, 1] = wrap_angle(zf[:, 1])
@@ -518,7 +515,7 @@ def _range_init_jacobians(u: Array, var: Array, info: Array) -> tuple[Array, Arr
     Gr = np.linalg.inv(info) @ (u / var[:, None]).T                  # (2, m)
     Gc = np.zeros((2, 3 * m))
     Gc.reshape(2, m, 3)[:, :, :2] = Gr[:, :, None] * u[None, :, :]   # outer(Gr_k, u_k)
-    return Gc, _sym((Gr * var) @ Gr.T)
+    return Gc, symmetric_part((Gr * var) @ Gr.T)
 
 
 def _most_redundant(pos: Array) -> int:
@@ -571,7 +568,7 @@ class EKFSLAM(Mapper):
         self._n = 3
         self._x[:3] = np.asarray(info.initial_pose, dtype=float)
         self._x[2] = wrap_angle(self._x[2])
-        self._P[:3, :3] = _sym(np.asarray(info.initial_cov, dtype=float))
+        self._P[:3, :3] = symmetric_part(np.asarray(info.initial_cov, dtype=float))
         self._slot_of = np.full(self._L, -1, dtype=np.int64)   # landmark index -> slot
         self._slot_key = np.full(self._L, -1, dtype=np.int64)  # slot -> landmark index
         self._slot_dims = np.zeros((self._L, 2), dtype=np.int64)
@@ -619,7 +616,7 @@ class EKFSLAM(Mapper):
             self._alloc(need)
             self._x[:3] = np.asarray(info.initial_pose, dtype=float)
             self._x[2] = wrap_angle(self._x[2])
-            self._P[:3, :3] = _sym(np.asarray(info.initial_cov, dtype=float))
+            self._P[:3, :3] = symmetric_part(np.asarray(info.initial_cov, dtype=float))
         dims = 3 + np.arange(2 * k).reshape(k, 2)
         self._x[dims] = np.asarray(info.anchor_positions, dtype=float)
         var = self.config.anchor_std ** 2
@@ -653,12 +650,12 @@ class EKFSLAM(Mapper):
         keys = np.searchsorted(self.info.landmark_ids, ids)
         plan = self._plan(step.index, np.asarray(step.odometry, dtype=float),
                           self.config.odometry_cov_scale
-                          * _sym(np.asarray(step.odometry_cov, dtype=float)), keys, z, R)
+                          * symmetric_part(np.asarray(step.odometry_cov, dtype=float)), keys, z, R)
         self._commit(plan)
 
     def pose(self) -> PoseEstimate:
         """Pose mean, shape (3,), and covariance, shape (3, 3)."""
-        return PoseEstimate(self._x[:3].copy(), _sym(self._P[:3, :3]))
+        return PoseEstimate(self._x[:3].copy(), symmetric_part(self._P[:3, :3]))
 
     def landmarks(self) -> LandmarkEstimates:
         """Means and marginal 2 x 2 covariances of every landmark in the state, sorted by id.
@@ -672,7 +669,7 @@ class EKFSLAM(Mapper):
         dims = self._slot_dims[:k][order]
         ids = np.asarray(self.info.landmark_ids, dtype=np.int64)[keys[order]]
         mean = self._x[dims]
-        cov = _sym(self._P[dims[:, :, None], dims[:, None, :]])
+        cov = symmetric_part(self._P[dims[:, :, None], dims[:, None, :]])
         return LandmarkEstimates(ids=ids, mean=mean, cov=cov)
 
     def stats(self) -> dict[str, float]:
@@ -712,7 +709,7 @@ class EKFSLAM(Mapper):
         d = self._sensor.dim
         # -- prediction (compose with body-frame increment)
         xp, F, G = compose_jacobians(x[:3], u)
-        Pxx = _sym(F @ P[:3, :3] @ F.T + G @ Q @ G.T)
+        Pxx = symmetric_part(F @ P[:3, :3] @ F.T + G @ Q @ G.T)
         Pxr = F @ P[:3, 3:n]
         Prow = np.empty((3, n))
         Prow[:, :3] = Pxx
@@ -736,7 +733,7 @@ class EKFSLAM(Mapper):
             idx = np.concatenate([_POSE, dims.ravel()])
             q = idx.size
             Ct = pred_rows(idx)                                          # (q, n)
-            Cii = _sym(Ct[:, idx])
+            Cii = symmetric_part(Ct[:, idx])
             lm = x[dims]
             jac = range_bearing_jacobians if d == 2 else range_only_jacobians
             try:
@@ -755,7 +752,7 @@ class EKFSLAM(Mapper):
                 nu[:, 1] = wrap_angle(nu[:, 1])
             nu = nu.ravel()
             PHt_idx = Cii @ H.T                                          # (q, md)
-            S = _sym(H @ PHt_idx + Rb)
+            S = symmetric_part(H @ PHt_idx + Rb)
             try:
                 Lc = np.linalg.cholesky(S)
             except np.linalg.LinAlgError:
@@ -767,7 +764,7 @@ class EKFSLAM(Mapper):
             dx = Wt.T @ (Linv @ nu)
             K = (PHt_idx @ Linv.T) @ Linv                                # (q, md)
             M = np.eye(q) - K @ H
-            J = _sym(M @ Cii @ M.T + K @ Rb @ K.T)                       # Joseph block
+            J = symmetric_part(M @ Cii @ M.T + K @ Rb @ K.T)                       # Joseph block
             if not (np.all(np.isfinite(Wt)) and np.all(np.isfinite(dx))
                     and np.all(np.isfinite(J))):
                 raise EstimationError("non-finite Kalman update", step=t)
@@ -804,7 +801,7 @@ class EKFSLAM(Mapper):
         unknown = np.flatnonzero(slots < 0)
         if unknown.size and d == 2:
             lm, Gx, Gz = inverse_range_bearing_jacobians(xpost, z[unknown])
-            noise = _sym(Gz @ R[unknown] @ np.swapaxes(Gz, 1, 2))
+            noise = symmetric_part(Gz @ R[unknown] @ np.swapaxes(Gz, 1, 2))
             for j, i in enumerate(unknown):
                 blocks.append(_NewBlock("landmark", int(keys[i]), _POSE, Gx[j], lm[j], noise[j]))
         elif unknown.size:
@@ -825,7 +822,7 @@ class EKFSLAM(Mapper):
                 r0 += s
             rows_src = post_rows(src)                                    # (|src|, n)
             new_rows = A @ rows_src                                      # (B, n)
-            new_block = _sym(A @ _sym(rows_src[:, src]) @ A.T
+            new_block = symmetric_part(A @ symmetric_part(rows_src[:, src]) @ A.T
                              + _block_diag(*[b.noise for b in blocks]))
             new_mean = np.concatenate([b.mean for b in blocks])
             if not (np.all(np.isfinite(new_rows)) and np.all(np.isfinite(new_block))
@@ -859,7 +856,7 @@ class EKFSLAM(Mapper):
             m = pos.shape[0]
             if m >= cfg.min_poses:
                 rows = post_rows(sources)
-                Pcc = _sym(rows[:, sources])
+                Pcc = symmetric_part(rows[:, sources])
                 k3 = 3 * np.arange(m)
                 pos_cov = Pcc[k3[:, None, None] + np.arange(2)[:, None],
                               k3[:, None, None] + np.arange(2)[None, :]]

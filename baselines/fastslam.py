@@ -65,6 +65,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.special import logsumexp
 
 from baselines.ekf_slam import (
     RangeOnlyInitConfig,
@@ -74,7 +75,7 @@ from baselines.ekf_slam import (
     locate_from_ranges,
 )
 from hybrid.contract import LandmarkEstimates, Mapper, PoseEstimate
-from hybrid.data import DatasetInfo, SensorKind, Step
+from hybrid.data import DatasetInfo, SensorKind, Step, symmetric_part
 from hybrid.errors import EstimationError
 from hybrid.models import (
     compose,
@@ -187,15 +188,6 @@ def systematic_resample(weights: Array, rng: np.random.Generator) -> NDArray[np.
     return np.minimum(np.searchsorted(c, positions, side="right"), N - 1).astype(np.int64)
 
 
-def _logsumexp(a: Array) -> float:
-    m = np.max(a)
-    if not np.isfinite(m):
-        return float(m)
-    return float(m + np.log(np.sum(np.exp(a - m))))
-
-
-def _sym(a: Array) -> Array:
-    return 0.5 * (a + np.swapaxes(a, -1, -2))
 
 
 def _inv_logdet_small(S: Array) -> tuple[Array, Array]:
@@ -305,7 +297,7 @@ class FastSLAM(Mapper):
         mean[2] = wrap_angle(mean[2])
         d = p - mean
         d[:, 2] = wrap_angle(d[:, 2])
-        cov = _sym((d * w[:, None]).T @ d)
+        cov = symmetric_part((d * w[:, None]).T @ d)
         return PoseEstimate(mean, cov)
 
     def landmarks(self) -> LandmarkEstimates:
@@ -320,7 +312,7 @@ class FastSLAM(Mapper):
         d = mu - mean
         cov = np.einsum("n,nskl->skl", w, Sig) + np.einsum("n,nsk,nsl->skl", w, d, d)
         ids = np.asarray(self.info.landmark_ids, dtype=np.int64)[keys[order]]
-        return LandmarkEstimates(ids=ids, mean=mean, cov=_sym(cov))
+        return LandmarkEstimates(ids=ids, mean=mean, cov=symmetric_part(cov))
 
     def stats(self) -> dict[str, float]:
         """Resampling count, last and smallest ESS, initialised / pending landmarks."""
@@ -332,7 +324,7 @@ class FastSLAM(Mapper):
     # ------------------------------------------------------------------ inspection
     def weights(self) -> Array:
         """Normalised particle weights, shape (N,)."""
-        w = np.exp(self._logw - _logsumexp(self._logw))
+        w = np.exp(self._logw - logsumexp(self._logw))
         return w / w.sum()
 
     def particle_poses(self) -> Array:
@@ -374,12 +366,12 @@ class FastSLAM(Mapper):
                 nu[..., 1] = wrap_angle(nu[..., 1])
             Rk = R[known][None]
             HS = Hl @ Sig                                                # (N, m, d, 2)
-            S = _sym(HS @ np.swapaxes(Hl, -1, -2) + Rk)
+            S = symmetric_part(HS @ np.swapaxes(Hl, -1, -2) + Rk)
             Sinv, logdet = _inv_logdet_small(S)
             K = np.swapaxes(HS, -1, -2) @ Sinv                           # (N, m, 2, d)
             mu_new = mu + (K @ nu[..., None])[..., 0]
             IKH = np.eye(2) - K @ Hl
-            Sig_new = _sym(IKH @ Sig @ np.swapaxes(IKH, -1, -2)
+            Sig_new = symmetric_part(IKH @ Sig @ np.swapaxes(IKH, -1, -2)
                            + K @ Rk @ np.swapaxes(K, -1, -2))            # Joseph form
             maha = np.einsum("nmi,nmij,nmj->nm", nu, Sinv, nu)
             loglik = -0.5 * np.sum(maha + logdet + d * _LOG_2PI, axis=1)
@@ -392,19 +384,19 @@ class FastSLAM(Mapper):
         unknown = np.flatnonzero(slots < 0)
         if unknown.size and d == 2:
             lm, _, Gz = inverse_range_bearing_jacobians(poses[:, None, :], z[unknown][None])
-            Sg = _sym(Gz @ R[unknown][None] @ np.swapaxes(Gz, -1, -2))
+            Sg = symmetric_part(Gz @ R[unknown][None] @ np.swapaxes(Gz, -1, -2))
             for j, i in enumerate(unknown):
                 new_mu.append(lm[:, j])
                 new_Sig.append(Sg[:, j])
                 new_keys.append(int(keys[i]))
         elif unknown.size:
             lw = self._logw + loglik
-            w = np.exp(lw - _logsumexp(lw))
+            w = np.exp(lw - logsumexp(lw))
             loglik = loglik + self._plan_range_only(keys, z, R, unknown, poses, w / w.sum(),
                                                     new_mu, new_Sig, new_keys, pending_new)
 
         logw = self._logw + loglik
-        lse = _logsumexp(logw)
+        lse = logsumexp(logw)
         if not np.isfinite(lse):
             raise EstimationError("every particle weight vanished", step=t)
         logw = logw - lse
@@ -458,7 +450,7 @@ class FastSLAM(Mapper):
                     l0 = np.broadcast_to(found[0], (N, 2))
                     L, _, E, INFO = gauss_newton_trilateration(pos, rr, vv, l0, cfg.iterations)
                     _, logdet = np.linalg.slogdet(INFO)
-                    Sg = _sym(np.linalg.inv(INFO))
+                    Sg = symmetric_part(np.linalg.inv(INFO))
                     if np.all(np.isfinite(L)) and np.all(np.isfinite(Sg)):
                         new_mu.append(L)
                         new_Sig.append(Sg)

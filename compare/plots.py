@@ -28,6 +28,17 @@ __all__ = ["new_figure", "save_figure", "covariance_ellipses", "plot_map",
            "plot_scaling", "method_colours"]
 
 
+def _map_axes(ax: Axes, grid: Grid | None) -> Axes:
+    """Equal-aspect x/y axes, limited to the grid's rectangle when one is given."""
+    if grid is not None:
+        ax.set_xlim(grid.x_min, grid.x_max)
+        ax.set_ylim(grid.y_min, grid.y_max)
+    ax.set_aspect("equal", adjustable="box")
+    ax.set_xlabel("x")
+    ax.set_ylabel("y")
+    return ax
+
+
 def new_figure(nrows: int = 1, ncols: int = 1, *, width: float = 6.0,
                height: float = 4.5, **kw) -> tuple[Figure, NDArray]:
     """A Figure with an ``(nrows, ncols)`` array of Axes (always 2-D)."""
@@ -146,13 +157,7 @@ def plot_map(ax: Axes, *, truth: ArrayLike | None = None, true_path: ArrayLike |
         g = np.asarray(argmax)
         ax.scatter(g[:, 0], g[:, 1], s=30, marker="s", facecolors="none",
                    edgecolors=colour, zorder=5, label="argmax cell")
-    if grid is not None:
-        ax.set_xlim(grid.x_min, grid.x_max)
-        ax.set_ylim(grid.y_min, grid.y_max)
-    ax.set_aspect("equal", adjustable="box")
-    ax.set_xlabel("x")
-    ax.set_ylabel("y")
-    return ax
+    return _map_axes(ax, grid)
 
 
 def plot_cell_distribution(ax: Axes, grid: Grid, offsets: ArrayLike, cells: ArrayLike,
@@ -177,12 +182,7 @@ def plot_cell_distribution(ax: Axes, grid: Grid, offsets: ArrayLike, cells: Arra
     if truth is not None and len(truth):
         t = np.asarray(truth)
         ax.scatter(t[:, 0], t[:, 1], marker="x", color="r", s=30, label="truth")
-    ax.set_xlim(grid.x_min, grid.x_max)
-    ax.set_ylim(grid.y_min, grid.y_max)
-    ax.set_aspect("equal", adjustable="box")
-    ax.set_xlabel("x")
-    ax.set_ylabel("y")
-    return ax
+    return _map_axes(ax, grid)
 
 
 def plot_series(ax: Axes, series: Mapping[str, tuple[ArrayLike, ArrayLike]], *,

@@ -22,7 +22,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from hybrid.errors import DataError
 
-__all__ = ["SensorKind", "Grid", "Step", "DatasetInfo", "Dataset", "check_covariance"]
+__all__ = ["SensorKind", "Grid", "Step", "DatasetInfo", "Dataset", "check_covariance",
+           "symmetric_part"]
 
 
 class SensorKind(StrEnum):
@@ -173,6 +174,12 @@ class Grid:
         if a.shape != (6,):
             raise DataError(f"grid array must have shape (6,), got {a.shape}")
         return cls(float(a[0]), float(a[1]), float(a[2]), float(a[3]), int(a[4]), int(a[5]))
+
+
+def symmetric_part(a: ArrayLike) -> NDArray[np.float64]:
+    """``(a + a^T) / 2`` over the last two axes, shape (..., n, n)."""
+    a = np.asarray(a, dtype=float)
+    return 0.5 * (a + np.swapaxes(a, -1, -2))
 
 
 def check_covariance(cov: ArrayLike, what: str, *, step: int | None = None,

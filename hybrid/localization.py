@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 from scipy.special import chdtri
 
 from hybrid import models
-from hybrid.data import DatasetInfo, SensorKind, check_covariance
+from hybrid.data import DatasetInfo, SensorKind, check_covariance, symmetric_part
 from hybrid.errors import EstimationError
 
 __all__ = ["LocalizationConfig", "AnchorEKF", "ObservabilityWarning"]
@@ -181,7 +181,7 @@ class AnchorEKF:
         Pxx = J_x @ P[:3, :3] @ J_x.T + J_u @ Q @ J_u.T
         P[:3, 3:] = J_x @ P[:3, 3:]
         P[3:, :3] = P[:3, 3:].T
-        P[:3, :3] = 0.5 * (Pxx + Pxx.T)
+        P[:3, :3] = symmetric_part(Pxx)
         self.x[:3] = new
 
     def update(self, step: int, ids: NDArray[np.int64], z: NDArray[np.float64],
@@ -265,7 +265,7 @@ class AnchorEKF:
         self.x[2] = models.wrap_angle(self.x[2])
         IKH = np.eye(n) - K @ H
         P = IKH @ self.P @ IKH.T + K @ R @ K.T  # Joseph form
-        self.P = 0.5 * (P + P.T)
+        self.P = symmetric_part(P)
         return True
 
     def _grow(self, lm: NDArray[np.float64], P_ll: NDArray[np.float64],
@@ -279,7 +279,7 @@ class AnchorEKF:
         P[n:, :n] = P_lx
         P[:n, n:] = P_lx.T
         P[n:, n:] = P_ll
-        self.x, self.P = x, 0.5 * (P + P.T)
+        self.x, self.P = x, symmetric_part(P)
         self.slot[a] = n
 
     def _initialise(self, step: int, a: int, z: NDArray[np.float64],

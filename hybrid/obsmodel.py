@@ -612,8 +612,7 @@ def observation_models_fast(map_grid: Grid, pose_mean: ArrayLike, pose_cov: Arra
                             max_spread: float = 1.0, max_bend: float = 0.05,
                             max_kernels: int = 31,
                             quad_nodes: int = 16, step: int | None = None,
-                            landmark_ids: ArrayLike | None = None,
-                            heading_slabs: int | None = None) -> ObservationModels:
+                            landmark_ids: ArrayLike | None = None) -> ObservationModels:
     """``A^(k)`` with the pose belief folded into one Gaussian (fast version).
 
     Parameters
@@ -652,16 +651,12 @@ def observation_models_fast(map_grid: Grid, pose_mean: ArrayLike, pose_cov: Arra
         Step index for error messages.
     landmark_ids : array_like, shape (n,), optional
         Ids for error messages.
-    heading_slabs : int, optional
-        Deprecated alias of ``heading_kernels`` (an earlier name).
 
     Returns
     -------
     ObservationModels
         ``A`` of shape (n, D + 1, D); see the module docstring for padding.
     """
-    if heading_slabs is not None:
-        heading_kernels = heading_slabs
     mu, P, cand, zc, lay, wx, wy = _common(map_grid, pose_mean, pose_cov, candidates, z_cov,
                                            geometry, heading_kernels, quad_nodes, step,
                                            landmark_ids)
@@ -705,14 +700,13 @@ def observation_models_faithful(map_grid: Grid, pose_mean: ArrayLike, pose_cov: 
                                 max_spread: float = 1.0, max_bend: float = 0.05,
                                 max_kernels: int = 31,
                                 quad_nodes: int = 16, step: int | None = None,
-                                landmark_ids: ArrayLike | None = None,
-                                heading_slabs: int | None = None) -> ObservationModels:
+                                landmark_ids: ArrayLike | None = None) -> ObservationModels:
     """``A^(k) = sum_s b_t(s) p(i | j, s)`` over the pruned pose cells (eq. 8, faithful).
 
     Parameters
     ----------
     map_grid, pose_mean, pose_cov, candidates, z_cov, geometry, heading_kernels,
-    max_spread, max_bend, max_kernels, quad_nodes, step, landmark_ids, heading_slabs
+    max_spread, max_bend, max_kernels, quad_nodes, step, landmark_ids
         As in :func:`observation_models_fast`.
     belief : PoseBelief
         The pose belief of ``N(pose_mean[:2], pose_cov[:2, :2])`` on its pose
@@ -724,8 +718,6 @@ def observation_models_faithful(map_grid: Grid, pose_mean: ArrayLike, pose_cov: 
     -------
     ObservationModels
     """
-    if heading_slabs is not None:
-        heading_kernels = heading_slabs
     mu, P, cand, zc, lay, wx, wy = _common(map_grid, pose_mean, pose_cov, candidates, z_cov,
                                            geometry, heading_kernels, quad_nodes, step,
                                            landmark_ids)

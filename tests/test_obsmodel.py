@@ -307,10 +307,3 @@ def test_property_models_are_column_stochastic(x, y, phi, lx, ly, pos, corr, sph
     assert np.all(np.isfinite(A)) and np.all(A >= 0) and np.all(A <= 1)
     np.testing.assert_allclose(A.sum(axis=0)[mask[0]], 1.0, rtol=0, atol=1e-12)
     assert np.all(A[:, ~mask[0]] == 0)
-
-
-def test_heading_slabs_alias():
-    mg, mu, P, cand, R = make_case(r_cells=6, sig_phi=0.05)
-    a = observation_models_fast(mg, mu, P, cand, R, heading_slabs=3).A
-    b = observation_models_fast(mg, mu, P, cand, R, heading_kernels=3).A
-    assert np.array_equal(a, b)
