@@ -66,7 +66,24 @@ straight segment when ``omega = 0``). The true increment is the commanded one
 plus Gaussian noise with the full-rank covariance ``Q = diag(odometry_sigma)^2``,
 which is what the methods are told. Visibility is computed for all poses at
 once with a k-d tree pair search (``scipy.spatial.cKDTree.sparse_distance_matrix``).
-:func:`scaling_family` builds the two scaling families of design section 5.
+
+Scaling families (:func:`scaling_family`, design sections 2.10 and 5)
+---------------------------------------------------------------------
+``"coverage"`` is the family for scaling claims: M mapped landmarks at 0.1 per m^2 in
+a square of side ``sqrt(M / 0.1)``; a lawnmower with an even number of lanes at most
+``max_range`` apart (:func:`coverage_lane_spacing`) that sees every landmark, driven
+1.25 times (:data:`COVERAGE_PASSES`: the final fifth of the run has the map full); K
+anchors known a priori on the lane lattice (:func:`lane_lattice_anchors`: a row midway
+between each pair of lanes, pitch ``0.85 max_range`` along it, so that two anchors are
+in view everywhere on a lane), on top of the M, at constant density: K/M is about
+0.17 at every size. ``anchors_known=False`` keeps the same data with the anchors
+estimated jointly (labelled "joint anchors"). ``"density"`` keeps the 100 m square and
+grows the density, with the same lanes and anchors; ``"domain_k9"`` is the legacy
+constant-density family with K = 9 (anchors get sparser as the domain grows; not for
+scaling claims). :func:`map_growth` and :func:`anchors_in_view` count, per step, the
+landmarks in the map, those seen and the anchors in view; each scaling dataset's
+``meta`` records K/M, the step from which the map is full and the fraction of steps
+with two anchors in view.
 
 Measurement noise: range ``N(0, sigma_range^2)`` truncated so that the range
 stays non-negative (a negative draw is redrawn; with the default minimum range
@@ -101,6 +118,13 @@ __all__ = [
     "scaling_family",
     "SCALING_FAMILIES",
     "TRAJECTORIES",
+    "COVERAGE_DENSITY",
+    "COVERAGE_PASSES",
+    "ANCHOR_SPACING_FACTOR",
+    "coverage_lane_spacing",
+    "lane_lattice_anchors",
+    "map_growth",
+    "anchors_in_view",
 ]
 
 #: The thirteen landmark positions of the paper scenario, id = index; id 0 is the anchor.
@@ -129,8 +153,20 @@ PAPER_GRID = Grid(0.0, 0.0, 10.0, 10.0, 20, 20)
 #: Trajectory families of the scalable generator.
 TRAJECTORIES = ("circle", "lawnmower", "random_waypoints")
 
-#: Scaling families accepted by :func:`scaling_family`.
-SCALING_FAMILIES = ("domain", "density")
+#: Scaling families accepted by :func:`scaling_family`; ``"coverage"`` is the one for
+#: scaling claims, ``"domain_k9"`` is the legacy constant-density family (K = 9 fixed).
+SCALING_FAMILIES = ("coverage", "density", "domain_k9")
+
+#: Landmark density of the coverage family (mapped landmarks per square metre).
+COVERAGE_DENSITY = 0.1
+
+#: Passes of the coverage family's lawnmower: one full coverage, then the last quarter of
+#: the lanes again in reverse, so that the final fifth of the run has the map full.
+COVERAGE_PASSES = 1.25
+
+#: Default along-row anchor pitch of the lane lattice, in units of ``max_range``
+#: (:func:`lane_lattice_anchors`; chosen from the accuracy sweep in :func:`scaling_family`).
+ANCHOR_SPACING_FACTOR = 0.85
 
 _FULL_FOV = 2.0 * math.pi
 
@@ -527,15 +563,32 @@ class ScalingConfig:
     anchor_layout : str
         ``"lattice"``: ids ``0..K-1`` at the cell centres nearest a regular
         ``ceil(sqrt K)``-wide sub-lattice over the domain; ``"farthest"``:
-        farthest-point sampling among the landmarks the trajectory sees.
+        farthest-point sampling among the landmarks the trajectory sees;
+        ``"lanes"``: the lane lattice of :func:`lane_lattice_anchors` (rows midway
+        between pairs of lawnmower lanes, pitch ``anchor_spacing`` along a row), for
+        which ``n_anchors`` must equal the number of lattice points.
     anchors_known : bool
-        Whether the true anchor positions are handed to the methods.
+        Whether the true anchor positions are handed to the methods ("fixed a
+        priori"); False: they are estimated jointly with the pose (the hybrid's anchor
+        EKF then costs O(K^2) per update) and the dataset's name says "joint anchors".
+    anchor_spacing : float or None
+        Along-row anchor pitch (m) of the ``"lanes"`` layout, rounded down so that a
+        whole number of pitches fits in ``side``; None means
+        ``ANCHOR_SPACING_FACTOR * max_range``. Unused by the other layouts.
+    family : str
+        Label of the scaling family this configuration belongs to (``""`` for none);
+        it only names the dataset and is recorded in its ``meta``.
     trajectory : str
         ``"circle"``, ``"lawnmower"`` (coverage) or ``"random_waypoints"``.
     n_steps : int or None
-        Number of steps; None runs one pass of the trajectory (one lap, one full
-        coverage, one closed waypoint tour). With a number the waypoints repeat
-        (the circle and tour cyclically, the lawnmower back and forth).
+        Number of steps; None runs ``n_passes`` passes of the trajectory (a pass is
+        one lap, one full coverage, one closed waypoint tour). With a number the
+        waypoints repeat (the circle and tour cyclically, the lawnmower back and forth).
+    n_passes : float
+        Length of the run in passes when ``n_steps`` is None (>= 1; the run ends at
+        waypoint ``round(n_passes * W)``, ``W`` the number of waypoint legs of a
+        pass). A lawnmower run beyond one pass drives the lanes back in reverse order,
+        so the map is full over the part after the first pass.
     dt : float
         Step length (s).
     speed : float
@@ -585,8 +638,11 @@ class ScalingConfig:
     n_anchors: int = 9
     anchor_layout: str = "lattice"
     anchors_known: bool = True
+    anchor_spacing: float | None = None
+    family: str = ""
     trajectory: str = "lawnmower"
     n_steps: int | None = None
+    n_passes: float = 1.0
     dt: float = 1.0
     speed: float = 1.0
     min_turn_radius: float = 2.0
@@ -629,9 +685,13 @@ class ScalingConfig:
         if self.boundary_margin >= 0.5 * self.cell_size:
             raise ValueError(f"boundary_margin must be below cell_size / 2 = "
                              f"{0.5 * self.cell_size}, got {self.boundary_margin}")
-        if self.anchor_layout not in ("lattice", "farthest"):
-            raise ValueError(f"anchor_layout must be 'lattice' or 'farthest', got "
+        if self.anchor_layout not in ("lattice", "farthest", "lanes"):
+            raise ValueError(f"anchor_layout must be 'lattice', 'farthest' or 'lanes', got "
                              f"{self.anchor_layout!r}")
+        if self.anchor_spacing is not None:
+            _positive("anchor_spacing", self.anchor_spacing)
+        if not isinstance(self.family, str):
+            raise ValueError(f"family must be a string label, got {self.family!r}")
         if self.anchor_layout == "lattice" and self.n_anchors > self.grid.n_cells:
             raise ValueError(f"{self.n_anchors} lattice anchors do not fit in "
                              f"{self.grid.n_cells} cells")
@@ -643,6 +703,9 @@ class ScalingConfig:
                                          or self.n_steps < 0):
             raise ValueError(f"n_steps must be None or a non-negative integer, got "
                              f"{self.n_steps!r}")
+        if not (isinstance(self.n_passes, int | float) and math.isfinite(self.n_passes)
+                and self.n_passes >= 1):
+            raise ValueError(f"n_passes must be a finite number >= 1, got {self.n_passes!r}")
         if not 0 < self.heading_gain * self.dt < 2:
             raise ValueError(f"heading_gain * dt must lie in (0, 2) for a stable heading "
                              f"loop, got {self.heading_gain * self.dt}")
@@ -674,6 +737,11 @@ class ScalingConfig:
                                               or self.max_per_step < 1):
             raise ValueError(f"max_per_step must be None or a positive integer, got "
                              f"{self.max_per_step!r}")
+        if self.anchor_layout == "lanes":
+            k = lane_lattice_anchors(self).shape[0]
+            if self.n_anchors != k:
+                raise ValueError(f"the 'lanes' anchor layout of this configuration has {k} "
+                                 f"lattice points, but n_anchors is {self.n_anchors}")
 
     @property
     def grid(self) -> Grid:
@@ -691,6 +759,19 @@ class ScalingConfig:
         """Landmarks per square metre."""
         return self.n_landmarks / self.side**2
 
+    def lane_ys(self) -> NDArray[np.float64]:
+        """Ordinates (m) of the lawnmower lanes, shape (n_lanes,), ascending.
+
+        Lanes are ``lane_spacing`` (default ``max_range``) apart, the first one
+        ``inset = min(lane_spacing / 2, side / 4)`` above the lower edge, as many as
+        fit below ``side - inset``.
+        """
+        L = float(self.side)
+        spacing = self.max_range if self.lane_spacing is None else self.lane_spacing
+        inset = min(0.5 * spacing, 0.25 * L)
+        n_lanes = int(math.floor((L - 2 * inset) / spacing + 1e-9)) + 1
+        return inset + spacing * np.arange(n_lanes)
+
     def waypoints(self, rng: np.random.Generator | None = None) -> NDArray[np.float64]:
         """The trajectory's waypoints, shape (W, 2); ``rng`` only for random waypoints."""
         L = float(self.side)
@@ -702,8 +783,8 @@ class ScalingConfig:
             ang = math.pi + 2 * math.pi * np.arange(n) / n  # start on the left, go ccw
             return np.stack([0.5 * L + R * np.cos(ang), 0.5 * L + R * np.sin(ang)], axis=1)
         if self.trajectory == "lawnmower":
-            n_lanes = int(math.floor((L - 2 * inset) / spacing + 1e-9)) + 1
-            y = inset + spacing * np.arange(n_lanes)
+            y = self.lane_ys()
+            n_lanes = y.size
             x0 = np.where(np.arange(n_lanes) % 2 == 0, inset, L - inset)
             x1 = np.where(np.arange(n_lanes) % 2 == 0, L - inset, inset)
             return np.stack([np.stack([x0, y], 1), np.stack([x1, y], 1)], 1).reshape(-1, 2)
@@ -720,6 +801,75 @@ def _lattice_anchors(cfg: ScalingConfig) -> NDArray[np.float64]:
     j, i = np.divmod(np.arange(K), nxa)
     pts = np.stack([(i + 0.5) * cfg.side / nxa, (j + 0.5) * cfg.side / nya], axis=1)
     return cfg.grid.centres(cfg.grid.cell_index(pts))
+
+
+def coverage_lane_spacing(side: float, max_range: float) -> float:
+    """Lawnmower lane spacing of the scaling families (m): an even number of lanes.
+
+    ``n_lanes = 2 ceil(side / (2 max_range))`` lanes, ``side / n_lanes`` apart (so at
+    most ``max_range``), the outer ones half a spacing from the edges: every point of
+    the square lies within half a spacing (``<= max_range / 2``) of a lane, so the
+    lawnmower sees every landmark, and the lanes pair up for :func:`lane_lattice_anchors`.
+
+    Parameters
+    ----------
+    side : float
+        Side of the square domain (m).
+    max_range : float
+        Sensor range (m).
+
+    Returns
+    -------
+    float
+        The lane spacing (m).
+    """
+    _positive("side", side)
+    _positive("max_range", max_range)
+    return float(side) / (2 * math.ceil(float(side) / (2.0 * max_range) - 1e-9))
+
+
+def lane_lattice_anchors(config: ScalingConfig) -> NDArray[np.float64]:
+    """Anchor positions of the lane lattice, snapped to cell centres, shape (K, 2) (m).
+
+    Rows run parallel to the lawnmower lanes (:meth:`ScalingConfig.lane_ys`), one midway
+    between each pair of lanes ``(0, 1), (2, 3), ...`` (with an odd number of lanes, one
+    more midway between the last two; with one lane, on it), so each lane has a row half
+    a lane spacing ``s`` to one side and rows are ``2 s`` apart. Along a row the pitch is
+    ``a = side / ceil(side / anchor_spacing)`` (at most ``anchor_spacing``, default
+    ``ANCHOR_SPACING_FACTOR * max_range``), points at ``(i + 1/2) a``.
+
+    A vehicle on a lane has the row at lateral distance ``s / 2``; the two nearest
+    anchors of that row are within ``sqrt((s/2)^2 + a^2)``, so two anchors are in view
+    wherever on the lane when ``a <= sqrt(max_range^2 - s^2 / 4)`` (0.87 ``max_range``
+    for ``s = max_range``), and at least one when ``a <= 2 sqrt(max_range^2 - s^2/4)``.
+    The anchor density is ``1 / (2 s a)`` whatever the side, so K grows like the area.
+
+    Parameters
+    ----------
+    config : ScalingConfig
+        Uses ``side``, ``cell_size``, ``max_range``, ``lane_spacing`` and
+        ``anchor_spacing`` (not ``anchor_layout`` or ``n_anchors``).
+
+    Returns
+    -------
+    ndarray, shape (K, 2)
+        Row by row from the bottom, left to right.
+    """
+    L = float(config.side)
+    ys = config.lane_ys()
+    if ys.size == 1:
+        rows = ys.copy()
+    else:
+        rows = 0.5 * (ys[0:-1:2] + ys[1::2])
+        if ys.size % 2:
+            rows = np.append(rows, 0.5 * (ys[-2] + ys[-1]))
+    a = (ANCHOR_SPACING_FACTOR * config.max_range if config.anchor_spacing is None
+         else float(config.anchor_spacing))
+    n_cols = max(1, int(math.ceil(L / a - 1e-9)))
+    xs = (np.arange(n_cols) + 0.5) * (L / n_cols)
+    pts = np.stack(np.broadcast_arrays(xs[None, :], rows[:, None]), axis=-1).reshape(-1, 2)
+    g = config.grid
+    return g.centres(g.cell_index(pts))
 
 
 def _random_landmarks(cfg: ScalingConfig, n: int, rng: np.random.Generator
@@ -748,7 +898,9 @@ def _follow(cfg: ScalingConfig, wp: NDArray[np.float64], rng: np.random.Generato
             ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Drive the unicycle along the waypoints; return commanded increments and true poses.
 
-    The heading controller acts on the true pose:
+    Closed trajectories repeat their waypoints cyclically; the lawnmower goes back and
+    forth over its lanes (lanes ``0..n-1``, then ``n-2..0``, ...), each lane driven in
+    the direction of the first pass. The heading controller acts on the true pose:
     ``omega = clip(heading_gain * wrap(bearing_to_target - phi), +-speed/min_turn_radius)``;
     each step's ``(speed, omega)`` is integrated exactly (:func:`arc_increment`) and the
     true increment is the commanded one plus ``N(0, Q)``.
@@ -760,13 +912,14 @@ def _follow(cfg: ScalingConfig, wp: NDArray[np.float64], rng: np.random.Generato
     """
     W = wp.shape[0]
     closed = cfg.trajectory != "lawnmower"
-    period = W if closed else 2 * (W - 1)
-    end_ordinal = W if closed else W - 1  # one pass: back to the start / last lane end
+    period = W
+    # one pass: back to the start / to the last lane end; n_passes of them
+    end_ordinal = max(1, int(round(cfg.n_passes * (W if closed else W - 1))))
     step_len = cfg.speed * cfg.dt
     seg = np.hypot(*np.diff(np.vstack([wp, wp[:1]]) if closed else wp, axis=0).T)
     if cfg.n_steps is None:
         one_pass = True
-        cap = int(math.ceil(4.0 * seg.sum() / step_len)) + 1000
+        cap = int(math.ceil(4.0 * cfg.n_passes * seg.sum() / step_len)) + 1000
     else:
         one_pass = False
         cap = int(cfg.n_steps)
@@ -783,9 +936,18 @@ def _follow(cfg: ScalingConfig, wp: NDArray[np.float64], rng: np.random.Generato
     two_pi, pi = 2.0 * math.pi, math.pi
     sin, cos, atan2 = math.sin, math.cos, math.atan2
 
+    n_lanes = W // 2
+    lane_period = max(1, 2 * (n_lanes - 1))
+
     def target(j: int) -> list[float]:
-        m = j % period
-        return wpl[m if (closed or m < W) else period - m]
+        if closed:
+            return wpl[j % period]
+        # lawnmower: lanes ping-pong 0..n-1, n-2..0, 1..; each lane always driven in its
+        # own direction, so every change of lane is the same 180 deg turn onto the next
+        # lane (never a U-turn back along a lane, which would leave the domain)
+        m = (j // 2) % lane_period
+        lane = m if m < n_lanes else lane_period - m
+        return wpl[2 * lane + (j % 2)]
 
     ordinal = 1
     tx, ty = target(ordinal)
@@ -858,8 +1020,10 @@ def scaling_scenario(config: ScalingConfig | None = None, *,
     commanded, true_poses = _follow(cfg, wp, rng_path)
     T = commanded.shape[0]
     M, K = cfg.n_landmarks, cfg.n_anchors
-    if cfg.anchor_layout == "lattice":
-        lm = np.vstack([_lattice_anchors(cfg), _random_landmarks(cfg, M - K, rng_lm)])
+    if cfg.anchor_layout in ("lattice", "lanes"):
+        lat = _lattice_anchors(cfg) if cfg.anchor_layout == "lattice" \
+            else lane_lattice_anchors(cfg)
+        lm = np.vstack([lat, _random_landmarks(cfg, M - K, rng_lm)])
         anchors = np.arange(K, dtype=np.int64)
     else:
         lm = _random_landmarks(cfg, M, rng_lm)
@@ -876,8 +1040,34 @@ def scaling_scenario(config: ScalingConfig | None = None, *,
         sigma_bearing=cfg.sigma_bearing, max_per_step=cfg.max_per_step, rng=rng_z)
     init_cov = np.diag([cfg.initial_sigma_xy**2, cfg.initial_sigma_xy**2,
                         cfg.initial_sigma_phi**2])
+    mapped = ~np.isin(ids, anchors)
+    n_in_map, _ = _growth(offsets, mids, ids[mapped])
+    in_view = _growth(offsets, mids, anchors)[1]
+    full = np.flatnonzero(n_in_map == n_in_map[-1]) if T else np.zeros(1, dtype=np.int64)
+    how = "known anchors" if cfg.anchors_known else "joint anchors"
+    extra = {
+        "scenario": "scaling", "n_steps_run": T,
+        "n_mapped": int(M - K), "k_over_m": float(K / max(M - K, 1)),
+        "anchors": "known a priori" if cfg.anchors_known
+        else "joint: estimated with the pose (anchor EKF O(K^2))",
+        "n_mapped_seen": int(n_in_map[-1]) if T else 0,
+        # first step after which no new landmark enters the map (the map is full)
+        "map_full_step": int(full[0]) if T else 0,
+        "frac_steps_two_anchors_in_view": float(np.mean(in_view >= 2)) if T else 0.0,
+        "frac_steps_no_anchor_in_view": float(np.mean(in_view == 0)) if T else 0.0,
+    }
+    if cfg.anchor_layout == "lanes":
+        lanes = cfg.lane_ys()
+        extra["lane_spacing_m"] = float(lanes[1] - lanes[0]) if lanes.size > 1 \
+            else float(cfg.side)
+        n_cols = int(math.ceil(cfg.side / (ANCHOR_SPACING_FACTOR * cfg.max_range
+                                           if cfg.anchor_spacing is None
+                                           else cfg.anchor_spacing) - 1e-9))
+        extra["anchor_pitch_m"] = float(cfg.side / max(n_cols, 1))
+    label = cfg.family or "scaling"
     return Dataset(
-        name=f"scaling({cfg.trajectory}, M={M}, L={cfg.side:g})", sensor=sensor,
+        name=f"{label}({cfg.trajectory}, M={M - K}+K={K}, L={cfg.side:g}, {how})",
+        sensor=sensor,
         initial_pose=true_poses[0].copy(), initial_cov=init_cov,
         odometry=commanded, odometry_cov=np.tile(cfg.odometry_covariance, (T, 1, 1)),
         meas_offsets=offsets, meas_ids=mids, meas_z=z, meas_cov=zcov,
@@ -885,8 +1075,77 @@ def scaling_scenario(config: ScalingConfig | None = None, *,
         max_range=float(cfg.max_range), times=np.arange(T + 1) * cfg.dt,
         true_poses=true_poses, true_landmarks=lm,
         anchor_positions=lm[anchors].copy() if cfg.anchors_known else None,
-        meta=_meta_from_config(cfg, scenario="scaling", n_steps_run=T),
+        meta=_meta_from_config(cfg, **extra),
     )
+
+
+def _growth(offsets: NDArray[np.int64], meas_ids: NDArray[np.int64],
+            which: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Cumulative distinct and per-step distinct counts of the measured ids in ``which``.
+
+    ``offsets`` (T + 1,) are CSR offsets of the measurements by step; repeated ids within
+    a step count once.
+    """
+    T = offsets.size - 1
+    steps = np.repeat(np.arange(T, dtype=np.int64), np.diff(offsets))
+    keep = np.isin(meas_ids, which)
+    steps, mid = steps[keep], meas_ids[keep]
+    if not steps.size:
+        z = np.zeros(T, dtype=np.int64)
+        return z, z.copy()
+    lo = int(mid.min())
+    span = int(mid.max()) - lo + 1
+    pairs = np.unique(steps * span + (mid - lo))  # distinct (step, id), sorted by step
+    n_seen = np.bincount(pairs // span, minlength=T).astype(np.int64)
+    _, first = np.unique(pairs % span, return_index=True)  # first step of each id
+    new = np.bincount(pairs[first] // span, minlength=T)
+    return np.cumsum(new).astype(np.int64), n_seen
+
+
+def map_growth(dataset: Dataset, *, include_anchors: bool = False
+               ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """How the map grows: landmarks in the map and landmarks seen, per step.
+
+    Parameters
+    ----------
+    dataset : Dataset
+        Any dataset (simulated or real); only its measurements and ids are used.
+    include_anchors : bool
+        Count the anchors too (default: only the mapped landmarks, the paper's
+        environmental components).
+
+    Returns
+    -------
+    n_in_map : ndarray of int64, shape (T,)
+        Distinct landmarks measured in steps ``0..t`` (non-decreasing).
+    n_seen : ndarray of int64, shape (T,)
+        Distinct landmarks measured at step ``t``.
+
+    Examples
+    --------
+    The map is full from the first step at which ``n_in_map`` reaches its last value:
+    ``np.argmax(n_in_map == n_in_map[-1])``.
+    """
+    ids = np.asarray(dataset.landmark_ids, dtype=np.int64)
+    which = ids if include_anchors else ids[~np.isin(ids, dataset.anchor_ids)]
+    return _growth(np.asarray(dataset.meas_offsets, dtype=np.int64),
+                   np.asarray(dataset.meas_ids, dtype=np.int64), which)
+
+
+def anchors_in_view(dataset: Dataset) -> NDArray[np.int64]:
+    """Number of distinct anchors measured at each step, shape (T,).
+
+    Parameters
+    ----------
+    dataset : Dataset
+
+    Returns
+    -------
+    ndarray of int64, shape (T,)
+    """
+    return _growth(np.asarray(dataset.meas_offsets, dtype=np.int64),
+                   np.asarray(dataset.meas_ids, dtype=np.int64),
+                   np.asarray(dataset.anchor_ids, dtype=np.int64))[1]
 
 
 def _seen_landmarks(poses: NDArray[np.float64], lm: NDArray[np.float64],
@@ -900,43 +1159,105 @@ def _seen_landmarks(poses: NDArray[np.float64], lm: NDArray[np.float64],
 #: Reference configuration of the scaling families: 1,000 landmarks in 100 m x 100 m.
 _REFERENCE = ScalingConfig()
 
+#: Fields a family sets itself (they cannot be overridden).
+_FAMILY_FIELDS = {
+    "coverage": ("n_landmarks", "side", "n_anchors", "anchor_layout", "lane_spacing",
+                 "trajectory", "family"),
+    "density": ("n_landmarks", "n_anchors", "anchor_layout", "lane_spacing", "family"),
+    "domain_k9": ("n_landmarks", "side", "family"),
+}
+
+
+def _lane_family(family: str, size: int, side: float,
+                 overrides: dict[str, object]) -> ScalingConfig:
+    """A member of a lane-lattice family: ``size`` mapped landmarks plus the K anchors."""
+    base = dataclasses.replace(_REFERENCE, **overrides)  # type: ignore[arg-type]
+    lane = coverage_lane_spacing(side, base.max_range)
+    probe = dataclasses.replace(base, side=side, lane_spacing=lane, n_landmarks=1,
+                                n_anchors=1, anchor_layout="lattice")
+    K = lane_lattice_anchors(probe).shape[0]
+    return dataclasses.replace(probe, n_landmarks=int(size) + K, n_anchors=K,
+                               anchor_layout="lanes", family=family)
+
 
 def scaling_family(family: str, size: int, **overrides: object) -> ScalingConfig:
     """Configuration of one member of a scaling family.
 
+    Families
+    --------
+    ``"coverage"`` (the family for scaling claims)
+        Constant density :data:`COVERAGE_DENSITY` (0.1 per m^2) of ``size`` = M mapped
+        landmarks (the paper's environmental components) in a square of side
+        ``sqrt(M / 0.1)`` rounded to whole cells; a lawnmower pass over the whole square
+        with ``n_lanes = 2 ceil(side / (2 max_range))`` lanes ``side / n_lanes`` apart
+        (:func:`coverage_lane_spacing`; every point within half a spacing of a lane, so
+        every landmark is seen); the run is one pass, about ``side^2 / lane spacing``
+        steps of 1 m, so it grows with the area. K anchors on the lane lattice
+        (:func:`lane_lattice_anchors`: rows midway between lane pairs, along-row pitch
+        ``ANCHOR_SPACING_FACTOR * max_range`` unless ``anchor_spacing`` is given), ids
+        ``0..K-1``, *in addition to* the M mapped landmarks (ids ``K..K+M-1``): the
+        anchor density is constant, K grows like M and K/M stays constant. Anchors are
+        known a priori by default ("fixed a priori" in the paper: the Bayesian part is
+        a pose-only EKF, O(1) per step); ``anchors_known=False`` estimates them jointly
+        (the hybrid's anchor EKF then costs O(K^2); the dataset name says "joint
+        anchors").
+    ``"density"``
+        The reference 100 m square (or ``side``) with ``size`` mapped landmarks (the
+        density grows with M), the same lane spacing and lane-lattice anchors (K fixed
+        by the domain, on top of the M), lawnmower by default.
+    ``"domain_k9"`` (legacy, not for scaling claims)
+        The former ``"domain"`` family: ``size`` landmarks *including* K = 9 anchors on
+        a 3 x 3 lattice, constant density in a side growing as ``sqrt(size)``, lanes
+        ``max_range`` apart. With the anchor count fixed the anchors get sparser as the
+        domain grows and the pose estimate drifts between them.
+
     Parameters
     ----------
     family : str
-        ``"domain"``: constant landmark density (that of the reference, 1,000 landmarks
-        in 100 m x 100 m) in a domain whose side grows as ``sqrt(size)`` (rounded to
-        whole cells), so the number seen per step stays bounded; ``"density"``: the
-        reference domain with ``size`` landmarks (density grows with ``size``).
+        One of :data:`SCALING_FAMILIES`.
     size : int
-        Number of landmarks M.
+        Number M of mapped landmarks (``domain_k9``: of landmarks, anchors included).
     **overrides
-        Other :class:`ScalingConfig` fields (not ``n_landmarks``, and in the domain
-        family not ``side``, which the family sets).
+        Other :class:`ScalingConfig` fields (not those the family sets: coverage sets
+        ``n_landmarks``, ``side``, ``n_anchors``, ``anchor_layout``, ``lane_spacing``
+        and ``trajectory``; density all of those but ``side`` and ``trajectory``;
+        domain_k9 ``n_landmarks`` and ``side``). ``max_range``, ``cell_size`` and
+        ``anchor_spacing`` change the rule's outcome.
 
     Returns
     -------
     ScalingConfig
+
+    Raises
+    ------
+    ValueError
+        An unknown family (``"domain"`` names its replacements), a field the family
+        sets, an unknown field or a bad size.
     """
+    if family == "domain":
+        raise ValueError("the scaling family 'domain' was replaced: use 'coverage' (constant "
+                         "density, anchors at constant density, full coverage; the family for "
+                         "scaling claims) or 'domain_k9' (the old family, K = 9 fixed, legacy)")
     if family not in SCALING_FAMILIES:
         raise ValueError(f"unknown scaling family {family!r}; allowed: {SCALING_FAMILIES}")
-    if "n_landmarks" in overrides:
-        raise ValueError("n_landmarks is set by size, do not override it")
-    if family == "domain" and "side" in overrides:
-        raise ValueError("the domain family sets side from size; do not override it")
+    fixed = sorted(set(overrides) & set(_FAMILY_FIELDS[family]))
+    if fixed:
+        raise ValueError(f"the {family} family sets {fixed} itself (n_landmarks from size); "
+                         f"do not override them")
     unknown = set(overrides) - {f.name for f in dataclasses.fields(ScalingConfig)}
     if unknown:
         raise ValueError(f"unknown ScalingConfig fields: {sorted(unknown)}")
     if not isinstance(size, int | np.integer) or isinstance(size, bool) or size < 1:
         raise ValueError(f"size must be a positive integer, got {size!r}")
     cell = float(overrides.get("cell_size", _REFERENCE.cell_size))  # type: ignore[arg-type]
-    if family == "domain":
-        side = _REFERENCE.side * math.sqrt(size / _REFERENCE.n_landmarks)
-        side = cell * max(1, round(side / cell))
-    else:
+    if family == "coverage":
+        side = cell * max(1, round(math.sqrt(size / COVERAGE_DENSITY) / cell))
+        overrides.setdefault("n_passes", COVERAGE_PASSES)
+        return _lane_family(family, int(size), side, overrides)
+    if family == "density":
         side = float(overrides.pop("side", _REFERENCE.side))  # type: ignore[arg-type]
-    return dataclasses.replace(_REFERENCE, n_landmarks=int(size), side=side,
+        return _lane_family(family, int(size), side, overrides)
+    side = _REFERENCE.side * math.sqrt(size / _REFERENCE.n_landmarks)
+    side = cell * max(1, round(side / cell))
+    return dataclasses.replace(_REFERENCE, n_landmarks=int(size), side=side, family=family,
                                **overrides)  # type: ignore[arg-type]

@@ -446,35 +446,59 @@ class TestScalingScenario:
 
 class TestScalingFamilies:
     def test_unknown_family_names_the_allowed_ones(self):
-        with pytest.raises(ValueError, match="domain.*density"):
+        with pytest.raises(ValueError, match="coverage.*density.*domain_k9"):
             scaling_family("area", 1000)
         with pytest.raises(ValueError, match="n_landmarks"):
-            scaling_family("domain", 1000, n_landmarks=5)
+            scaling_family("coverage", 1000, n_landmarks=5)
         with pytest.raises(ValueError, match="side"):
-            scaling_family("domain", 1000, side=30.0)
-        assert SCALING_FAMILIES == ("domain", "density")
+            scaling_family("coverage", 1000, side=30.0)
+        with pytest.raises(ValueError, match="n_anchors"):
+            scaling_family("density", 1000, n_anchors=4)
+        with pytest.raises(ValueError, match="side"):
+            scaling_family("domain_k9", 1000, side=30.0)
+        with pytest.raises(ValueError, match="unknown ScalingConfig fields"):
+            scaling_family("coverage", 1000, anchor_spacng=5.0)
+        assert SCALING_FAMILIES == ("coverage", "density", "domain_k9")
+
+    def test_old_domain_name_points_to_the_replacements(self):
+        with pytest.raises(ValueError, match="'coverage'.*'domain_k9'"):
+            scaling_family("domain", 1000)
 
     def test_sides(self):
-        assert scaling_family("domain", 1000).side == 100.0
-        assert scaling_family("domain", 4000).side == 200.0
-        assert scaling_family("domain", 16000).side == 400.0
+        assert scaling_family("domain_k9", 1000).side == 100.0
+        assert scaling_family("domain_k9", 4000).side == 200.0
+        assert scaling_family("domain_k9", 16000).side == 400.0
+        assert scaling_family("coverage", 1000).side == 100.0
+        assert scaling_family("coverage", 4000).side == 200.0
+        assert scaling_family("coverage", 10_000).side == 316.0  # sqrt(1e5) in 0.5 m cells
         assert scaling_family("density", 16000).side == 100.0
-        cfg = scaling_family("domain", 2500, trajectory="circle", n_anchors=4)
+        assert scaling_family("density", 300, side=30.0).side == 30.0
+        cfg = scaling_family("domain_k9", 2500, trajectory="circle", n_anchors=4)
         assert cfg.trajectory == "circle" and cfg.n_anchors == 4
         assert cfg.side % cfg.cell_size == 0
         assert abs(cfg.density - 0.1) < 0.001
 
-    def test_per_step_load_bounded_in_domain_family_and_proportional_in_density(self):
+    def test_legacy_family_is_the_old_domain_family(self):
+        cfg = scaling_family("domain_k9", 2000)
+        assert cfg.n_landmarks == 2000 and cfg.n_anchors == 9
+        assert cfg.anchor_layout == "lattice" and cfg.lane_spacing is None
+        assert cfg.family == "domain_k9"
+        assert dataclasses.replace(cfg, family="") == dataclasses.replace(
+            ScalingConfig(), n_landmarks=2000, side=cfg.side)
+
+    def test_per_step_load_bounded_in_coverage_family_and_proportional_in_density(self):
         mean = {}
-        for fam in SCALING_FAMILIES:
+        for fam in ("coverage", "density", "domain_k9"):
             for M in (1000, 16000):
-                ds = scaling_scenario(scaling_family(fam, M), rng=np.random.default_rng(12))
-                assert len(ds.landmark_ids) == M
+                cfg = scaling_family(fam, M)
+                ds = scaling_scenario(cfg, rng=np.random.default_rng(12))
+                n_mapped = len(ds.landmark_ids) - len(ds.anchor_ids)
+                assert n_mapped == (M - 9 if fam == "domain_k9" else M)
                 mean[fam, M] = ds.n_measurements / ds.n_steps
-        ratio_domain = mean["domain", 16000] / mean["domain", 1000]
-        ratio_density = mean["density", 16000] / mean["density", 1000]
-        assert 0.5 < ratio_domain < 2.0
-        assert 0.85 * 16 < ratio_density < 1.15 * 16
+        assert 0.5 < mean["coverage", 16000] / mean["coverage", 1000] < 2.0
+        assert 0.5 < mean["domain_k9", 16000] / mean["domain_k9", 1000] < 2.0
+        # the density family's anchors are fixed in number: only the mapped part grows
+        assert 0.8 * 16 < mean["density", 16000] / mean["density", 1000] < 1.15 * 16
 
     def test_hundred_thousand_landmarks(self):
         t0 = time.perf_counter()
@@ -483,8 +507,9 @@ class TestScalingFamilies:
         elapsed = time.perf_counter() - t0
         print(f"100,000-landmark density-family dataset: {elapsed:.2f} s, "
               f"{ds.n_steps} steps, {ds.n_measurements} measurements")
-        assert len(ds.landmark_ids) == 100_000 and ds.true_landmarks.shape == (100_000, 2)
+        K = cfg.n_anchors  # the anchors come on top of the 100,000 mapped landmarks
+        assert len(ds.landmark_ids) == 100_000 + K and ds.true_landmarks.shape == (100_000 + K, 2)
         assert ds.n_measurements > 1_000_000  # about 1,100 in view per step
         off = np.mod(ds.true_landmarks, cfg.cell_size)
         assert np.all(np.minimum(off, cfg.cell_size - off) >= cfg.boundary_margin)
-        assert np.unique(ds.meas_ids).size > 97_000  # the lawnmower covers the domain
+        assert np.unique(ds.meas_ids).size == 100_000 + K  # the lawnmower covers the domain
