@@ -2,6 +2,9 @@
 
 * :func:`victoria_park` -- Victoria Park (Sydney), bearing-range sightings of trees, parsed
   with ``gtsam.load2D``; no ground truth.
+* :func:`choose_anchors` -- a-priori anchors chosen from a reference map (e.g. the
+  converged batch solution), spread out by farthest-point sampling at a minimum spacing;
+  :func:`sighting_counts` gives the sighting counts it weighs.
 * :func:`plaza` -- Plaza1 / Plaza2 (CMU), range-only measurements to 4 radio beacons, with
   dead-reckoning odometry, a ground-truth trajectory and surveyed beacon positions.
 * :func:`load_named` -- one of those by name, or a dataset saved with
@@ -34,6 +37,9 @@ __all__ = [
     "DATASET_NAMES",
     "example_data_file",
     "victoria_park",
+    "choose_anchors",
+    "sighting_counts",
+    "VICTORIA_DEFAULT_ANCHORS",
     "plaza",
     "load_named",
     "describe",
@@ -417,9 +423,149 @@ def _pick_anchors(ids: NDArray[np.int64], counts: NDArray[np.int64], xy: NDArray
     return np.sort(ids[chosen])
 
 
-def victoria_park(path: str | Path | None = None, *, n_anchors: int = 4,
+#: Anchors the default :func:`victoria_park` picks: the four most-sighted trees at least
+#: 60 m apart (greedy), checked by the tests.
+VICTORIA_DEFAULT_ANCHORS = (249, 707, 1178, 5627)
+
+
+def sighting_counts(dataset: Dataset) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Distinct landmark ids measured in a dataset and how often each was measured.
+
+    Parameters
+    ----------
+    dataset : Dataset
+
+    Returns
+    -------
+    ids : ndarray of int64, shape (n,)
+        Sorted ids of the landmarks with at least one measurement.
+    counts : ndarray of int64, shape (n,)
+        Number of measurements (sightings) of each.
+    """
+    ids, counts = np.unique(np.asarray(dataset.meas_ids, dtype=np.int64), return_counts=True)
+    return ids.astype(np.int64), counts.astype(np.int64)
+
+
+def choose_anchors(landmark_ids: ArrayLike, positions: ArrayLike,
+                   sightings: ArrayLike | None = None, *, n_anchors: int | None = None,
+                   min_spacing: float = 0.0, min_sightings: int = 1
+                   ) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """Choose a-priori anchors from a reference map, spread out by farthest-point sampling.
+
+    Meant for real data without surveyed beacons (Victoria Park): the reference map is
+    e.g. the converged batch solution, whose tree positions then serve as beacons "fixed
+    a priori" (pass the result to ``victoria_park(anchor_ids=..., anchor_positions=...)``).
+
+    Rule. Candidates are the landmarks with at least ``min_sightings`` sightings (and a
+    finite position). The first anchor is the most-sighted candidate (ties: smaller id);
+    each next one is the candidate farthest from every anchor chosen so far (ties: more
+    sightings, then smaller id). The chosen set is therefore spread over the map, and the
+    smallest distance between two anchors is at least ``min_spacing``:
+
+    * ``n_anchors`` given: exactly that many; a ``ValueError`` if the farthest remaining
+      candidate is closer than ``min_spacing`` to a chosen anchor before ``n_anchors``
+      are chosen (it says how many fit).
+    * ``n_anchors`` None (the spacing rule): as many as fit, i.e. sampling stops when the
+      farthest remaining candidate is closer than ``min_spacing`` (which must then be
+      positive).
+
+    Farthest-point sampling is a 2-approximation of the largest achievable minimum
+    spacing for that many anchors (Gonzalez 1985).
+
+    Parameters
+    ----------
+    landmark_ids : array_like of int, shape (L,)
+        Ids of the reference map's landmarks (distinct).
+    positions : array_like, shape (L, 2)
+        Their positions (m), rows aligned with ``landmark_ids``; NaN rows (no estimate)
+        are never chosen.
+    sightings : array_like of int, shape (L,), optional
+        Sighting count of each landmark (e.g. from :func:`sighting_counts`, aligned with
+        ``landmark_ids``); None counts every landmark once.
+    n_anchors : int, optional
+        Number K of anchors (>= 1); None chooses as many as ``min_spacing`` allows.
+    min_spacing : float
+        Smallest allowed distance between two anchors (m, >= 0).
+    min_sightings : int
+        Only landmarks sighted at least this often are candidates (>= 1).
+
+    Returns
+    -------
+    ids : ndarray of int64, shape (K,)
+        The chosen ids, sorted ascending.
+    anchor_positions : ndarray, shape (K, 2)
+        Their reference positions (m), rows aligned with ``ids``.
+
+    Raises
+    ------
+    ValueError
+        Inconsistent shapes, repeated ids, bad parameters, too few candidates, or fewer
+        than ``n_anchors`` fitting at ``min_spacing``.
+    """
+    ids = np.asarray(landmark_ids)
+    xy = np.asarray(positions, dtype=float)
+    if ids.ndim != 1 or not np.issubdtype(ids.dtype, np.integer):
+        raise ValueError(f"landmark_ids must be a 1-D integer array, got {ids.dtype} "
+                         f"shape {ids.shape}")
+    ids = ids.astype(np.int64)
+    if xy.shape != (ids.size, 2):
+        raise ValueError(f"positions must have shape ({ids.size}, 2) to match landmark_ids, "
+                         f"got {xy.shape}")
+    if np.unique(ids).size != ids.size:
+        raise ValueError("landmark_ids must be distinct")
+    if sightings is None:
+        cnt = np.ones(ids.size, dtype=np.int64)
+    else:
+        cnt = np.asarray(sightings)
+        if cnt.shape != ids.shape or not np.issubdtype(cnt.dtype, np.integer) or \
+                (cnt < 0).any():
+            raise ValueError(f"sightings must be non-negative integers of shape {ids.shape}, "
+                             f"got {cnt.dtype} shape {cnt.shape}")
+        cnt = cnt.astype(np.int64)
+    if not (isinstance(min_spacing, int | float) and math.isfinite(min_spacing)
+            and min_spacing >= 0):
+        raise ValueError(f"min_spacing must be a non-negative finite distance in metres, "
+                         f"got {min_spacing!r}")
+    if isinstance(min_sightings, bool) or int(min_sightings) != min_sightings or \
+            min_sightings < 1:
+        raise ValueError(f"min_sightings must be a positive integer, got {min_sightings!r}")
+    if n_anchors is None:
+        if min_spacing <= 0:
+            raise ValueError("without n_anchors the number of anchors comes from min_spacing, "
+                             "which must then be positive")
+    elif isinstance(n_anchors, bool) or int(n_anchors) != n_anchors or n_anchors < 1:
+        raise ValueError(f"n_anchors must be a positive integer or None, got {n_anchors!r}")
+    cand = np.flatnonzero((cnt >= min_sightings) & np.isfinite(xy).all(axis=1))
+    want = cand.size if n_anchors is None else int(n_anchors)
+    if cand.size < want:
+        raise ValueError(f"{n_anchors} anchors were asked for but only {cand.size} landmarks "
+                         f"have a position and at least {min_sightings} sightings")
+    if cand.size == 0:
+        raise ValueError("no landmark has a position and enough sightings to be an anchor")
+    # order candidates so that argmax ties go to more sightings, then the smaller id
+    cand = cand[np.lexsort((ids[cand], -cnt[cand]))]
+    pts = xy[cand]
+    chosen = [0]
+    dmin = np.hypot(*(pts - pts[0]).T)
+    while len(chosen) < want:  # loop over anchors (K is small), vectorised over candidates
+        nxt = int(np.argmax(dmin))
+        if dmin[nxt] < min_spacing or dmin[nxt] == 0.0:
+            if n_anchors is None:
+                break
+            raise ValueError(f"only {len(chosen)} anchors fit at least {min_spacing:g} m "
+                             f"apart among the {cand.size} candidates; {n_anchors} were "
+                             f"asked for")
+        chosen.append(nxt)
+        dmin = np.minimum(dmin, np.hypot(*(pts - pts[nxt]).T))
+    sel = cand[np.array(chosen)]
+    order = np.argsort(ids[sel])
+    return ids[sel][order], xy[sel][order].copy()
+
+
+def victoria_park(path: str | Path | None = None, *, n_anchors: int | None = None,
                   anchor_separation: float = 60.0, cell_size: float = 5.0,
-                  padding: float = 20.0) -> Dataset:
+                  padding: float = 20.0, anchor_ids: ArrayLike | None = None,
+                  anchor_positions: ArrayLike | None = None) -> Dataset:
     """Victoria Park as a range-bearing :class:`Dataset` in odometry-chain order.
 
     The text file (default: the one in the gtsam wheel) is first scanned line by line (see
@@ -441,10 +587,14 @@ def victoria_park(path: str | Path | None = None, *, n_anchors: int = 4,
     sighting from the chain's first pose (before any odometry) has no step to go into: such a
     file is rejected (:class:`FileFormatError` naming the line). The shipped file has none.
 
-    Anchors. The ``n_anchors`` most-sighted trees at least ``anchor_separation`` metres apart
-    (greedy, in order of sighting count), located by the mean of their dead-reckoned
-    projections; ``anchor_positions`` is None (estimated jointly). The hybrid mapper needs
-    K >= 3 spread-out anchors (design section 2.10).
+    Anchors. By default the ``n_anchors`` (4) most-sighted trees at least
+    ``anchor_separation`` metres apart (greedy, in order of sighting count; located by the
+    mean of their dead-reckoned projections; :data:`VICTORIA_DEFAULT_ANCHORS`), with
+    ``anchor_positions`` None (estimated jointly). With ``anchor_ids`` the given trees are
+    the anchors instead (e.g. from :func:`choose_anchors` on the converged batch solution),
+    estimated jointly unless ``anchor_positions`` gives them a priori ("beacons"; then the
+    dataset's ``anchor_positions`` holds them). The hybrid mapper needs K >= 3 spread-out
+    anchors (design section 2.10).
 
     Domain. Square ``cell_size`` cells over the bounding box of the dead-reckoned path and of
     every sighting projected from its dead-reckoned pose, padded by ``padding`` metres.
@@ -453,10 +603,16 @@ def victoria_park(path: str | Path | None = None, *, n_anchors: int = 4,
     ----------
     path : str or Path, optional
         A load2D text file; default ``gtsam.findExampleDataFile("victoria_park.txt")``.
-    n_anchors : int
-        Number of anchors (0 for none).
+    n_anchors : int, optional
+        Number of anchors of the default pick (0 for none; None: 4, or with
+        ``anchor_ids`` their number, which a given value must then equal).
     anchor_separation : float
-        Minimum distance between anchors in metres.
+        Minimum distance between anchors of the default pick, in metres.
+    anchor_ids : array_like of int, shape (K,), optional
+        Use these landmark ids as the anchors (distinct, each sighted in the file).
+    anchor_positions : array_like, shape (K, 2), optional
+        A-priori positions (m, in the dataset's frame: initial pose at the origin) of
+        ``anchor_ids``, rows aligned with ``anchor_ids`` as given; requires ``anchor_ids``.
     cell_size, padding : float
         Grid cell side and margin in metres.
 
@@ -477,8 +633,12 @@ def victoria_park(path: str | Path | None = None, *, n_anchors: int = 4,
     path = example_data_file(VICTORIA_FILE) if path is None else Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"Victoria Park file not found: {path}")
-    if int(n_anchors) != n_anchors or n_anchors < 0:
-        raise ValueError(f"n_anchors must be a non-negative integer, got {n_anchors}")
+    if n_anchors is not None and (isinstance(n_anchors, bool) or int(n_anchors) != n_anchors
+                                  or n_anchors < 0):
+        raise ValueError(f"n_anchors must be a non-negative integer or None, got {n_anchors!r}")
+    given_ids, given_xy = _given_anchors(anchor_ids, anchor_positions, n_anchors)
+    if n_anchors is None:
+        n_anchors = 4
     scan = _scan_graph_file(path)
     pose_ids, edge_order = _odometry_chain(scan, str(path))
     odo_all, odo_cov_all, z_all, zc_all = _load2d_factors(path, scan)
@@ -519,8 +679,21 @@ def victoria_park(path: str | Path | None = None, *, n_anchors: int = 4,
     inv = np.searchsorted(landmark_ids, meas_ids)
     mean_xy = np.stack([np.bincount(inv, proj[:, k], len(landmark_ids)) for k in (0, 1)],
                        axis=1) / counts[:, None]
-    anchors = _pick_anchors(landmark_ids, counts, mean_xy, int(n_anchors), anchor_separation) \
-        if n_anchors else np.zeros(0, dtype=np.int64)
+    if given_ids is not None:
+        unseen = given_ids[~np.isin(given_ids, landmark_ids)]
+        if unseen.size:
+            raise ValueError(f"anchor_ids {unseen.tolist()} are not landmarks sighted in "
+                             f"{path}")
+        order_a = np.argsort(given_ids)
+        anchors = given_ids[order_a]
+        known_xy = None if given_xy is None else given_xy[order_a]
+        rule = "given ids, positions given a priori" if given_xy is not None \
+            else "given ids, estimated jointly"
+    else:
+        anchors = _pick_anchors(landmark_ids, counts, mean_xy, int(n_anchors),
+                                anchor_separation) if n_anchors else np.zeros(0, dtype=np.int64)
+        known_xy = None
+        rule = "most-sighted, greedy spread"
     domain = bounding_grid(np.concatenate([dr[:, :2], proj]), cell_size=cell_size,
                            padding=padding)
     return Dataset(
@@ -530,12 +703,40 @@ def victoria_park(path: str | Path | None = None, *, n_anchors: int = 4,
         meas_offsets=meas_offsets, meas_ids=meas_ids, meas_z=meas_z, meas_cov=meas_cov,
         landmark_ids=landmark_ids, anchor_ids=anchors, domain=domain,
         max_range=float(meas_z[:, 0].max()) if meas_z.size else float("inf"),
-        times=None, true_poses=None, true_landmarks=None, anchor_positions=None,
+        times=None, true_poses=None, true_landmarks=None, anchor_positions=known_xy,
         pose_ids=pose_ids,
-        meta={"source": str(path), "anchor_rule": "most-sighted, greedy spread",
+        meta={"source": str(path), "anchor_rule": rule,
+              "anchors": "known a priori" if known_xy is not None else "joint (estimated)",
               "anchor_separation_m": float(anchor_separation), "cell_size_m": float(cell_size),
               "padding_m": float(padding), "first_pose_id": int(pose_ids[0])},
     )
+
+
+def _given_anchors(anchor_ids: ArrayLike | None, anchor_positions: ArrayLike | None,
+                   n_anchors: int | None
+                   ) -> tuple[NDArray[np.int64] | None, NDArray[np.float64] | None]:
+    """Validate the ``anchor_ids`` / ``anchor_positions`` options of :func:`victoria_park`."""
+    if anchor_ids is None:
+        if anchor_positions is not None:
+            raise ValueError("anchor_positions needs anchor_ids (the ids they belong to)")
+        return None, None
+    ids = np.asarray(anchor_ids)
+    if ids.ndim != 1 or (ids.size and not np.issubdtype(ids.dtype, np.integer)):
+        raise ValueError(f"anchor_ids must be a 1-D sequence of integer ids, got {ids.dtype} "
+                         f"shape {ids.shape}")
+    ids = ids.astype(np.int64)
+    if np.unique(ids).size != ids.size:
+        raise ValueError(f"anchor_ids repeat: {ids.tolist()}")
+    if n_anchors is not None and int(n_anchors) != ids.size:
+        raise ValueError(f"n_anchors ({n_anchors}) does not match the {ids.size} anchor_ids "
+                         f"given; leave n_anchors unset")
+    if anchor_positions is None:
+        return ids, None
+    xy = np.asarray(anchor_positions, dtype=float)
+    if xy.shape != (ids.size, 2) or not np.isfinite(xy).all():
+        raise ValueError(f"anchor_positions must be finite with shape ({ids.size}, 2) to match "
+                         f"anchor_ids, got shape {xy.shape}")
+    return ids, xy
 
 
 # ============================================================================ Plaza

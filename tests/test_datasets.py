@@ -10,12 +10,15 @@ import pytest
 import scipy.io
 
 from compare.datasets import (
+    VICTORIA_DEFAULT_ANCHORS,
     bounding_grid,
+    choose_anchors,
     dead_reckoning,
     describe,
     example_data_file,
     load_named,
     plaza,
+    sighting_counts,
     victoria_park,
 )
 from hybrid.data import Dataset, Grid, SensorKind
@@ -510,3 +513,149 @@ def test_graph_noise_layout_is_accepted(tmp_path):
     ds = victoria_park(_write(tmp_path, lines), n_anchors=0)
     t = int(np.flatnonzero(ds.pose_ids == 8)[0])
     np.testing.assert_allclose(ds.odometry_cov[t], np.diag([2e-4, 3e-6, 5e-6]), rtol=1e-12)
+
+
+# ----------------------------------------------------------------------------- a-priori anchors
+def test_default_victoria_anchors(victoria):
+    assert tuple(victoria.anchor_ids.tolist()) == VICTORIA_DEFAULT_ANCHORS
+    assert victoria.meta["anchors"] == "joint (estimated)"
+
+
+def _min_pairwise(xy: np.ndarray) -> float:
+    d = np.hypot(*(xy[:, None] - xy[None]).transpose(2, 0, 1))
+    return float(d[np.triu_indices(len(xy), 1)].min()) if len(xy) > 1 else math.inf
+
+
+class TestChooseAnchors:
+    def test_first_is_most_sighted_then_farthest(self):
+        # a 5 x 5 grid, 10 m pitch; the centre is the most sighted
+        g = np.stack(np.meshgrid(np.arange(5) * 10.0, np.arange(5) * 10.0), -1).reshape(-1, 2)
+        ids = np.arange(100, 125)
+        cnt = np.full(25, 3)
+        cnt[12] = 9  # (20, 20)
+        got, xy = choose_anchors(ids, g, cnt, n_anchors=5)
+        # centre first, then the four corners (28.3 m away), ties to the smaller id
+        assert got.tolist() == [100, 104, 112, 120, 124]
+        np.testing.assert_array_equal(xy, g[got - 100])
+
+    def test_spacing_rule_takes_every_anchor_that_fits(self):
+        x = np.arange(101.0)
+        pts = np.stack([x, np.zeros_like(x)], 1)
+        cnt = np.ones(101, dtype=int)
+        cnt[0] = 2
+        got, xy = choose_anchors(np.arange(101), pts, cnt, min_spacing=25.0)
+        assert got.tolist() == [0, 25, 50, 75, 100]
+        # maximal: every other candidate is closer than the spacing to a chosen anchor
+        rest = np.setdiff1d(np.arange(101), got)
+        assert np.abs(x[rest, None] - xy[None, :, 0]).min(1).max() < 25.0
+
+    def test_min_sightings_and_missing_positions_exclude(self):
+        pts = np.array([[0.0, 0], [50, 0], [100, 0], [200, 0]])
+        cnt = np.array([10, 5, 1, 7])
+        pts_nan = pts.copy()
+        pts_nan[3] = np.nan
+        got, _ = choose_anchors([1, 2, 3, 4], pts_nan, cnt, n_anchors=2, min_sightings=2)
+        assert got.tolist() == [1, 2]
+        got, _ = choose_anchors([1, 2, 3, 4], pts, None, n_anchors=2)
+        assert got.tolist() == [1, 4]  # equal counts: the smallest id first, then farthest
+
+    def test_two_approximation_of_the_best_spacing(self):
+        rng = np.random.default_rng(0)
+        from itertools import combinations
+
+        for _ in range(20):
+            pts = rng.uniform(0, 100, size=(9, 2))
+            best = max(_min_pairwise(pts[list(c)]) for c in combinations(range(9), 4))
+            _, xy = choose_anchors(np.arange(9), pts, rng.integers(1, 5, 9), n_anchors=4)
+            assert _min_pairwise(xy) >= 0.5 * best - 1e-12
+
+    def test_deterministic_and_spacing_respected(self):
+        rng = np.random.default_rng(1)
+        pts = rng.uniform(0, 300, size=(150, 2))
+        cnt = rng.integers(1, 60, 150)
+        a = choose_anchors(np.arange(150) * 3, pts, cnt, n_anchors=16, min_spacing=40.0)
+        b = choose_anchors(np.arange(150) * 3, pts, cnt, n_anchors=16, min_spacing=40.0)
+        np.testing.assert_array_equal(a[0], b[0])
+        np.testing.assert_array_equal(a[1], b[1])
+        assert np.all(np.diff(a[0]) > 0) and _min_pairwise(a[1]) >= 40.0
+
+    @pytest.mark.parametrize("kwargs, match", [
+        (dict(n_anchors=6, min_spacing=30.0), "only 3 anchors fit at least 30 m"),  # 0, 90, 40
+        (dict(n_anchors=0), "n_anchors"),
+        (dict(n_anchors=2.5), "n_anchors"),
+        (dict(), "min_spacing"),
+        (dict(n_anchors=2, min_spacing=-1.0), "min_spacing"),
+        (dict(n_anchors=2, min_sightings=0), "min_sightings"),
+        (dict(n_anchors=20), "only 10 landmarks"),
+    ])
+    def test_bad_requests(self, kwargs, match):
+        pts = np.stack([np.arange(10) * 10.0, np.zeros(10)], 1)
+        with pytest.raises(ValueError, match=match):
+            choose_anchors(np.arange(10), pts, np.ones(10, dtype=int), **kwargs)
+
+    def test_bad_inputs(self):
+        pts = np.zeros((3, 2))
+        with pytest.raises(ValueError, match="shape"):
+            choose_anchors([1, 2, 3], np.zeros((2, 2)), n_anchors=1)
+        with pytest.raises(ValueError, match="distinct"):
+            choose_anchors([1, 1, 2], pts, n_anchors=1)
+        with pytest.raises(ValueError, match="integer"):
+            choose_anchors([1.0, 2.0, 3.0], pts, n_anchors=1)
+        with pytest.raises(ValueError, match="sightings"):
+            choose_anchors([1, 2, 3], pts, [1, 2], n_anchors=1)
+
+
+def test_sighting_counts(victoria):
+    ids, counts = sighting_counts(victoria)
+    assert counts.sum() == victoria.n_measurements and ids.size == VICTORIA_LANDMARKS
+    assert counts[ids == 249][0] == np.sum(victoria.meas_ids == 249)
+
+
+class TestVictoriaGivenAnchors:
+    def test_given_ids_and_positions_are_a_priori(self, tmp_path):
+        p = _write(tmp_path, HEAD)
+        base = victoria_park(p, n_anchors=0)
+        ids, _ = sighting_counts(base)
+        assert ids.size >= 2
+        pick = ids[[1, 0]]  # deliberately not sorted
+        xy = np.array([[1.0, 2.0], [3.0, 4.0]])
+        ds = victoria_park(p, anchor_ids=pick, anchor_positions=xy)
+        np.testing.assert_array_equal(ds.anchor_ids, ids[:2])
+        np.testing.assert_array_equal(ds.anchor_positions, xy[::-1])  # follows the sort
+        assert ds.meta["anchors"] == "known a priori" and "given" in ds.meta["anchor_rule"]
+        np.testing.assert_array_equal(ds.meas_z, base.meas_z)
+        joint = victoria_park(p, anchor_ids=pick)
+        assert joint.anchor_positions is None and joint.meta["anchors"] == "joint (estimated)"
+        np.testing.assert_array_equal(joint.anchor_ids, ids[:2])
+
+    @pytest.mark.parametrize("kwargs, match", [
+        (dict(anchor_positions=[[0.0, 0.0]]), "needs anchor_ids"),
+        (dict(anchor_ids=[424242]), "424242"),
+        (dict(anchor_ids="first"), "integer ids"),
+        (dict(anchor_ids=[9, 9]), "repeat"),
+        (dict(anchor_ids=[9], n_anchors=3), "n_anchors"),
+        (dict(anchor_ids=[9], anchor_positions=[[0.0, 0.0], [1.0, 1.0]]), "shape"),
+        (dict(anchor_ids=[9], anchor_positions=[[np.nan, 0.0]]), "finite"),
+        (dict(n_anchors=-1), "n_anchors"),
+    ])
+    def test_bad_options(self, tmp_path, kwargs, match):
+        with pytest.raises(ValueError, match=match):
+            victoria_park(_write(tmp_path, HEAD), **kwargs)
+
+    def test_anchors_from_a_reference_map_of_the_full_run(self, victoria):
+        """The intended use: anchors chosen from a reference map with sighting counts.
+        Here the reference is the mean dead-reckoned projection (the batch solution is the
+        real reference, computed by the experiment that uses this)."""
+        ids, counts = sighting_counts(victoria)
+        dr = dead_reckoning(victoria.initial_pose, victoria.odometry)
+        t = np.repeat(np.arange(1, victoria.n_steps + 1), np.diff(victoria.meas_offsets))
+        p, z = dr[t], victoria.meas_z
+        proj = p[:, :2] + z[:, :1] * np.stack([np.cos(p[:, 2] + z[:, 1]),
+                                                np.sin(p[:, 2] + z[:, 1])], 1)
+        ref = np.array([proj[victoria.meas_ids == i].mean(0) for i in ids])
+        for K in (4, 8, 16, 32):
+            a_ids, a_xy = choose_anchors(ids, ref, counts, n_anchors=K, min_sightings=5)
+            assert a_ids.size == K and counts[np.isin(ids, a_ids)].min() >= 5
+            ds = victoria_park(anchor_ids=a_ids, anchor_positions=a_xy)
+            np.testing.assert_array_equal(ds.anchor_ids, a_ids)
+            np.testing.assert_array_equal(ds.anchor_positions, a_xy)
