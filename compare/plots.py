@@ -13,7 +13,8 @@ Conventions
 * Each method gets a colour, a marker and a line style, fixed by its position
   in the method order (:func:`method_styles`), so lines that coincide stay
   visible; a series equal (``numpy.allclose``) to one drawn earlier on the same
-  axes is labelled ``"<name> (identical to <earlier>)"``.
+  axes is labelled ``"<name> (identical to <earlier>)"`` and drawn with hollow,
+  larger markers around the earlier one's.
 * Titles never overflow: :func:`save_figure` wraps every axes title to its
   axes' width and the figure title to the figure's width (:func:`fit_titles`);
   figures use the constrained layout engine so wrapped titles get room.
@@ -128,18 +129,31 @@ def _same(a: tuple[NDArray, ...], b: tuple[NDArray, ...]) -> bool:
                for x, y in zip(a, b, strict=True))
 
 
-def _identical_note(name: str, arrays: tuple[NDArray, ...],
-                    drawn: list[tuple[str, tuple[NDArray, ...]]]) -> str:
-    """``name``, plus ``" (identical to X)"`` when ``arrays`` equal those of an earlier
-    series ``X`` in ``drawn``; records ``arrays`` in ``drawn``."""
+def _identical_to(name: str, arrays: tuple[NDArray, ...],
+                  drawn: list[tuple[str, tuple[NDArray, ...]]]) -> str | None:
+    """The earlier series in ``drawn`` whose arrays equal ``arrays`` (``numpy.allclose``,
+    NaN equal to NaN), or None; records ``(name, arrays)`` in ``drawn``."""
     arrays = tuple(np.asarray(a, dtype=float) for a in arrays)
-    label = name
-    for other, prev in drawn:
-        if _same(arrays, prev):
-            label = f"{name} (identical to {other})"
-            break
+    match = next((other for other, prev in drawn if _same(arrays, prev)), None)
     drawn.append((name, arrays))
-    return label
+    return match
+
+
+def _label_and_overlay(name: str, arrays: tuple[NDArray, ...],
+                       drawn: list[tuple[str, tuple[NDArray, ...]]], note: bool,
+                       markersize: float) -> tuple[str, dict[str, Any]]:
+    """Legend label and extra line properties of a series.
+
+    A series identical to an earlier one is labelled ``"<name> (identical to X)"``
+    (when ``note``) and drawn with hollow, larger markers, so the earlier series'
+    markers stay visible inside them.
+    """
+    other = _identical_to(name, arrays, drawn)
+    if other is None:
+        return name, {}
+    label = f"{name} (identical to {other})" if note else name
+    return label, {"markerfacecolor": "none", "markersize": 1.8 * markersize,
+                   "markeredgewidth": 1.3}
 
 
 # --------------------------------------------------------------------------- labels, titles
@@ -536,9 +550,9 @@ def plot_series(ax: Axes, series: Mapping[str, tuple[ArrayLike, ArrayLike]], *,
         if logy:
             y = _positive(y)
         ys.append(y)
-        lab = _identical_note(name, (x, y), drawn) if note_identical else name
-        ax.plot(x, y, label=lab, lw=1.2, markersize=4, markevery=_markevery(len(x), i),
-                **st[name])
+        lab, over = _label_and_overlay(name, (x, y), drawn, note_identical, 4.0)
+        ax.plot(x, y, label=lab, lw=1.2, markevery=_markevery(len(x), i),
+                **{"markersize": 4.0, **st[name], **over})
         if band is not None and name in band:
             lo, hi = (np.asarray(b, dtype=float) for b in band[name])
             if logy:
@@ -747,10 +761,10 @@ def plot_scaling(ax: Axes, data: Mapping[str, tuple[ArrayLike, ArrayLike]], *,
         med = np.array([np.median(y[x == u]) for u in us])
         lo = np.array([y[x == u].min() for u in us])
         hi = np.array([y[x == u].max() for u in us])
-        lab = _identical_note(name, (us, med), drawn) if note_identical else name
+        lab, over = _label_and_overlay(name, (us, med), drawn, note_identical, 5.0)
         if np.isfinite(slope):
             lab = f"{lab} (slope {slope:.2f})"
-        ax.plot(us, med, label=lab, ms=5, **st[name])
+        ax.plot(us, med, label=lab, **{"markersize": 5.0, **st[name], **over})
         ax.fill_between(us, lo, hi, color=c, alpha=0.2, lw=0)
         ax.scatter(x, y, s=6, color=c, alpha=0.5, marker=st[name]["marker"])
         if fit and np.isfinite(slope):
@@ -797,7 +811,8 @@ def plot_accuracy_vs_cost(ax: Axes,
     colours, styles : mapping, optional
         As in :func:`plot_series`.
     annotate : bool
-        Write ``M=<size>`` beside each point.
+        Write ``M=<size>`` beside each point (not repeated for a method whose
+        points are identical to an earlier one's).
     note_identical : bool
         Label a method whose points equal an earlier one's "(identical to X)".
     """
@@ -807,9 +822,9 @@ def plot_accuracy_vs_cost(ax: Axes,
         size, tx, ry = _per_size(sizes, t_us, rmse)
         if not len(size):
             continue
-        lab = _identical_note(name, (tx, ry), drawn) if note_identical else name
-        ax.plot(tx, ry, label=lab, ms=6, lw=1.2, **st[name])
-        if annotate:
+        lab, over = _label_and_overlay(name, (tx, ry), drawn, note_identical, 6.0)
+        ax.plot(tx, ry, label=lab, lw=1.2, **{"markersize": 6.0, **st[name], **over})
+        if annotate and not over:  # an identical series' sizes are already written
             for xi, yi, si in zip(tx, ry, size, strict=True):
                 ax.annotate(f"M={_compact(si)}", (xi, yi), xytext=(4, 4),
                             textcoords="offset points", fontsize="x-small",
@@ -863,8 +878,8 @@ def plot_anchor_sweep(ax: Axes, data: Mapping[str, tuple[ArrayLike, ArrayLike]],
         lo = np.array([v[K == u].min() for u in uk])
         hi = np.array([v[K == u].max() for u in uk])
         vals.append(v)
-        lab = _identical_note(name, (uk, med), drawn) if note_identical else name
-        ax.plot(uk, med, label=lab, ms=6, lw=1.2, **st[name])
+        lab, over = _label_and_overlay(name, (uk, med), drawn, note_identical, 6.0)
+        ax.plot(uk, med, label=lab, lw=1.2, **{"markersize": 6.0, **st[name], **over})
         if len(v) > len(uk):
             ax.fill_between(uk, lo, hi, color=st[name]["color"], alpha=0.2, lw=0)
     ax.set_xscale("log")

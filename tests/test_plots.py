@@ -133,6 +133,7 @@ def test_identical_series_stay_visible_and_are_noted(strict):
     assert a.get_markevery() != b.get_markevery()
     assert b.get_label() == "discrete_bayes (identical to hybrid)"
     assert a.get_label() == "hybrid"
+    assert b.get_markerfacecolor() == "none"
     legend = [t.get_text() for t in ax.get_legend().get_texts()]
     assert "discrete_bayes (identical to hybrid)" in legend
 
@@ -141,7 +142,9 @@ def test_different_series_are_not_noted(strict):
     fig, axes = plots.new_figure(1, 1)
     x = np.arange(10)
     plots.plot_series(axes[0, 0], {"a": (x, x + 1.0), "b": (x, x + 1.1)})
-    assert [ln.get_label() for ln in axes[0, 0].get_lines()] == ["a", "b"]
+    lines = axes[0, 0].get_lines()
+    assert [ln.get_label() for ln in lines] == ["a", "b"]
+    assert lines[1].get_markerfacecolor() != "none"
 
 
 def test_identical_scaling_and_cost_curves_noted(strict):
@@ -155,6 +158,10 @@ def test_identical_scaling_and_cost_curves_noted(strict):
     a, b = axes[0, 1].get_lines()
     assert b.get_label() == "b (identical to a)"
     assert a.get_marker() != b.get_marker()
+    # the later one is hollow and larger, so the earlier markers show inside it
+    assert b.get_markerfacecolor() == "none" and a.get_markerfacecolor() != "none"
+    assert b.get_markersize() > a.get_markersize()
+    assert len(axes[0, 1].texts) == 2          # sizes written once, not on top of each other
 
 
 # ------------------------------------------------------------------ map limits
