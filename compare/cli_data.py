@@ -19,18 +19,17 @@ from hybrid.data import Dataset
 __all__ = ["register", "simulate_from_args", "cmd_simulate", "cmd_dataset_info",
            "format_info", "summary_line"]
 
-SCENARIOS = ("paper", "scaling")
-
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``simulate`` and ``dataset`` sub-commands to the ``splam`` parser."""
+    from compare.scenarios import scenario_names
     from compare.simulate import SCALING_FAMILIES, TRAJECTORIES
 
     sim = subparsers.add_parser(
         "simulate", help="generate a simulated dataset and save it as .npz",
         description="Generate the paper's section 3 scenario or a scalable scenario and save "
                     "it (compare.io.save_dataset). The same seed gives the same file.")
-    sim.add_argument("--scenario", required=True, choices=SCENARIOS,
+    sim.add_argument("--scenario", required=True, choices=scenario_names(simulated=True),
                      help="paper: the paper's section 3 circle; scaling: the scalable generator")
     sim.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     sim.add_argument("--steps", type=int, default=None,
@@ -42,7 +41,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sim.add_argument("--anchors-unknown", action="store_true",
                      help="do not hand the anchor positions to the methods (estimate them)")
     sim.add_argument("--family", choices=SCALING_FAMILIES, default=None,
-                     help="scaling family: density (fixed domain) or domain (fixed density)")
+                     help="scaling family of compare.simulate.scaling_family")
     sim.add_argument("--size", type=int, default=None,
                      help="number of landmarks M of the scaling scenario (default 1000)")
     sim.add_argument("--trajectory", choices=TRAJECTORIES, default=None,

@@ -1,63 +1,482 @@
-"""``splam compare``, ``splam scale`` and ``splam main``: argument parsing only.
+"""``splam compare``, ``splam scale``, ``splam paper`` and ``splam main``: argument parsing,
+validation and the results folder; the work is done elsewhere.
 
-The work is done by :func:`compare.harness.run_sweep` and
-:func:`compare.report.write_report`; these functions turn arguments into run
-specs, call them and print where the results are.
+The runs are defined by :mod:`compare.experiments`, executed by
+:func:`compare.harness.run_sweep` and reported by :func:`compare.report.write_report`.
+Every argument and every run spec is validated (methods resolve, configs coerce,
+datasets check) before the first run starts, so a typo costs a second, not a sweep.
+
+Exit status (:data:`EXIT_CODES`): 0 every run succeeded; 1 some runs failed,
+timed out or were skipped; 2 usage or validation error (nothing ran); 130
+interrupted (the finished runs are kept and ``--resume`` continues).
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
+import math
+import re
+import shlex
+import shutil
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from compare.harness import DatasetSpec, RunSpec, run_sweep, scaling_specs
+from compare import harness
+from compare.configs import coerce_config, parse_assignments, parse_method_configs
+from compare.experiments import (  # noqa: F401 - re-exported for old imports
+    MAIN_COMPARE,
+    MAIN_QUICK,
+    MAIN_SCALE,
+    PAPER_ESTIMATORS,
+    compare_specs,
+    main_parts,
+    paper_specs,
+)
+from compare.harness import RunSpec, run_sweep, scaling_specs
+from compare.scenarios import SCENARIOS, check_dataset, coerce_dataset_params, resolve_source
 
 __all__ = ["register", "compare_specs", "paper_specs", "cmd_compare", "cmd_scale",
-           "cmd_paper", "cmd_main", "parse_assignments", "print_summary"]
+           "cmd_paper", "cmd_main", "parse_assignments", "print_summary", "exit_status",
+           "validate_specs", "method_configs", "prepare_out", "SweepStopped", "EXIT_OK",
+           "EXIT_RUNS_FAILED", "EXIT_USAGE", "EXIT_INTERRUPTED", "EXIT_CODES", "EXIT_EPILOG"]
 
-REAL = ("victoria", "plaza1", "plaza2")
+EXIT_OK = 0
+EXIT_RUNS_FAILED = 1
+EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
+
+#: exit status -> meaning (shown in ``--help``)
+EXIT_CODES = {
+    EXIT_OK: "every run succeeded",
+    EXIT_RUNS_FAILED: "some runs failed, timed out or were skipped (see the report)",
+    EXIT_USAGE: "usage or validation error (nothing was run)",
+    EXIT_INTERRUPTED: "interrupted (Ctrl-C): finished runs kept, --resume continues",
+}
+EXIT_EPILOG = "exit status:\n" + "\n".join(f"  {k:<4} {v}" for k, v in EXIT_CODES.items())
+
+#: status of a successful run (every other status makes the exit status 1)
+STATUS_OK = "ok"
+
+#: what a sweep writes into its folder (``--force`` deletes these, and only these)
+OUTPUTS = ("runs", ".progress", "figures", "trajectories", "report.md", "results.json",
+           "runs.csv")
+
+#: arguments that define a sweep's runs: ``--resume`` refuses when one of them differs
+#: (the others, e.g. ``--jobs``, ``--budget``, ``--quiet``, may change between attempts)
+IDENTITY = {
+    "compare": ("scenario", "anchors", "methods", "method_config", "param", "seeds",
+                "seed_base", "steps", "record_every"),
+    "scale": ("family", "sizes", "methods", "method_config", "param", "seeds", "seed_base",
+              "steps"),
+    "paper": ("anchors", "estimator", "baselines", "seeds", "seed_base", "steps",
+              "record_every"),
+    "main": ("methods", "quick"),
+}
 
 
-def _value(text: str) -> Any:
-    """A JSON literal (number, true/false/null, list) when it parses, else the string."""
+class SweepStopped(Exception):
+    """The sweep was interrupted; the message is the one line to print (exit status 130)."""
+
+
+# ============================================================================ argument types
+def _int_type(lo: int, what: str) -> Callable[[str], int]:
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        if value < lo:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {value}")
+        return value
+
+    parse.__name__ = what
+    return parse
+
+
+def _float_type(lo: float, strict: bool, what: str) -> Callable[[str], float]:
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        if not math.isfinite(value) or value < lo or (strict and value == lo):
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text}")
+        return value
+
+    parse.__name__ = what
+    return parse
+
+
+def _address(text: str) -> str:
+    if not re.match(r"^[a-z][a-z0-9+]*://\S+$", text):
+        raise argparse.ArgumentTypeError(f"expected a scheduler address like "
+                                         f"tcp://HOST:8786, got {text!r}")
+    return text
+
+
+positive_int = _int_type(1, "an integer >= 1")
+non_negative_int = _int_type(0, "an integer >= 0")
+positive_float = _float_type(0.0, True, "a finite number > 0")
+
+
+# ============================================================================ parser
+def _run_options(p: argparse.ArgumentParser, *, jobs: int, command: str,
+                 figures: bool = True) -> None:
+    p.add_argument("--jobs", type=non_negative_int, default=jobs,
+                   help=f"local worker processes (default {jobs}; 0 runs in this process)")
+    p.add_argument("--scheduler", type=_address, default=None, metavar="ADDR",
+                   help="Dask scheduler address tcp://HOST:PORT (runs the sweep there)")
+    p.add_argument("--out", type=Path, default=None,
+                   help=f"results folder (default results/{command}-<time>); a folder that is "
+                        f"not empty needs --resume or --force")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the sweep recorded in --out: keep its finished runs (ok or "
+                        "failed) and run the rest; refused if the arguments that define the "
+                        "runs differ")
+    p.add_argument("--retry-failed", action="store_true",
+                   help="with --resume, run the recorded failures again")
+    p.add_argument("--force", action="store_true",
+                   help="delete earlier results in --out (runs/, figures/, trajectories/, "
+                        "report.md, results.json, runs.csv) and start again")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    if figures:
+        p.add_argument("--no-figures", action="store_true", help="skip the figures")
+
+
+def _sweep_options(p: argparse.ArgumentParser, command: str) -> None:
+    p.add_argument("--methods", nargs="+", default=None, metavar="METHOD",
+                   help="registry names (see compare.methods) or package.module:Class "
+                        "(default: every method whose module imports)")
+    p.add_argument("--method-config", action="append", default=None,
+                   metavar="METHOD:KEY=VALUE",
+                   help="override a config field of METHOD (repeatable); dotted keys reach "
+                        "nested settings, e.g. hybrid:estimator.gate=false, "
+                        "hybrid:discretisation.map_refine=2; values are parsed by the "
+                        "field's type (booleans true/false, JSON for lists)")
+    p.add_argument("--seeds", type=positive_int, default=1,
+                   help="number of seeds (Monte Carlo runs, default 1)")
+    p.add_argument("--seed-base", type=non_negative_int, default=0,
+                   help="first seed (default 0)")
+    p.add_argument("--steps", type=positive_int, default=None,
+                   help="number of steps per run (>= 1)")
+    p.add_argument("--param", action="append", default=None, metavar="KEY=VALUE",
+                   help="dataset parameter (simulator config field or loader option), "
+                        "parsed by its type")
+    _run_options(p, jobs=1, command=command)
+
+
+def _subparser(subparsers: argparse._SubParsersAction, name: str, **kw: Any
+               ) -> argparse.ArgumentParser:
+    return subparsers.add_parser(name, epilog=EXIT_EPILOG,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter, **kw)
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``compare``, ``scale``, ``paper`` and ``main`` to the ``splam`` parser."""
+    from compare.simulate import SCALING_FAMILIES
+
+    c = _subparser(
+        subparsers, "compare",
+        help="run methods head to head on identical data and write a report",
+        description="Every chosen method on the same data (one dataset per seed); writes "
+                    "report.md, results.json, runs.csv, figures and TUM trajectories.")
+    c.add_argument("--scenario", default="paper",
+                   help=f"{' | '.join(SCENARIOS)} | FILE.npz | package.module:function "
+                        f"(default paper)")
+    c.add_argument("--anchors", type=positive_int, nargs="+", default=None, metavar="K",
+                   help="one dataset per number of anchors K (paper: 1 = the paper, 3)")
+    c.add_argument("--record-every", type=positive_int, default=None,
+                   help="checkpoint interval for landmark estimates (default: ~100 "
+                        "checkpoints)")
+    _sweep_options(c, "compare")
+    c.set_defaults(func=cmd_compare, _parser=c)
+
+    s = _subparser(
+        subparsers, "scale", help="scaling sweep: per-step time and accuracy against map size",
+        description="Every method x size x seed on a scaling family; log-log plots with "
+                    "fitted slopes. A method whose projected run time at a size exceeds "
+                    "--budget is recorded as skipped there (and at larger sizes).")
+    s.add_argument("--family", required=True, choices=tuple(SCALING_FAMILIES),
+                   help="scaling family of compare.simulate.scaling_family")
+    s.add_argument("--sizes", type=positive_int, nargs="+", required=True, metavar="M",
+                   help="numbers of landmarks (>= 1)")
+    s.add_argument("--budget", type=positive_float, default=None, metavar="SECONDS",
+                   help="per-run time budget (> 0; projected from smaller sizes)")
+    _sweep_options(s, "scale")
+    s.set_defaults(func=cmd_scale, _parser=s)
+
+    pp = _subparser(
+        subparsers, "paper",
+        help="the paper's section 3: Figs. 1 (no gate) and 2 (gate), K = 1 and 3",
+        description="The hybrid mapper on the paper's scenario without and with the "
+                    "reliable-sensor gate, for K = 1 (the paper) and K = 3 anchors: map, "
+                    "convergence of each landmark, which converged and when, and the "
+                    "observability diagnostic.")
+    pp.add_argument("--anchors", type=positive_int, nargs="+", default=[1, 3], metavar="K",
+                    help="numbers of anchors (default 1 3)")
+    pp.add_argument("--estimator", default="E1", choices=PAPER_ESTIMATORS,
+                    help="the hybrid's estimator (default E1, as in the paper's section 3)")
+    pp.add_argument("--baselines", nargs="*", default=[], metavar="METHOD",
+                    help="also run these methods on the same data (e.g. discrete_bayes)")
+    pp.add_argument("--seeds", type=positive_int, default=1, help="number of seeds")
+    pp.add_argument("--seed-base", type=non_negative_int, default=0,
+                    help="first seed (default 0)")
+    pp.add_argument("--steps", type=positive_int, default=None,
+                    help="number of steps (>= 1; default: the scenario's 4 laps)")
+    pp.add_argument("--record-every", type=positive_int, default=None,
+                    help="checkpoint interval (default: ~100 checkpoints)")
+    _run_options(pp, jobs=2, command="paper", figures=False)
+    pp.set_defaults(func=cmd_paper, _parser=pp)
+
+    m = _subparser(
+        subparsers, "main",
+        help="the README main job: compare on the paper scenario + a small scaling sweep",
+        description="splam compare on the paper scenario (K = 1 and K = 3, 2 seeds, every "
+                    "available method) and a small density scaling sweep in a 30 m square "
+                    "(M = 100, 300, 1000; 200 steps; 2 seeds; budget 120 s per run); prints "
+                    "where the reports are (<out>/compare and <out>/scale).")
+    m.add_argument("--methods", nargs="+", default=None, metavar="METHOD")
+    m.add_argument("--quick", action="store_true",
+                   help="a much smaller configuration (smoke test)")
+    _run_options(m, jobs=2, command="main")
+    m.set_defaults(func=cmd_main, _parser=m)
+
+
+# ============================================================================ validation
+def _resolve(method: str) -> type:
     try:
-        return json.loads(text)
-    except ValueError:
-        return text
+        return harness.resolve_method(method)
+    except KeyError as exc:
+        raise ValueError(f"--methods: {exc.args[0] if exc.args else exc}") from None
+    except (ImportError, AttributeError, TypeError, ValueError) as exc:
+        raise ValueError(f"--methods: cannot use {method!r}: {type(exc).__name__}: "
+                         f"{exc}") from None
 
 
-def parse_assignments(items: Sequence[str] | None, what: str) -> dict[str, Any]:
-    """``["a=1", "b=true"]`` -> ``{"a": 1, "b": True}`` (values as JSON literals)."""
-    out: dict[str, Any] = {}
-    for item in items or ():
-        key, sep, val = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"{what} expects KEY=VALUE, got {item!r}")
-        out[key.strip()] = _value(val.strip())
-    return out
-
-
-def _method_configs(items: Sequence[str] | None) -> dict[str, dict[str, Any]]:
-    """``["hybrid:gate=false", ...]`` -> ``{"hybrid": {"gate": False}}``."""
-    out: dict[str, dict[str, Any]] = {}
-    for item in items or ():
-        meth, sep, rest = item.rpartition(":")
-        if not sep or not meth:
-            raise ValueError(f"--method-config expects METHOD:KEY=VALUE, got {item!r}")
-        out.setdefault(meth, {}).update(parse_assignments([rest], "--method-config"))
-    return out
-
-
-def _default_methods() -> list[str]:
+def _methods(names: Sequence[str] | None) -> list[str]:
     from compare.methods import available_methods
 
-    return available_methods()
+    methods = list(names) if names else available_methods()
+    dup = sorted({m for m in methods if methods.count(m) > 1})
+    if dup:
+        raise ValueError(f"--methods: {', '.join(dup)} given more than once")
+    for m in methods:
+        _resolve(m)
+    return methods
+
+
+def method_configs(items: Iterable[str] | None, methods: Sequence[str]
+                   ) -> dict[str, dict[str, Any]]:
+    """Parse and check ``--method-config`` items against the methods of the sweep.
+
+    Returns
+    -------
+    dict
+        ``{method: nested typed overrides}`` (see :func:`compare.configs.coerce_config`).
+
+    Raises
+    ------
+    ValueError
+        A malformed item, a method that is not in ``methods``, an unknown key (listing
+        the method's valid dotted keys), a value of the wrong type, or a config the
+        method's dataclass rejects.
+    """
+    out: dict[str, dict[str, Any]] = {}
+    for method, raw in parse_method_configs(items).items():
+        if method not in methods:
+            raise ValueError(f"--method-config names method {method!r}, which is not among "
+                             f"the methods of this sweep ({', '.join(methods)})")
+        cls = _resolve(method)
+        cfg = coerce_config(cls, raw, owner=f"--method-config {method}")
+        _build(cls, method, cfg)
+        out[method] = cfg
+    return out
+
+
+def _build(cls: type, method: str, cfg: Mapping[str, Any]) -> None:
+    try:
+        harness.build_config(cls, dict(cfg))
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"config of method {method!r} {dict(cfg)}: {exc}") from None
+
+
+def validate_specs(specs: Sequence[RunSpec]) -> None:
+    """Check every run of a sweep without running any: methods resolve, configs coerce and
+    build, datasets check (:func:`compare.scenarios.check_dataset`, no data is built).
+
+    Raises
+    ------
+    ValueError
+        The first problem found, naming the method or dataset.
+    """
+    classes = {m: _resolve(m) for m in dict.fromkeys(s.method for s in specs)}
+    seen: set[str] = set()
+    for s in specs:
+        key = json.dumps([s.method, s.config], sort_keys=True, default=str)
+        if key not in seen:
+            seen.add(key)
+            cfg = coerce_config(classes[s.method], dict(s.config),
+                                owner=f"config of method {s.method!r}")
+            _build(classes[s.method], s.method, cfg)
+    for d in dict.fromkeys(s.dataset for s in specs):
+        check_dataset(d.source, d.param_dict, d.steps)
+
+
+def _params(args: argparse.Namespace, source: str, *, reserved: Mapping[str, str]
+            ) -> dict[str, Any]:
+    raw = parse_assignments(args.param, "--param")
+    for key, option in reserved.items():
+        if key in raw:
+            raise ValueError(f"--param {key}=... conflicts with {option}; use {option}")
+    return coerce_dataset_params(source, raw)
+
+
+def _seeds(args: argparse.Namespace) -> list[int]:
+    return list(range(args.seed_base, args.seed_base + args.seeds))
+
+
+# ============================================================================ results folder
+def _jsonable(x: Any) -> Any:
+    return json.loads(json.dumps(x, default=str))
+
+
+def _flag(key: str) -> str:
+    return "--" + key.replace("_", "-")
+
+
+def _differences(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
+    out = []
+    for k in dict.fromkeys([*new, *old]):
+        a, b = old.get(k), new.get(k)
+        if a != b:
+            out.append(f"{_flag(k)}: {json.dumps(a)} in the folder, {json.dumps(b)} now")
+    return out
+
+
+def _schema_version() -> int:
+    from compare.report import SCHEMA_VERSION
+
+    return int(SCHEMA_VERSION)
+
+
+def _clear(out: Path) -> None:
+    for name in OUTPUTS:
+        p = out / name
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        elif p.exists() or p.is_symlink():
+            p.unlink()
+
+
+def _check_resume(out: Path, config: Mapping[str, Any]) -> None:
+    rj = out / "results.json"
+    if not rj.is_file():
+        if (out / "runs").is_dir() and any((out / "runs").iterdir()):
+            raise ValueError(f"--resume: {out} has runs but no results.json, so the arguments "
+                             f"that made them are unknown; use another --out, or --force to "
+                             f"start again")
+        return
+    try:
+        data = json.loads(rj.read_text())
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"--resume: cannot read {rj}: {exc}") from None
+    current = _schema_version()
+    found = data.get("schema_version") if isinstance(data, dict) else None
+    if found != current:
+        what = "no schema version" if found is None else f"schema version {found}"
+        raise ValueError(f"--resume: {rj} has {what}, this splam writes schema version "
+                         f"{current}: results of another splam version cannot be resumed; use "
+                         f"another --out, or --force to delete them and start again")
+    stored = (data.get("config") or {}).get("arguments")
+    if not isinstance(stored, dict):
+        raise ValueError(f"--resume: {rj} records no sweep arguments; use another --out, or "
+                         f"--force to start again")
+    if stored.get("command") != config["arguments"].get("command"):
+        raise ValueError(f"--resume: {out} holds a 'splam {stored.get('command')}' sweep, not "
+                         f"'splam {config['arguments'].get('command')}'")
+    diff = _differences(stored, _jsonable(config["arguments"]))
+    if diff:
+        raise ValueError(f"--resume: the arguments differ from the sweep in {out}: "
+                         f"{'; '.join(diff)}. Resume with the same arguments, or use another "
+                         f"--out (or --force to start again)")
+
+
+def prepare_out(out: Path, args: argparse.Namespace, config: Mapping[str, Any]) -> None:
+    """Apply the ``--out`` reuse rules (before the first run).
+
+    An absent or empty folder is used as is. A folder that is not empty needs
+    ``--resume`` (its ``results.json`` must have the current schema version and the
+    same run-defining arguments, :data:`IDENTITY`) or ``--force`` (which deletes the
+    earlier outputs, :data:`OUTPUTS`, and nothing else).
+
+    Raises
+    ------
+    ValueError
+        The folder is a file, is not empty without ``--resume``/``--force``, or holds a
+        sweep that ``--resume`` cannot continue (saying what differs).
+    """
+    if getattr(args, "resume", False) and getattr(args, "force", False):
+        raise ValueError("--resume and --force exclude each other (continue the sweep in "
+                         "--out, or delete it and start again)")
+    if getattr(args, "retry_failed", False) and not getattr(args, "resume", False):
+        raise ValueError("--retry-failed needs --resume")
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} exists and is not a folder")
+    if not out.is_dir() or not any(out.iterdir()):
+        return
+    if getattr(args, "force", False):
+        _clear(out)
+        return
+    if not getattr(args, "resume", False):
+        n = len(list((out / "runs").iterdir())) if (out / "runs").is_dir() else 0
+        what = f"it holds {n} run(s) of an earlier sweep" if n else "it is not empty"
+        raise ValueError(f"--out {out}: {what}; pass --resume to continue that sweep, --force "
+                         f"to delete its results and start again, or choose another folder")
+    _check_resume(out, config)
+
+
+def _command_line(args: argparse.Namespace, *, out: Path | None = None,
+                  resume: bool = False) -> str:
+    """The ``splam`` command line of ``args`` (optionally with ``--out`` and ``--resume``)."""
+    parser: argparse.ArgumentParser | None = getattr(args, "_parser", None)
+    argv = ["splam", args.command]
+    for action in (parser._actions if parser is not None else []):
+        if not action.option_strings or action.dest in ("help", "out", "resume", "force"):
+            continue
+        value = getattr(args, action.dest, action.default)
+        if value == action.default or value is None:
+            continue
+        flag = max(action.option_strings, key=len)
+        if isinstance(action, argparse._StoreTrueAction):
+            argv.append(flag)
+        elif isinstance(action, argparse._AppendAction):
+            for v in value:
+                argv += [flag, str(v)]
+        elif isinstance(value, list | tuple):
+            argv += [flag, *map(str, value)]
+        else:
+            argv += [flag, str(value)]
+    if out is not None:
+        argv += ["--out", str(out)]
+    elif getattr(args, "out", None) is not None:
+        argv += ["--out", str(args.out)]
+    if resume or getattr(args, "resume", False):
+        argv.append("--resume")
+    return shlex.join(argv)
+
+
+def _config(args: argparse.Namespace, command: str, **resolved: Any) -> dict[str, Any]:
+    """What ``results.json`` records: the command line, the run-defining ``arguments``
+    (:data:`IDENTITY`, with methods, configs and parameters resolved) and the other options."""
+    values = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()
+              if k != "func" and not k.startswith("_")}
+    values.update(resolved)
+    ident = {"command": command, **{k: values.get(k) for k in IDENTITY[command]}}
+    return {**values, "command": _command_line(args), "arguments": _jsonable(ident)}
 
 
 def _out_dir(args: argparse.Namespace, command: str) -> Path:
@@ -66,73 +485,10 @@ def _out_dir(args: argparse.Namespace, command: str) -> Path:
     return Path("results") / f"{command}-{time.strftime('%Y%m%d-%H%M%S')}"
 
 
-def _seeds(args: argparse.Namespace) -> list[int]:
-    if args.seeds < 1:
-        raise ValueError(f"--seeds must be at least 1, got {args.seeds}")
-    return list(range(args.seed_base, args.seed_base + args.seeds))
-
-
-def compare_specs(scenario: str, methods: Sequence[str], seeds: Sequence[int], *,
-                  steps: int | None = None, anchors: Sequence[int] | None = None,
-                  params: dict[str, Any] | None = None,
-                  method_config: dict[str, dict[str, Any]] | None = None,
-                  record_every: int | None = None) -> list[RunSpec]:
-    """Run specs of a head-to-head comparison: every method x dataset x seed.
-
-    Parameters
-    ----------
-    scenario : str
-        ``paper``, ``victoria``, ``plaza1``, ``plaza2``, a saved ``.npz`` file or
-        ``package.module:function`` (a dataset factory).
-    anchors : sequence of int, optional
-        Paper scenario: one dataset per number of anchors K.
-    steps : int, optional
-        Number of steps (the paper generator makes that many; other data are cut).
-    """
-    params = dict(params or {})
-    method_config = method_config or {}
-    datasets: list[DatasetSpec] = []
-    for seed in seeds:
-        if scenario == "paper":
-            for k in (anchors or [None]):
-                p = dict(params)
-                if k is not None:
-                    p["n_anchors"] = int(k)
-                if steps is not None:
-                    p["n_steps"] = int(steps)
-                datasets.append(DatasetSpec.make("paper", seed=seed, **p))
-        else:
-            if anchors:
-                raise ValueError("--anchors only applies to --scenario paper")
-            datasets.append(DatasetSpec.make(scenario, seed=seed, steps=steps, **params))
-    return [RunSpec(method=m, dataset=d, seed=d.seed, config=method_config.get(m, {}),
-                    record_every=record_every)
-            for d in datasets for m in methods]
-
-
-def paper_specs(seeds: Sequence[int], *, anchors: Sequence[int] = (1, 3),
-                steps: int | None = None, estimator: str = "E1",
-                baselines: Sequence[str] = (), record_every: int | None = None
-                ) -> list[RunSpec]:
-    """Run specs of ``splam paper``: the hybrid mapper without and with the reliable-sensor
-    gate (the paper's Figs. 1 and 2) on the paper scenario for each K, plus optional
-    baselines on the same data."""
-    from compare.report import PAPER_LABELS
-
-    out = []
-    for seed in seeds:
-        for k in anchors:
-            p: dict[str, Any] = {"n_anchors": int(k)}
-            if steps is not None:
-                p["n_steps"] = int(steps)
-            ds = DatasetSpec.make("paper", seed=seed, **p)
-            for gate in (False, True):
-                out.append(RunSpec("hybrid", ds, seed=seed, label=PAPER_LABELS[gate],
-                                   config={"estimator": {"gate": gate, "estimator": estimator}},
-                                   record_every=record_every))
-            out.extend(RunSpec(m, ds, seed=seed, record_every=record_every)
-                       for m in baselines)
-    return out
+# ============================================================================ running
+def exit_status(results: Iterable[Any]) -> int:
+    """0 when every run's status is ``"ok"``, else 1 (failed, timeout, skipped)."""
+    return EXIT_OK if all(r.status == STATUS_OK for r in results) else EXIT_RUNS_FAILED
 
 
 def print_summary(results, out: Path, *, stream=None) -> None:
@@ -151,213 +507,148 @@ def print_summary(results, out: Path, *, stream=None) -> None:
         lm = f("lm_rmse") if m.get("has_truth", True) else f("ref_lm_rmse")
         print(f"{r.spec.display[:22]:<22} {r.spec.dataset.label()[:34]:<34} {r.spec.seed:>4} "
               f"{r.status:<7} {lm} {f('ate_rmse')} {f('step_median_us'):>11}", file=stream)
-    n_bad = sum(r.status != "ok" for r in results)
+    n_bad = sum(r.status != STATUS_OK for r in results)
     if n_bad:
-        print(f"{n_bad} run(s) failed or were skipped: see the report", file=stream)
+        print(f"{n_bad} run(s) failed, timed out or were skipped (exit status "
+              f"{EXIT_RUNS_FAILED}): see the report", file=stream)
     print(f"report: {out / 'report.md'}", file=stream)
 
 
-def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--methods", nargs="+", default=None, metavar="METHOD",
-                   help="registry names (see compare.methods) or package.module:Class "
-                        "(default: every method whose module imports)")
-    p.add_argument("--method-config", action="append", default=None, metavar="M:KEY=VALUE",
-                   help="override a config field of method M (repeatable), e.g. "
-                        "hybrid:gate=false")
-    p.add_argument("--seeds", type=int, default=1, help="number of seeds (Monte Carlo runs)")
-    p.add_argument("--seed-base", type=int, default=0, help="first seed (default 0)")
-    p.add_argument("--steps", type=int, default=None, help="number of steps per run")
-    p.add_argument("--param", action="append", default=None, metavar="KEY=VALUE",
-                   help="dataset parameter (simulator config field or loader option)")
-    p.add_argument("--jobs", type=int, default=1,
-                   help="local worker processes (default 1; 0 runs in this process)")
-    p.add_argument("--scheduler", default=None, metavar="ADDR",
-                   help="Dask scheduler address tcp://HOST:PORT (runs the sweep there)")
-    p.add_argument("--out", type=Path, default=None,
-                   help="results folder (default results/<command>-<time>)")
-    p.add_argument("--resume", action="store_true",
-                   help="keep runs already recorded in --out (ok or failed) and run the rest")
-    p.add_argument("--retry-failed", action="store_true",
-                   help="with --resume, run the recorded failures again")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
-    p.add_argument("--no-figures", action="store_true", help="skip the figures")
+def _finished(exc: BaseException, specs: Sequence[RunSpec], out: Path) -> list:
+    results = getattr(exc, "results", None)
+    if results is not None:
+        return list(results)
+    try:  # a plain KeyboardInterrupt: what the harness wrote before it
+        recorded = harness.load_results(out)
+    except Exception:  # noqa: BLE001 - nothing readable: nothing finished
+        return []
+    return [recorded[s.run_id] for s in specs if s.run_id in recorded]
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add ``compare``, ``scale`` and ``main`` to the ``splam`` parser."""
-    c = subparsers.add_parser(
-        "compare", help="run methods head to head on identical data and write a report",
-        description="Every chosen method on the same data (one dataset per seed); writes "
-                    "report.md, results.json, runs.csv, figures and TUM trajectories.")
-    c.add_argument("--scenario", default="paper",
-                   help="paper | victoria | plaza1 | plaza2 | FILE.npz | package.module:function"
-                        " (default paper)")
-    c.add_argument("--anchors", type=int, nargs="+", default=None, metavar="K",
-                   help="paper scenario: number(s) of anchors, 1 (the paper) and/or 3")
-    c.add_argument("--record-every", type=int, default=None,
-                   help="checkpoint interval for landmark estimates (default: ~100 "
-                        "checkpoints)")
-    _common(c)
-    c.set_defaults(func=cmd_compare)
+def _stopped(exc: BaseException, specs: Sequence[RunSpec], out: Path,
+             config: Mapping[str, Any], title: str, resume_cmd: str) -> SweepStopped:
+    from compare.report import write_report
 
-    s = subparsers.add_parser(
-        "scale", help="scaling sweep: per-step time and accuracy against map size",
-        description="Every method x size x seed on a scaling family; log-log plots with "
-                    "fitted slopes. A method whose projected run time at a size exceeds "
-                    "--budget is recorded as skipped there (and at larger sizes).")
-    s.add_argument("--family", required=True, choices=("density", "domain"),
-                   help="density: fixed domain, growing density; domain: constant density "
-                        "in a growing domain")
-    s.add_argument("--sizes", type=int, nargs="+", required=True, metavar="M",
-                   help="numbers of landmarks")
-    s.add_argument("--budget", type=float, default=None, metavar="SECONDS",
-                   help="per-run time budget (projected from smaller sizes)")
-    s.add_argument("--prior-slope", type=float, default=2.0,
-                   help="growth exponent assumed after a single measured size (default 2)")
-    _common(s)
-    s.set_defaults(func=cmd_scale)
-
-    pp = subparsers.add_parser(
-        "paper", help="the paper's section 3: Figs. 1 (no gate) and 2 (gate), K = 1 and 3",
-        description="The hybrid mapper on the paper's scenario without and with the "
-                    "reliable-sensor gate, for K = 1 (the paper) and K = 3 anchors: map, "
-                    "convergence of each landmark, which converged and when, and the "
-                    "observability diagnostic.")
-    pp.add_argument("--anchors", type=int, nargs="+", default=[1, 3], metavar="K",
-                    help="numbers of anchors (default 1 3)")
-    pp.add_argument("--estimator", default="E1", choices=("E1", "E2", "E2_printed", "E2_lsq"),
-                    help="the hybrid's estimator (default E1, as in the paper's section 3)")
-    pp.add_argument("--baselines", nargs="*", default=[], metavar="METHOD",
-                    help="also run these methods on the same data (e.g. discrete_bayes)")
-    pp.add_argument("--seeds", type=int, default=1, help="number of seeds")
-    pp.add_argument("--seed-base", type=int, default=0, help="first seed (default 0)")
-    pp.add_argument("--steps", type=int, default=None,
-                    help="number of steps (default: the scenario's 4 laps)")
-    pp.add_argument("--record-every", type=int, default=None,
-                    help="checkpoint interval (default: ~100 checkpoints)")
-    pp.add_argument("--jobs", type=int, default=2, help="local worker processes (default 2)")
-    pp.add_argument("--scheduler", default=None, metavar="ADDR", help="Dask scheduler")
-    pp.add_argument("--out", type=Path, default=None,
-                    help="results folder (default results/paper-<time>)")
-    pp.add_argument("--resume", action="store_true", help="keep runs already in --out")
-    pp.add_argument("--quiet", action="store_true", help="no progress bars")
-    pp.set_defaults(func=cmd_paper)
-
-    m = subparsers.add_parser(
-        "main", help="the README main job: compare on the paper scenario + a small scaling "
-                     "sweep",
-        description="splam compare on the paper scenario (K = 1 and K = 3, 2 seeds, every "
-                    "available method) and a small density scaling sweep in a 30 m square "
-                    "(M = 100, 300, 1000; 200 steps; 2 seeds; budget 120 s per run); prints "
-                    "where the reports are.")
-    m.add_argument("--out", type=Path, default=None,
-                   help="results folder (default results/main-<time>)")
-    m.add_argument("--jobs", type=int, default=2, help="local worker processes (default 2)")
-    m.add_argument("--methods", nargs="+", default=None, metavar="METHOD")
-    m.add_argument("--quick", action="store_true",
-                   help="a much smaller configuration (smoke test)")
-    m.add_argument("--quiet", action="store_true", help="no progress bars")
-    m.set_defaults(func=cmd_main)
+    done = _finished(exc, specs, out)
+    if done:
+        try:  # tables only: quick, and the resumed sweep draws the figures
+            write_report(out, done, config, title=f"{title} (interrupted)", figures=False)
+            where = f"report of those: {out / 'report.md'}"
+        except KeyboardInterrupt:
+            where = "report not written"
+    else:
+        where = "no report"
+    return SweepStopped(f"interrupted: {len(done)} of {len(specs)} run(s) finished and kept "
+                        f"in {out}; {where}; continue with: {resume_cmd}")
 
 
-def _sweep_and_report(specs, out: Path, args, config: dict, title: str,
-                      paper: bool = False) -> int:
+def _sweep(specs: Sequence[RunSpec], out: Path, args: argparse.Namespace,
+           config: Mapping[str, Any], title: str, resume_cmd: str, *, paper: bool = False,
+           budget: float | None = None) -> list:
     from compare.report import FIGURE_KINDS, paper_sections, write_report
 
-    results = run_sweep(specs, out, jobs=args.jobs, scheduler=getattr(args, "scheduler", None),
-                        resume=getattr(args, "resume", False),
-                        retry_failed=getattr(args, "retry_failed", False), quiet=args.quiet,
-                        budget=getattr(args, "budget", None),
-                        prior_slope=getattr(args, "prior_slope", 2.0), sweep_config=config)
+    interrupted = getattr(harness, "SweepInterrupted", KeyboardInterrupt)
+    try:
+        results = run_sweep(specs, out, jobs=args.jobs, scheduler=args.scheduler,
+                            resume=args.resume, retry_failed=getattr(args, "retry_failed", False),
+                            quiet=args.quiet, budget=budget, sweep_config=config)
+    except (interrupted, KeyboardInterrupt) as exc:
+        raise _stopped(exc, specs, out, config, title, resume_cmd) from None
     write_report(out, results, config, title=title,
                  figures=not getattr(args, "no_figures", False),
                  preamble=paper_sections(out, results) if paper else None,
                  # the paper's figures already show the map and the convergence curves
                  figure_kinds=("error_vs_time", "step_times") if paper else FIGURE_KINDS)
     print_summary(results, out)
-    return 0
+    return results
 
 
-def _config(args: argparse.Namespace, command: str) -> dict[str, Any]:
-    d = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()
-         if k != "func"}
-    d["command"] = "splam " + " ".join(sys.argv[1:]) if sys.argv[1:2] == [command] \
-        else f"splam {command}"
-    return d
+def _run(specs: list[RunSpec], args: argparse.Namespace, command: str, config: dict,
+         title: str, **kw: Any) -> int:
+    if not specs:
+        raise ValueError("the arguments define no runs")
+    validate_specs(specs)
+    out = _out_dir(args, command)
+    prepare_out(out, args, config)
+    results = _sweep(specs, out, args, config, title, _command_line(args, out=out, resume=True),
+                     **kw)
+    return exit_status(results)
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    """``splam compare``."""
-    methods = args.methods or _default_methods()
+    """``splam compare``: validate everything, run the sweep, write the report."""
+    resolve_source(args.scenario)
+    methods = _methods(args.methods)
+    mc = method_configs(args.method_config, methods)
+    sc = resolve_source(args.scenario)
+    reserved = {}
+    if args.steps is not None and sc.steps_param:
+        reserved[sc.steps_param] = "--steps"
+    if args.anchors and sc.anchors_param:
+        reserved[sc.anchors_param] = "--anchors"
+    params = _params(args, args.scenario, reserved=reserved)
     specs = compare_specs(args.scenario, methods, _seeds(args), steps=args.steps,
-                          anchors=args.anchors, params=parse_assignments(args.param, "--param"),
-                          method_config=_method_configs(args.method_config),
+                          anchors=args.anchors, params=params, method_config=mc,
                           record_every=args.record_every)
-    out = _out_dir(args, "compare")
-    return _sweep_and_report(specs, out, args, _config(args, "compare"),
-                             title=f"splam compare: {args.scenario}")
+    config = _config(args, "compare", methods=methods, method_config=mc, param=params)
+    return _run(specs, args, "compare", config, f"splam compare: {args.scenario}")
 
 
 def cmd_scale(args: argparse.Namespace) -> int:
-    """``splam scale``."""
-    methods = args.methods or _default_methods()
+    """``splam scale``: validate everything, run the sweep, write the report."""
+    methods = _methods(args.methods)
+    mc = method_configs(args.method_config, methods)
+    reserved = {"family": "--family", "size": "--sizes", "n_landmarks": "--sizes"}
+    if args.steps is not None:
+        reserved["n_steps"] = "--steps"
+    raw = parse_assignments(args.param, "--param")
+    for key, option in reserved.items():
+        if key in raw:
+            raise ValueError(f"--param {key}=... conflicts with {option}; use {option}")
+    typed = coerce_dataset_params("scaling", {"family": args.family, "size": 1, **raw})
+    overrides = {k: v for k, v in typed.items() if k not in ("family", "size")}
     specs = scaling_specs(methods, args.family, args.sizes, _seeds(args), steps=args.steps,
-                          overrides=parse_assignments(args.param, "--param"))
-    mc = _method_configs(args.method_config)
-    if mc:
-        specs = [dataclasses.replace(s, config=mc.get(s.method, {})) for s in specs]
-    out = _out_dir(args, "scale")
-    return _sweep_and_report(specs, out, args, _config(args, "scale"),
-                             title=f"splam scale: family {args.family}")
+                          overrides=overrides)
+    specs = [RunSpec(s.method, s.dataset, seed=s.seed, config=mc.get(s.method, {}))
+             for s in specs]
+    config = _config(args, "scale", methods=methods, method_config=mc, param=overrides)
+    return _run(specs, args, "scale", config, f"splam scale: family {args.family}",
+                budget=args.budget)
 
 
 def cmd_paper(args: argparse.Namespace) -> int:
-    """``splam paper``."""
+    """``splam paper``: validate everything, run the sweep, write the report."""
+    baselines = _methods(args.baselines) if args.baselines else []
     specs = paper_specs(_seeds(args), anchors=args.anchors, steps=args.steps,
-                        estimator=args.estimator, baselines=args.baselines,
+                        estimator=args.estimator, baselines=baselines,
                         record_every=args.record_every)
-    out = _out_dir(args, "paper")
-    return _sweep_and_report(specs, out, args, _config(args, "paper"),
-                             title="splam paper: the paper's section 3", paper=True)
-
-
-#: The main job's settings (a few minutes on 2 cores with every method).
-MAIN_COMPARE = {"anchors": [1, 3], "seeds": 2}
-MAIN_SCALE = {"family": "density", "sizes": [100, 300, 1000], "seeds": 2, "steps": 200,
-              "budget": 120.0, "prior_slope": 1.0, "side": 30.0}
-MAIN_QUICK = {"compare_steps": 150, "anchors": [3], "seeds": 1, "sizes": [50, 100],
-              "scale_steps": 60, "budget": 20.0}
+    config = _config(args, "paper", baselines=baselines)
+    return _run(specs, args, "paper", config, "splam paper: the paper's section 3", paper=True)
 
 
 def cmd_main(args: argparse.Namespace) -> int:
-    """``splam main``: the paper-scenario comparison and a small scaling sweep."""
-    base = Path(args.out) if args.out is not None else \
-        Path("results") / f"main-{time.strftime('%Y%m%d-%H%M%S')}"
-    methods = args.methods or _default_methods()
-    q = MAIN_QUICK if args.quick else None
-    ns = argparse.Namespace(jobs=args.jobs, scheduler=None, resume=False, quiet=args.quiet,
-                            budget=None, prior_slope=2.0, no_figures=False)
-    specs = compare_specs("paper", methods,
-                          list(range(q["seeds"] if q else MAIN_COMPARE["seeds"])),
-                          steps=q["compare_steps"] if q else None,
-                          anchors=q["anchors"] if q else MAIN_COMPARE["anchors"])
-    cfg = {"command": "splam main" + (" --quick" if q else ""), "part": "compare",
-           "methods": methods, **(q or MAIN_COMPARE)}
-    _sweep_and_report(specs, base / "compare", ns, cfg, title="splam main: paper scenario")
-    sc = dict(MAIN_SCALE)
-    if q:
-        sc.update(sizes=q["sizes"], seeds=q["seeds"], steps=q["scale_steps"], budget=q["budget"])
-    ns.budget = sc["budget"]
-    # density family: the landmarks seen per step grow linearly with M, so a method whose
-    # per-step cost is linear in them grows with slope 1 (measured slopes replace it after
-    # the second size)
-    ns.prior_slope = sc["prior_slope"]
-    # a 30 m square that 200 lawnmower steps cover: every landmark enters the map, so the
-    # full-Bayesian methods' cost shows its growth with M
-    specs = scaling_specs(methods, sc["family"], sc["sizes"], list(range(sc["seeds"])),
-                          steps=sc["steps"], overrides={"side": sc["side"]})
-    cfg = {"command": cfg["command"], "part": "scale", "methods": methods, **sc}
-    _sweep_and_report(specs, base / "scale", ns, cfg,
-                      title=f"splam main: scaling family {sc['family']}")
+    """``splam main``: the paper-scenario comparison and a small scaling sweep
+    (``<out>/compare`` and ``<out>/scale``)."""
+    base = _out_dir(args, "main")
+    methods = _methods(args.methods)
+    parts = main_parts(methods, quick=args.quick)
+    config = _config(args, "main", methods=methods)
+    for part in parts:
+        validate_specs(part.specs)
+    if base.exists() and not base.is_dir():
+        raise ValueError(f"--out {base} exists and is not a folder")
+    if base.is_dir() and not args.resume and not args.force and any(base.iterdir()):
+        raise ValueError(f"--out {base} is not empty; pass --resume to continue the main job "
+                         f"recorded there, --force to delete its results and start again, or "
+                         f"choose another folder")
+    cfgs = {p.name: {**config, **p.settings} for p in parts}
+    for part in parts:
+        prepare_out(base / part.name, args, cfgs[part.name])
+    resume_cmd = _command_line(args, out=base, resume=True)
+    status = EXIT_OK
+    for part in parts:
+        results = _sweep(part.specs, base / part.name, args, cfgs[part.name], part.title,
+                         resume_cmd, budget=part.budget)
+        status = max(status, exit_status(results))
     print(f"main job done: {base / 'compare' / 'report.md'} and {base / 'scale' / 'report.md'}")
-    return 0
+    return status

@@ -82,12 +82,12 @@ def test_simulate_paper_defaults_and_anchors(tmp_path, capsys):
 
 def test_simulate_scaling_family(tmp_path, capsys):
     out = tmp_path / "s.npz"
-    rc, text, _ = _run(["simulate", "--scenario", "scaling", "--family", "domain", "--size",
+    rc, text, _ = _run(["simulate", "--scenario", "scaling", "--family", "domain_k9", "--size",
                         2000, "--trajectory", "circle", "--steps", 200, "--seed", 7, "-o", out],
                        capsys)
     assert rc == 0
     ds = load_dataset(out)
-    ref = sim.scaling_scenario(sim.scaling_family("domain", 2000, trajectory="circle",
+    ref = sim.scaling_scenario(sim.scaling_family("domain_k9", 2000, trajectory="circle",
                                                   n_steps=200, anchors_known=True),
                                rng=np.random.default_rng(7))
     _assert_same(ds, ref)
@@ -104,7 +104,7 @@ def test_simulate_scaling_plain(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("argv, match", [
-    (["--scenario", "paper", "--family", "domain"], "--family only applies"),
+    (["--scenario", "paper", "--family", "density"], "--family only applies"),
     (["--scenario", "paper", "--trajectory", "circle"], "--trajectory only applies"),
     (["--scenario", "paper", "--anchors", 2], "n_anchors"),
     (["--scenario", "paper", "--steps", 0], "--steps"),

@@ -1,0 +1,193 @@
+"""Experiment definitions: which runs a comparison, the paper reproduction and the main
+job consist of, as lists of :class:`compare.harness.RunSpec`.
+
+No argument parsing and no I/O here: :mod:`compare.cli_harness` turns command
+lines into calls of these functions, :func:`compare.harness.run_sweep` runs the
+specs and :func:`compare.report.write_report` reports them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from compare.harness import DatasetSpec, RunSpec, scaling_specs
+from compare.scenarios import SCENARIOS, resolve_source
+
+__all__ = ["compare_specs", "paper_specs", "scaling_specs", "MainPart", "main_parts",
+           "MAIN_COMPARE", "MAIN_SCALE", "MAIN_QUICK", "PAPER_ESTIMATORS"]
+
+#: The hybrid estimators ``splam paper --estimator`` offers.
+PAPER_ESTIMATORS = ("E1", "E2", "E2_printed", "E2_lsq")
+
+
+def compare_specs(scenario: str, methods: Sequence[str], seeds: Sequence[int], *,
+                  steps: int | None = None, anchors: Sequence[int] | None = None,
+                  params: Mapping[str, Any] | None = None,
+                  method_config: Mapping[str, Mapping[str, Any]] | None = None,
+                  record_every: int | None = None) -> list[RunSpec]:
+    """Run specs of a head-to-head comparison: every method x dataset x seed.
+
+    Parameters
+    ----------
+    scenario : str
+        A name of :data:`compare.scenarios.SCENARIOS` (``paper``, ``scaling``,
+        ``victoria``, ``plaza1``, ``plaza2``), a saved ``.npz`` file or
+        ``package.module:function`` (a dataset factory).
+    methods : sequence of str
+        Method names (:data:`compare.methods.METHODS`) or ``package.module:Class``.
+    seeds : sequence of int
+        One dataset per seed (its Monte Carlo runs); the mapper gets the same seed.
+    steps : int, optional
+        Number of steps: the simulators generate that many, other data are cut.
+    anchors : sequence of int, optional
+        One dataset per number of anchors K (scenarios with an anchor-count
+        parameter only: ``paper``, ``scaling``, ``victoria``).
+    params : mapping, optional
+        Dataset parameters (typed; see :func:`compare.scenarios.coerce_dataset_params`).
+    method_config : mapping of method to dict, optional
+        Config overrides per method (nested dicts, see :func:`compare.configs.coerce_config`).
+    record_every : int, optional
+        Checkpoint interval of the landmark estimates.
+
+    Returns
+    -------
+    list of RunSpec
+        Dataset-major: every method on the first dataset, then the next.
+
+    Raises
+    ------
+    ValueError
+        ``anchors`` for a scenario without an anchor-count parameter.
+    """
+    sc = resolve_source(scenario)
+    params = dict(params or {})
+    method_config = method_config or {}
+    if anchors and sc.anchors_param is None:
+        with_k = [n for n, s in SCENARIOS.items() if s.anchors_param is not None]
+        raise ValueError(f"--anchors only applies to scenarios with an anchor-count parameter "
+                         f"({', '.join(with_k)}), not {scenario!r}")
+    datasets: list[DatasetSpec] = []
+    for seed in seeds:
+        for k in (anchors or [None]):
+            p = dict(params)
+            if k is not None:
+                p[sc.anchors_param] = int(k)
+            cut = steps
+            if steps is not None and sc.steps_param is not None:
+                p[sc.steps_param] = int(steps)
+                cut = None
+            datasets.append(DatasetSpec.make(scenario, seed=seed, steps=cut, **p))
+    return [RunSpec(method=m, dataset=d, seed=d.seed, config=dict(method_config.get(m, {})),
+                    record_every=record_every)
+            for d in datasets for m in methods]
+
+
+def paper_specs(seeds: Sequence[int], *, anchors: Sequence[int] = (1, 3),
+                steps: int | None = None, estimator: str = "E1",
+                baselines: Sequence[str] = (), record_every: int | None = None
+                ) -> list[RunSpec]:
+    """Run specs of ``splam paper``: the hybrid mapper without and with the reliable-sensor
+    gate (the paper's Figs. 1 and 2) on the paper scenario for each K, plus optional
+    baselines on the same data.
+
+    Parameters
+    ----------
+    seeds : sequence of int
+    anchors : sequence of int
+        Numbers of anchors K (1: the paper; 3: the observable variant).
+    steps : int, optional
+        Number of steps (default: the scenario's 4 laps).
+    estimator : str
+        The hybrid's estimator, one of :data:`PAPER_ESTIMATORS`.
+    baselines : sequence of str
+        Other methods run on the same data.
+    record_every : int, optional
+        Checkpoint interval.
+    """
+    from compare.report import PAPER_LABELS
+
+    out = []
+    for seed in seeds:
+        for k in anchors:
+            p: dict[str, Any] = {"n_anchors": int(k)}
+            if steps is not None:
+                p["n_steps"] = int(steps)
+            ds = DatasetSpec.make("paper", seed=seed, **p)
+            for gate in (False, True):
+                out.append(RunSpec("hybrid", ds, seed=seed, label=PAPER_LABELS[gate],
+                                   config={"estimator": {"gate": gate, "estimator": estimator}},
+                                   record_every=record_every))
+            out.extend(RunSpec(m, ds, seed=seed, record_every=record_every)
+                       for m in baselines)
+    return out
+
+
+# ============================================================================ the main job
+#: The main job's comparison (a few minutes on 2 cores with every method).
+MAIN_COMPARE: dict[str, Any] = {"anchors": [1, 3], "seeds": 2}
+#: The main job's scaling sweep: a 30 m square that 200 lawnmower steps cover, so every
+#: landmark enters the map and the full-Bayesian methods' growth with M shows.
+MAIN_SCALE: dict[str, Any] = {"family": "density", "sizes": [100, 300, 1000], "seeds": 2,
+                              "steps": 200, "budget": 120.0, "side": 30.0}
+#: ``splam main --quick``: a much smaller configuration (smoke test).
+MAIN_QUICK: dict[str, Any] = {"compare_steps": 150, "anchors": [3], "seeds": 1,
+                              "sizes": [50, 100], "scale_steps": 60, "budget": 20.0}
+
+
+@dataclass(frozen=True)
+class MainPart:
+    """One sweep of the main job.
+
+    Attributes
+    ----------
+    name : str
+        ``"compare"`` or ``"scale"``: also the sub-folder of the results.
+    title : str
+        The report's title.
+    specs : list of RunSpec
+    settings : dict
+        What defines the part (recorded in ``results.json``).
+    budget : float or None
+        Per-run time budget of the sweep.
+    """
+
+    name: str
+    title: str
+    specs: list[RunSpec] = field(default_factory=list)
+    settings: dict[str, Any] = field(default_factory=dict)
+    budget: float | None = None
+
+
+def main_parts(methods: Sequence[str], *, quick: bool = False) -> list[MainPart]:
+    """The main job: the paper-scenario comparison and a small density scaling sweep.
+
+    Parameters
+    ----------
+    methods : sequence of str
+        Methods of both parts.
+    quick : bool
+        :data:`MAIN_QUICK` instead of :data:`MAIN_COMPARE` / :data:`MAIN_SCALE`.
+
+    Returns
+    -------
+    list of MainPart
+        ``compare`` then ``scale``.
+    """
+    methods = list(methods)
+    q = MAIN_QUICK if quick else None
+    cmp_settings = dict(q or MAIN_COMPARE)
+    seeds = list(range(q["seeds"] if q else MAIN_COMPARE["seeds"]))
+    specs = compare_specs("paper", methods, seeds, steps=q["compare_steps"] if q else None,
+                          anchors=q["anchors"] if q else MAIN_COMPARE["anchors"])
+    parts = [MainPart("compare", "splam main: paper scenario", specs,
+                      {"part": "compare", "methods": methods, **cmp_settings})]
+    sc = dict(MAIN_SCALE)
+    if q:
+        sc.update(sizes=q["sizes"], seeds=q["seeds"], steps=q["scale_steps"], budget=q["budget"])
+    specs = scaling_specs(methods, sc["family"], sc["sizes"], list(range(sc["seeds"])),
+                          steps=sc["steps"], overrides={"side": sc["side"]})
+    parts.append(MainPart("scale", f"splam main: scaling family {sc['family']}", specs,
+                          {"part": "scale", "methods": methods, **sc}, budget=sc["budget"]))
+    return parts
