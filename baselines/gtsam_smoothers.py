@@ -562,6 +562,32 @@ def _points_of(values: gtsam.Values, ids: NDArray[np.int64],
     return pts[np.searchsorted(all_ids, ids)]
 
 
+#: Keys per ``jointMarginalCovariance`` call in :func:`_joint_marginal_blocks` (bounds the
+#: dense joint block at (2 * 256)^2 doubles).
+MARGINAL_CHUNK = 256
+
+
+def _joint_marginal_blocks(source: gtsam.ISAM2 | gtsam.Marginals, keys: list[int]) -> Array:
+    """The 2 x 2 marginal covariance of each point key, shape (n, 2, 2), symmetrised.
+
+    One ``jointMarginalCovariance`` per chunk of :data:`MARGINAL_CHUNK` keys: the shared
+    factorisation is used once per chunk instead of once per key, and the dense joint
+    block stays small.
+    """
+    out = np.empty((len(keys), 2, 2))
+    for a in range(0, len(keys), MARGINAL_CHUNK):
+        chunk = keys[a:a + MARGINAL_CHUNK]
+        if len(chunk) == 1:
+            out[a] = np.asarray(source.marginalCovariance(chunk[0]))
+            continue
+        joint = source.jointMarginalCovariance(gtsam.KeyVector(chunk)).fullMatrix()
+        n = len(chunk)
+        blocks = np.asarray(joint).reshape(n, 2, n, 2)
+        idx = np.arange(n)
+        out[a:a + n] = blocks[idx, :, idx, :]
+    return 0.5 * (out + np.swapaxes(out, 1, 2))
+
+
 def _poses_of(values: gtsam.Values) -> Array:
     out = np.array(gtsam.utilities.extractPose2(values), dtype=float).reshape(-1, 3)
     out[:, 2] = wrap_angle(out[:, 2])
@@ -708,6 +734,28 @@ class ISAM2Mapper(Mapper):
         return LandmarkEstimates(c.ids.copy(), c.mean.copy(),
                                  None if c.cov is None else c.cov.copy())
 
+    def pose_mean(self) -> Array:
+        """Newest pose mean (no marginal)."""
+        self._check_usable()
+        p = self._current
+        return np.array([p.x(), p.y(), float(wrap_angle(p.theta()))])
+
+    def landmark_means(self) -> LandmarkEstimates:
+        """Every estimated landmark's mean (``calculateEstimate()``, no marginals)."""
+        self._check_usable()
+        if self._lm_cache is not None:
+            c = self._lm_cache
+            return LandmarkEstimates(c.ids.copy(), c.mean.copy(), None)
+        ids = self._builder.reported_ids()
+        if ids.size == 0:
+            return LandmarkEstimates(ids, np.zeros((0, 2)), None)
+        try:
+            values = self._isam.calculateEstimate()
+        except RuntimeError as err:
+            raise _gtsam_failure(err, self._t - 1, "calculateEstimate") from err
+        all_ids = np.array(sorted(self._builder.known), dtype=np.int64)
+        return LandmarkEstimates(ids, _points_of(values, ids, all_ids), None)
+
     def _compute_landmarks(self) -> LandmarkEstimates:
         ids = self._builder.reported_ids()
         if ids.size == 0:
@@ -721,10 +769,7 @@ class ISAM2Mapper(Mapper):
             mean = _points_of(values, ids, all_ids)
             cov = None
             if self.config.landmark_covariance:
-                cov = np.empty((ids.size, 2, 2))
-                for j, lid in enumerate(ids):
-                    cov[j] = self._isam.marginalCovariance(landmark_key(int(lid)))
-                cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+                cov = _joint_marginal_blocks(self._isam, [landmark_key(int(i)) for i in ids])
         except RuntimeError as err:
             raise _gtsam_failure(err, step, "landmark estimates") from err
         return LandmarkEstimates(ids, mean, cov)
@@ -817,6 +862,7 @@ class BatchMapper(Mapper):
 
     name = "batch"
     has_pose_covariance = True
+    online = False
 
     def __init__(self, info: DatasetInfo, config: BatchConfig | None = None, *,
                  rng: np.random.Generator | None = None) -> None:
@@ -954,11 +1000,22 @@ class BatchMapper(Mapper):
             mean = _points_of(values, ids, all_ids)
         cov = None
         if with_cov:
-            cov = np.empty((ids.size, 2, 2))
-            for j, lid in enumerate(ids):
-                cov[j] = self._marginals.marginalCovariance(landmark_key(int(lid)))
-            cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+            cov = _joint_marginal_blocks(self._marginals, [landmark_key(int(i)) for i in ids])
         return LandmarkEstimates(ids, mean, cov)
+
+    def landmark_means(self) -> LandmarkEstimates:
+        """Every estimated landmark's mean (no marginals): as :meth:`landmarks`."""
+        if self._result is None and self._isam is not None:
+            return self._isam.landmark_means()
+        ids = self._builder.reported_ids()
+        if ids.size == 0:
+            return LandmarkEstimates(ids, np.zeros((0, 2)), None)
+        if self._result is None and self._warm is None:
+            mean = np.array([self._lm_init[int(i)] for i in ids], dtype=float)
+        else:
+            values = self._result if self._result is not None else self._graph_and_initial()[1]
+            mean = _points_of(values, ids, np.array(sorted(self._builder.known), dtype=np.int64))
+        return LandmarkEstimates(ids, mean, None)
 
     def trajectory(self) -> Array:
         """Whole trajectory, shape (T + 1, 3): the optimum after :meth:`finish`."""

@@ -25,6 +25,7 @@ atomically (a temporary file in the same folder, then :func:`os.replace`).
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import tempfile
@@ -33,11 +34,13 @@ import zlib
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import NDArray
 
 from hybrid.data import Dataset, Grid, SensorKind
 from hybrid.errors import DataError, FileFormatError
 
-__all__ = ["SCHEMA_VERSION", "save_dataset", "load_dataset"]
+__all__ = ["SCHEMA_VERSION", "save_dataset", "load_dataset", "atomic_write_bytes",
+           "atomic_write_text", "to_tum"]
 
 #: Version of the on-disk layout written by :func:`save_dataset`.
 SCHEMA_VERSION = 1
@@ -74,6 +77,52 @@ def _plain_meta(value: object, where: str = "") -> object:
         return out
     raise DataError(f"meta{where} is a {type(value).__name__}, which JSON cannot store "
                     f"losslessly (use str, int, float, bool, None, list or dict)")
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically (temporary file, fsync, ``os.replace``).
+
+    The file gets the permissions a plain ``open(path, "w")`` would give (``0o666``
+    less the umask), not the ``0o600`` of the temporary file. The folder is created.
+
+    Raises
+    ------
+    OSError
+        Naming ``path`` (a full disk, a read-only folder); nothing is left behind.
+    """
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as exc:
+        raise OSError(exc.errno, f"cannot write {path}: {exc.strerror or exc}") from exc
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())
+        os.replace(tmp, path)
+    except BaseException as exc:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        if isinstance(exc, OSError):
+            raise OSError(exc.errno, f"cannot write {path}: {exc.strerror or exc}") from exc
+        raise
+    return path
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
+    """:func:`atomic_write_bytes` of UTF-8 text."""
+    return atomic_write_bytes(path, text.encode("utf-8"))
 
 
 def save_dataset(dataset: Dataset, path: str | os.PathLike) -> Path:
@@ -117,19 +166,9 @@ def save_dataset(dataset: Dataset, path: str | os.PathLike) -> Path:
         if a.dtype.hasobject:
             raise DataError(f"field {name!r} holds Python objects and cannot be stored without "
                             f"pickling")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez_compressed(fh, **arrays)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
     return path
 
 
@@ -248,3 +287,24 @@ def load_dataset(path: str | os.PathLike) -> Dataset:
         raise FileFormatError(f"invalid contents: {exc}", path=str(path)) from exc
     except (TypeError, IndexError) as exc:  # shapes so wrong that validation cannot index
         raise FileFormatError(f"invalid contents: {exc}", path=str(path)) from exc
+
+
+def to_tum(poses: NDArray[np.float64], times: NDArray[np.float64] | None = None) -> str:
+    """A trajectory in TUM format: ``timestamp x y z qx qy qz qw`` per line.
+
+    Parameters
+    ----------
+    poses : ndarray, shape (T, 3)
+        Planar poses ``(x, y, phi)``; ``z = 0`` and the quaternion is a rotation
+        by ``phi`` about the z axis.
+    times : ndarray, shape (T,), optional
+        Time stamps in seconds; the pose index when omitted or not finite.
+    """
+    p = np.asarray(poses, dtype=float)
+    t = np.arange(len(p), dtype=float) if times is None else np.asarray(times, dtype=float)
+    if len(t) != len(p) or not np.all(np.isfinite(t)):
+        t = np.arange(len(p), dtype=float)
+    half = 0.5 * p[:, 2]
+    rows = np.column_stack([t, p[:, 0], p[:, 1], np.zeros(len(p)), np.zeros(len(p)),
+                            np.zeros(len(p)), np.sin(half), np.cos(half)])
+    return "".join(" ".join(f"{v:.9g}" for v in row) + "\n" for row in rows)

@@ -1,11 +1,12 @@
-"""Aggregate files and the Markdown report of a results folder.
+"""Aggregate files and the Markdown report of a results folder (rendering only: every
+number comes from :mod:`compare.evaluate`).
 
 Layout of a results folder::
 
     report.md              tables + embedded figures, readable on its own
     results.json           configuration, versions, machine, seeds, every metric of every run
     runs.csv               one row per method x dataset x seed x size (same numbers as JSON)
-    runs/<run_id>.json     one file per run, with the per-step arrays (written by the harness)
+    runs/<run_id>.npz      one typed, lossless run record per run (compare.record)
     trajectories/*.tum     each run's trajectory (and the ground truth) in TUM format
     figures/*.png, *.svg   map, error against time, convergence, step times, scaling
 
@@ -20,7 +21,6 @@ import csv
 import io
 import json
 import math
-from collections import defaultdict
 from collections.abc import Mapping, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
@@ -28,61 +28,66 @@ from typing import Any
 
 import numpy as np
 
-from compare import metrics as M
-from compare.harness import (
-    REFERENCE_METHOD,
+from compare import evaluate as E
+from compare.io import atomic_write_text, to_tum
+from compare.record import SCHEMA_VERSION as RECORD_SCHEMA
+from compare.record import (
     STATUS_FAILED,
     STATUS_OK,
     STATUS_SKIPPED,
-    RunResult,
-    _atomic_write,
-    _jsonable,
-    environment,
-    to_tum,
+    STATUS_TIMEOUT,
+    STATUSES,
+    RunRecord,
 )
+from compare.runner import environment
 
-__all__ = ["flat_row", "add_reference_metrics", "scaling_fits", "summary_table",
-           "consistency", "write_aggregates", "write_report", "LEAD_COLUMNS"]
+__all__ = ["flat_row", "write_aggregates", "write_report", "paper_sections", "LEAD_COLUMNS",
+           "SCHEMA_VERSION", "FIGURE_KINDS", "PAPER_LABELS"]
 
-SCHEMA_VERSION = 1
+#: Version of ``results.json`` and of the run records (:data:`compare.record.SCHEMA_VERSION`).
+SCHEMA_VERSION = RECORD_SCHEMA
 LEAD_COLUMNS = ["run_id", "method", "dataset", "dataset_key", "family", "size", "seed",
                 "status", "error", "reason"]
 
-#: (metric key, column header, format) of the head-to-head table
+#: (metric key, column header with unit, format) of the head-to-head table
 TABLE = [
-    ("lm_rmse", "lm RMSE", ".3g"), ("lm_median", "lm median", ".3g"),
-    ("lm_max", "lm max", ".3g"), ("lm_coverage", "mapped", ".2f"),
-    ("lm_argmax_rmse", "argmax RMSE", ".3g"), ("p_true_cell_mean", "P(true cell)", ".2f"),
-    ("anchor_rmse", "anchor RMSE", ".3g"),
-    ("ate_rmse", "ATE RMSE", ".3g"), ("ate_rmse_se2", "ATE (SE(2)-aligned)", ".3g"),
+    ("lm_rmse", "lm RMSE (m)", ".3g"), ("lm_median", "lm median (m)", ".3g"),
+    ("lm_max", "lm max (m)", ".3g"), ("lm_coverage", "mapped (fraction)", ".2f"),
+    ("lm_argmax_rmse", "argmax RMSE (m)", ".3g"), ("p_true_cell_mean", "P(true cell)", ".2f"),
+    ("anchor_rmse", "anchor RMSE (m)", ".3g"),
+    ("ate_rmse", "ATE RMSE (m)", ".3g"), ("ate_rmse_se2", "ATE SE(2)-aligned (m)", ".3g"),
     ("heading_rmse", "heading RMSE (rad)", ".3g"),
-    ("conv_step_median", "conv. step (median)", ".0f"), ("conv_frac", "converged", ".2f"),
-    ("conv_p_step_median", "P-conv. step", ".0f"),
+    ("conv_step_median", "conv. step (median)", "conv"), ("conv_frac", "converged (fraction)",
+                                                          ".2f"),
+    ("conv_p_step_median", "P-conv. step (median)", "conv_p"),
+    ("gate_rejected_frac", "gate rejected (fraction)", ".2f"),
     ("step_median_us", "step median (us)", ".4g"), ("step_p95_us", "step p95 (us)", ".4g"),
-    ("step_total_s", "total (s)", ".3g"), ("finish_s", "finish (s)", ".3g"),
+    ("step_total_s", "steps total (s)", ".3g"), ("finish_s", "finish (s)", ".3g"),
+    ("harness_frac", "harness / method time", ".2f"),
     ("peak_rss_mb", "peak RSS (MB)", ".4g"),
 ]
 REF_TABLE = [
-    ("ref_lm_rmse", "lm RMSE vs batch", ".3g"), ("ref_lm_median", "lm median vs batch", ".3g"),
-    ("ref_lm_coverage", "mapped", ".2f"), ("ref_ate_rmse_se2", "ATE vs batch (SE(2))", ".3g"),
-    ("ref_heading_rmse_se2", "heading vs batch", ".3g"),
+    ("ref_lm_rmse", "lm RMSE vs reference (m)", ".3g"),
+    ("ref_lm_median", "lm median vs reference (m)", ".3g"),
+    ("ref_lm_coverage", "mapped (fraction)", ".2f"),
+    ("ref_ate_rmse_se2", "ATE vs reference, SE(2) (m)", ".3g"),
+    ("ref_heading_rmse_se2", "heading vs reference (rad)", ".3g"),
+    ("gate_rejected_frac", "gate rejected (fraction)", ".2f"),
     ("step_median_us", "step median (us)", ".4g"), ("step_p95_us", "step p95 (us)", ".4g"),
-    ("step_total_s", "total (s)", ".3g"), ("finish_s", "finish (s)", ".3g"),
+    ("step_total_s", "steps total (s)", ".3g"), ("finish_s", "finish (s)", ".3g"),
+    ("harness_frac", "harness / method time", ".2f"),
     ("peak_rss_mb", "peak RSS (MB)", ".4g"),
 ]
+_REF_KEYS = {k for k, _, _ in REF_TABLE if k.startswith("ref_")}
 
 
 # ============================================================================ rows
-def _dataset_group(res: RunResult) -> str:
-    return res.spec.dataset.key(with_seed=False)
-
-
-def flat_row(res: RunResult) -> dict[str, Any]:
+def flat_row(res: RunRecord) -> dict[str, Any]:
     """One CSV row: identification columns, every scalar metric, ``stat_*`` counters."""
     ds = res.spec.dataset
     row: dict[str, Any] = {
         "run_id": res.run_id, "method": res.spec.display, "dataset": ds.label(),
-        "dataset_key": _dataset_group(res), "family": ds.family, "size": ds.size,
+        "dataset_key": E.dataset_group(res), "family": ds.family, "size": ds.size,
         "seed": res.spec.seed, "status": res.status,
         "error": (res.error or "").splitlines()[0] if res.error else None,
         "reason": res.reason,
@@ -121,158 +126,40 @@ def _csv_text(rows: Sequence[Mapping[str, Any]]) -> str:
     return buf.getvalue()
 
 
-# ============================================================================ analysis
-def add_reference_metrics(results: Sequence[RunResult]) -> None:
-    """``ref_*`` metrics against the ``batch`` run, for datasets without ground truth.
-
-    For each run on a dataset without ground truth that has an ``ok`` batch run
-    with the same dataset seed: landmark errors against the batch landmarks
-    (common ids, anchors excluded) after an SE(2) alignment of the run's
-    trajectory onto the batch trajectory (:func:`compare.metrics.align_se2`, the
-    same rotation and translation applied to the landmarks), the aligned ATE and
-    heading RMSE. The metrics are added in place (``ref_method`` says which).
-    """
-    refs: dict[tuple[str, int], RunResult] = {}
-    for r in results:
-        if (r.status == STATUS_OK and r.spec.method == REFERENCE_METHOD and not r.spec.config
-                and "trajectory" in r.arrays):
-            refs[(_dataset_group(r), r.spec.dataset.seed)] = r
-    for r in results:
-        if (r.status != STATUS_OK or r.metrics.get("has_truth", True)
-                or "trajectory" not in r.arrays):
-            continue
-        ref = refs.get((_dataset_group(r), r.spec.dataset.seed))
-        if ref is None:
-            continue
-        est = np.asarray(r.arrays["trajectory"], dtype=float)
-        rt = np.asarray(ref.arrays["trajectory"], dtype=float)
-        if est.shape != rt.shape:
-            continue
-        te = M.trajectory_error(est, rt, align="se2")
-        theta, t = te["align_theta"], np.array([te["align_tx"], te["align_ty"]])
-        r.metrics.update(ref_method=REFERENCE_METHOD, ref_ate_rmse_se2=te["ate_rmse"],
-                         ref_heading_rmse_se2=te["heading_rmse"])
-        ids = np.asarray(r.arrays.get("lm_ids", []), dtype=np.int64)
-        if len(ids) and len(ref.arrays.get("lm_ids", [])):
-            from hybrid.contract import LandmarkEstimates
-
-            mean = M.apply_se2(theta, t, np.asarray(r.arrays["lm_mean"], dtype=float))
-            anchors = np.asarray(r.arrays.get("anchor_ids", []), dtype=np.int64)
-            acc = M.landmark_accuracy(LandmarkEstimates(ids=ids, mean=mean),
-                                      np.asarray(ref.arrays["lm_ids"], dtype=np.int64),
-                                      np.asarray(ref.arrays["lm_mean"], dtype=float),
-                                      exclude_ids=anchors)
-            acc.pop("per_landmark")
-            r.metrics.update({f"ref_{k}": v for k, v in acc.items()})
+def _strict_json(x: Any) -> Any:
+    """Plain JSON (non-finite numbers as null) for the human-facing ``results.json``."""
+    if isinstance(x, dict):
+        return {str(k): _strict_json(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_strict_json(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _strict_json(x.tolist())
+    if isinstance(x, np.generic):
+        x = x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
 
 
-def _ok(results: Sequence[RunResult]) -> list[RunResult]:
-    return [r for r in results if r.status == STATUS_OK]
+def _add_gate_fraction(records: Sequence[RunRecord]) -> None:
+    """``gate_rejected_frac`` from the hybrid's counters, where it has them."""
+    for r in records:
+        st = r.stats
+        if "gate_rejected_frac" in st:
+            r.metrics["gate_rejected_frac"] = float(st["gate_rejected_frac"])
+        elif "updates_rejected_gate" in st and "updates_accepted" in st:
+            n = st["updates_rejected_gate"] + st["updates_accepted"]
+            r.metrics["gate_rejected_frac"] = st["updates_rejected_gate"] / n if n else math.nan
 
 
-def scaling_fits(results: Sequence[RunResult]) -> dict[str, dict[str, dict[str, Any]]]:
-    """Log-log least-squares slopes per scaling family and method.
-
-    Returns
-    -------
-    dict
-        ``{family: {method: {"sizes": [...], "slope_step_median_us", "slope_step_mean_us",
-        "slope_lm_rmse", "slope_mapper_rss_mb", "intercept_step_median_us", "r2_step_median_us",
-        "skipped_sizes": [...], "failed_sizes": [...]}}}``; slopes use every seed's point.
-    """
-    out: dict[str, dict[str, dict[str, Any]]] = defaultdict(dict)
-    groups: dict[tuple[str, str], list[RunResult]] = defaultdict(list)
-    for r in results:
-        if r.spec.dataset.size is not None:
-            groups[(r.spec.dataset.family or "?", r.spec.display)].append(r)
-    for (fam, meth), rs in sorted(groups.items()):
-        ok = _ok(rs)
-        x = np.array([r.spec.dataset.size for r in ok], dtype=float)
-        entry: dict[str, Any] = {
-            "sizes": sorted({int(v) for v in x}),
-            "skipped_sizes": sorted({r.spec.dataset.size for r in rs
-                                     if r.status == STATUS_SKIPPED}),
-            "failed_sizes": sorted({r.spec.dataset.size for r in rs
-                                    if r.status == STATUS_FAILED}),
-            "n_seeds": len({r.spec.seed for r in ok}),
-        }
-        for key in ("step_median_us", "step_mean_us", "lm_rmse", "mapper_rss_mb", "wall_s"):
-            y = np.array([r.metrics.get(key, np.nan) for r in ok], dtype=float)
-            slope, b, r2 = M.fit_loglog(x, y)
-            entry[f"slope_{key}"] = slope
-            if key == "step_median_us":
-                entry["intercept_step_median_us"] = b
-                entry["r2_step_median_us"] = r2
-        out[fam][meth] = entry
-    return dict(out)
+def _references_json(refs: Mapping[tuple[str, int], E.Reference]) -> list[dict[str, Any]]:
+    return [{"dataset_key": k[0], "dataset_seed": k[1], "usable": v.usable,
+             "run_id": v.record.run_id if v.record is not None else None, "reason": v.reason}
+            for k, v in sorted(refs.items())]
 
 
-def _mean_std(vals: Sequence[float]) -> tuple[float, float, int]:
-    a = np.array([v for v in vals if v is not None], dtype=float)
-    a = a[np.isfinite(a)]
-    if not len(a):
-        return float("nan"), float("nan"), 0
-    return float(a.mean()), float(a.std(ddof=1)) if len(a) > 1 else 0.0, int(len(a))
-
-
-def _by_dataset_method(results: Sequence[RunResult]) -> dict[str, dict[str, list[RunResult]]]:
-    out: dict[str, dict[str, list[RunResult]]] = {}
-    for r in results:
-        if r.spec.dataset.size is not None:
-            continue
-        out.setdefault(_dataset_group(r), {}).setdefault(r.spec.display, []).append(r)
-    return out
-
-
-def consistency(runs: Sequence[RunResult], alpha: float = 0.05) -> dict[str, float]:
-    """NEES over the Monte Carlo runs (seeds) of one method on one dataset recipe.
-
-    Pose: the per-step NEES averaged over the runs is tested against the
-    two-sided ``1 - alpha`` chi-square bounds for 3 dof (fraction of steps
-    inside); landmarks: the average final NEES over all landmarks and runs
-    against the bounds for 2 dof with that many samples.
-    """
-    out: dict[str, float] = {}
-    ok = _ok(runs)
-    pn = [np.asarray(r.arrays["pose_nees"], dtype=float) for r in ok if "pose_nees" in r.arrays]
-    if pn and len({len(a) for a in pn}) == 1:
-        t = M.anees_test(np.stack(pn)[:, 1:], 3, alpha)  # pose 0 is the prior
-        out.update(pose_anees=t["anees"], pose_anees_lo=t["lo"], pose_anees_hi=t["hi"],
-                   pose_frac_inside=t["frac_inside"], n_runs=t["n_runs"])
-    n = sum(int(r.metrics.get("lm_nees_n", 0) or 0) for r in ok
-            if np.isfinite(r.metrics.get("lm_nees_mean", np.nan)))
-    if n:
-        tot = sum(r.metrics["lm_nees_mean"] * r.metrics["lm_nees_n"] for r in ok
-                  if np.isfinite(r.metrics.get("lm_nees_mean", np.nan)))
-        lo, hi = M.nees_bounds(2, n, alpha)
-        out.update(lm_anees=tot / n, lm_anees_lo=lo, lm_anees_hi=hi, lm_nees_samples=n)
-    return out
-
-
-def summary_table(results: Sequence[RunResult]) -> list[dict[str, Any]]:
-    """Mean and standard deviation over seeds of every table metric, per dataset and method."""
-    rows = []
-    for dkey, by_m in _by_dataset_method(results).items():
-        for meth, rs in by_m.items():
-            ok = _ok(rs)
-            row: dict[str, Any] = {"dataset_key": dkey, "dataset": rs[0].spec.dataset.label(),
-                                   "method": meth, "runs": len(rs), "ok": len(ok),
-                                   "failed": sum(r.status == STATUS_FAILED for r in rs),
-                                   "seeds": sorted({r.spec.seed for r in rs})}
-            keys = {k for r in ok for k, v in r.metrics.items()
-                    if isinstance(v, int | float) and not isinstance(v, bool)}
-            for k in sorted(keys):
-                m, s, n = _mean_std([r.metrics.get(k) for r in ok])
-                row[k] = m
-                row[f"{k}_std"] = s
-            row["has_truth"] = any(bool(r.metrics.get("has_truth")) for r in ok)
-            row.update(consistency(rs))
-            rows.append(row)
-    return rows
-
-
-# ============================================================================ files
-def _results_json(results: Sequence[RunResult], config: Mapping[str, Any]) -> dict[str, Any]:
+def _results_json(results: Sequence[RunRecord], config: Mapping[str, Any],
+                  refs: Mapping[tuple[str, int], E.Reference]) -> dict[str, Any]:
     return {
         "schema_version": SCHEMA_VERSION,
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
@@ -282,42 +169,53 @@ def _results_json(results: Sequence[RunResult], config: Mapping[str, Any]) -> di
         "dataset_seeds": sorted({r.spec.dataset.seed for r in results}),
         "methods": list(dict.fromkeys(r.spec.display for r in results)),
         "datasets": list(dict.fromkeys(r.spec.dataset.label() for r in results)),
-        "counts": {s: sum(r.status == s for r in results)
-                   for s in (STATUS_OK, STATUS_FAILED, STATUS_SKIPPED)},
+        "counts": {s: sum(r.status == s for r in results) for s in STATUSES},
+        "references": _references_json(refs),
         "runs": [{**{k: flat_row(r)[k] for k in LEAD_COLUMNS}, "spec": r.spec.to_dict(),
-                  "metrics": r.metrics, "stats": r.stats, "info": r.info,
-                  "traceback": r.traceback} for r in results],
-        "summary": summary_table(results),
-        "scaling": scaling_fits(results),
+                  "metrics": r.metrics, "stats": r.stats,
+                  "warnings": r.diagnostics.warnings, "traceback": r.traceback}
+                 for r in results],
+        "summary": E.summary_table(results),
+        "scaling": E.scaling_fits(results),
     }
 
 
-def write_aggregates(out_dir: str | Path, results: Sequence[RunResult],
-                     config: Mapping[str, Any] | None = None) -> None:
-    """Write ``runs.csv`` and ``results.json`` atomically (reference metrics added first)."""
+def write_aggregates(out_dir: str | Path, results: Sequence[RunRecord],
+                     config: Mapping[str, Any] | None = None
+                     ) -> dict[tuple[str, int], E.Reference]:
+    """Write ``runs.csv`` and ``results.json`` atomically (reference metrics added first);
+    returns the references of the datasets without ground truth."""
     out = Path(out_dir)
-    add_reference_metrics(results)
-    _atomic_write(out / "runs.csv", _csv_text([flat_row(r) for r in results]))
-    _atomic_write(out / "results.json",
-                  json.dumps(_jsonable(_results_json(results, config or {})), indent=1,
-                             allow_nan=False))
+    _add_gate_fraction(results)
+    refs = E.add_reference_metrics(results)
+    atomic_write_text(out / "runs.csv", _csv_text([flat_row(r) for r in results]))
+    atomic_write_text(out / "results.json",
+                      json.dumps(_strict_json(_results_json(results, config or {}, refs)),
+                                 indent=1, allow_nan=False))
+    return refs
 
 
-def _tum_files(out: Path, results: Sequence[RunResult]) -> dict[str, str]:
+def _tum_files(out: Path, results: Sequence[RunRecord]) -> dict[str, str]:
     paths: dict[str, str] = {}
     done_truth: set[str] = set()
     for r in _ok(results):
-        times = r.arrays.get("times")
-        if "trajectory" in r.arrays:
-            p = out / "trajectories" / f"{r.run_id}.tum"
-            _atomic_write(p, to_tum(np.asarray(r.arrays["trajectory"]), times))
-            paths[r.run_id] = str(p.relative_to(out))
+        if r.trajectory is None or r.dataset is None:
+            continue
+        times = r.dataset.times
+        p = out / "trajectories" / f"{r.run_id}.tum"
+        atomic_write_text(p, to_tum(r.trajectory.final, times))
+        paths[r.run_id] = str(p.relative_to(out))
         key = r.spec.dataset.key()
-        if "true_poses" in r.arrays and key not in done_truth:
+        if r.dataset.true_poses is not None and key not in done_truth:
             done_truth.add(key)
-            _atomic_write(out / "trajectories" / f"truth__{key}.tum",
-                          to_tum(np.asarray(r.arrays["true_poses"]), times))
+            atomic_write_text(out / "trajectories" / f"truth__{key}.tum",
+                              to_tum(r.dataset.true_poses, times))
     return paths
+
+
+# ============================================================================ rendering
+def _ok(results: Sequence[RunRecord]) -> list[RunRecord]:
+    return [r for r in results if r.ok]
 
 
 def _fmt(v: Any, fmt: str, std: Any = None) -> str:
@@ -329,13 +227,24 @@ def _fmt(v: Any, fmt: str, std: Any = None) -> str:
     return s
 
 
+def _cell(row: Mapping[str, Any], key: str, fmt: str) -> str:
+    """A table cell; convergence steps at checkpoint resolution show as ``<= N``."""
+    if fmt in ("conv", "conv_p"):
+        v = row.get(key)
+        if v is None or not math.isfinite(v):
+            return "-"
+        res = row.get(f"{fmt}_resolution", 1.0)
+        return f"{v:.0f}" if not (res and res > 1) else f"<= {v:.0f}"
+    return _fmt(row.get(key), fmt, row.get(f"{key}_std"))
+
+
 def _md_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
     return "\n".join(lines) + "\n"
 
 
-def _first_seed(rs: Sequence[RunResult]) -> RunResult | None:
+def _first_seed(rs: Sequence[RunRecord]) -> RunRecord | None:
     ok = sorted(_ok(rs), key=lambda r: r.spec.seed)
     return ok[0] if ok else None
 
@@ -343,25 +252,30 @@ def _first_seed(rs: Sequence[RunResult]) -> RunResult | None:
 FIGURE_KINDS = ("map", "cells", "error_vs_time", "convergence", "step_times")
 
 
-def _dataset_figures(out: Path, dkey: str, by_m: Mapping[str, list[RunResult]],
-                     colours, kinds: Sequence[str] = FIGURE_KINDS) -> list[tuple[str, str]]:
+def _dataset_figures(out: Path, dkey: str, by_m: Mapping[str, list[RunRecord]], colours,
+                     kinds: Sequence[str], ref: E.Reference | None) -> list[tuple[str, str]]:
     from compare import plots
-    from hybrid.data import Grid
 
     figs: list[tuple[str, str]] = []
     firsts = {m: r for m, rs in by_m.items() if (r := _first_seed(rs)) is not None}
     if not firsts:
         return figs
     any_r = next(iter(firsts.values()))
-    grid = Grid.from_array(any_r.info["grid"]) if any_r.info.get("grid") else None
-    truth_xy = any_r.arrays.get("truth_xy")
+    ds = any_r.dataset
+    has_truth = ds is not None and ds.has_truth
+    ref_word = "truth" if has_truth else "reference"
+    if has_truth:
+        ref_xy, ref_ids, ref_path = ds.truth_xy, ds.truth_ids, ds.true_poses
+    elif ref is not None and ref.record is not None and ref.record.final is not None:
+        ref_xy, ref_ids = ref.record.final.mean, ref.record.final.ids
+        ref_path = ref.record.trajectory.final if ref.record.trajectory is not None else None
+    else:
+        ref_xy = ref_ids = ref_path = None
     anchor_xy = None
-    if truth_xy is not None and "anchor_ids" in any_r.arrays:
-        sel = np.isin(any_r.arrays["truth_ids"], any_r.arrays["anchor_ids"])
-        anchor_xy = np.asarray(truth_xy)[sel]
-    true_path = any_r.arrays.get("true_poses")
-
-    # map: one panel per method
+    if ref_xy is not None and ds is not None:
+        anchor_xy = np.asarray(ref_xy)[np.isin(ref_ids, ds.anchor_ids)]
+    if ref_xy is not None and len(ref_xy) > E.CURVE_CAP * 25:
+        ref_xy = None  # too many points to draw usefully
     if "map" in kinds:
         n = len(firsts)
         ncols = min(3, n)
@@ -370,103 +284,94 @@ def _dataset_figures(out: Path, dkey: str, by_m: Mapping[str, list[RunResult]],
         for ax in axes.ravel()[n:]:
             ax.set_visible(False)
         for ax, (m, r) in zip(axes.ravel(), firsts.items(), strict=False):
-            plots.plot_map(ax, truth=truth_xy, true_path=true_path,
-                           path=r.arrays.get("trajectory"), estimate=r.arrays.get("lm_mean"),
-                           cov=r.arrays.get("lm_cov"), argmax=r.arrays.get("lm_argmax"),
-                           anchors=anchor_xy, grid=grid, colour=colours[m], label=m)
-            ax.set_title(f"{m} (seed {r.spec.seed})")
+            f = r.final
+            plots.plot_map(ax, truth=ref_xy, true_path=ref_path,
+                           path=r.trajectory.final if r.trajectory is not None else None,
+                           estimate=None if f is None else f.mean,
+                           cov=None if f is None else f.cov,
+                           argmax=None if f is None else f.argmax, anchors=anchor_xy,
+                           colour=colours[m], label=m, reference_label=ref_word)
+            plots.set_title(ax, f"{m} (seed {r.spec.seed})")
         axes.ravel()[0].legend(fontsize="x-small", loc="upper right")
-        fig.suptitle("Map: truth and final estimates, 2-sigma ellipses "
-                     f"({any_r.spec.dataset.label()})")
+        fig.suptitle(plots.wrap_title(f"Map: {ref_word} and final estimates, 2-sigma ellipses "
+                                      f"({any_r.spec.dataset.label()})"))
         plots.save_figure(fig, out / "figures" / f"map__{dkey}")
-        figs.append(("Map (truth, trajectories, final estimates with 2-sigma ellipses)",
+        figs.append((f"Map ({ref_word}, trajectories, final estimates with 2-sigma ellipses)",
                      f"figures/map__{dkey}.png"))
-
-    # per-landmark cell distributions of discrete methods
-    disc = {m: r for m, r in firsts.items() if "cells_offsets" in r.arrays}
+    disc = {m: r for m, r in firsts.items() if r.final is not None and r.final.cells is not None
+            and len(r.final) <= E.CURVE_CAP}
     if disc and "cells" in kinds:
         fig, axes = plots.new_figure(1, len(disc), width=4.8, height=4.2)
         for ax, (m, r) in zip(axes.ravel(), disc.items(), strict=True):
-            g = Grid.from_array(r.arrays["cells_grid"])
-            plots.plot_cell_distribution(ax, g, r.arrays["cells_offsets"], r.arrays["cells_cells"],
-                                         r.arrays["cells_probs"], truth=truth_xy)
-            ax.set_title(f"{m}: P(cell) per landmark")
+            c = r.final.cells
+            plots.plot_cell_distribution(ax, c.grid, c.offsets, c.cells, c.probs,
+                                         truth=ds.truth_xy if has_truth else None)
+            plots.set_title(ax, f"{m}: P(cell) per landmark")
         plots.save_figure(fig, out / "figures" / f"cells__{dkey}")
         figs.append(("Per-landmark distributions over map cells (discrete methods)",
                      f"figures/cells__{dkey}.png"))
-
-    # error against time: pose error per step (mean over seeds, min-max band), landmark RMSE
     pose_series, pose_band, lm_series = {}, {}, {}
     for m, rs in by_m.items():
-        pe = [np.asarray(r.arrays["pose_error"], dtype=float) for r in _ok(rs)
-              if "pose_error" in r.arrays]
+        pe = [e[0] for r in _ok(rs) if (e := E.pose_errors(r)) is not None]
         if pe and len({len(a) for a in pe}) == 1:
             a = np.stack(pe)
-            x = np.arange(a.shape[1])
-            pose_series[m] = (x, a.mean(0))
+            pose_series[m] = (np.arange(a.shape[1]), a.mean(0))
             pose_band[m] = (a.min(0), a.max(0))
-        ck = [r for r in _ok(rs) if "checkpoints" in r.arrays]
-        if ck and len({len(r.arrays["checkpoints"]) for r in ck}) == 1:
-            lm_series[m] = (ck[0].arrays["checkpoints"],
-                            np.nanmean(np.stack([np.asarray(r.arrays["ckpt_lm_rmse"],
-                                                            dtype=float) for r in ck]), 0)
-                            if any(np.isfinite(np.asarray(r.arrays["ckpt_lm_rmse"],
-                                                          dtype=float)).any() for r in ck)
-                            else np.full(len(ck[0].arrays["checkpoints"]), np.nan))
+        ck = [r.checkpoints for r in _ok(rs) if r.checkpoints is not None]
+        if ck and len({len(c.steps) for c in ck}) == 1 and len(ck[0].steps):
+            rm = np.stack([c.rmse for c in ck])
+            n = np.isfinite(rm).sum(0)
+            lm_series[m] = (ck[0].steps, np.where(n > 0, np.nansum(rm, 0) / np.maximum(n, 1),
+                                                  np.nan))
     if (pose_series or lm_series) and "error_vs_time" in kinds:
         fig, axes = plots.new_figure(1, 2, width=6.0, height=4.2)
-        plots.plot_series(axes[0, 0], pose_series, band=pose_band, ylabel="position error",
-                          logy=True, colours=colours)
-        axes[0, 0].set_title("Pose position error (mean over seeds, min-max band)")
-        plots.plot_series(axes[0, 1], lm_series, ylabel="landmark RMSE (seen landmarks)",
-                          logy=True, colours=colours)
-        axes[0, 1].set_title("Landmark RMSE at checkpoints (mean over seeds)")
+        plots.plot_series(axes[0, 0], pose_series, band=pose_band, ylabel="position error (m)",
+                          xlabel="step", logy=True, colours=colours)
+        plots.set_title(axes[0, 0], "Pose position error (mean over seeds, min-max band; "
+                                    "smoothed trajectory for smoothers)")
+        plots.plot_series(axes[0, 1], lm_series, ylabel="landmark RMSE, seen landmarks (m)",
+                          xlabel="step", logy=True, colours=colours)
+        plots.set_title(axes[0, 1], "Landmark RMSE at checkpoints (mean over seeds)")
         plots.save_figure(fig, out / "figures" / f"error_vs_time__{dkey}")
         figs.append(("Error against time", f"figures/error_vs_time__{dkey}.png"))
-
-    # convergence curves: each landmark's error (and P(true cell)) at checkpoints
     panels = []
     for m, r in firsts.items():
-        if "ckpt_lm_error" in r.arrays and np.size(r.arrays["ckpt_lm_error"]):
-            panels.append((m, r, "ckpt_lm_error"))
-            if "ckpt_p_true" in r.arrays:
-                panels.append((m, r, "ckpt_p_true"))
+        c = r.checkpoints
+        if c is not None and c.error is not None and c.error.size:
+            panels.append((m, c, "error"))
+            if c.p_true is not None:
+                panels.append((m, c, "p_true"))
     if panels and "convergence" in kinds:
         ncols = min(3, len(panels))
         nrows = math.ceil(len(panels) / ncols)
         fig, axes = plots.new_figure(nrows, ncols, width=4.6, height=3.6)
         for ax in axes.ravel()[len(panels):]:
             ax.set_visible(False)
-        for ax, (m, r, key) in zip(axes.ravel(), panels, strict=False):
-            v = np.asarray(r.arrays[key], dtype=float)
-            if key == "ckpt_lm_error":
-                plots.plot_convergence(ax, r.arrays["checkpoints"], v,
-                                       threshold=r.metrics.get("error_threshold"),
-                                       ids=r.arrays.get("curve_ids"), logy=True)
-                ax.set_title(f"{m}: landmark error")
+        for ax, (m, c, key) in zip(axes.ravel(), panels, strict=False):
+            if key == "error":
+                plots.plot_convergence(ax, c.steps, c.error, threshold=c.error_threshold,
+                                       ids=c.ids, logy=True, ylabel="landmark error (m)")
+                plots.set_title(ax, f"{m}: landmark error")
             else:
-                plots.plot_convergence(ax, r.arrays["checkpoints"], v,
-                                       threshold=r.metrics.get("p_threshold"),
-                                       ids=r.arrays.get("curve_ids"), ylabel="P(true cell)")
-                ax.set_title(f"{m}: P(true cell)")
+                plots.plot_convergence(ax, c.steps, c.p_true, threshold=c.p_threshold,
+                                       ids=c.ids, ylabel="P(true cell)")
+                plots.set_title(ax, f"{m}: P(true cell)")
         plots.save_figure(fig, out / "figures" / f"convergence__{dkey}")
         figs.append(("Convergence of each landmark's estimate (one line per landmark; the "
                      "last checkpoint is after finish())", f"figures/convergence__{dkey}.png"))
-
-    # per-step time distributions (all seeds)
-    times = {m: np.concatenate([np.asarray(r.arrays["step_ns"], dtype=float) / 1e3
-                                for r in _ok(rs) if "step_ns" in r.arrays] or [np.zeros(0)])
+    times = {m: np.concatenate([r.timings.step_ns.astype(float) / 1e3 for r in _ok(rs)
+                                if r.timings is not None] or [np.zeros(0)])
              for m, rs in by_m.items()}
     if any(len(t) for t in times.values()) and "step_times" in kinds:
         fig, axes = plots.new_figure(1, 1, width=max(5.0, 1.2 * len(times)), height=4.0)
         plots.plot_step_times(axes[0, 0], times, colours=colours)
-        axes[0, 0].set_title("Wall time per step call (5-95 % whiskers, all seeds)")
+        plots.set_title(axes[0, 0], "Wall time per step call (5-95 % whiskers, all seeds)")
         plots.save_figure(fig, out / "figures" / f"step_times__{dkey}")
         figs.append(("Per-step time distributions", f"figures/step_times__{dkey}.png"))
     return figs
 
 
-def _scaling_figures(out: Path, results: Sequence[RunResult], colours) -> list[tuple[str, str]]:
+def _scaling_figures(out: Path, results: Sequence[RunRecord], colours) -> list[tuple[str, str]]:
     from compare import plots
 
     figs = []
@@ -477,23 +382,54 @@ def _scaling_figures(out: Path, results: Sequence[RunResult], colours) -> list[t
             continue
         meths = list(dict.fromkeys(r.spec.display for r in rs))
         fig, axes = plots.new_figure(1, 3, width=5.2, height=4.2)
-        for ax, key, lab in ((axes[0, 0], "step_median_us", "median time per step (us)"),
-                             (axes[0, 1], "lm_rmse", "landmark RMSE"),
+        for ax, key, lab in ((axes[0, 0], "step_median_full_us",
+                              "median time per step, map full (us)"),
+                             (axes[0, 1], "lm_rmse", "landmark RMSE (m)"),
                              (axes[0, 2], "mapper_rss_mb", "mapper peak RSS above baseline (MB)")):
-            data = {m: ([r.spec.dataset.size for r in rs if r.spec.display == m],
+            data = {m: ([r.metrics.get("n_in_map_final", r.spec.dataset.size) for r in rs
+                         if r.spec.display == m],
                         [r.metrics.get(key, np.nan) for r in rs if r.spec.display == m])
                     for m in meths}
-            plots.plot_scaling(ax, data, ylabel=lab, colours=colours)
-        axes[0, 0].set_title(f"Per-step time, family '{fam}'")
-        axes[0, 1].set_title("Accuracy")
-        axes[0, 2].set_title("Memory")
+            plots.plot_scaling(ax, data, ylabel=lab, xlabel="landmarks in the map",
+                               colours=colours)
+        plots.set_title(axes[0, 0], f"Per-step time, family '{fam}'")
+        plots.set_title(axes[0, 1], "Accuracy")
+        plots.set_title(axes[0, 2], "Memory")
         plots.save_figure(fig, out / "figures" / f"scaling__{fam}")
-        figs.append((f"Scaling, family '{fam}' (log-log, fitted slopes, min-max over seeds)",
+        figs.append((f"Scaling, family '{fam}' (log-log against the landmarks in the map at "
+                     f"the end, fitted slopes, min-max over seeds)",
                      f"figures/scaling__{fam}.png"))
+        fig, axes = plots.new_figure(1, 1, width=6.5, height=4.8)
+        data = {m: (np.array([r.metrics.get("step_median_full_us", np.nan) for r in rs
+                              if r.spec.display == m]),
+                    np.array([r.metrics.get("lm_rmse", np.nan) for r in rs
+                              if r.spec.display == m]),
+                    np.array([r.spec.dataset.size for r in rs if r.spec.display == m]))
+                for m in meths}
+        plots.plot_accuracy_vs_cost(axes[0, 0], data, colours=colours)
+        plots.set_title(axes[0, 0], f"Accuracy against cost, family '{fam}'")
+        plots.save_figure(fig, out / "figures" / f"accuracy_vs_cost__{fam}")
+        figs.append((f"Accuracy against cost, family '{fam}': landmark RMSE against the median "
+                     f"per-step time once the map is full, one point per method and size M "
+                     f"(down and to the left is better)",
+                     f"figures/accuracy_vs_cost__{fam}.png"))
     return figs
 
 
-def write_report(out_dir: str | Path, results: Sequence[RunResult],
+def _reference_lines(refs: Mapping[tuple[str, int], E.Reference]) -> list[str]:
+    if not refs:
+        return []
+    lines = ["**Reference on data without ground truth.**", ""]
+    for (dkey, seed), ref in sorted(refs.items()):
+        why = ref.reason[:1].upper() + ref.reason[1:]
+        lines.append(f"- {dkey} (dataset seed {seed}): "
+                     + (f"Reference: {ref.reason}." if ref.usable else f"{why}; the "
+                        f"'vs reference' columns are left empty."))
+    lines.append("")
+    return lines
+
+
+def write_report(out_dir: str | Path, results: Sequence[RunRecord],
                  config: Mapping[str, Any] | None = None, *, title: str | None = None,
                  figures: bool = True, preamble: Sequence[str] | None = None,
                  figure_kinds: Sequence[str] = FIGURE_KINDS) -> Path:
@@ -504,7 +440,7 @@ def write_report(out_dir: str | Path, results: Sequence[RunResult],
     """
     out = Path(out_dir)
     config = dict(config or {})
-    write_aggregates(out, results, config)
+    refs = write_aggregates(out, results, config)
     tum = _tum_files(out, results)
     from compare.plots import method_colours
 
@@ -512,20 +448,22 @@ def write_report(out_dir: str | Path, results: Sequence[RunResult],
     env = environment()
     v = env["versions"]
     lines = [f"# {title or 'splam comparison report'}", ""]
+    lines += _reference_lines(refs)
     lines.append(f"Generated {datetime.now(UTC).isoformat(timespec='seconds')}"
                  + (f" by `{config['command']}`" if config.get("command") else "") + ".")
     lines.append(f"Python {v['python']}, numpy {v['numpy']}, scipy {v['scipy']}, "
                  f"gtsam {v['gtsam']}; {env['machine']['platform']}, "
-                 f"{env['machine']['cpu_count']} CPUs. Every number is in `results.json` and "
-                 f"`runs.csv`; per-run arrays in `runs/`.")
-    counts = {s: sum(r.status == s for r in results) for s in (STATUS_OK, STATUS_FAILED,
-                                                                STATUS_SKIPPED)}
+                 f"{env['machine']['cpu_count']} CPUs"
+                 + (f", threads {env['threads']}" if env.get("threads") else "")
+                 + ". Every number is in `results.json` and `runs.csv`; per-run records in "
+                 "`runs/`.")
+    counts = {s: sum(r.status == s for r in results) for s in STATUSES}
     lines.append(f"Runs: {counts[STATUS_OK]} ok, {counts[STATUS_FAILED]} failed, "
-                 f"{counts[STATUS_SKIPPED]} skipped.")
+                 f"{counts[STATUS_TIMEOUT]} timed out, {counts[STATUS_SKIPPED]} skipped.")
     lines.append("")
     lines += list(preamble or [])
-    summary = summary_table(results)
-    by_dm = _by_dataset_method(results)
+    summary = E.summary_table(results)
+    by_dm = E.by_dataset_method(results)
     for dkey, by_m in by_dm.items():
         rows = [s for s in summary if s["dataset_key"] == dkey]
         label = rows[0]["dataset"] if rows else dkey
@@ -534,20 +472,37 @@ def write_report(out_dir: str | Path, results: Sequence[RunResult],
                   f"deviation over seeds where more than one)."]
         has_truth = any(s.get("has_truth", 0) for s in rows)
         table = TABLE if has_truth else REF_TABLE
+        dref = [ref for (k, _), ref in refs.items() if k == dkey]
         if not has_truth:
-            lines.append(f"No ground truth: compared with the `{REFERENCE_METHOD}` solution of "
-                         f"the same data after an SE(2) alignment of each trajectory onto it.")
+            if dref and all(ref.usable for ref in dref):
+                lines.append("No ground truth: compared with the reference "
+                             f"({dref[0].reason}) after an SE(2) alignment of each trajectory "
+                             "onto it.")
+            else:
+                why = dref[0].reason if dref else "no reference run"
+                lines.append(f"No ground truth and {why}: the 'vs reference' columns are "
+                             f"empty.")
         lines.append("")
-        cols = [c for c in table if any(math.isfinite(s.get(c[0], float("nan")))
-                                        for s in rows)]
+        cols = [c for c in table if c[0] in _REF_KEYS or
+                any(math.isfinite(s.get(c[0], float("nan"))) for s in rows)]
         header = ["method", "ok/runs"] + [h for _, h, _ in cols]
-        body = [[s["method"], f"{s['ok']}/{s['runs']}"]
-                + [_fmt(s.get(k), f, s.get(f"{k}_std")) for k, _, f in cols] for s in rows]
+        body = [[s["method"], f"{s['ok']}/{s['runs']}"] + [_cell(s, k, f) for k, _, f in cols]
+                for s in rows]
         lines.append(_md_table(header, body))
+        res_ = {s.get("conv_resolution") for s in rows if s.get("conv_resolution")}
+        if res_ and max(res_) > 1:
+            lines += [f"Convergence steps marked `<= N` are known to checkpoint resolution "
+                      f"({max(res_):.0f} steps): the landmark converged after step "
+                      f"N - {max(res_):.0f} and by step N.", ""]
+        if any(s["method"] == E.REFERENCE_METHOD or s["method"].startswith("batch")
+               for s in rows):
+            lines += ["The batch smoother's trajectory and NEES are those of its optimum "
+                      "(per-step online estimates and their consistency do not apply to it).",
+                      ""]
         cons = [s for s in rows if "pose_anees" in s or "lm_anees" in s]
         if cons:
             lines += ["Consistency (NEES over the seeds as Monte Carlo runs; two-sided 95 % "
-                      "chi-square bounds):", ""]
+                      "chi-square bounds; pose NEES at the checkpoints):", ""]
             body = []
             for s in cons:
                 pa = (f"{_fmt(s.get('pose_anees'), '.3g')} [{_fmt(s.get('pose_anees_lo'), '.3g')}"
@@ -556,9 +511,9 @@ def write_report(out_dir: str | Path, results: Sequence[RunResult],
                       f"{_fmt(s.get('lm_anees_hi'), '.3g')}]") if "lm_anees" in s else "-"
                 body.append([s["method"], pa, _fmt(s.get("pose_frac_inside"), ".2f"), la])
             lines.append(_md_table(["method", "pose ANEES (3 dof) [bounds]",
-                                    "steps inside bounds", "landmark ANEES (2 dof) [bounds]"],
-                                   body))
-        diag = {m: sorted({d for r in _ok(rs) for d in r.info.get("diagnostics") or []})
+                                    "checkpoints inside bounds",
+                                    "landmark ANEES (2 dof) [bounds]"], body))
+        diag = {m: sorted({d for r in _ok(rs) for d in r.diagnostics.warnings})
                 for m, rs in by_m.items()}
         if any(diag.values()):
             lines += ["Diagnostics the methods reported (warnings raised during the runs):", ""]
@@ -566,77 +521,91 @@ def write_report(out_dir: str | Path, results: Sequence[RunResult],
                 lines += [f"- {m}: {d}" for d in ds_]
             lines.append("")
         if figures:
-            for cap, path in _dataset_figures(out, dkey, by_m, colours, figure_kinds):
+            ref = dref[0] if dref else None
+            for cap, path in _dataset_figures(out, dkey, by_m, colours, figure_kinds, ref):
                 lines += [f"**{cap}**", "", f"![{cap}]({path})", ""]
-    fits = scaling_fits(results)
+    fits = E.scaling_fits(results)
     for fam, by_m in fits.items():
         lines += [f"## Scaling: family `{fam}`", "",
-                  "Least-squares slopes in log-log against the number of landmarks M, over every "
-                  "seed's run (per-step time is the median of the run's step calls).", ""]
+                  "Least-squares slopes in log-log over every seed's run: per-step time is the "
+                  f"median of the last {E.TAIL_FRACTION:.0%} of the run's step calls (the map "
+                  "full), against the size parameter M, the landmarks actually in the map at "
+                  "the end, and the landmarks seen per step.", ""]
         body = [[m, ", ".join(map(str, e["sizes"])) or "-", str(e["n_seeds"]),
-                 _fmt(e["slope_step_median_us"], ".2f"), _fmt(e["r2_step_median_us"], ".3f"),
+                 _fmt(e["slope_step_median_full_us"], ".2f"),
+                 _fmt(e["slope_step_median_full_us_vs_map"], ".2f"),
+                 _fmt(e["slope_step_median_full_us_vs_seen"], ".2f"),
+                 _fmt(e["r2_step_median_full_us"], ".3f"),
                  _fmt(e["slope_wall_s"], ".2f"), _fmt(e["slope_lm_rmse"], ".2f"),
                  _fmt(e["slope_mapper_rss_mb"], ".2f"),
+                 ", ".join(map(str, e["timeout_sizes"])) or "-",
                  ", ".join(map(str, e["skipped_sizes"])) or "-",
                  ", ".join(map(str, e["failed_sizes"])) or "-"] for m, e in by_m.items()]
-        lines.append(_md_table(["method", "sizes run", "seeds", "slope: time/step", "R^2",
-                                "slope: run wall", "slope: lm RMSE", "slope: memory",
+        lines.append(_md_table(["method", "sizes run", "seeds", "slope: time/step vs M",
+                                "vs map size", "vs seen per step", "R^2", "slope: run wall",
+                                "slope: lm RMSE", "slope: memory", "timed-out sizes",
                                 "skipped sizes", "failed sizes"], body))
-        lines += ["(`run wall` includes construction, `finish()` and the harness's checkpoint "
-                  "queries; for the batch smoother the optimisation happens in `finish()`.)",
-                  ""]
-        per_size = defaultdict(list)
-        for r in _ok(results):
-            if r.spec.dataset.family == fam:
-                per_size[(r.spec.display, r.spec.dataset.size)].append(r)
-        body = []
-        for (m, size), rs in sorted(per_size.items()):
-            st, sd, _ = _mean_std([r.metrics.get("step_median_us") for r in rs])
-            lm, lsd, _ = _mean_std([r.metrics.get("lm_rmse") for r in rs])
-            body.append([m, str(size), str(len(rs)), _fmt(st, ".4g", sd), _fmt(lm, ".3g", lsd),
-                         _fmt(_mean_std([r.metrics.get("peak_rss_mb") for r in rs])[0], ".4g"),
-                         _fmt(_mean_std([r.metrics.get("wall_s") for r in rs])[0], ".3g")])
-        lines.append(_md_table(["method", "M", "seeds", "step median (us)", "lm RMSE",
-                                "peak RSS (MB)", "run wall (s)"], body))
+        rows = E.per_size_table(results, fam)
+        body = [[r["method"], str(r["size"]), f"{r['ok']}/{r['runs']}",
+                 _fmt(r["n_in_map_final"], ".0f"), _fmt(r["n_seen_mean"], ".3g"),
+                 _fmt(r["step_median_full_us"], ".4g", r["step_median_full_us_std"]),
+                 _fmt(r["lm_rmse"], ".3g", r["lm_rmse_std"]),
+                 _fmt(r["p_true_cell_mean"], ".2f"), _fmt(r["ate_rmse"], ".3g"),
+                 _fmt(r["peak_rss_mb"], ".4g"), _fmt(r["wall_s"], ".3g"),
+                 _fmt(r["harness_frac"], ".2f"),
+                 ", ".join(s for s in r["statuses"] if s != STATUS_OK) or "-"] for r in rows]
+        lines.append(_md_table(["method", "M", "ok/runs", "in map (end)", "seen per step",
+                                "step median, map full (us)", "lm RMSE (m)", "P(true cell)",
+                                "ATE (m)", "peak RSS (MB)", "run wall (s)",
+                                "harness / method time", "other statuses"], body))
+        lines += ["(`run wall` includes building the dataset, construction, `finish()`, the "
+                  "harness's queries and the evaluation; for the batch smoother the "
+                  "optimisation happens in `finish()`. `harness / method time` is the wall "
+                  "time spent outside the dataset build, the steps and `finish()`, relative "
+                  "to the steps plus `finish()`.)", ""]
     if figures:
         for cap, path in _scaling_figures(out, results, colours):
             lines += [f"**{cap}**", "", f"![{cap}]({path})", ""]
-    bad = [r for r in results if r.status != STATUS_OK]
+    bad = [r for r in results if not r.ok]
     if bad:
-        lines += ["## Failed and skipped runs", ""]
+        lines += ["## Failed, timed-out and skipped runs", ""]
         lines.append(_md_table(
             ["method", "dataset", "seed", "status", "why"],
             [[r.spec.display, r.spec.dataset.label(), str(r.spec.seed), r.status,
               ((r.error or r.reason or "").splitlines() or [""])[0].replace("|", "/")]
              for r in bad]))
-        lines.append("Tracebacks are in `runs/<run_id>.json` and `results.json`.")
+        lines.append("Tracebacks are in `results.json` and the run records under `runs/`.")
         lines.append("")
     if tum:
+        truth_note = ("ground truth as `truth__<dataset>.tum`; e.g. `evo_ape tum "
+                      "trajectories/truth__... trajectories/<run>.tum`"
+                      if any(r.dataset is not None and r.dataset.has_truth for r in _ok(results))
+                      else "no ground truth (compare with the reference run's file)")
         lines += ["## Trajectories", "",
                   f"{len(tum)} trajectories in TUM format (`timestamp x y z qx qy qz qw`, "
-                  f"z = 0, rotation about z) under `trajectories/`, ground truth as "
-                  f"`truth__<dataset>.tum`; e.g. `evo_ape tum trajectories/truth__... "
-                  f"trajectories/<run>.tum`.", ""]
-    mem = next((r.info.get("memory_method") for r in _ok(results)
-                if r.info.get("memory_method")), None)
+                  f"z = 0, rotation about z) under `trajectories/`; {truth_note}.", ""]
+    mem = next((r.memory.method for r in _ok(results) if r.memory.method), None)
     lines += ["## Definitions", "",
-              "- Landmark error: Euclidean distance of each mapped landmark's point estimate "
-              "(posterior mean; probability-weighted mean of cell centres for discrete methods) "
-              "to its true position; anchors excluded; `mapped` is the fraction of true "
-              "landmarks with an estimate. `argmax RMSE` uses the most probable cell's centre.",
-              "- ATE: RMSE of the position error over the final trajectory (smoothed for "
+              "- Landmark error (m): Euclidean distance of each mapped landmark's point "
+              "estimate (posterior mean; probability-weighted mean of cell centres for "
+              "discrete methods) to its true position (or the reference's); anchors excluded; "
+              "`mapped` is the fraction of landmarks with an estimate. `argmax RMSE` uses the "
+              "most probable cell's centre.",
+              "- ATE (m): RMSE of the position error over the final trajectory (smoothed for "
               "smoothers, else the pose after each step), no alignment in simulation; heading "
-              "RMSE of the wrapped heading error.",
-              "- Convergence step: first step after which the landmark's error stays below the "
-              "threshold (half the smaller side of a domain-grid cell) at every checkpoint; "
-              "`converged` is the fraction of seen landmarks that did; for discrete methods "
-              "`P-conv. step` is the first step after which P(true cell) stays above 0.5.",
-              "- Time: `time.perf_counter_ns` around each `step` call only, in a fresh worker "
-              "process per run.",
-              f"- Memory: {mem or 'peak resident set size of the worker process'}."]
+              "RMSE (rad) of the wrapped heading error.",
+              "- Convergence step: first checkpoint after which the landmark's error stays "
+              "below the threshold (half the smaller side of a domain-grid cell); `converged` "
+              "is the fraction of seen landmarks that did; for discrete methods `P-conv. step` "
+              "is the first checkpoint after which P(true cell) stays above 0.5.",
+              "- Time (us, s): `time.perf_counter_ns` around each `step` call only, in a "
+              "fresh worker process per run; the harness's own queries (pose mean after each "
+              "step, pose covariance and landmark means at checkpoints, one final landmark "
+              "query with covariances) are timed apart.",
+              f"- Memory (MB): {mem or 'peak resident set size of the worker process'}."]
     text = "\n".join(lines) + "\n"
     path = out / "report.md"
-    _atomic_write(path, text)
+    atomic_write_text(path, text)
     return path
 
 
@@ -654,7 +623,7 @@ def _conv_text(steps: np.ndarray, seen: np.ndarray) -> str:
             f"{int(np.median(done))}, last {int(done.max())})")
 
 
-def paper_sections(out_dir: str | Path, results: Sequence[RunResult]) -> list[str]:
+def paper_sections(out_dir: str | Path, results: Sequence[RunRecord]) -> list[str]:
     """The paper's section 3 figures and caption-level summaries (``splam paper``).
 
     For every dataset recipe (K = 1 and K = 3 anchors) and both hybrid runs
@@ -664,114 +633,117 @@ def paper_sections(out_dir: str | Path, results: Sequence[RunResult]) -> list[st
     which landmarks converged and when; the gate's acceptance counts; and the
     observability diagnostic (pose uncertainty growth, warnings).
     """
+    from compare import metrics as M
     from compare import plots
-    from hybrid.data import Grid
 
     out = Path(out_dir)
     lines = ["## The paper's section 3 (Figs. 1 and 2)", ""]
-    groups: dict[str, dict[bool, RunResult]] = {}
+    groups: dict[str, dict[bool, RunRecord]] = {}
     labels = {v: k for k, v in PAPER_LABELS.items()}
     for r in sorted(_ok(results), key=lambda r: r.spec.seed, reverse=True):
         if r.spec.display in labels:
-            groups.setdefault(_dataset_group(r), {})[labels[r.spec.display]] = r
+            groups.setdefault(E.dataset_group(r), {})[labels[r.spec.display]] = r
     if not groups:
         return lines + ["No successful hybrid run: see the failures below.", ""]
     obs_series: dict[str, tuple] = {}
     for dkey, by_gate in groups.items():
         any_r = next(iter(by_gate.values()))
+        ds = any_r.dataset
         label = any_r.spec.dataset.label()
-        K = len(any_r.arrays.get("anchor_ids", []))
+        K = len(ds.anchor_ids)
         lines += [f"### {label}: K = {K} anchor(s), seed {any_r.spec.seed}", ""]
-        grid = Grid.from_array(any_r.info["grid"]) if any_r.info.get("grid") else None
-        truth_xy = any_r.arrays.get("truth_xy")
-        anchors = None
-        if truth_xy is not None:
-            anchors = np.asarray(truth_xy)[np.isin(any_r.arrays["truth_ids"],
-                                                   any_r.arrays["anchor_ids"])]
+        truth_xy = ds.truth_xy
+        anchors = None if truth_xy is None else truth_xy[np.isin(ds.truth_ids, ds.anchor_ids)]
         rows: dict[int, list[str]] = {}
         for gate in (False, True):
             r = by_gate.get(gate)
             if r is None:
                 continue
             fig_no = 2 if gate else 1
-            a = r.arrays
+            f, c = r.final, r.checkpoints
             fig, axes = plots.new_figure(1, 3, width=4.8, height=4.4)
-            plots.plot_map(axes[0, 0], truth=truth_xy, true_path=a.get("true_poses"),
-                           path=a.get("trajectory"), estimate=a.get("lm_mean"),
-                           argmax=a.get("lm_argmax"), anchors=anchors, grid=grid,
-                           colour="C0", label="hybrid")
+            plots.plot_map(axes[0, 0], truth=truth_xy, true_path=ds.true_poses,
+                           path=r.trajectory.final, estimate=f.mean, argmax=f.argmax,
+                           anchors=anchors, grid=ds.grid, colour="C0", label="hybrid")
             axes[0, 0].legend(fontsize="x-small", loc="upper right")
-            axes[0, 0].set_title("(a) map, trajectory, landmarks")
-            if "ckpt_lm_error" in a:
-                plots.plot_convergence(axes[0, 1], a["checkpoints"], a["ckpt_lm_error"],
-                                       threshold=r.metrics.get("error_threshold"),
-                                       ids=a.get("curve_ids"), logy=True)
-            axes[0, 1].set_title("(b) landmark error over time")
-            if "ckpt_p_true" in a:
-                plots.plot_convergence(axes[0, 2], a["checkpoints"], a["ckpt_p_true"],
-                                       threshold=r.metrics.get("p_threshold"),
-                                       ids=a.get("curve_ids"), ylabel="P(true cell)")
-            axes[0, 2].set_title("(c) probability of the true cell")
+            plots.set_title(axes[0, 0], "(a) map, trajectory, landmarks")
+            if c is not None and c.error is not None:
+                plots.plot_convergence(axes[0, 1], c.steps, c.error,
+                                       threshold=c.error_threshold, ids=c.ids, logy=True,
+                                       ylabel="landmark error (m)")
+            plots.set_title(axes[0, 1], "(b) landmark error over time")
+            if c is not None and c.p_true is not None:
+                plots.plot_convergence(axes[0, 2], c.steps, c.p_true, threshold=c.p_threshold,
+                                       ids=c.ids, ylabel="P(true cell)")
+            plots.set_title(axes[0, 2], "(c) probability of the true cell")
             fig.suptitle(f"Fig. {fig_no}: {'with' if gate else 'without'} the reliable-sensor "
                          f"gate, K = {K}")
             stem = f"paper_fig{fig_no}__{dkey}"
             plots.save_figure(fig, out / "figures" / stem)
-            ids = np.asarray(a.get("curve_ids", []), dtype=np.int64)
-            seen = np.isin(ids, a.get("lm_ids", []))
-            conv = np.asarray(a.get("conv_step", np.full(len(ids), -1)), dtype=np.int64)
-            convp = np.asarray(a.get("conv_p_step", np.full(len(ids), -1)), dtype=np.int64)
+            ids = c.ids if c is not None else np.zeros(0, dtype=np.int64)
+            seen = np.isin(ids, f.ids)
+            conv = c.conv_step if c is not None else np.full(len(ids), -1)
+            convp = c.conv_p_step if c is not None and c.conv_p_step is not None \
+                else np.full(len(ids), -1)
             st = r.stats
             acc, rej = st.get("updates_accepted", float("nan")), \
                 st.get("updates_rejected_gate", float("nan"))
             m = r.metrics
             lines += [f"**Fig. {fig_no} ({'with' if gate else 'without'} the gate), K = {K}.** "
-                      f"Error below {m.get('error_threshold', float('nan')):.3g} for good: "
-                      f"{_conv_text(conv, seen)}. P(true cell) above "
-                      f"{m.get('p_threshold', 0.5):g} for good: {_conv_text(convp, seen)}. "
-                      f"Final landmark RMSE {_fmt(m.get('lm_rmse'), '.3g')}, argmax RMSE "
-                      f"{_fmt(m.get('lm_argmax_rmse'), '.3g')}, mean P(true cell) "
+                      f"Error below {m.get('error_threshold', c.error_threshold if c else 0):.3g}"
+                      f" m for good: {_conv_text(conv, seen)}. P(true cell) above "
+                      f"{c.p_threshold if c else 0.5:g} for good: {_conv_text(convp, seen)}. "
+                      f"Final landmark RMSE {_fmt(m.get('lm_rmse'), '.3g')} m, argmax RMSE "
+                      f"{_fmt(m.get('lm_argmax_rmse'), '.3g')} m, mean P(true cell) "
                       f"{_fmt(m.get('p_true_cell_mean'), '.2f')}; pose ATE "
-                      f"{_fmt(m.get('ate_rmse'), '.3g')}. Updates accepted "
+                      f"{_fmt(m.get('ate_rmse'), '.3g')} m. Updates accepted "
                       f"{_fmt(acc, '.0f')}, rejected by the gate {_fmt(rej, '.0f')}.", "",
                       f"![Fig. {fig_no}, K = {K}](figures/{stem}.png)", ""]
-            fin = dict(zip(np.asarray(a.get("final_error_ids", []), dtype=np.int64).tolist(),
-                           np.asarray(a.get("final_error", []), dtype=float).tolist(),
-                           strict=True))
-            finp = dict(zip(np.asarray(a.get("final_error_ids", []), dtype=np.int64).tolist(),
-                            np.asarray(a.get("final_p_true_cell", []), dtype=float).tolist(),
-                            strict=False))
-            for i, lid in enumerate(ids.tolist()):
+            i, j = M.match_ids(f.ids, ds.truth_ids)
+            err = M.landmark_errors(f.mean[i], ds.truth_xy[j])
+            fin = dict(zip(f.ids[i].tolist(), err.tolist(), strict=True))
+            finp: dict[int, float] = {}
+            if f.cells is not None:
+                truth_all = np.full((len(f), 2), np.nan)
+                truth_all[i] = ds.truth_xy[j]
+                finp = dict(zip(f.ids.tolist(),
+                                M.prob_true_cell(f.cells, truth_all).tolist(), strict=True))
+            for k, lid in enumerate(ids.tolist()):
                 row = rows.setdefault(lid, [str(lid)] + ["-"] * 8)
                 o = 0 if not gate else 4
-                row[1 + o] = ("not seen" if not seen[i] else
-                              str(int(conv[i])) if conv[i] >= 0 else "never")
-                row[2 + o] = ("-" if not seen[i] else
-                              str(int(convp[i])) if convp[i] >= 0 else "never")
+                row[1 + o] = ("not seen" if not seen[k] else
+                              str(int(conv[k])) if conv[k] >= 0 else "never")
+                row[2 + o] = ("-" if not seen[k] else
+                              str(int(convp[k])) if convp[k] >= 0 else "never")
                 row[3 + o] = _fmt(fin.get(lid), ".3g")
                 row[4 + o] = _fmt(finp.get(lid), ".2f")
-            if "pose_std_xy" in a and gate:
-                obs_series[f"K = {K}"] = (np.arange(len(a["pose_std_xy"])), a["pose_std_xy"])
+            tr = r.trajectory
+            if tr is not None and tr.cov is not None and gate:
+                std = np.sqrt(np.maximum(tr.cov[:, 0, 0] + tr.cov[:, 1, 1], 0.0))
+                obs_series[f"K = {K}"] = (tr.cov_steps, std)
         if rows:
             lines.append(_md_table(
-                ["landmark", "no gate: conv. step", "no gate: P-conv. step", "no gate: error",
-                 "no gate: P(true)", "gate: conv. step", "gate: P-conv. step", "gate: error",
-                 "gate: P(true)"], [rows[k] for k in sorted(rows)]))
+                ["landmark", "no gate: conv. step", "no gate: P-conv. step",
+                 "no gate: error (m)", "no gate: P(true)", "gate: conv. step",
+                 "gate: P-conv. step", "gate: error (m)", "gate: P(true)"],
+                [rows[k] for k in sorted(rows)]))
         r = by_gate.get(True) or by_gate.get(False)
         obs = {k[len("observability_"):]: v for k, v in r.stats.items()
                if k.startswith("observability_")}
-        diag = r.info.get("diagnostics") or []
-        lines += [f"Observability (design 2.10), K = {K}: "
+        diag = r.diagnostics.warnings
+        lines += [f"Observability, K = {K}: "
                   + (", ".join(f"{k} = {_fmt(v, '.3g')}" for k, v in obs.items()) or
                      "no diagnostic reported") + "."
                   + (" Warnings: " + "; ".join(diag) if diag else " No warning."), ""]
     if obs_series:
         fig, axes = plots.new_figure(1, 1, width=6.0, height=4.0)
-        plots.plot_series(axes[0, 0], obs_series, ylabel="sqrt(trace of position covariance)",
+        plots.plot_series(axes[0, 0], obs_series,
+                          ylabel="sqrt(trace of position covariance) (m)", xlabel="step",
                           logy=True)
-        axes[0, 0].set_title("Pose uncertainty of the anchor EKF (observability)")
+        plots.set_title(axes[0, 0], "Pose uncertainty of the anchor EKF (observability)")
         plots.save_figure(fig, out / "figures" / "paper_observability")
         lines += ["**Observability: position uncertainty of the anchor EKF over time for each "
-                  "K** (design 2.10: with one range-bearing anchor, rotation of the trajectory "
-                  "about it is unobservable).", "",
+                  "K** (with one range-bearing anchor, rotation of the trajectory about it is "
+                  "unobservable).", "",
                   "![observability](figures/paper_observability.png)", ""]
     return lines

@@ -128,6 +128,9 @@ class Mapper(abc.ABC):
     """
 
     name: ClassVar[str] = "mapper"
+    #: False for offline smoothers: before :meth:`finish` their pose and landmark estimates
+    #: are only the optimiser's initial values, not estimates.
+    online: ClassVar[bool] = True
     #: whether :meth:`pose` returns a covariance
     has_pose_covariance: ClassVar[bool] = True
 
@@ -155,6 +158,22 @@ class Mapper(abc.ABC):
     @abc.abstractmethod
     def landmarks(self) -> LandmarkEstimates:
         """Estimates for every landmark seen so far (anchors included when estimated)."""
+
+    def pose_mean(self) -> NDArray[np.float64]:
+        """The current pose mean ``(x, y, phi)``, shape (3,), without its covariance.
+
+        Override where the covariance costs more than the mean (smoothers).
+        """
+        return self.pose().mean
+
+    def landmark_means(self) -> LandmarkEstimates:
+        """:meth:`landmarks` without covariances: what a per-checkpoint metric needs.
+
+        Discrete methods keep their cell distributions (they are their estimate).
+        Override where covariances cost more than the means (smoothers).
+        """
+        est = self.landmarks()
+        return LandmarkEstimates(est.ids, est.mean, None, est.argmax, est.cells)
 
     def finish(self) -> None:  # noqa: B027 - optional hook, default does nothing
         """Called once after the last step (smoothers run their final optimisation)."""

@@ -60,3 +60,52 @@ class WarningMapper(FailingMapper):
 
     def step(self, step: Step) -> None:
         self._pose = compose(self._pose, step.odometry)
+
+
+class SlowMapper(WarningMapper):
+    """Sleeps ``SPLAM_TEST_SLEEP`` seconds (default 0.05) per step; writes its process id to
+    ``SPLAM_TEST_PIDFILE`` when that is set (for the orphaned-worker test)."""
+
+    name = "slow"
+
+    def __init__(self, info, config=None, *, rng=None):
+        super().__init__(info, config, rng=rng)
+        path = os.environ.get("SPLAM_TEST_PIDFILE")
+        if path:
+            with open(path, "w") as f:
+                f.write(str(os.getpid()))
+
+    def step(self, step: Step) -> None:
+        import time
+
+        time.sleep(float(os.environ.get("SPLAM_TEST_SLEEP", "0.05")))
+        super().step(step)
+
+
+class CountingMapper(WarningMapper):
+    """Counts the contract calls the harness makes (``stats()`` reports them)."""
+
+    name = "counting"
+
+    def __init__(self, info, config=None, *, rng=None):
+        super().__init__(info, config, rng=rng)
+        self.calls = {"landmarks": 0, "landmark_means": 0, "pose": 0, "pose_mean": 0}
+
+    def pose(self) -> PoseEstimate:
+        self.calls["pose"] += 1
+        return PoseEstimate(self._pose.copy(), np.eye(3) * 1e-2)
+
+    def pose_mean(self):
+        self.calls["pose_mean"] += 1
+        return self._pose.copy()
+
+    def landmarks(self) -> LandmarkEstimates:
+        self.calls["landmarks"] += 1
+        return super().landmarks()
+
+    def landmark_means(self) -> LandmarkEstimates:
+        self.calls["landmark_means"] += 1
+        return super().landmarks()
+
+    def stats(self) -> dict[str, float]:
+        return {f"calls_{k}": float(v) for k, v in self.calls.items()}

@@ -6,7 +6,6 @@ per module (a fixture) on a tiny dataset and several tests inspect its output.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import dataclasses
 import json
@@ -19,11 +18,12 @@ import numpy as np
 import pytest
 
 from baselines.dead_reckoning import DeadReckoning, DeadReckoningConfig
-from compare import cli_harness
 from compare.harness import (
     DatasetSpec,
-    RunResult,
+    RecordSchemaError,
     RunSpec,
+    SweepInterrupted,
+    SweepWriteError,
     build_config,
     execute,
     load_results,
@@ -33,12 +33,14 @@ from compare.harness import (
     run_sweep,
     to_tum,
 )
+from compare.record import load_record, record_from_bytes, record_to_bytes, save_record
+from compare.report import write_report
 from hybrid.contract import Mapper
 from tests.harness_fixtures import tiny_dataset
 
 TINY = "tests.harness_fixtures:tiny_dataset"
 FAILING = "tests.failing_mapper:FailingMapper"
-TIMING_KEYS = re.compile(r"(_s|_us|_mb)$")
+TIMING_KEYS = re.compile(r"(_s|_us|_mb|_frac)$")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,21 +54,18 @@ class Cfg:
     b: float = 0.0
 
 
-def _cli(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="splam")
-    sub = parser.add_subparsers(dest="command", required=True)
-    cli_harness.register(sub)
-    args = parser.parse_args(argv)
-    return args.func(args)
+def _compare_specs(methods, seeds, **params) -> list[RunSpec]:
+    return [RunSpec(m, DatasetSpec.make(TINY, seed=s, **params), seed=s)
+            for s in seeds for m in methods]
 
 
 @pytest.fixture(scope="module")
 def compare_out(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("compare")
-    rc = _cli(["compare", "--scenario", TINY, "--param", "n_steps=25", "--param",
-               "n_landmarks=5", "--methods", "dead_reckoning", FAILING, "--seeds", "2",
-               "--jobs", "2", "--out", str(out), "--quiet"])
-    assert rc == 0
+    specs = _compare_specs(["dead_reckoning", FAILING], [0, 1], n_steps=25, n_landmarks=5)
+    results = run_sweep(specs, out, jobs=2, quiet=True,
+                        sweep_config={"command": "splam compare (test)"})
+    write_report(out, results, {"command": "splam compare (test)"})
     return out
 
 
@@ -79,7 +78,7 @@ def test_compare_writes_every_promised_file(compare_out):
     out = compare_out
     for name in ("report.md", "results.json", "runs.csv"):
         assert (out / name).is_file(), name
-    runs = sorted((out / "runs").glob("*.json"))
+    runs = sorted((out / "runs").glob("*.npz"))
     assert len(runs) == 4  # 2 methods x 2 seeds
     figs = {p.name for p in (out / "figures").iterdir()}
     for kind in ("map", "error_vs_time", "convergence", "step_times"):
@@ -97,7 +96,8 @@ def test_compare_writes_every_promised_file(compare_out):
     for pkg in ("python", "numpy", "scipy", "gtsam"):
         assert res["environment"]["versions"][pkg]
     assert res["environment"]["machine"]["cpu_count"] >= 1
-    assert res["seeds"] == [0, 1] and res["counts"] == {"ok": 2, "failed": 2, "skipped": 0}
+    assert res["seeds"] == [0, 1]
+    assert res["counts"] == {"ok": 2, "failed": 2, "skipped": 0, "timeout": 0}
     assert res["config"]["command"].startswith("splam")
 
 
@@ -141,7 +141,7 @@ def test_failing_method_is_recorded_and_others_complete(compare_out):
         assert "RuntimeError: deliberate failure at step 3" in r.error
         assert "failing_mapper.py" in r.traceback
         assert "raised by FailingMapper.step at step 3" in r.traceback
-        assert r.info["failed_step"] == 3
+        assert r.diagnostics.failed_step == 3
 
 
 def test_convergence_bookkeeping_matches_metrics(compare_out):
@@ -152,10 +152,11 @@ def test_convergence_bookkeeping_matches_metrics(compare_out):
     for r in load_results(compare_out).values():
         if r.status != "ok":
             continue
-        a = r.arrays
-        ref = convergence_step(a["checkpoints"], a["ckpt_lm_error"], r.metrics["error_threshold"])
-        np.testing.assert_array_equal(a["conv_step"], ref)
-        assert a["checkpoints"][-1] == r.metrics["n_steps"]
+        c = r.checkpoints
+        ref = convergence_step(c.steps, c.error, c.error_threshold)
+        np.testing.assert_array_equal(c.conv_step, ref)
+        assert c.steps[-1] == r.metrics["n_steps"] and c.resolution == 1
+        np.testing.assert_array_equal(c.steps, np.arange(26))  # every step: exact
 
 
 def test_same_seed_same_results(compare_out):
@@ -164,7 +165,7 @@ def test_same_seed_same_results(compare_out):
     spawned = [r for r in load_results(compare_out).values()
                if r.spec.display == "dead_reckoning"]
     for r in spawned:
-        again = RunResult.from_dict(execute(r.spec))
+        again = record_from_bytes(execute(r.spec))
         keys = [k for k in r.metrics if not TIMING_KEYS.search(k)]
 
         def same(a, b):
@@ -172,8 +173,8 @@ def test_same_seed_same_results(compare_out):
 
         differ = [k for k in keys if not same(r.metrics[k], again.metrics[k])]
         assert len(keys) > 20 and not differ, differ
-        np.testing.assert_array_equal(r.arrays["trajectory"], again.arrays["trajectory"])
-        np.testing.assert_array_equal(r.arrays["lm_mean"], again.arrays["lm_mean"])
+        np.testing.assert_array_equal(r.trajectory.final, again.trajectory.final)
+        np.testing.assert_array_equal(r.final.mean, again.final.mean)
     a, b = sorted(spawned, key=lambda r: r.spec.seed)
     assert a.metrics["lm_rmse"] != b.metrics["lm_rmse"]
 
@@ -181,9 +182,9 @@ def test_same_seed_same_results(compare_out):
 def test_tum_trajectory_files(compare_out):
     r = next(r for r in load_results(compare_out).values() if r.status == "ok")
     rows = np.loadtxt(compare_out / "trajectories" / f"{r.run_id}.tum")
-    traj = r.arrays["trajectory"]
+    traj = r.trajectory.final
     assert rows.shape == (len(traj), 8)
-    np.testing.assert_allclose(rows[:, 0], r.arrays["times"], atol=1e-9)
+    np.testing.assert_allclose(rows[:, 0], r.dataset.times, atol=1e-9)
     np.testing.assert_allclose(rows[:, 1:3], traj[:, :2], rtol=1e-8, atol=1e-8)
     np.testing.assert_array_equal(rows[:, 3:6], 0.0)
     np.testing.assert_allclose(np.hypot(rows[:, 6], rows[:, 7]), 1.0, atol=1e-8)
@@ -194,20 +195,18 @@ def test_tum_trajectory_files(compare_out):
 def test_resume_runs_only_what_is_missing(compare_out, tmp_path):
     out = tmp_path / "resumed"
     shutil.copytree(compare_out, out)
-    runs = sorted((out / "runs").glob("*.json"))
+    runs = sorted((out / "runs").glob("*.npz"))
     victim = next(p for p in runs if p.name.startswith("dead_reckoning"))
-    before = {p.name: p.read_text() for p in runs if p != victim}
+    before = {p.name: p.read_bytes() for p in runs if p != victim}
+    specs = [load_record(p).spec for p in runs]
     victim.unlink()  # as if the sweep had been interrupted before this run finished
     seen = []
-    specs = [RunSpec.from_dict(json.loads(t)["spec"]) for t in before.values()]
-    specs.append(RunSpec.from_dict(json.loads((compare_out / "runs" / victim.name)
-                                              .read_text())["spec"]))
     results = run_sweep(specs, out, jobs=1, resume=True, quiet=True,
                         on_result=lambda r: seen.append(r.run_id))
     assert seen == [victim.stem]
     assert victim.is_file()
-    for name, text in before.items():
-        assert (out / "runs" / name).read_text() == text  # untouched
+    for name, data in before.items():
+        assert (out / "runs" / name).read_bytes() == data  # untouched
     assert len(results) == 4 and {r.status for r in results} == {"ok", "failed"}
     with open(out / "runs.csv") as f:
         assert len(list(csv.DictReader(f))) == 4
@@ -218,53 +217,85 @@ def test_resume_runs_only_what_is_missing(compare_out, tmp_path):
     assert seen == ["FailingMapper", "FailingMapper"]
 
 
+def test_resume_refuses_old_result_folders(tmp_path):
+    (tmp_path / "runs").mkdir()
+    (tmp_path / "runs" / "x.json").write_text("{}")
+    with pytest.raises(RecordSchemaError, match="older splam"):
+        run_sweep(_compare_specs(["dead_reckoning"], [0], n_steps=5), tmp_path, jobs=0,
+                  resume=True, quiet=True)
+
+
 # ---------------------------------------------------------------- end to end: scale
-def test_scale_cli_slopes_and_files(tmp_path):
+def _fake_family(sizes, n_steps=10, method="dead_reckoning", **kw):
+    return [RunSpec(method, DatasetSpec.make(TINY, seed=0, family="fake", size=s,
+                                             n_steps=n_steps), **kw) for s in sizes]
+
+
+def test_scale_slopes_and_files(tmp_path):
     out = tmp_path / "scale"
-    rc = _cli(["scale", "--family", "density", "--sizes", "40", "80", "--methods",
-               "dead_reckoning", "--seeds", "1", "--steps", "30", "--jobs", "0", "--out",
-               str(out), "--quiet"])
-    assert rc == 0
+    results = run_sweep(_fake_family([4, 8], n_steps=30), out, jobs=0, quiet=True)
+    write_report(out, results, {"command": "test"})
     res = json.loads((out / "results.json").read_text())
-    fit = res["scaling"]["density"]["dead_reckoning"]
-    assert fit["sizes"] == [40, 80] and math.isfinite(fit["slope_step_median_us"])
-    for ext in ("png", "svg"):
-        assert (out / "figures" / f"scaling__density.{ext}").is_file()
+    fit = res["scaling"]["fake"]["dead_reckoning"]
+    assert fit["sizes"] == [4, 8] and math.isfinite(fit["slope_step_median_full_us"])
+    assert math.isfinite(fit["slope_step_median_full_us_vs_map"])
+    for stem in ("scaling__fake", "accuracy_vs_cost__fake"):
+        for ext in ("png", "svg"):
+            assert (out / "figures" / f"{stem}.{ext}").is_file()
     with open(out / "runs.csv") as f:
         rows = list(csv.DictReader(f))
-    assert sorted(int(r["size"]) for r in rows) == [40, 80]
-    assert all(r["family"] == "density" and r["status"] == "ok" for r in rows)
+    assert sorted(int(r["size"]) for r in rows) == [4, 8]
+    assert all(r["family"] == "fake" and r["status"] == "ok" for r in rows)
+    # the map really grows: landmarks in the map at the end are counted, not assumed
+    assert [float(r["n_in_map_final"]) for r in sorted(rows, key=lambda r: int(r["size"]))] \
+        == [4.0, 8.0]
     report = (out / "report.md").read_text()
-    assert "Scaling: family `density`" in report and "slope" in report
+    assert "Scaling: family `fake`" in report and "vs map size" in report
 
 
-def test_budget_skips_sizes_with_reason(tmp_path):
-    """With a budget below the smallest run's time, the next sizes are skipped, not run."""
-    specs = [RunSpec("dead_reckoning", DatasetSpec.make(TINY, seed=0, family="fake", size=s,
-                                                        n_steps=10)) for s in (10, 20, 40)]
+def test_budget_stops_a_run_and_skips_larger_sizes(tmp_path):
+    """A run past its budget is stopped and recorded as a timeout with its partial timings;
+    larger sizes of the same method are then skipped with the reason."""
+    specs = _fake_family([4, 8], n_steps=40, method="tests.failing_mapper:SlowMapper")
     ran = []
-    results = run_sweep(specs, tmp_path, jobs=0, budget=1e-9, quiet=True,
+    results = run_sweep(specs, tmp_path, jobs=0, budget=0.5, quiet=True,
                         on_result=lambda r: ran.append((r.spec.dataset.size, r.status)))
-    assert ran == [(10, "ok"), (20, "skipped"), (40, "skipped")]
-    assert "projected run time" in results[1].reason and "exceeds the budget" in \
-        results[1].reason
-    assert "smaller size" in results[2].reason
+    assert ran == [(4, "timeout"), (8, "skipped")]
+    t = results[0]
+    assert 0 < t.diagnostics.steps_done < 40 and len(t.timings.step_ns) == t.diagnostics.steps_done
+    assert "timeout: stopped after step" in t.reason and "budget 0.5 s" in t.reason
+    assert t.metrics["step_median_us"] > 0
+    assert "size 4 of this method already exceeded the budget" in results[1].reason
     with open(tmp_path / "runs.csv") as f:
         rows = {r["size"]: r for r in csv.DictReader(f)}
-    assert rows["20"]["status"] == "skipped" and "budget" in rows["20"]["reason"]
-    # a generous budget runs everything
-    ran.clear()
-    run_sweep(specs, tmp_path / "all", jobs=0, budget=1e6, quiet=True,
-              on_result=lambda r: ran.append(r.status))
-    assert ran == ["ok", "ok", "ok"]
+    assert rows["4"]["status"] == "timeout" and rows["8"]["status"] == "skipped"
+
+
+def test_budget_projection_needs_two_measured_sizes(tmp_path):
+    """No size is skipped on an assumed slope; from two measured sizes the projection is
+    stated with the sizes and the slope it came from."""
+    specs = _fake_family([4, 8, 16, 1_000_000])
+    ran = []
+    results = run_sweep(specs[:2], tmp_path / "a", jobs=0, budget=1e3, quiet=True,
+                        on_result=lambda r: ran.append(r.status))
+    assert ran == ["ok", "ok"]  # one measured size never skips the next
+    # give the measured sizes a steep growth so the projection exceeds the budget
+    for r, wall in zip(results, (1.0, 100.0), strict=True):
+        r.metrics["wall_s"] = wall
+        save_record(tmp_path / "a" / "runs" / f"{r.run_id}.npz", r)
+    out = run_sweep(specs, tmp_path / "a", jobs=0, budget=1e3, quiet=True, resume=True)
+    assert [r.status for r in out] == ["ok", "ok", "skipped", "skipped"]
+    assert "projected from sizes 4, 8" in out[2].reason and "slope 6.64" in out[2].reason
 
 
 def test_project_time_hand_values():
-    # one size: prior slope
-    assert project_time([100], [2.0], 1000, prior_slope=2.0) == pytest.approx((200.0, 2.0))
+    # one size: no projection (no assumed slope)
+    p, s, used = project_time([100], [2.0], 1000)
+    assert math.isnan(p) and math.isnan(s) and used == []
     # two sizes: local slope, medians over seeds
-    p, s = project_time([100, 100, 200, 200], [1.0, 3.0, 7.0, 9.0], 400)
+    p, s, used = project_time([100, 100, 200, 200], [1.0, 3.0, 7.0, 9.0], 400)
     assert s == pytest.approx(np.log(8 / 2) / np.log(2)) and p == pytest.approx(32.0)
+    assert used == [100.0, 200.0]
     # a faster larger size never gives a negative slope
     assert project_time([10, 20], [2.0, 1.0], 40)[1] == 0.0
     assert np.isnan(project_time([], [], 10)[0])
@@ -272,19 +303,21 @@ def test_project_time_hand_values():
 
 # ---------------------------------------------------------------- end to end: paper
 @pytest.mark.slow
-def test_paper_cli_figures_and_summary(tmp_path):
-    """``splam paper`` on a short run: Figs. 1 and 2 for K = 1 and K = 3, the per-landmark
-    summary table and the observability diagnostic (in-process runs to keep it quick)."""
-    pytest.importorskip("hybrid.mapper")
+def test_paper_figures_and_summary(tmp_path):
+    """The paper sections on a short run: Figs. 1 and 2 for K = 1 and K = 3, the
+    per-landmark summary table and the observability diagnostic."""
+    from compare.report import PAPER_LABELS, paper_sections
+
     out = tmp_path / "paper"
-    rc = _cli(["paper", "--steps", "40", "--record-every", "5", "--jobs", "0", "--out",
-               str(out), "--quiet"])
-    assert rc == 0
-    res = json.loads((out / "results.json").read_text())
-    assert res["counts"]["ok"] == 4, [r["error"] for r in res["runs"]]
-    gates = sorted((r["spec"]["dataset"]["params"]["n_anchors"],
-                    r["spec"]["config"]["estimator"]["gate"]) for r in res["runs"])
-    assert gates == [(1, False), (1, True), (3, False), (3, True)]
+    specs = []
+    for k in (1, 3):
+        ds = DatasetSpec.make("paper", seed=0, n_anchors=k, n_steps=40)
+        specs += [RunSpec("hybrid", ds, label=PAPER_LABELS[g],
+                          config={"estimator": {"gate": g}}) for g in (False, True)]
+    results = run_sweep(specs, out, jobs=0, quiet=True)
+    assert [r.status for r in results] == ["ok"] * 4, [r.error for r in results]
+    write_report(out, results, {}, preamble=paper_sections(out, results),
+                 figure_kinds=("error_vs_time", "step_times"))
     figs = {p.name for p in (out / "figures").iterdir()}
     for n in (1, 2):
         for k in (1, 3):
@@ -294,7 +327,7 @@ def test_paper_cli_figures_and_summary(tmp_path):
     report = (out / "report.md").read_text()
     assert report.count("**Fig. 1 (without the gate)") == 2
     assert report.count("**Fig. 2 (with the gate)") == 2
-    assert "rejected by the gate" in report and "Observability (design 2.10), K = 1" in report
+    assert "rejected by the gate" in report and "Observability, K = 1" in report
     assert "ObservabilityWarning" in report  # K = 1 fires the diagnostic
     assert "| landmark | no gate: conv. step |" in report
 
@@ -345,9 +378,9 @@ def test_run_method_on_noise_free_data():
     r = run_method("dead_reckoning", ds, record_every=5)
     m = r.metrics
     assert m["lm_rmse"] < 1e-9 and m["ate_rmse"] < 1e-9 and m["heading_rmse"] < 1e-12
-    assert m["conv_frac"] == 1.0 and m["conv_step_median"] == 5
-    np.testing.assert_array_equal(r.arrays["checkpoints"], [5, 10, 15, 20])
-    assert len(r.arrays["step_ns"]) == 20 and (r.arrays["step_ns"] > 0).all()
+    assert m["conv_frac"] == 1.0 and m["conv_step_median"] == 5 and m["conv_resolution"] == 5
+    np.testing.assert_array_equal(r.checkpoints.steps, [0, 5, 10, 15, 20])
+    assert len(r.timings.step_ns) == 20 and (r.timings.step_ns > 0).all()
     assert m["n_estimated"] == len(ds.landmark_ids)  # anchors unknown a priori: estimated
     assert m["anchor_rmse"] < 1e-9 and m["lm_n"] == len(ds.landmark_ids) - 1
 
@@ -356,29 +389,195 @@ def test_diagnostics_are_recorded_and_reported(tmp_path):
     spec = RunSpec("tests.failing_mapper:WarningMapper", DatasetSpec.make(TINY, n_steps=5))
     res = run_sweep([spec], tmp_path, jobs=0, quiet=True)[0]
     assert res.status == "ok"
-    assert res.info["diagnostics"] == ["UserWarning: test diagnostic: only one anchor"]
-    from compare.report import write_report
-
+    assert res.diagnostics.warnings == ["UserWarning: test diagnostic: only one anchor"]
     text = write_report(tmp_path, [res], figures=False).read_text()
     assert "test diagnostic: only one anchor" in text
 
 
 def test_smoother_checkpoint_after_finish():
-    """The last checkpoint holds the estimates after finish() (batch optimises only there)."""
+    """The last checkpoint holds iSAM2's estimates after finish(); the batch smoother's
+    per-step values are initial values, so its per-step metrics are not applicable and its
+    trajectory is the optimum."""
     pytest.importorskip("gtsam")
+    from compare import metrics as M
+
     ds = tiny_dataset(np.random.default_rng(2), n_steps=12)
-    r = run_method("batch", ds, record_every=4)
-    last = r.arrays["ckpt_lm_error"][-1]
-    ids = r.arrays["curve_ids"]
-    sel = np.isin(ids, r.arrays["final_error_ids"])
-    np.testing.assert_allclose(last[sel], r.arrays["final_error"])
-    assert r.metrics["smoothed"] is True
+    r = run_method("isam2", ds, record_every=4)
+    c = r.checkpoints
+    i, j = M.match_ids(r.final.ids, c.ids)
+    err = M.landmark_errors(r.final.mean[i], ds.true_landmarks[np.searchsorted(
+        ds.landmark_ids, c.ids[j])])
+    np.testing.assert_allclose(c.error[-1][j], err)
+    b = run_method("batch", ds, record_every=4)
+    assert not b.trajectory.online_valid and b.trajectory.smoothed is not None
+    assert math.isnan(b.metrics.get("pose_nees_mean", math.nan))
+    assert "online_ate_rmse" not in b.metrics
+    np.testing.assert_array_equal(b.checkpoints.steps, [12])  # only the optimum
+    assert b.metrics["ate_rmse"] == pytest.approx(r.metrics["ate_rmse"], abs=1e-6)
+
+
+def test_checkpoints_query_means_only():
+    """During the run the harness asks for means (landmark_means, pose_mean); landmarks()
+    with covariances is called once, at the end."""
+    ds = tiny_dataset(np.random.default_rng(0), n_steps=30)
+    r = run_method("tests.failing_mapper:CountingMapper", ds, record_every=10)
+    st = r.stats
+    assert st["calls_landmarks"] == 1
+    assert st["calls_landmark_means"] == 4  # steps 0, 10, 20, 30
+    assert st["calls_pose"] == 4 and st["calls_pose_mean"] >= 30 - 3
+    t = r.timings
+    assert t.query_s > 0 and t.final_query_s >= 0 and t.wall_s >= t.method_s
+    np.testing.assert_array_equal(r.trajectory.cov_steps, [0, 10, 20, 30])
+
+
+def test_isam2_joint_marginals_equal_per_key_marginals():
+    """The chunked joint-marginal pass gives each landmark's own marginal covariance."""
+    pytest.importorskip("gtsam")
+    from baselines import gtsam_smoothers as G
+
+    ds = tiny_dataset(np.random.default_rng(4), n_steps=30, n_landmarks=9)
+    m = G.ISAM2Mapper(ds.info)
+    for s in ds.steps():
+        m.step(s)
+    est = m.landmarks()
+    ref = np.stack([np.asarray(m.isam.marginalCovariance(G.landmark_key(int(i))))
+                    for i in est.ids])
+    np.testing.assert_allclose(est.cov, ref, rtol=1e-9, atol=1e-12)
+    old = G.MARGINAL_CHUNK
+    try:
+        G.MARGINAL_CHUNK = 2  # several chunks, one of a single key
+        m._lm_cache = None
+        np.testing.assert_allclose(m.landmarks().cov, ref, rtol=1e-9, atol=1e-12)
+    finally:
+        G.MARGINAL_CHUNK = old
 
 
 def test_to_tum_hand_values():
     line = to_tum(np.array([[1.0, 2.0, np.pi / 2]]), np.array([0.5])).split()
     assert [float(v) for v in line] == pytest.approx(
         [0.5, 1, 2, 0, 0, 0, np.sin(np.pi / 4), np.cos(np.pi / 4)])
+
+
+# ---------------------------------------------------------------- records and files
+def test_record_round_trip_is_lossless(tmp_path):
+    r = run_method("hybrid", tiny_dataset(np.random.default_rng(1), n_steps=15))
+    r.metrics["nan_metric"] = float("nan")
+    back = load_record(save_record(tmp_path / "r.npz", r))
+    assert back.spec == r.spec and back.status == r.status and back.run_id == r.run_id
+    assert math.isnan(back.metrics.pop("nan_metric"))
+    r.metrics.pop("nan_metric")
+    assert back.metrics == r.metrics
+    assert back.timings.step_ns.dtype == np.int64
+    np.testing.assert_array_equal(back.timings.step_ns, r.timings.step_ns)
+    assert back.final.ids.dtype == np.int64 and back.final.cells is not None
+    np.testing.assert_array_equal(back.final.cells.probs, r.final.cells.probs)
+    assert back.final.cells.grid == r.final.cells.grid
+    np.testing.assert_array_equal(back.checkpoints.error, r.checkpoints.error)  # NaNs kept
+    assert back.dataset.grid == r.dataset.grid and back.diagnostics == r.diagnostics
+    import io
+
+    buf = io.BytesIO()
+    np.savez(buf, record_json=np.frombuffer(b'{"schema_version": 1}', dtype=np.uint8))
+    with pytest.raises(RecordSchemaError, match="x.npz: run-record schema 1"):
+        record_from_bytes(buf.getvalue(), where="x.npz")
+    with pytest.raises(RecordSchemaError, match="not a readable run record"):
+        record_from_bytes(record_to_bytes(r)[:100], where="x.npz")
+
+
+def test_files_follow_the_umask(compare_out, tmp_path):
+    import os
+    import stat
+
+    old = os.umask(0o022)
+    try:
+        out = tmp_path / "perm"
+        run_sweep(_compare_specs(["dead_reckoning"], [0], n_steps=5), out, jobs=0, quiet=True)
+        from compare.io import save_dataset
+
+        save_dataset(tiny_dataset(np.random.default_rng(0), n_steps=3), tmp_path / "d.npz")
+    finally:
+        os.umask(old)
+    files = [*(out / "runs").glob("*.npz"), out / "results.json", out / "runs.csv",
+             tmp_path / "d.npz"]
+    for f in files:
+        assert stat.S_IMODE(f.stat().st_mode) == 0o644, f
+
+
+def test_unwritable_folder_names_the_folder(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "runs").write_text("a file where the runs folder should be")
+    with pytest.raises(SweepWriteError, match=r"cannot create the results folder .*out"):
+        run_sweep(_compare_specs(["dead_reckoning"], [0], n_steps=5), out, jobs=0,
+                  quiet=True)
+
+
+def test_write_error_after_some_runs_lists_what_is_saved(tmp_path, monkeypatch):
+    from compare import sweep
+
+    calls = []
+    real = sweep.save_record
+
+    def flaky(path, rec):
+        calls.append(path)
+        if len(calls) == 2:
+            raise OSError(28, f"cannot write {path}: No space left on device")
+        return real(path, rec)
+
+    monkeypatch.setattr(sweep, "save_record", flaky)
+    specs = _compare_specs(["dead_reckoning"], [0, 1], n_steps=5)
+    with pytest.raises(SweepWriteError) as ei:
+        run_sweep(specs, tmp_path, jobs=0, quiet=True)
+    msg = str(ei.value)
+    assert "No space left" in msg and str(calls[1]) in msg
+    assert "1 run(s) already saved" in msg and specs[0].run_id in msg
+
+
+def test_interrupt_saves_finished_runs(tmp_path):
+    specs = _compare_specs(["dead_reckoning"], [0, 1, 2], n_steps=5)
+
+    def stop(rec):
+        raise KeyboardInterrupt
+
+    with pytest.raises(SweepInterrupted) as ei:
+        run_sweep(specs, tmp_path, jobs=1, quiet=True, on_result=stop)
+    assert [r.run_id for r in ei.value.results] == [specs[0].run_id]
+    assert (tmp_path / "runs" / f"{specs[0].run_id}.npz").is_file()
+    assert json.loads((tmp_path / "results.json").read_text())["counts"]["ok"] == 1
+
+
+# ---------------------------------------------------------------- references
+def _no_truth(rng, **kw):
+    ds = tiny_dataset(rng, **kw)
+    return dataclasses.replace(ds, true_poses=None, true_landmarks=None)
+
+
+NO_TRUTH = "tests.test_harness:_no_truth"
+
+
+def test_reference_is_used_only_when_converged(tmp_path):
+    """On data without ground truth the converged batch run is the reference; one that hit
+    its iteration limit is never used, and the report says so in its first lines."""
+    ds = DatasetSpec.make(NO_TRUTH, seed=0, n_steps=20)
+    good = [RunSpec("isam2", ds), RunSpec("batch", ds, config={"init": "isam2"})]
+    results = run_sweep(good, tmp_path / "good", jobs=0, quiet=True)
+    text = write_report(tmp_path / "good", results, figures=False).read_text()
+    head = "\n".join(text.splitlines()[:6])
+    assert "Reference: `batch` (batch Levenberg-Marquardt from isam2, converged" in head
+    isam = results[0]
+    assert isam.metrics["ref_lm_rmse"] < 1e-3 and isam.metrics["ref_ate_rmse_se2"] < 1e-3
+    bad = [RunSpec("isam2", ds), RunSpec("batch", ds, config={"max_iterations": 1,
+                                                              "init": "dead_reckoning"})]
+    results = run_sweep(bad, tmp_path / "bad", jobs=0, quiet=True)
+    assert results[1].stats["lm_converged"] == 0.0
+    text = write_report(tmp_path / "bad", results, figures=False).read_text()
+    head = "\n".join(text.splitlines()[:6])
+    assert "No reference" in head and "did not converge" in head
+    assert not any(k.startswith("ref_") for r in results for k in r.metrics)
+    assert "lm RMSE vs reference (m)" in text  # the column is there, empty
+    none = run_sweep([RunSpec("isam2", ds)], tmp_path / "none", jobs=0, quiet=True)
+    text = write_report(tmp_path / "none", none, figures=False).read_text()
+    assert "no `batch` run on this dataset" in text
 
 
 # ---------------------------------------------------------------- slow: other executors
@@ -393,11 +592,11 @@ def test_dask_local_cluster_gives_same_results(tmp_path):
     assert [r.status for r in results] == ["ok", "ok", "failed"]
     assert "deliberate failure" in results[2].error
     for r in results[:2]:
-        local = RunResult.from_dict(execute(r.spec))
+        local = record_from_bytes(execute(r.spec))
         assert r.metrics["lm_rmse"] == local.metrics["lm_rmse"]
-        np.testing.assert_array_equal(r.arrays["trajectory"], local.arrays["trajectory"])
-        assert r.info["pid"] != local.info["pid"]
-    assert len(list((tmp_path / "runs").glob("*.json"))) == 3
+        np.testing.assert_array_equal(r.trajectory.final, local.trajectory.final)
+        assert r.environment["pid"] != local.environment["pid"]
+    assert len(list((tmp_path / "runs").glob("*.npz"))) == 3
 
 
 @pytest.mark.slow
@@ -412,13 +611,39 @@ def test_worker_death_is_isolated(tmp_path):
 
 
 @pytest.mark.slow
-def test_main_quick(tmp_path, capsys):
-    """The README main job in its quick form: both reports exist and the paths are printed."""
-    rc = _cli(["main", "--quick", "--out", str(tmp_path), "--quiet", "--methods",
-               "dead_reckoning", "ekf_slam"])
-    assert rc == 0
-    for part in ("compare", "scale"):
-        assert (tmp_path / part / "report.md").is_file()
-        assert (tmp_path / part / "runs.csv").is_file()
-    printed = capsys.readouterr().out
-    assert str(tmp_path / "compare" / "report.md") in printed
+def test_kill_9_leaves_no_orphaned_worker(tmp_path):
+    """The sweep's process killed with SIGKILL: its worker notices and exits."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    pidfile = tmp_path / "worker.pid"
+    code = ("from compare.harness import RunSpec, DatasetSpec, run_sweep\n"
+            f"s = RunSpec('tests.failing_mapper:SlowMapper', DatasetSpec.make({TINY!r}, "
+            "n_steps=2000))\n"
+            f"run_sweep([s], {str(tmp_path / 'out')!r}, jobs=1, quiet=True)\n")
+    env = dict(os.environ, SPLAM_TEST_PIDFILE=str(pidfile), SPLAM_TEST_SLEEP="0.05",
+               PYTHONPATH=os.pathsep.join(sys.path))
+    proc = subprocess.Popen([sys.executable, "-c", code], env=env)
+    try:
+        for _ in range(300):
+            if pidfile.exists() and pidfile.read_text():
+                break
+            time.sleep(0.1)
+        worker = int(pidfile.read_text())
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+        for _ in range(100):
+            try:
+                os.kill(worker, 0)
+            except ProcessLookupError:
+                break
+            time.sleep(0.1)
+        else:
+            os.kill(worker, signal.SIGKILL)
+            pytest.fail("the worker outlived its killed parent by 10 s")
+    finally:
+        if proc.poll() is None:
+            proc.kill()

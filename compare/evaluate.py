@@ -1,0 +1,547 @@
+"""Every metric of a run, computed in one place from its typed record.
+
+:mod:`compare.metrics` holds the primitive functions (errors, NEES, alignment,
+fits); this module applies them to :class:`~compare.record.RunRecord` objects:
+
+* :class:`CheckpointTracker` builds a run's :class:`~compare.record.CheckpointSeries`
+  while it runs (means only, see :meth:`hybrid.contract.Mapper.landmark_means`);
+* :func:`evaluate` gives a run's scalar metrics (time, memory, accuracy against
+  the ground truth, consistency, convergence);
+* :func:`choose_references` and :func:`add_reference_metrics` compare runs on
+  data without ground truth with a *converged* reference solution;
+* :func:`consistency`, :func:`summary_table` and :func:`scaling_fits` aggregate
+  over seeds and sizes.
+
+The report (:mod:`compare.report`) only renders what these return.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from compare import metrics as M
+from compare.record import (
+    STATUS_FAILED,
+    STATUS_SKIPPED,
+    STATUS_TIMEOUT,
+    CheckpointSeries,
+    RunRecord,
+)
+from hybrid.contract import LandmarkEstimates
+from hybrid.data import Dataset
+
+__all__ = [
+    "CURVE_CAP", "TAIL_FRACTION", "CheckpointTracker", "checkpoint_interval", "map_growth",
+    "evaluate", "Reference", "choose_references", "add_reference_metrics", "consistency",
+    "summary_table", "scaling_fits", "per_size_table", "by_dataset_method", "dataset_group",
+    "pose_errors", "pose_nees", "REFERENCE_METHOD",
+]
+
+#: Per-landmark curves are kept for at most this many landmarks.
+CURVE_CAP = 400
+#: Per-step time "once the map is full": the median over this last fraction of the steps.
+TAIL_FRACTION = 0.25
+#: The method whose converged solution is the reference on data without ground truth.
+REFERENCE_METHOD = "batch"
+#: Checkpoint at every step when steps x tracked landmarks stays below this.
+_EVERY_STEP_BUDGET = 2_000_000
+#: Otherwise about this many checkpoints.
+_CHECKPOINTS = 200
+
+
+def checkpoint_interval(n_steps: int, n_tracked: int) -> int:
+    """Steps between checkpoints: 1 (convergence at step resolution) for small runs, else
+    about 200 checkpoints (the report then states the resolution)."""
+    if n_steps * max(n_tracked, 1) <= _EVERY_STEP_BUDGET:
+        return 1
+    return max(1, math.ceil(n_steps / _CHECKPOINTS))
+
+
+def map_growth(dataset: Dataset) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Landmarks in the map and landmarks seen, after each step.
+
+    Returns
+    -------
+    n_in_map : ndarray of int64, shape (T,)
+        Distinct landmarks measured in steps ``0..t``.
+    n_seen : ndarray of int64, shape (T,)
+        Distinct landmarks measured in step ``t``.
+    """
+    T = dataset.n_steps
+    off = np.asarray(dataset.meas_offsets, dtype=np.int64)
+    ids = np.asarray(dataset.meas_ids, dtype=np.int64)
+    step_of = np.repeat(np.arange(T), np.diff(off))
+    if not len(ids):
+        z = np.zeros(T, dtype=np.int64)
+        return z, z.copy()
+    # distinct (step, id) pairs -> seen per step; first step of each id -> map growth
+    key = np.unique(step_of * (int(ids.max()) + 1) + (ids - ids.min()))
+    n_seen = np.bincount(key // (int(ids.max()) + 1), minlength=T).astype(np.int64)
+    _, first = np.unique(ids, return_index=True)
+    n_in_map = np.cumsum(np.bincount(step_of[first], minlength=T)).astype(np.int64)
+    return n_in_map, n_seen
+
+
+class CheckpointTracker:
+    """Each tracked landmark's error (and P(true cell)) at checkpoints, O(L) state.
+
+    Parameters
+    ----------
+    ids : ndarray of int64, shape (L,)
+        Sorted ids of the tracked (non-anchor) landmarks.
+    xy : ndarray, shape (L, 2)
+        Their true positions (m).
+    error_threshold, p_threshold : float
+        Convergence thresholds (m; probability).
+    resolution : int
+        The checkpoint spacing (steps), recorded in the series.
+    keep_curves : bool
+        Keep the (C, L) per-landmark curves.
+    """
+
+    def __init__(self, ids: NDArray[np.int64], xy: NDArray[np.float64], error_threshold: float,
+                 p_threshold: float, resolution: int, keep_curves: bool) -> None:
+        self.ids, self.xy = ids, xy
+        self.thr, self.p_thr = float(error_threshold), float(p_threshold)
+        self.resolution = int(resolution)
+        self.keep = keep_curves
+        L = len(ids)
+        self.steps: list[int] = []
+        self.rmse: list[float] = []
+        self.coverage: list[float] = []
+        self.p_mean: list[float] = []
+        self.curves: list[NDArray] = []
+        self.p_curves: list[NDArray] = []
+        self.last_bad = np.full(L, -1, dtype=np.int64)      # last checkpoint failing
+        self.last_bad_p = np.full(L, -1, dtype=np.int64)
+        self.discrete = False
+        self._prev: tuple | None = None
+
+    def record(self, step_count: int, est: LandmarkEstimates, *,
+               replace_last: bool = False) -> None:
+        """Record the estimates after ``step_count`` steps (``replace_last``: overwrite the
+        last checkpoint, used for the state after ``finish()``)."""
+        if replace_last and self.steps and self._prev is not None:
+            for lst in (self.steps, self.rmse, self.coverage):
+                lst.pop()
+            if self.discrete:
+                self.p_mean.pop()
+                if self.keep:
+                    self.p_curves.pop()
+            if self.keep:
+                self.curves.pop()
+            self.last_bad, self.last_bad_p = self._prev
+        L = len(self.ids)
+        j = len(self.steps)
+        self._prev = (self.last_bad.copy(), self.last_bad_p.copy())
+        err = np.full(L, np.nan)
+        pos = np.searchsorted(self.ids, est.ids)
+        posc = np.minimum(pos, max(L - 1, 0))
+        hit = (pos < L) & (self.ids[posc] == est.ids) if L else np.zeros(len(est.ids), bool)
+        rows = pos[hit]
+        err[rows] = M.landmark_errors(est.mean[hit], self.xy[rows])
+        self.steps.append(int(step_count))
+        self.rmse.append(M.summarize_errors(err).rmse)
+        self.coverage.append(float(np.count_nonzero(np.isfinite(err)) / L) if L else np.nan)
+        self.last_bad[~(err < self.thr)] = j
+        if est.cells is not None:
+            self.discrete = True
+            truth = np.full((len(est.ids), 2), np.nan)
+            truth[hit] = self.xy[rows]
+            p = np.full(L, np.nan)
+            p[rows] = M.prob_true_cell(est.cells, truth)[hit]
+            self.p_mean.append(float(np.nanmean(p)) if np.isfinite(p).any() else np.nan)
+            self.last_bad_p[~(p > self.p_thr)] = j
+            if self.keep:
+                self.p_curves.append(p)
+        if self.keep:
+            self.curves.append(err)
+
+    def _convergence(self, last: NDArray[np.int64]) -> NDArray[np.int64]:
+        S = len(self.steps)
+        if not S:
+            return np.full(len(last), -1, dtype=np.int64)
+        steps = np.asarray(self.steps, dtype=np.int64)
+        first = last + 1
+        return np.where(first < S, steps[np.minimum(first, S - 1)], -1).astype(np.int64)
+
+    def series(self) -> CheckpointSeries:
+        """The recorded :class:`CheckpointSeries`."""
+        L = len(self.ids)
+        return CheckpointSeries(
+            steps=np.asarray(self.steps, dtype=np.int64), resolution=self.resolution,
+            rmse=np.asarray(self.rmse, dtype=float), coverage=np.asarray(self.coverage, float),
+            ids=np.asarray(self.ids, dtype=np.int64),
+            conv_step=self._convergence(self.last_bad), error_threshold=self.thr,
+            p_threshold=self.p_thr,
+            p_mean=np.asarray(self.p_mean, dtype=float) if self.discrete else None,
+            conv_p_step=self._convergence(self.last_bad_p) if self.discrete else None,
+            error=(np.stack(self.curves) if self.curves else np.zeros((0, L)))
+            if self.keep else None,
+            p_true=np.stack(self.p_curves) if self.keep and self.discrete and self.p_curves
+            else None)
+
+
+# ============================================================================ one run
+def _conv_metrics(out: dict[str, Any], prefix: str, conv: NDArray[np.int64],
+                  resolution: int) -> None:
+    done = conv[conv >= 0]
+    out[f"{prefix}_frac"] = float(len(done) / len(conv)) if len(conv) else math.nan
+    out[f"{prefix}_step_median"] = float(np.median(done)) if len(done) else math.nan
+    out[f"{prefix}_step_max"] = float(done.max()) if len(done) else math.nan
+    out[f"{prefix}_resolution"] = float(resolution)
+
+
+def evaluate(rec: RunRecord) -> dict[str, float]:
+    """Scalar metrics of one run (NaN where not applicable).
+
+    Keys: time (``step_*`` from :func:`compare.metrics.time_summary`, ``step_median_full_us``
+    over the last :data:`TAIL_FRACTION` of the steps, when the map is full; ``construct_s``,
+    ``finish_s``, ``dataset_s``, ``query_s``, ``final_query_s``, ``method_s``, ``harness_s``,
+    ``harness_frac`` = harness / method time, ``wall_s``); memory (``*_rss_mb``); sizes
+    (``n_landmarks``, ``n_mapped_truth``, ``n_estimated``, ``n_measurements``,
+    ``n_in_map_final``, ``n_seen_mean``, ``steps_done``); with ground truth the landmark
+    metrics of :func:`compare.metrics.landmark_accuracy` (``lm_*``, ``p_true_cell_*``;
+    anchors excluded), ``anchor_rmse`` (estimated anchors), ``ate_rmse`` (final
+    trajectory: smoothed for smoothers), ``ate_max``, ``ate_rmse_se2``, ``heading_rmse``,
+    ``online_ate_rmse`` (pose after each step; not for offline smoothers),
+    ``pose_nees_mean`` (at the checkpoints), convergence ``conv_*`` / ``conv_p_*``.
+    """
+    out: dict[str, float] = {}
+    t = rec.timings
+    if t is not None:
+        out.update(M.time_summary(t.step_ns))
+        n = len(t.step_ns)
+        tail = np.asarray(t.step_ns[n - max(1, int(round(TAIL_FRACTION * n))):], float) \
+            if n else np.zeros(0)
+        out["step_median_full_us"] = float(np.median(tail) / 1e3) if len(tail) else math.nan
+        out.update(construct_s=t.construct_s, finish_s=t.finish_s, dataset_s=t.dataset_s,
+                   query_s=t.query_s, final_query_s=t.final_query_s, method_s=t.method_s,
+                   harness_s=t.harness_s, wall_s=t.wall_s,
+                   harness_frac=t.harness_s / t.method_s if t.method_s > 0 else math.nan)
+    m = rec.memory
+    out.update(peak_rss_mb=m.peak_rss_mb, baseline_rss_mb=m.baseline_rss_mb,
+               mapper_rss_mb=m.mapper_rss_mb)
+    ds = rec.dataset
+    out["steps_done"] = float(rec.diagnostics.steps_done)
+    if ds is None:
+        return out
+    out.update(n_landmarks=ds.n_landmarks, n_mapped_truth=ds.n_mapped_truth,
+               n_measurements=ds.n_measurements, has_truth=float(ds.has_truth))
+    steps_done = rec.diagnostics.steps_done
+    if ds.n_in_map is not None and steps_done:
+        out["n_in_map_final"] = float(ds.n_in_map[steps_done - 1])
+        out["n_seen_mean"] = float(np.mean(ds.n_seen[:steps_done]))
+    final = rec.final
+    if final is not None:
+        out["n_estimated"] = float(len(final))
+    if ds.truth_xy is not None and final is not None:
+        acc = M.landmark_accuracy(final, ds.truth_ids, ds.truth_xy, exclude_ids=ds.anchor_ids)
+        acc.pop("per_landmark")
+        out.update(acc)
+        if len(ds.anchor_ids) and bool(np.isin(ds.anchor_ids, final.ids).any()):
+            i, j = M.match_ids(final.ids, ds.anchor_ids)
+            k = np.searchsorted(ds.truth_ids, ds.anchor_ids[j])
+            out["anchor_rmse"] = M.summarize_errors(
+                M.landmark_errors(final.mean[i], ds.truth_xy[k])).rmse
+    cp = rec.checkpoints
+    if cp is not None and final is not None:
+        seen = np.isin(cp.ids, final.ids)
+        _conv_metrics(out, "conv", cp.conv_step[seen], cp.resolution)
+        if cp.conv_p_step is not None:
+            _conv_metrics(out, "conv_p", cp.conv_p_step[seen], cp.resolution)
+    tr = rec.trajectory
+    if tr is not None and ds.true_poses is not None:
+        tp = ds.true_poses[: len(tr.final)]
+        te = M.trajectory_error(tr.final, tp, align="none")
+        out.update(ate_rmse=te["ate_rmse"], heading_rmse=te["heading_rmse"],
+                   ate_max=te["ate_max"],
+                   ate_rmse_se2=M.trajectory_error(tr.final, tp, align="se2")["ate_rmse"])
+        if tr.online_valid:
+            to = M.trajectory_error(tr.online, ds.true_poses[: len(tr.online)], align="none")
+            out.update(online_ate_rmse=to["ate_rmse"], online_heading_rmse=to["heading_rmse"])
+        pn = pose_nees(rec)
+        if pn is not None and np.isfinite(pn).any():
+            out["pose_nees_mean"] = float(np.nanmean(pn[1:] if len(pn) > 1 else pn))
+    return out
+
+
+def pose_errors(rec: RunRecord) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+    """Per-step position and heading error of the run's evaluated trajectory (smoothed for
+    smoothers), shape (steps + 1,) each; None without ground truth."""
+    ds, tr = rec.dataset, rec.trajectory
+    if ds is None or tr is None or ds.true_poses is None:
+        return None
+    est = tr.final
+    return M.pose_errors(est, ds.true_poses[: len(est)])
+
+
+def pose_nees(rec: RunRecord) -> NDArray[np.float64] | None:
+    """Pose NEES (3 dof) at the checkpoints, shape (C,); None when not applicable (no
+    truth, no covariance, or an offline smoother whose per-step covariance is not an
+    estimate)."""
+    ds, tr = rec.dataset, rec.trajectory
+    if ds is None or tr is None or ds.true_poses is None or tr.cov is None \
+            or not tr.online_valid or not len(tr.cov_steps):
+        return None
+    e = tr.online[tr.cov_steps] - ds.true_poses[tr.cov_steps]
+    e[:, 2] = np.angle(np.exp(1j * e[:, 2]))
+    return M.nees(e, tr.cov)
+
+
+# ============================================================================ reference
+def dataset_group(rec: RunRecord) -> str:
+    """Runs on the same dataset recipe (any seed) share this key."""
+    return rec.spec.dataset.key(with_seed=False)
+
+
+@dataclass(frozen=True)
+class Reference:
+    """The reference solution of one dataset (recipe and seed), or why there is none.
+
+    Attributes
+    ----------
+    record : RunRecord or None
+        The converged reference run.
+    reason : str
+        Which run it is and how it converged, or why no reference is used.
+    """
+
+    record: RunRecord | None
+    reason: str
+
+    @property
+    def usable(self) -> bool:
+        """A converged reference exists."""
+        return self.record is not None
+
+
+def _batch_init(rec: RunRecord) -> str:
+    init = dict(rec.spec.config).get("init")
+    return str(init) if init is not None else "dead_reckoning"
+
+
+def choose_references(records: Sequence[RunRecord]) -> dict[tuple[str, int], Reference]:
+    """The reference of every dataset without ground truth, by (group, dataset seed).
+
+    The reference is an ``ok`` run of :data:`REFERENCE_METHOD` whose optimiser reported
+    convergence (``lm_converged`` = 1 in its stats); runs initialised from iSAM2 are
+    preferred. A batch run that did not converge is never used: the entry then has no
+    record and says why.
+    """
+    cands: dict[tuple[str, int], list[RunRecord]] = defaultdict(list)
+    need: set[tuple[str, int]] = set()
+    for r in records:
+        key = (dataset_group(r), r.spec.dataset.seed)
+        if r.dataset is not None and not r.dataset.has_truth:
+            need.add(key)
+        if r.spec.method == REFERENCE_METHOD:
+            cands[key].append(r)
+    out: dict[tuple[str, int], Reference] = {}
+    for key in need:
+        rs = cands.get(key, [])
+        good = [r for r in rs if r.ok and r.stats.get("lm_converged") == 1.0]
+        good.sort(key=lambda r: (_batch_init(r) != "isam2", r.spec.display))
+        if good:
+            r = good[0]
+            st = r.stats
+            out[key] = Reference(r, (
+                f"`{r.spec.display}` (batch Levenberg-Marquardt from {_batch_init(r)}, converged "
+                f"in {st.get('lm_iterations', math.nan):.0f} iterations, error "
+                f"{st.get('lm_initial_error', math.nan):.6g} -> "
+                f"{st.get('lm_final_error', math.nan):.6g})"))
+        elif rs:
+            bad = [r for r in rs if r.ok]
+            if bad:
+                st = bad[0].stats
+                out[key] = Reference(None, (
+                    f"no reference: `{bad[0].spec.display}` did not converge (Levenberg-Marquardt "
+                    f"stopped after {st.get('lm_iterations', math.nan):.0f} iterations at error "
+                    f"{st.get('lm_final_error', math.nan):.6g}, from "
+                    f"{_batch_init(bad[0])}); its solution is not used as a reference"))
+            else:
+                out[key] = Reference(None, f"no reference: the `{REFERENCE_METHOD}` run "
+                                           f"{rs[0].status}")
+        else:
+            out[key] = Reference(None, f"no reference: no `{REFERENCE_METHOD}` run on this "
+                                       f"dataset")
+    return out
+
+
+def add_reference_metrics(records: Sequence[RunRecord]) -> dict[tuple[str, int], Reference]:
+    """``ref_*`` metrics of every run on data without ground truth, in place.
+
+    Against the converged reference of :func:`choose_references`: landmark errors on
+    common ids (anchors excluded) after an SE(2) alignment of the run's trajectory onto
+    the reference trajectory (the same rotation and translation applied to the
+    landmarks), the aligned ATE and heading RMSE. Runs whose dataset has no usable
+    reference get no ``ref_*`` metrics. Returns the references.
+    """
+    refs = choose_references(records)
+    for r in records:
+        for k in [k for k in r.metrics if k.startswith("ref_")]:
+            del r.metrics[k]
+        key = (dataset_group(r), r.spec.dataset.seed)
+        ref = refs.get(key)
+        if ref is None or ref.record is None or not r.ok or r.trajectory is None:
+            continue
+        rr = ref.record
+        est, rt = r.trajectory.final, rr.trajectory.final
+        if est.shape != rt.shape:
+            continue
+        te = M.trajectory_error(est, rt, align="se2")
+        theta, t = te["align_theta"], np.array([te["align_tx"], te["align_ty"]])
+        r.metrics.update(ref_ate_rmse_se2=te["ate_rmse"], ref_heading_rmse_se2=te["heading_rmse"])
+        if r.final is not None and len(r.final) and rr.final is not None and len(rr.final):
+            mean = M.apply_se2(theta, t, r.final.mean)
+            acc = M.landmark_accuracy(LandmarkEstimates(ids=r.final.ids, mean=mean),
+                                      rr.final.ids, rr.final.mean,
+                                      exclude_ids=r.dataset.anchor_ids if r.dataset else None)
+            acc.pop("per_landmark")
+            r.metrics.update({f"ref_{k}": v for k, v in acc.items()})
+    return refs
+
+
+# ============================================================================ aggregates
+def _ok(records: Sequence[RunRecord]) -> list[RunRecord]:
+    return [r for r in records if r.ok]
+
+
+def consistency(runs: Sequence[RunRecord], alpha: float = 0.05) -> dict[str, float]:
+    """NEES over the Monte Carlo runs (seeds) of one method on one dataset recipe.
+
+    Pose: the NEES at each checkpoint averaged over the runs is tested against the
+    two-sided ``1 - alpha`` chi-square bounds for 3 dof (fraction of checkpoints
+    inside); landmarks: the average final NEES over all landmarks and runs against the
+    bounds for 2 dof with that many samples.
+    """
+    out: dict[str, float] = {}
+    ok = _ok(runs)
+    pn = [a for r in ok if (a := pose_nees(r)) is not None]
+    if pn and len({len(a) for a in pn}) == 1 and len(pn[0]) > 1:
+        t = M.anees_test(np.stack(pn)[:, 1:], 3, alpha)  # checkpoint 0 is the prior
+        out.update(pose_anees=t["anees"], pose_anees_lo=t["lo"], pose_anees_hi=t["hi"],
+                   pose_frac_inside=t["frac_inside"], n_runs=t["n_runs"])
+    good = [r for r in ok if np.isfinite(r.metrics.get("lm_nees_mean", math.nan))]
+    n = sum(int(r.metrics.get("lm_nees_n", 0) or 0) for r in good)
+    if n:
+        tot = sum(r.metrics["lm_nees_mean"] * r.metrics["lm_nees_n"] for r in good)
+        lo, hi = M.nees_bounds(2, n, alpha)
+        out.update(lm_anees=tot / n, lm_anees_lo=lo, lm_anees_hi=hi, lm_nees_samples=n)
+    return out
+
+
+def _mean_std(vals: Sequence[float | None]) -> tuple[float, float, int]:
+    a = np.array([v for v in vals if v is not None], dtype=float)
+    a = a[np.isfinite(a)]
+    if not len(a):
+        return math.nan, math.nan, 0
+    return float(a.mean()), float(a.std(ddof=1)) if len(a) > 1 else 0.0, int(len(a))
+
+
+def by_dataset_method(records: Sequence[RunRecord]) -> dict[str, dict[str, list[RunRecord]]]:
+    """Non-scaling runs grouped by dataset recipe and method display name."""
+    out: dict[str, dict[str, list[RunRecord]]] = {}
+    for r in records:
+        if r.spec.dataset.size is not None:
+            continue
+        out.setdefault(dataset_group(r), {}).setdefault(r.spec.display, []).append(r)
+    return out
+
+
+def summary_table(records: Sequence[RunRecord]) -> list[dict[str, Any]]:
+    """Mean and standard deviation over seeds of every metric, per dataset and method."""
+    rows = []
+    for dkey, by_m in by_dataset_method(records).items():
+        for meth, rs in by_m.items():
+            ok = _ok(rs)
+            row: dict[str, Any] = {"dataset_key": dkey, "dataset": rs[0].spec.dataset.label(),
+                                   "method": meth, "runs": len(rs), "ok": len(ok),
+                                   "failed": sum(r.status == STATUS_FAILED for r in rs),
+                                   "timeout": sum(r.status == STATUS_TIMEOUT for r in rs),
+                                   "seeds": sorted({r.spec.seed for r in rs})}
+            keys = {k for r in ok for k, v in r.metrics.items()
+                    if isinstance(v, int | float) and not isinstance(v, bool)}
+            for k in sorted(keys):
+                m, s, _ = _mean_std([r.metrics.get(k) for r in ok])
+                row[k] = m
+                row[f"{k}_std"] = s
+            row["has_truth"] = any(r.dataset is not None and r.dataset.has_truth for r in ok)
+            row.update(consistency(rs))
+            rows.append(row)
+    return rows
+
+
+def scaling_fits(records: Sequence[RunRecord]) -> dict[str, dict[str, dict[str, Any]]]:
+    """Log-log least-squares slopes per scaling family and method.
+
+    Slopes are fitted against the size parameter M and against the landmarks actually in
+    the map at the end (``n_in_map_final``) and seen per step (``n_seen_mean``); per-step
+    time is the median over the last :data:`TAIL_FRACTION` of the steps (the map full).
+
+    Returns
+    -------
+    dict
+        ``{family: {method: {"sizes", "n_seeds", "skipped_sizes", "failed_sizes",
+        "timeout_sizes", "slope_<metric>" (against M), "slope_<metric>_vs_map",
+        "slope_<metric>_vs_seen", "intercept_step_median_full_us",
+        "r2_step_median_full_us"}}}``.
+    """
+    out: dict[str, dict[str, dict[str, Any]]] = defaultdict(dict)
+    groups: dict[tuple[str, str], list[RunRecord]] = defaultdict(list)
+    for r in records:
+        if r.spec.dataset.size is not None:
+            groups[(r.spec.dataset.family or "?", r.spec.display)].append(r)
+    for (fam, meth), rs in sorted(groups.items()):
+        ok = _ok(rs)
+        x = np.array([r.spec.dataset.size for r in ok], dtype=float)
+        xm = np.array([r.metrics.get("n_in_map_final", math.nan) for r in ok], dtype=float)
+        xs = np.array([r.metrics.get("n_seen_mean", math.nan) for r in ok], dtype=float)
+        entry: dict[str, Any] = {
+            "sizes": sorted({int(v) for v in x}),
+            "skipped_sizes": sorted({r.spec.dataset.size for r in rs
+                                     if r.status == STATUS_SKIPPED}),
+            "failed_sizes": sorted({r.spec.dataset.size for r in rs
+                                    if r.status == STATUS_FAILED}),
+            "timeout_sizes": sorted({r.spec.dataset.size for r in rs
+                                     if r.status == STATUS_TIMEOUT}),
+            "n_seeds": len({r.spec.seed for r in ok}),
+        }
+        for key in ("step_median_full_us", "step_median_us", "lm_rmse", "mapper_rss_mb",
+                    "wall_s"):
+            y = np.array([r.metrics.get(key, math.nan) for r in ok], dtype=float)
+            slope, b, r2 = M.fit_loglog(x, y)
+            entry[f"slope_{key}"] = slope
+            entry[f"slope_{key}_vs_map"] = M.fit_loglog(xm, y)[0]
+            entry[f"slope_{key}_vs_seen"] = M.fit_loglog(xs, y)[0]
+            if key == "step_median_full_us":
+                entry["intercept_step_median_full_us"] = b
+                entry["r2_step_median_full_us"] = r2
+        out[fam][meth] = entry
+    return dict(out)
+
+
+def per_size_table(records: Sequence[RunRecord], family: str) -> list[dict[str, Any]]:
+    """Mean and std over seeds per (method, size) of one scaling family."""
+    groups: dict[tuple[str, int], list[RunRecord]] = defaultdict(list)
+    for r in records:
+        if r.spec.dataset.family == family and r.spec.dataset.size is not None:
+            groups[(r.spec.display, int(r.spec.dataset.size))].append(r)
+    rows = []
+    for (m, size), rs in sorted(groups.items()):
+        ok = _ok(rs)
+        row: dict[str, Any] = {"method": m, "size": size, "runs": len(rs), "ok": len(ok),
+                               "statuses": sorted({r.status for r in rs})}
+        for k in ("step_median_full_us", "step_median_us", "lm_rmse", "p_true_cell_mean",
+                  "ate_rmse", "peak_rss_mb", "wall_s", "harness_frac", "n_in_map_final",
+                  "n_seen_mean", "method_s"):
+            row[k], row[f"{k}_std"], _ = _mean_std([r.metrics.get(k) for r in ok])
+        rows.append(row)
+    return rows

@@ -1,0 +1,489 @@
+"""Running one method on one dataset and measuring it: :func:`run_method` and the worker
+entry points :func:`execute` / :func:`execute_subprocess`.
+
+What is measured
+----------------
+* Time: ``time.perf_counter_ns`` around the contract's ``step`` call only: the
+  method's cost. Everything else the harness does is timed apart
+  (:class:`~compare.record.Timings`): the pose mean after every step
+  (:meth:`~hybrid.contract.Mapper.pose_mean`), the pose covariance and the landmark
+  *means* at checkpoints (:meth:`~hybrid.contract.Mapper.landmark_means`: no
+  marginal covariances during the run), and one final ``landmarks()`` call with
+  covariances after ``finish``.
+* Budget: with ``budget_s`` the run stops after the first step that ends past the
+  budget (counted from the start of the run); it is recorded as ``timeout`` with
+  its partial timings and estimates (``finish`` is not called).
+* Memory: the resident-set high-water mark of the worker process. On Linux it
+  is reset (``/proc/self/clear_refs``) after the dataset is built, so
+  ``peak_rss_mb`` is the peak while the mapper ran (it includes the
+  interpreter, the imported libraries and the dataset, reported as
+  ``baseline_rss_mb``; ``mapper_rss_mb`` is the difference). Elsewhere
+  ``resource.getrusage(...).ru_maxrss``. Each run gets a fresh process so that
+  one method's memory cannot hide another's.
+* Accuracy: :func:`compare.evaluate.evaluate` on the typed record.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import gc
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import traceback
+import warnings
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from compare import evaluate as E
+from compare.io import atomic_write_bytes, atomic_write_text
+from compare.methods import COMPARISON_DEFAULTS
+from compare.record import (
+    STATUS_FAILED,
+    STATUS_OK,
+    STATUS_TIMEOUT,
+    DatasetSummary,
+    Diagnostics,
+    Memory,
+    RunRecord,
+    Timings,
+    TrajectoryRecord,
+    record_from_bytes,
+    record_to_bytes,
+)
+from compare.specs import DatasetSpec, RunSpec, build_config, resolve_method
+from hybrid.data import Dataset
+
+__all__ = ["run_method", "execute", "execute_subprocess", "environment", "worker_init",
+           "ProgressFile", "decode"]
+
+#: Seconds between progress-file updates inside a run.
+PROGRESS_EVERY_S = 1.0
+
+
+def _mapper_rng(seed: int) -> np.random.Generator:
+    """The mapper's generator: independent of the dataset's stream for the same seed."""
+    return np.random.default_rng(np.random.SeedSequence(entropy=int(seed), spawn_key=(1,)))
+
+
+# ============================================================================ memory
+def _status_kb(key: str) -> int | None:
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith(key + ":"):
+                    return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def _reset_peak_rss() -> bool:
+    """Reset the kernel's resident-set high-water mark (Linux >= 4.0)."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return _status_kb("VmHWM") is not None
+    except OSError:
+        return False
+
+
+def _ru_maxrss_mb() -> float:
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return r / (1024.0 * 1024.0) if sys.platform == "darwin" else r / 1024.0
+
+
+def environment() -> dict[str, Any]:
+    """Versions (python, numpy, scipy, gtsam, matplotlib) and machine of this process."""
+    from importlib import metadata
+
+    vers = {"python": platform.python_version()}
+    for pkg in ("numpy", "scipy", "gtsam", "matplotlib", "dask", "distributed", "tqdm"):
+        try:
+            vers[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            vers[pkg] = None
+    threads = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
+                                              "MKL_NUM_THREADS") if os.environ.get(k)}
+    return {"versions": vers, "threads": threads,
+            "machine": {"platform": platform.platform(),
+                        "processor": platform.processor() or platform.machine(),
+                        "cpu_count": os.cpu_count(), "node": platform.node()}}
+
+
+# ============================================================================ progress
+class ProgressFile:
+    """A run's progress (``steps_done total``) in a small file the sweep polls.
+
+    Works wherever the worker and the sweep share a file system (local processes, a Dask
+    cluster on one machine or with a shared folder); writes at most once per
+    :data:`PROGRESS_EVERY_S`.
+    """
+
+    def __init__(self, path: str | Path | None) -> None:
+        self.path = None if path is None else Path(path)
+        self._last = 0.0
+
+    def update(self, done: int, total: int, *, force: bool = False) -> None:
+        """Record ``done`` of ``total`` steps."""
+        if self.path is None:
+            return
+        now = time.monotonic()
+        if force or now - self._last >= PROGRESS_EVERY_S:
+            self._last = now
+            try:
+                atomic_write_text(self.path, f"{done} {total}\n")
+            except OSError:
+                self.path = None  # progress is a convenience; never fail a run for it
+
+    @staticmethod
+    def read(path: str | Path) -> tuple[int, int] | None:
+        """``(done, total)`` from a progress file, or None."""
+        try:
+            a, b = Path(path).read_text().split()
+            return int(a), int(b)
+        except (OSError, ValueError):
+            return None
+
+
+# ============================================================================ one run
+def _summary(ds: Dataset, spec_ds: DatasetSpec) -> DatasetSummary:
+    n_in_map, n_seen = E.map_growth(ds)
+    anchors = np.asarray(ds.anchor_ids, dtype=np.int64)
+    map_mask = ~np.isin(ds.landmark_ids, anchors)
+    truth_ids = truth_xy = None
+    if ds.true_landmarks is not None:
+        map_mask &= np.isfinite(ds.true_landmarks).all(1)
+        truth_ids = np.asarray(ds.landmark_ids, dtype=np.int64)
+        truth_xy = np.asarray(ds.true_landmarks, dtype=float)
+    return DatasetSummary(
+        name=str(ds.name), label=spec_ds.label(), n_steps=int(ds.n_steps),
+        sensor=ds.sensor.value, grid=ds.domain, has_truth=bool(ds.has_ground_truth),
+        n_landmarks=int(len(ds.landmark_ids)),
+        n_mapped_truth=int(map_mask.sum()) if ds.true_landmarks is not None else 0,
+        n_measurements=int(ds.n_measurements), anchor_ids=anchors, truth_ids=truth_ids,
+        truth_xy=truth_xy,
+        true_poses=None if ds.true_poses is None else np.asarray(ds.true_poses, dtype=float),
+        times=None if ds.times is None else np.asarray(ds.times, dtype=float),
+        n_in_map=n_in_map, n_seen=n_seen)
+
+
+def _drive(cls, cfg, ds: Dataset, seed: int, tracker: E.CheckpointTracker | None, every: int,
+           deadline: float | None, progress: ProgressFile, bar: Any) -> dict[str, Any]:
+    """Construct the mapper, feed the steps (timing only ``step``), finish, final query."""
+    T = ds.n_steps
+    clock = time.perf_counter_ns
+    t0 = time.perf_counter()
+    mapper = cls(ds.info, cfg, rng=_mapper_rng(seed))
+    construct_s = time.perf_counter() - t0
+    online = bool(getattr(cls, "online", True))
+    poses = np.full((T + 1, 3), np.nan)
+    n_ck = T // every + 2
+    cov_steps = np.zeros(n_ck, dtype=np.int64)
+    covs = np.full((n_ck, 3, 3), np.nan)
+    any_cov = False
+    step_ns = np.zeros(T, dtype=np.int64)
+    q_ns = 0
+    c = 0
+
+    def checkpoint(t_done: int) -> None:
+        nonlocal c, any_cov, q_ns
+        a = clock()
+        pe = mapper.pose()
+        poses[t_done] = pe.mean
+        if pe.cov is not None:
+            covs[c] = pe.cov
+            any_cov = True
+        cov_steps[c] = t_done
+        c += 1
+        if tracker is not None:
+            tracker.record(t_done, mapper.landmark_means())
+        q_ns += clock() - a
+
+    if online:
+        checkpoint(0)
+    else:
+        poses[0] = mapper.pose_mean()
+    done = 0
+    timed_out = False
+    for t in range(T):
+        step = ds.step(t)
+        a = clock()
+        try:
+            mapper.step(step)
+        except Exception as exc:
+            exc.splam_step = t  # type: ignore[attr-defined]
+            exc.add_note(f"(splam harness: raised by {cls.__name__}.step at step {t})")
+            raise
+        b = clock()
+        step_ns[t] = b - a
+        done = t + 1
+        if online and (done % every == 0 or done == T):
+            checkpoint(done)
+        else:
+            poses[done] = mapper.pose_mean() if online else np.nan
+            q_ns += clock() - b
+        progress.update(done, T)
+        if bar is not None:
+            bar.update(1)
+        if deadline is not None and time.perf_counter() > deadline and done < T:
+            timed_out = True
+            break
+    finish_s = 0.0
+    if not timed_out:
+        t0 = time.perf_counter()
+        mapper.finish()
+        finish_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    final = mapper.landmarks() if not timed_out else mapper.landmark_means()
+    if not online or not timed_out:
+        poses[done] = mapper.pose_mean()
+    final_query_s = time.perf_counter() - t0
+    if tracker is not None and T > 0 and (online or not timed_out):
+        # the state after finish() replaces the last checkpoint (smoothers move at finish)
+        tracker.record(done, final, replace_last=bool(tracker.steps)
+                       and tracker.steps[-1] == done)
+    progress.update(done, T, force=True)
+    return {"mapper": mapper, "construct_s": construct_s, "finish_s": finish_s,
+            "poses": poses[: done + 1], "cov_steps": cov_steps[:c],
+            "covs": covs[:c] if any_cov else None, "step_ns": step_ns[:done],
+            "final": final, "query_s": q_ns * 1e-9, "final_query_s": final_query_s,
+            "done": done, "timed_out": timed_out, "online": online}
+
+
+def run_method(method: str, dataset: Dataset | DatasetSpec, *, seed: int = 0,
+               config: Any = None, record_every: int | None = None, label: str | None = None,
+               error_threshold: float | None = None, p_threshold: float = 0.5,
+               progress: bool = False, budget_s: float | None = None,
+               progress_path: str | Path | None = None) -> RunRecord:
+    """Run one method over a whole dataset in this process and measure it.
+
+    Parameters
+    ----------
+    method : str
+        Registry name or ``"package.module:Class"``.
+    dataset : Dataset or DatasetSpec
+        The data, or the recipe that builds it.
+    seed : int
+        Seed of the mapper's generator.
+    config : dataclass instance, dict of fields, or None
+        Overrides; dicts are merged over :data:`compare.methods.COMPARISON_DEFAULTS`.
+    record_every : int or None
+        Checkpoint interval (None: :func:`compare.evaluate.checkpoint_interval`).
+    label : str, optional
+        Display name.
+    error_threshold, p_threshold : float
+        Convergence thresholds (see :class:`~compare.specs.RunSpec`).
+    progress : bool
+        Show a tqdm bar over the steps.
+    budget_s : float, optional
+        Wall-time budget of the run (s): past it the run stops as ``timeout``.
+    progress_path : path, optional
+        File to which the run's progress is written (see :class:`ProgressFile`).
+
+    Returns
+    -------
+    RunRecord
+        Status ``ok`` or ``timeout``; exceptions propagate (:func:`execute` turns them
+        into a failed record).
+    """
+    t_wall = time.perf_counter()
+    deadline = None if budget_s is None else t_wall + float(budget_s)
+    if isinstance(dataset, DatasetSpec):
+        spec_ds = dataset
+        ds = dataset.build()
+    else:
+        spec_ds, ds = DatasetSpec(source=f"<in-memory {dataset.name}>"), dataset
+    dataset_s = time.perf_counter() - t_wall
+    if config is None or isinstance(config, Mapping | tuple):
+        config = {**COMPARISON_DEFAULTS.get(method, {}), **dict(config or {})}
+    if isinstance(config, Mapping | tuple):
+        cfg_items = dict(config)
+    elif dataclasses.is_dataclass(config) and not isinstance(config, type):
+        cfg_items = dataclasses.asdict(config)  # recorded so that run ids tell configs apart
+    else:
+        cfg_items = {}
+    spec = RunSpec(method=method, dataset=spec_ds, seed=seed, config=cfg_items, label=label,
+                   record_every=record_every, error_threshold=error_threshold,
+                   p_threshold=p_threshold)
+    cls = resolve_method(method)
+    cfg = build_config(cls, config)
+    summary = _summary(ds, spec_ds)
+    T = ds.n_steps
+    thr = float(error_threshold) if error_threshold is not None else \
+        0.5 * min(ds.domain.cell_size)
+    tracker = None
+    tracked = 0
+    if ds.true_landmarks is not None:
+        mask = ~np.isin(ds.landmark_ids, ds.anchor_ids) & np.isfinite(ds.true_landmarks).all(1)
+        tracked = int(mask.sum())
+    every = int(record_every) if record_every else E.checkpoint_interval(T, tracked)
+    if ds.true_landmarks is not None:
+        tracker = E.CheckpointTracker(ds.landmark_ids[mask], ds.true_landmarks[mask], thr,
+                                      p_threshold, every, keep_curves=tracked <= E.CURVE_CAP)
+    gc.collect()
+    reset = _reset_peak_rss()
+    baseline_mb = (_status_kb("VmRSS") or 0) / 1024.0 if reset else _ru_maxrss_mb()
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=T, desc=spec.display, unit="step", leave=False)
+    try:
+        with warnings.catch_warnings(record=True) as caught:  # diagnostics go to the record
+            warnings.simplefilter("always")
+            d = _drive(cls, cfg, ds, seed, tracker, every, deadline,
+                       ProgressFile(progress_path), bar)
+    finally:
+        if bar is not None:
+            bar.close()
+    seen_w: dict[str, None] = {}
+    for w in caught:
+        seen_w.setdefault(f"{w.category.__name__}: {w.message}", None)
+    if reset:
+        mem = Memory(peak_rss_mb=(_status_kb("VmHWM") or 0) / 1024.0,
+                     baseline_rss_mb=baseline_mb,
+                     method="VmHWM since reset via /proc/self/clear_refs (Linux), worker "
+                            "process")
+        mem.mapper_rss_mb = max(mem.peak_rss_mb - baseline_mb, 0.0)
+    else:
+        mem = Memory(peak_rss_mb=_ru_maxrss_mb(), baseline_rss_mb=baseline_mb,
+                     method="resource.getrusage ru_maxrss (lifetime peak of the worker "
+                            "process)")
+    mapper = d["mapper"]
+    smoothed = None
+    if not d["timed_out"]:
+        s = mapper.trajectory()
+        smoothed = None if s is None else np.asarray(s, dtype=float)
+    stats = {str(k): (float(v) if isinstance(v, int | float | np.number) else v)
+             for k, v in (mapper.stats() or {}).items()}
+    status, reason = STATUS_OK, None
+    if d["timed_out"]:
+        status = STATUS_TIMEOUT
+        reason = (f"timeout: stopped after step {d['done']} of {T} at "
+                  f"{time.perf_counter() - t_wall:.3g} s (budget {budget_s:g} s)")
+    rec = RunRecord(
+        spec=spec, status=status,
+        environment={"host": platform.node(), "pid": os.getpid(), **environment()},
+        dataset=summary,
+        timings=Timings(step_ns=d["step_ns"], dataset_s=dataset_s, construct_s=d["construct_s"],
+                        finish_s=d["finish_s"], query_s=d["query_s"],
+                        final_query_s=d["final_query_s"]),
+        memory=mem,
+        trajectory=TrajectoryRecord(online=d["poses"], smoothed=smoothed,
+                                    cov_steps=d["cov_steps"], cov=d["covs"],
+                                    online_valid=d["online"]),
+        final=d["final"], checkpoints=None if tracker is None else tracker.series(),
+        diagnostics=Diagnostics(warnings=list(seen_w)[:20], stats=stats,
+                                steps_done=d["done"], reason=reason))
+    rec.timings.wall_s = time.perf_counter() - t_wall
+    rec.metrics = E.evaluate(rec)
+    rec.timings.wall_s = time.perf_counter() - t_wall  # evaluation included
+    rec.metrics["wall_s"] = rec.timings.wall_s
+    return rec
+
+
+def execute(spec: RunSpec | Mapping[str, Any], budget_s: float | None = None,
+            progress_path: str | None = None) -> bytes:
+    """Run a spec and return its record as bytes (:func:`~compare.record.record_to_bytes`);
+    never raises (a failure is a ``failed`` record with the error and its traceback).
+
+    This is the worker entry point (it runs in a fresh process).
+    """
+    if not isinstance(spec, RunSpec):
+        spec = RunSpec.from_dict(spec)
+    try:
+        rec = run_method(spec.method, spec.dataset, seed=spec.seed, config=dict(spec.config),
+                         record_every=spec.record_every, label=spec.label,
+                         error_threshold=spec.error_threshold, p_threshold=spec.p_threshold,
+                         budget_s=budget_s, progress_path=progress_path)
+        rec.spec = spec
+    except BaseException as exc:  # noqa: BLE001 - a failed run is a result, not a crash
+        if isinstance(exc, KeyboardInterrupt | SystemExit):
+            raise
+        step = getattr(exc, "splam_step", getattr(exc, "step", None))
+        rec = RunRecord(spec=spec, status=STATUS_FAILED,
+                        environment={"host": platform.node(), "pid": os.getpid()},
+                        diagnostics=Diagnostics(error=f"{type(exc).__name__}: {exc}",
+                                                traceback=traceback.format_exc(),
+                                                failed_step=step))
+    return record_to_bytes(rec)
+
+
+def _watch_parent(ppid: int) -> None:
+    """Exit this worker when the process that started it is gone (killed with -9)."""
+    while True:
+        time.sleep(0.5)
+        if os.getppid() != ppid:
+            os._exit(70)
+
+
+def worker_init() -> None:
+    """Initialiser of every worker process: Ctrl-C is the sweep's to handle (workers
+    ignore SIGINT and are terminated by it), and a worker whose parent dies exits."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    threading.Thread(target=_watch_parent, args=(os.getppid(),), daemon=True).start()
+
+
+def execute_subprocess(spec: RunSpec | Mapping[str, Any], budget_s: float | None = None,
+                       progress_path: str | None = None) -> bytes:
+    """Run a spec in a fresh Python subprocess (used on Dask workers).
+
+    Dask workers are long-lived (and may run tasks in threads), so each run gets
+    its own interpreter for clean timings and memory. ``sys.path`` is passed on
+    through ``PYTHONPATH``.
+    """
+    d = spec.to_dict() if isinstance(spec, RunSpec) else dict(spec)
+    import json
+
+    with tempfile.TemporaryDirectory(prefix="splam-run-") as tmp:
+        spec_path, out_path = Path(tmp) / "spec.json", Path(tmp) / "result.npz"
+        spec_path.write_text(json.dumps({"spec": d, "budget_s": budget_s,
+                                         "progress_path": progress_path}))
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p)
+        proc = subprocess.run([sys.executable, "-m", "compare.runner", str(spec_path),
+                               str(out_path)], env=env, capture_output=True, text=True,
+                              check=False)
+        if proc.returncode == 0 and out_path.exists():
+            return out_path.read_bytes()
+        rec = RunRecord(spec=RunSpec.from_dict(d), status=STATUS_FAILED,
+                        environment={"host": platform.node()},
+                        diagnostics=Diagnostics(
+                            error=f"worker process died with exit code {proc.returncode}",
+                            traceback=proc.stderr[-4000:]))
+        return record_to_bytes(rec)
+
+
+def _main(argv: list[str]) -> int:
+    """``python -m compare.runner SPEC.json RESULT.npz``: run one spec (subprocess worker)."""
+    import json
+
+    if len(argv) != 2:
+        print("usage: python -m compare.runner SPEC.json RESULT.npz", file=sys.stderr)
+        return 2
+    worker_init()
+    job = json.loads(Path(argv[0]).read_text())
+    atomic_write_bytes(Path(argv[1]), execute(job["spec"], job.get("budget_s"),
+                                              job.get("progress_path")))
+    return 0
+
+
+def decode(data: bytes, where: str = "worker result") -> RunRecord:
+    """A worker's bytes back to a record."""
+    return record_from_bytes(data, where=where)
+
+
+if __name__ == "__main__":
+    sys.exit(_main(sys.argv[1:]))
