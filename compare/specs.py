@@ -20,8 +20,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from hybrid.contract import Mapper
 from hybrid.data import Dataset
 
@@ -141,40 +139,16 @@ class DatasetSpec:
                    params=_freeze(d.get("params") or {}), steps=d.get("steps"))
 
     def build(self) -> Dataset:
-        """Build the dataset (deterministic in ``seed``)."""
-        rng = np.random.default_rng(self.seed)
-        p = self.param_dict
-        src = self.source
-        if src == "paper":
-            from compare.simulate import PaperScenarioConfig, paper_scenario
+        """The dataset, deterministic in ``seed`` (:func:`compare.scenarios.build_dataset`)."""
+        from compare.scenarios import build_dataset
 
-            ds = paper_scenario(PaperScenarioConfig(**p), rng=rng)
-        elif src == "scaling":
-            from compare.simulate import scaling_family, scaling_scenario
+        return build_dataset(self.source, self.seed, self.param_dict, self.steps)
 
-            family, size = p.pop("family"), int(p.pop("size"))
-            ds = scaling_scenario(scaling_family(family, size, **p), rng=rng)
-        elif src.lower() in ("victoria", "plaza1", "plaza2"):
-            from compare import datasets
+    def check(self) -> None:
+        """Validate the recipe without building data (:func:`compare.scenarios.check_dataset`)."""
+        from compare.scenarios import check_dataset
 
-            low = src.lower()
-            ds = (datasets.victoria_park(**p) if low == "victoria"
-                  else datasets.plaza(int(low[-1]), **p))
-        elif ":" in src and not Path(src).exists() and not re.match(r"^[A-Za-z]:[\\/]", src):
-            fn = _import_object(src)
-            ds = fn(rng=rng, **p)
-            if not isinstance(ds, Dataset):
-                raise TypeError(f"dataset factory {src!r} returned {type(ds).__name__}, "
-                                f"expected Dataset")
-        else:
-            from compare.datasets import load_named
-
-            if p:
-                raise ValueError(f"dataset {src!r} takes no parameters, got {sorted(p)}")
-            ds = load_named(src)
-        if self.steps is not None and self.steps < ds.n_steps:
-            ds = ds.truncated(self.steps)
-        return ds
+        check_dataset(self.source, self.param_dict, self.steps)
 
 
 @dataclass(frozen=True)
