@@ -107,4 +107,5 @@ class DiscreteBayesMapper(Mapper):
         return {"components": float(self.front.n_components),
                 "updates": float(self.n_updates),
                 "impossible_observations": float(self.n_impossible),
-                "first_sightings_outside_domain": float(self.front.n_outside)}
+                "first_sightings_outside_domain": float(self.front.n_outside),
+                "steps_pose_outside_domain": float(self.front.n_steps_pose_outside)}

@@ -290,11 +290,16 @@ def pose_belief(mean_xy: ArrayLike, cov_xy: ArrayLike, grid: Grid, *, n_sigma: f
     -------
     PoseBelief
 
+    A belief whose window misses the grid, or whose cells all hold at most
+    ``min_mass``, is valid input (a pose estimate may leave the domain): the
+    result then has no cells (``mass.size == 0``), ``outside`` holds its exact
+    mass off the grid and ``pruned`` the rest. Callers that need cells extend
+    the grid (:func:`hybrid.frontend.pose_lattice`).
+
     Raises
     ------
     DataError
-        Non-finite mean, non-finite / non-symmetric / non-PSD covariance, or a
-        belief with no retained mass in the domain ("entirely outside").
+        Non-finite mean, non-finite / non-symmetric / non-PSD covariance.
     """
     if not (n_sigma > 0):
         raise ValueError(f"n_sigma must be positive, got {n_sigma}")
@@ -313,17 +318,12 @@ def pose_belief(mean_xy: ArrayLike, cov_xy: ArrayLike, grid: Grid, *, n_sigma: f
         iy0, iy1 = _window(std.my, n_sigma * std.sy, grid.y_min, wy, grid.ny)
     else:
         ix0, ix1, iy0, iy1 = 0, grid.nx, 0, grid.ny
-    if ix1 <= ix0 or iy1 <= iy0:
-        raise DataError(f"pose belief entirely outside the domain (mean {mean.tolist()}, "
-                        f"{n_sigma}-sigma window misses the grid; outside mass "
-                        f"{outside:.3g})", step=step)
-    F = _lattice_cdf(std, ex[ix0:ix1 + 1], ey[iy0:iy1 + 1])
-    m = np.clip(_second_diff(F), 0.0, 1.0)                    # (wy, wx)
+    if ix1 <= ix0 or iy1 <= iy0:  # the window misses the grid: no cells
+        m = np.zeros((0, 0))
+    else:
+        F = _lattice_cdf(std, ex[ix0:ix1 + 1], ey[iy0:iy1 + 1])
+        m = np.clip(_second_diff(F), 0.0, 1.0)                    # (wy, wx)
     iy, ix = np.nonzero(m > min_mass)
-    if iy.size == 0:
-        raise DataError(f"pose belief entirely outside the domain (mean {mean.tolist()}, "
-                        f"no cell with mass > {min_mass}; outside mass {outside:.3g})",
-                        step=step)
     mass = m[iy, ix]
     cells = ((iy + iy0) * grid.nx + (ix + ix0)).astype(np.int64)
     n_dropped = m.size - iy.size

@@ -17,6 +17,8 @@ last), so that component ``k`` has states ``0..D_k-1`` and symbols
 
 from __future__ import annotations
 
+import math
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -34,9 +36,56 @@ from hybrid.obsmodel import (
     project_measurements,
 )
 
-__all__ = ["DiscretisationConfig", "StepObservations", "DiscreteFrontEnd"]
+__all__ = ["DiscretisationConfig", "StepObservations", "DiscreteFrontEnd", "DomainWarning",
+           "pose_lattice"]
 
 MODELS = ("faithful", "fast")
+
+
+class DomainWarning(UserWarning):
+    """The pose estimate or a first sighting fell outside the domain (valid data; counted)."""
+
+
+def pose_lattice(domain: Grid, mean_xy: NDArray[np.float64], cov_xy: NDArray[np.float64],
+                 n_sigma: float) -> Grid:
+    """The domain's pose grid, extended by whole cells to hold the belief's window.
+
+    Eq. 8 sums over the pose cells ``s`` of the belief; a vehicle near or beyond
+    the domain's edge (valid data: the estimate may leave the domain) has belief
+    mass in cells of the same lattice outside it. The lattice is extended (same
+    cell size and alignment) to cover ``mean +- n_sigma * sd`` plus one cell, so
+    that the faithful model never renormalises away mass that lies off the domain.
+
+    Parameters
+    ----------
+    domain : Grid
+        The dataset's domain and pose grid.
+    mean_xy : ndarray, shape (2,)
+        Position mean (world units).
+    cov_xy : ndarray, shape (2, 2)
+        Position covariance.
+    n_sigma : float
+        Window half-width in marginal standard deviations.
+
+    Returns
+    -------
+    Grid
+        ``domain`` itself when the window lies inside it, else the extended grid
+        (its cell indices differ from the domain's).
+    """
+    wx, wy = domain.cell_size
+    sx = math.sqrt(max(float(cov_xy[0, 0]), 0.0))
+    sy = math.sqrt(max(float(cov_xy[1, 1]), 0.0))
+    lo_x, hi_x = mean_xy[0] - n_sigma * sx - wx, mean_xy[0] + n_sigma * sx + wx
+    lo_y, hi_y = mean_xy[1] - n_sigma * sy - wy, mean_xy[1] + n_sigma * sy + wy
+    ax = max(0, math.ceil((domain.x_min - lo_x) / wx))
+    bx = max(0, math.ceil((hi_x - domain.x_max) / wx))
+    ay = max(0, math.ceil((domain.y_min - lo_y) / wy))
+    by = max(0, math.ceil((hi_y - domain.y_max) / wy))
+    if ax == bx == ay == by == 0:
+        return domain
+    return Grid(domain.x_min - ax * wx, domain.y_min - ay * wy, domain.x_max + bx * wx,
+                domain.y_max + by * wy, domain.nx + ax + bx, domain.ny + ay + by)
 
 
 @dataclass(frozen=True)
@@ -163,6 +212,9 @@ class DiscreteFrontEnd:
         self.n_anchor_measurements = 0
         self.last_outside_mass = 0.0  # pose-belief mass outside the domain, last step mapped
         self.max_outside_mass = 0.0
+        self.n_steps_pose_outside = 0  # steps with landmarks and belief mass outside > 0.5
+        self._warned_first_outside = False
+        self._warned_pose_outside = False
 
     # ------------------------------------------------------------------ access
     @property
@@ -186,13 +238,18 @@ class DiscreteFrontEnd:
 
         The front end's state is changed only if the whole step succeeds.
 
+        Never raises on valid data: a pose estimate outside the domain, a first
+        sighting projecting outside it and a long stretch without anchors are
+        counted and warned about once (:class:`DomainWarning`,
+        :class:`hybrid.localization.ObservabilityWarning`) and the run goes on.
+
         Raises
         ------
         DataError
-            Bad input (naming step and landmark) or a pose belief entirely
-            outside the domain.
+            Bad input, naming step and landmark (:meth:`DatasetInfo.check_step`, a
+            mapped landmark measured twice in one step).
         hybrid.errors.EstimationError
-            A singular anchor update.
+            A singular anchor update (impossible with positive definite noise).
         """
         info = self.info
         info.check_step(step)
@@ -255,18 +312,18 @@ class DiscreteFrontEnd:
         cand = self._cand[comps]
         zs, Rs, lids = z[sel], R[sel], ids[sel]
         if len(ids):
-            # design 2.2: the belief's mass outside the domain is reported, never dropped
+            # design 2.2: the belief's mass outside the domain is reported, never dropped.
+            # A pose estimate outside the domain is valid data: the models below do not
+            # need the vehicle inside it (the faithful one extends the pose lattice).
             d = self.info.domain
             p_dom = float(gaussian_rect_prob(mu[:2], P[:2, :2], np.array([d.x_min, d.y_min]),
                                              np.array([d.x_max, d.y_max])))
-            if not p_dom > 1e-12:
-                raise DataError(f"pose belief entirely outside the domain (mean "
-                                f"{mu[:2].tolist()}, mass inside {p_dom:.3g})", step=t,
-                                landmark=int(ids[0]))
-            outside_mass = 1.0 - p_dom
+            outside_mass = min(max(1.0 - p_dom, 0.0), 1.0)
         if len(sel):
             if self.config.model == "faithful":
-                belief = pose_belief(mu[:2], P[:2, :2], self.info.domain,
+                lattice = pose_lattice(self.info.domain, mu[:2], P[:2, :2],
+                                       self.config.belief_n_sigma)
+                belief = pose_belief(mu[:2], P[:2, :2], lattice,
                                      n_sigma=self.config.belief_n_sigma,
                                      min_mass=self.config.belief_min_mass, step=t)
                 models = observation_models_faithful(
@@ -291,9 +348,24 @@ class DiscreteFrontEnd:
             self._comp_of[pos[fresh]] = comp[fresh]
             self.n_components += n_new
         self.n_outside += n_out
+        if n_out and not self._warned_first_outside:
+            lid = int(ids[np.flatnonzero(comp < 0)[0]]) if (comp < 0).any() else -1
+            warnings.warn(f"step {t}, landmark {lid}: first sighting projects outside the "
+                          f"domain {self.info.domain}; the landmark is mapped from its first "
+                          f"sighting inside (counted in first_sightings_outside_domain)",
+                          DomainWarning, stacklevel=4)
+            self._warned_first_outside = True
         if len(ids):
             self.last_outside_mass = outside_mass
             self.max_outside_mass = max(self.max_outside_mass, outside_mass)
+            if outside_mass > 0.5:
+                self.n_steps_pose_outside += 1
+                if not self._warned_pose_outside:
+                    warnings.warn(f"step {t}: the pose estimate {mu[:2].tolist()} is outside "
+                                  f"the domain {self.info.domain} (belief mass outside "
+                                  f"{outside_mass:.3g}); mapping continues (counted in "
+                                  f"steps_pose_outside_domain)", DomainWarning, stacklevel=4)
+                    self._warned_pose_outside = True
         return StepObservations(components=comps.astype(np.intp),
                                 new=np.arange(m0, m0 + n_new, dtype=np.intp), A=A, symbols=sym)
 

@@ -31,7 +31,7 @@ from hybrid import models
 from hybrid.data import DatasetInfo, SensorKind, check_covariance, symmetric_part
 from hybrid.errors import EstimationError
 
-__all__ = ["LocalizationConfig", "AnchorEKF", "ObservabilityWarning"]
+__all__ = ["LocalizationConfig", "AnchorEKF", "ObservabilityWarning", "ConsistencyWarning"]
 
 
 _MAX_PENDING = 50  # buffered ranges per range-only anchor awaiting initialisation
@@ -40,6 +40,10 @@ _MIN_DIRECTION_SPREAD = 0.05  # smallest eigenvalue of the mean u u^T of unit di
 
 class ObservabilityWarning(UserWarning):
     """The anchors seen do not make the pose observable (design 2.10)."""
+
+
+class ConsistencyWarning(UserWarning):
+    """Anchor measurements disagree with the EKF's pose prior beyond chance."""
 
 
 @dataclass(frozen=True)
@@ -59,12 +63,26 @@ class LocalizationConfig:
         Buffered ranges needed before a range-only anchor is initialised.
     range_only_min_baseline : float
         Minimum spread (world units) of the buffered poses for that.
+    max_iterations : int
+        Gauss-Newton iterations of the iterated measurement update (1: the plain
+        EKF update, linearised once at the prior mean). See :meth:`AnchorEKF.update`.
+    odometry_cov_scale : float
+        Factor applied to every odometry covariance before the prediction (1: the
+        data's own). For real data whose stated odometry noise is too optimistic
+        (Victoria Park, see ``tests/test_hybrid_real.py``).
+    consistency_prob : float
+        Tail probability of the chi-square test on each anchor update's
+        posterior cost (:meth:`AnchorEKF.update`): a failure is counted
+        (``inconsistent_updates``) and warned about once, never rejected.
     """
 
     joint_anchors: bool | None = None
     observability_window: int = 50
     range_only_min_sightings: int = 5
     range_only_min_baseline: float = 1.0
+    max_iterations: int = 20
+    odometry_cov_scale: float = 1.0
+    consistency_prob: float = 1e-3
 
     def __post_init__(self) -> None:
         if self.observability_window < 1:
@@ -75,6 +93,14 @@ class LocalizationConfig:
                              f"{self.range_only_min_sightings}")
         if not self.range_only_min_baseline > 0:
             raise ValueError("range_only_min_baseline must be positive")
+        if int(self.max_iterations) != self.max_iterations or self.max_iterations < 1:
+            raise ValueError(f"max_iterations must be a positive integer, got "
+                             f"{self.max_iterations}")
+        if not (np.isfinite(self.odometry_cov_scale) and self.odometry_cov_scale > 0):
+            raise ValueError(f"odometry_cov_scale must be finite and > 0, got "
+                             f"{self.odometry_cov_scale}")
+        if not 0 < self.consistency_prob < 1:
+            raise ValueError(f"consistency_prob must be in (0, 1), got {self.consistency_prob}")
 
 
 class AnchorEKF:
@@ -110,6 +136,9 @@ class AnchorEKF:
         self._seen_at: dict[int, int] = {}  # anchor id -> last step it was measured
         self.n_updates = 0
         self._warned = False
+        self.n_inconsistent = 0  # anchor updates failing the posterior chi-square test
+        self.n_checked = 0  # anchor updates tested
+        self._warned_consistency = False
         self._min_trace = float("inf")  # smallest position-covariance trace after an update
         min_needed = 2 if self.sensor is SensorKind.RANGE_BEARING else 3
         if len(self.anchor_ids) < min_needed:
@@ -152,32 +181,43 @@ class AnchorEKF:
             ``anchors_recent``: distinct anchors measured in the last
             ``observability_window`` steps; ``pose_cov_trace``: trace of the
             position covariance; ``pose_cov_growth``: ratio of the current trace
-            to the smallest trace seen so far (growth of the pose covariance).
+            to the smallest trace seen so far (growth of the pose covariance);
+            ``steps_since_anchor``: steps since the last anchor measurement (the step
+            count itself before the first); ``inconsistent_updates``: anchor updates
+            whose posterior cost failed the chi-square test (:meth:`update`);
+            ``anchor_updates``: anchor updates tested.
         """
         w = self.config.observability_window
         recent = sum(1 for t in self._seen_at.values() if step - t < w)
         tr = float(np.trace(self.P[:2, :2]))
         lo = self._min_trace
+        last = max(self._seen_at.values(), default=-1)
         return {"anchors_recent": float(recent), "pose_cov_trace": tr,
-                "pose_cov_growth": tr / lo if 0 < lo < float("inf") else 1.0}
+                "pose_cov_growth": tr / lo if 0 < lo < float("inf") else 1.0,
+                "steps_since_anchor": float(step - last),
+                "inconsistent_updates": float(self.n_inconsistent),
+                "anchor_updates": float(self.n_checked)}
 
     def snapshot(self) -> tuple:
         """The filter's mutable state, for :meth:`restore` (cheap: O(K^2))."""
         return (self.x.copy(), self.P.copy(), dict(self.slot),
                 {k: list(v) for k, v in self._pending.items()}, dict(self._seen_at),
-                self.n_updates, self._warned, self._min_trace)
+                self.n_updates, self._warned, self._min_trace, self.n_inconsistent,
+                self._warned_consistency, self.n_checked)
 
     def restore(self, snap: tuple) -> None:
         """Return to a state taken by :meth:`snapshot`."""
-        (x, P, slot, pending, seen, n, warned, lo) = snap
+        (x, P, slot, pending, seen, n, warned, lo, n_inc, warned_c, n_chk) = snap
         self.x, self.P, self.slot, self._pending = x.copy(), P.copy(), dict(slot), dict(pending)
         self._seen_at, self.n_updates, self._warned, self._min_trace = dict(seen), n, warned, lo
+        self.n_inconsistent, self._warned_consistency, self.n_checked = n_inc, warned_c, n_chk
 
     # ---------------------------------------------------------------- filter
     def predict(self, u: NDArray[np.float64], Q: NDArray[np.float64]) -> None:
         """Propagate the pose with a body-frame increment ``u`` (3,) of covariance ``Q`` (3,3)."""
         new, J_x, J_u = models.compose_jacobians(self.x[:3], u)
         P = self.P
+        Q = Q * self.config.odometry_cov_scale
         Pxx = J_x @ P[:3, :3] @ J_x.T + J_u @ Q @ J_u.T
         P[:3, 3:] = J_x @ P[:3, 3:]
         P[3:, :3] = P[:3, 3:].T
@@ -186,7 +226,34 @@ class AnchorEKF:
 
     def update(self, step: int, ids: NDArray[np.int64], z: NDArray[np.float64],
                R: NDArray[np.float64]) -> int:
-        """Sequential Joseph-form updates with the anchor measurements of one step.
+        """Iterated (Gauss-Newton) Joseph-form update with the anchor measurements of one step.
+
+        The measurements of anchors already placed are applied together as one
+        maximum-a-posteriori problem (eq. 3's measurement update)::
+
+            x* = argmin_x (x - x0)^T P0^+ (x - x0) + sum_i r_i(x)^T R_i^-1 r_i(x),
+            r_i(x) = z_i - h_i(x)   (bearing wrapped),
+
+        solved by the iterated EKF recursion ``x_{n+1} = x0 + K_n (r(x_n) + H_n (x_n -
+        x0))``, ``K_n = P0 H_n^T (H_n P0 H_n^T + R)^-1`` (Gauss-Newton on the cost above),
+        with step halving whenever the cost does not decrease, for at most
+        ``max_iterations`` linearisations (1 reproduces the plain EKF). The covariance is
+        the Joseph form at the last linearisation point. For range-bearing sensing the
+        iterations start both from ``x0`` and from the pose that the first measured
+        anchor implies at the prior heading (``xy = l - r (cos(b + phi0), sin(b + phi0))``)
+        and keep the lower cost.
+
+        Why iterate. A single linearisation at the prior mean fails when the prior
+        position uncertainty is comparable to the range to the anchor (a re-sighting
+        after a long stretch without anchors): measured on a constant-density scaling
+        run with 9 lattice anchors (``scaling_family("domain", 3000, n_anchors=9)``) the
+        plain EKF turned a consistent prior (position sd 10.7 m, pose NEES 1.8) into a
+        posterior 2 m and 0.16 rad off with NEES 510 at the first re-sighting (range
+        < 6 m); the estimate then left the domain. The iterated update lands on the
+        optimum of the same cost.
+
+        Anchors seen for the first time are initialised afterwards from the updated
+        pose (joint mode; range-only: buffered, see the module docstring).
 
         Parameters
         ----------
@@ -198,7 +265,7 @@ class AnchorEKF:
         Returns
         -------
         int
-            Number of anchor measurements used.
+            Number of anchor measurements used in the update.
 
         Raises
         ------
@@ -208,17 +275,29 @@ class AnchorEKF:
         """
         x0, P0, slot0 = self.x.copy(), self.P.copy(), dict(self.slot)
         pending0 = {k: list(v) for k, v in self._pending.items()}
-        used = 0
+        ids = np.asarray(ids, dtype=np.int64)
+        placed = np.array([self._landmark(int(a))[0] is not None for a in ids], dtype=bool)
+        used = int(placed.sum())
+        where = "anchor " + ", ".join(str(int(a)) for a in ids[placed][:3])
         try:
-            for i in range(len(ids)):
+            if used:
+                self._iterated_update(step, ids[placed], np.asarray(z, float)[placed],
+                                      np.asarray(R, float)[placed])
+            for i in np.flatnonzero(~placed):
                 a = int(ids[i])
-                if self._update_one(step, a, z[i], R[i]):
+                where = f"anchor {a}"
+                if self._landmark(a)[0] is not None:  # placed by an earlier row of this step
+                    self._iterated_update(step, ids[i:i + 1], np.asarray(z, float)[i:i + 1],
+                                          np.asarray(R, float)[i:i + 1])
                     used += 1
-                self._seen_at[a] = step
-        except (np.linalg.LinAlgError, EstimationError) as exc:
+                else:
+                    self._initialise(step, a, z[i], R[i])
+        except (np.linalg.LinAlgError, EstimationError, ValueError) as exc:
             self.x, self.P, self.slot, self._pending = x0, P0, slot0, pending0
             raise EstimationError(f"anchor update failed: {exc}", step=step,
-                                  key=f"anchor {ids[i]}") from exc
+                                  key=where) from exc
+        for a in ids:
+            self._seen_at[int(a)] = step
         self.n_updates += used
         tr = float(np.trace(self.P[:2, :2]))
         self._min_trace = min(self._min_trace, tr)
@@ -242,31 +321,140 @@ class AnchorEKF:
         s = self.slot.get(a)
         return (None, None) if s is None else (self.x[s:s + 2], s)
 
-    def _update_one(self, step: int, a: int, z: NDArray[np.float64],
-                    R: NDArray[np.float64]) -> bool:
-        lm, s = self._landmark(a)
-        if lm is None:
-            return self._initialise(step, a, z, R)
-        n = self.x.shape[0]
+    def _linearise(self, x: NDArray[np.float64], lm_known: NDArray[np.float64],
+                   slots: NDArray[np.int64], z: NDArray[np.float64]
+                   ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Stacked residuals ``z - h(x)`` (m d,) and Jacobian ``dh/dx`` (m d, n) at ``x``."""
+        m, d = z.shape
+        n = x.shape[0]
+        joint = slots >= 0
+        lm = lm_known.copy()
+        if joint.any():
+            lm[joint] = x[slots[joint, None] + np.arange(2)]
+        pose = np.broadcast_to(x[:3], (m, 3))
         if self.sensor is SensorKind.RANGE_BEARING:
-            zhat, H_x, H_l = models.range_bearing_jacobians(self.x[:3], lm)
-            innov = np.array([z[0] - zhat[0], models.wrap_angle(z[1] - zhat[1])])
+            zhat, H_x, H_l = models.range_bearing_jacobians(pose, lm)
+            res = z - zhat
+            res[:, 1] = models.wrap_angle(res[:, 1])
         else:
-            zhat, H_x, H_l = models.range_only_jacobians(self.x[:3], lm)
-            innov = z - zhat
-        H = np.zeros((len(z), n))
-        H[:, :3] = H_x
-        if s is not None:
-            H[:, s:s + 2] = H_l
-        PHt = self.P @ H.T
-        S = H @ PHt + R
-        K = np.linalg.solve(S, PHt.T).T  # P H^T S^-1 (S symmetric)
-        self.x = self.x + K @ innov
-        self.x[2] = models.wrap_angle(self.x[2])
+            zhat, H_x, H_l = models.range_only_jacobians(pose, lm)
+            res = z - zhat
+        H = np.zeros((m, d, n))
+        H[:, :, :3] = H_x
+        rows = np.flatnonzero(joint)
+        if rows.size:
+            cols = slots[rows, None] + np.arange(2)                      # (j, 2)
+            H[rows[:, None, None], np.arange(d)[None, :, None], cols[:, None, :]] = H_l[rows]
+        return res.reshape(-1), H.reshape(m * d, n)
+
+    def _iterated_update(self, step: int, ids: NDArray[np.int64], z: NDArray[np.float64],
+                         R: NDArray[np.float64]) -> None:
+        """Gauss-Newton MAP update of :meth:`update` for placed anchors (mutates x, P)."""
+        m, d = z.shape
+        x0, P0 = self.x, self.P
+        n = x0.shape[0]
+        lm_known = np.zeros((m, 2))
+        slots = np.full(m, -1, dtype=np.int64)
+        for i, a in enumerate(ids):
+            lm, s = self._landmark(int(a))
+            if s is None:
+                lm_known[i] = lm
+            else:
+                slots[i] = s
+        Rb = np.zeros((m * d, m * d))
+        for i in range(m):
+            Rb[i * d:(i + 1) * d, i * d:(i + 1) * d] = R[i]
+        Rinv = np.linalg.inv(Rb)
+        Pinv = np.linalg.pinv(P0, hermitian=True)
+
+        def dev(x):
+            e = x - x0
+            e[2] = models.wrap_angle(e[2])
+            return e
+
+        def cost(x, res):
+            e = dev(x)
+            return float(e @ Pinv @ e + res @ Rinv @ res)
+
+        def gauss_newton(x):
+            res, H = self._linearise(x, lm_known, slots, z)
+            J = cost(x, res)
+            for _ in range(self.config.max_iterations - 1):
+                PHt = P0 @ H.T
+                K = np.linalg.solve(H @ PHt + Rb, PHt.T).T
+                x_new = x0 + K @ (res + H @ dev(x))
+                x_new[2] = models.wrap_angle(x_new[2])
+                step_ = dev(x_new) - dev(x)
+                accepted = False
+                for _ in range(30):  # halve the step until the cost decreases
+                    cand = x + step_
+                    cand[2] = models.wrap_angle(cand[2])
+                    try:
+                        res_c, H_c = self._linearise(cand, lm_known, slots, z)
+                    except ValueError:  # the iterate hit an anchor: range zero
+                        step_ = 0.5 * step_
+                        continue
+                    J_c = cost(cand, res_c)
+                    if J_c <= J:
+                        accepted = True
+                        break
+                    step_ = 0.5 * step_
+                if not accepted:
+                    break
+                small = float(np.abs(step_).max()) <= 1e-12 * (1.0 + float(np.abs(x).max()))
+                x, res, H, J = cand, res_c, H_c, J_c
+                if small:
+                    break
+            return x, res, H, J
+
+        starts = [x0.copy()]
+        ev = np.linalg.eigvalsh(P0)
+        if self.sensor is SensorKind.RANGE_BEARING and self.config.max_iterations > 1 \
+                and ev[0] > 1e-12 * max(ev[-1], 1e-300):
+            # the pose the first measured anchor implies at the prior heading
+            lm = lm_known[0] if slots[0] < 0 else x0[slots[0]:slots[0] + 2]
+            a = z[0, 1] + x0[2]
+            x1 = x0.copy()
+            x1[:2] = lm - z[0, 0] * np.array([np.cos(a), np.sin(a)])
+            starts.append(x1)
+        best = None
+        for x_start in starts:
+            try:
+                out = gauss_newton(x_start)
+            except ValueError:  # a start on top of an anchor
+                continue
+            if best is None or out[3] < best[3]:
+                best = out
+        if best is None:
+            raise EstimationError("no valid linearisation point (pose on an anchor)",
+                                  step=step)
+        x, res, H, J = best
+        PHt = P0 @ H.T
+        K = np.linalg.solve(H @ PHt + Rb, PHt.T).T
+        if self.config.max_iterations == 1:  # plain EKF: the update at the prior mean
+            x = x0 + K @ res
+        x = x.copy()
+        x[2] = models.wrap_angle(x[2])
         IKH = np.eye(n) - K @ H
-        P = IKH @ self.P @ IKH.T + K @ R @ K.T  # Joseph form
-        self.P = symmetric_part(P)
-        return True
+        self.x = x
+        self.P = symmetric_part(IKH @ P0 @ IKH.T + K @ Rb @ K.T)  # Joseph form
+        # consistency: the posterior cost is ~ chi-square(m d) when the prior and the
+        # sensor model are right (a linear-Gaussian identity)
+        q = float(chdtri(m * d, self.config.consistency_prob))
+        self.n_checked += 1
+        if J > q:
+            self.n_inconsistent += 1
+        # warn once the failures are clearly more frequent than chance (10x the nominal rate)
+        if (J > q and not self._warned_consistency and self.n_inconsistent >= 5
+                and self.n_inconsistent > 10 * self.config.consistency_prob * self.n_checked):
+            warnings.warn(
+                f"step {step}: anchor measurement(s) of {ids.tolist()} disagree with the pose "
+                f"prior beyond chance (posterior cost {J:.3g} > chi-square({m * d}) quantile "
+                f"{q:.3g}; {self.n_inconsistent} of {self.n_checked} anchor updates so far, "
+                f"{self.config.consistency_prob:g} expected): the filter is overconfident "
+                f"(odometry noise understated, see odometry_cov_scale) or the measurements "
+                f"are outliers; counted, not rejected", ConsistencyWarning, stacklevel=4)
+            self._warned_consistency = True
 
     def _grow(self, lm: NDArray[np.float64], P_ll: NDArray[np.float64],
               P_lx: NDArray[np.float64], a: int) -> None:

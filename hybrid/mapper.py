@@ -163,6 +163,7 @@ class HybridMapper(Mapper):
             "anchor_measurements": float(f.n_anchor_measurements),
             "belief_outside_mass_last": float(f.last_outside_mass),
             "belief_outside_mass_max": float(f.max_outside_mass),
+            "steps_pose_outside_domain": float(f.n_steps_pose_outside),
         }
         out.update({f"observability_{k}": v
                     for k, v in f.ekf.diagnostics(max(self._last_step, 0)).items()})

@@ -206,11 +206,14 @@ def test_pruning_window_is_exact_and_bounded():
     assert b.pruned <= b.pruned_bound
 
 
-def test_belief_entirely_outside_raises_with_step():
-    with pytest.raises(DataError, match="step 12: .*entirely outside"):
-        pose_belief([-5.0, 3.0], np.diag([0.1, 0.1]), GRID, step=12)
-    with pytest.raises(DataError, match="entirely outside"):
-        pose_belief([10.0, 3.0], np.zeros((2, 2)), GRID)   # upper edge: outside (half-open)
+def test_belief_entirely_outside_is_empty_not_an_error():
+    """A pose estimate off the domain is valid data (issue 6/9, section 1)."""
+    b = pose_belief([-5.0, 3.0], np.diag([0.1, 0.1]), GRID, step=12)
+    assert b.cells.size == 0 and b.mass.size == 0
+    assert b.outside == pytest.approx(1.0, abs=1e-12)
+    assert b.mass.sum() + b.outside + b.pruned == pytest.approx(1.0, abs=1e-13)
+    b = pose_belief([10.0, 3.0], np.zeros((2, 2)), GRID)   # upper edge: outside (half-open)
+    assert b.cells.size == 0 and b.total == 0.0
 
 
 @pytest.mark.parametrize("cov", [
@@ -253,11 +256,7 @@ def test_gaussian_rect_prob_matches_scipy():
        n_sigma=st.sampled_from([3.0, 5.0, np.inf]))
 def test_property_masses_nonnegative_and_sum_at_most_one(mx, my, s1, ratio, theta, n_sigma):
     cov = cov_from(s1, s1 * ratio, theta)
-    try:
-        b = pose_belief([mx, my], cov, GRID, n_sigma=n_sigma)
-    except DataError as e:
-        assert "entirely outside" in str(e)
-        return
+    b = pose_belief([mx, my], cov, GRID, n_sigma=n_sigma)  # never raises on valid input
     assert np.all(b.mass >= 0) and np.all(b.mass <= 1)
     assert b.mass.sum() <= 1.0 + 1e-12
     assert 0.0 <= b.outside <= 1.0 and 0.0 <= b.pruned <= b.pruned_bound + 1e-12

@@ -154,16 +154,45 @@ def test_bad_steps_leave_state_unchanged(paper_k3):
 
 
 @pytest.mark.parametrize("model", ["fast", "faithful"])
-def test_belief_entirely_outside_domain_raises(paper_k3, model):
+def test_pose_outside_domain_is_counted_not_raised(paper_k3, model):
+    """Issue 6/9 section 1: a pose estimate leaving the domain is valid data.
+
+    The domain is cut to the lower half of the paper's square, so the vehicle
+    leaves it for half of every lap: the run warns once, counts the steps and
+    keeps mapping the landmarks inside the half (today's code raised
+    ``DataError: pose belief entirely outside the domain``).
+    """
     import dataclasses
 
     from hybrid.data import Grid
-    far = dataclasses.replace(paper_k3.info, domain=Grid(100, 100, 110, 110, 20, 20))
-    m = HybridMapper(far, HybridConfig(discretisation=DiscretisationConfig(model=model)))
-    step = next(s for s in paper_k3.steps()
-                if len(np.setdiff1d(s.landmark_ids, paper_k3.anchor_ids)))
-    with pytest.raises(DataError, match=rf"step {step.index}.*entirely outside the domain"):
-        m.step(step)
+    from hybrid.frontend import DomainWarning
+    ds = paper_k3.truncated(200)
+    half = dataclasses.replace(ds, domain=Grid(0.0, 0.0, 10.0, 5.0, 20, 10))
+    m = HybridMapper(half.info, HybridConfig(discretisation=DiscretisationConfig(model=model)))
+    with pytest.warns(DomainWarning, match=r"step \d+: the pose estimate .* outside the domain"):
+        for step in half.steps():
+            m.step(step)
+    st = m.stats()
+    assert st["steps_pose_outside_domain"] > 20
+    assert st["belief_outside_mass_max"] == pytest.approx(1.0, abs=1e-9)
+    assert st["first_sightings_outside_domain"] > 0
+    est = m.landmarks()
+    assert len(est) > 0 and np.all(np.isfinite(est.mean))
+    assert np.all(est.mean[:, 1] <= 5.0)
+    assert st["updates_accepted"] > 0
+
+
+def test_pose_lattice_extends_the_domain_by_whole_cells():
+    from hybrid.data import Grid
+    from hybrid.frontend import pose_lattice
+    dom = Grid(0.0, 0.0, 10.0, 10.0, 20, 20)
+    assert pose_lattice(dom, np.array([5.0, 5.0]), np.eye(2) * 0.01, 4.0) is dom
+    g = pose_lattice(dom, np.array([12.0, -3.0]), np.diag([0.04, 0.09]), 4.0)
+    assert g.cell_size == pytest.approx(dom.cell_size)
+    # aligned with the domain's lattice and covering the 4-sigma window plus a cell
+    assert (g.x_min - dom.x_min) / 0.5 == pytest.approx(round((g.x_min - dom.x_min) / 0.5))
+    assert g.x_min == dom.x_min and g.y_max == dom.y_max
+    assert g.x_max >= 12.0 + 4 * 0.2 + 0.5 and g.y_min <= -3.0 - 4 * 0.3 - 0.5
 
 
 def test_range_only_needs_all_anchors():
