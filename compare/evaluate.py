@@ -35,10 +35,9 @@ from compare.record import (
     RunRecord,
 )
 from hybrid.contract import LandmarkEstimates
-from hybrid.data import Dataset
 
 __all__ = [
-    "CURVE_CAP", "TAIL_FRACTION", "CheckpointTracker", "checkpoint_interval", "map_growth",
+    "CURVE_CAP", "TAIL_FRACTION", "CheckpointTracker", "checkpoint_interval",
     "evaluate", "Reference", "choose_references", "add_reference_metrics", "consistency",
     "summary_table", "scaling_fits", "per_size_table", "by_dataset_method", "dataset_group",
     "pose_errors", "pose_nees", "REFERENCE_METHOD",
@@ -62,31 +61,6 @@ def checkpoint_interval(n_steps: int, n_tracked: int) -> int:
     if n_steps * max(n_tracked, 1) <= _EVERY_STEP_BUDGET:
         return 1
     return max(1, math.ceil(n_steps / _CHECKPOINTS))
-
-
-def map_growth(dataset: Dataset) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-    """Landmarks in the map and landmarks seen, after each step.
-
-    Returns
-    -------
-    n_in_map : ndarray of int64, shape (T,)
-        Distinct landmarks measured in steps ``0..t``.
-    n_seen : ndarray of int64, shape (T,)
-        Distinct landmarks measured in step ``t``.
-    """
-    T = dataset.n_steps
-    off = np.asarray(dataset.meas_offsets, dtype=np.int64)
-    ids = np.asarray(dataset.meas_ids, dtype=np.int64)
-    step_of = np.repeat(np.arange(T), np.diff(off))
-    if not len(ids):
-        z = np.zeros(T, dtype=np.int64)
-        return z, z.copy()
-    # distinct (step, id) pairs -> seen per step; first step of each id -> map growth
-    key = np.unique(step_of * (int(ids.max()) + 1) + (ids - ids.min()))
-    n_seen = np.bincount(key // (int(ids.max()) + 1), minlength=T).astype(np.int64)
-    _, first = np.unique(ids, return_index=True)
-    n_in_map = np.cumsum(np.bincount(step_of[first], minlength=T)).astype(np.int64)
-    return n_in_map, n_seen
 
 
 class CheckpointTracker:

@@ -157,7 +157,9 @@ class ProgressFile:
 
 # ============================================================================ one run
 def _summary(ds: Dataset, spec_ds: DatasetSpec) -> DatasetSummary:
-    n_in_map, n_seen = E.map_growth(ds)
+    from compare.simulate import map_growth  # one home: any dataset, anchors excluded
+
+    n_in_map, n_seen = map_growth(ds)
     anchors = np.asarray(ds.anchor_ids, dtype=np.int64)
     map_mask = ~np.isin(ds.landmark_ids, anchors)
     truth_ids = truth_xy = None

@@ -246,9 +246,10 @@ def test_scale_slopes_and_files(tmp_path):
         rows = list(csv.DictReader(f))
     assert sorted(int(r["size"]) for r in rows) == [4, 8]
     assert all(r["family"] == "fake" and r["status"] == "ok" for r in rows)
-    # the map really grows: landmarks in the map at the end are counted, not assumed
+    # the map really grows: landmarks in the map at the end are counted, not assumed (the
+    # one anchor of the tiny dataset is not a map component)
     assert [float(r["n_in_map_final"]) for r in sorted(rows, key=lambda r: int(r["size"]))] \
-        == [4.0, 8.0]
+        == [3.0, 7.0]
     report = (out / "report.md").read_text()
     assert "Scaling: family `fake`" in report and "vs map size" in report
 
