@@ -648,3 +648,14 @@ def test_kill_9_leaves_no_orphaned_worker(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_progress_names_the_run_and_counts_its_steps(tmp_path, capsys, monkeypatch):
+    """The sweep's bar names each running run and shows the steps done inside it (read from
+    the worker's progress file, written once a second: the run lasts about 3 s)."""
+    monkeypatch.setenv("SPLAM_TEST_SLEEP", "0.02")
+    spec = RunSpec("tests.failing_mapper:SlowMapper", DatasetSpec.make(TINY, n_steps=150))
+    run_sweep([spec], tmp_path, jobs=1, quiet=False)
+    err = capsys.readouterr().err
+    assert "SlowMapper on tiny" in err or "SlowMapper on tests" in err, err[-500:]
+    assert re.search(r"step \d+/150", err), err[-500:]
