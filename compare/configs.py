@@ -137,23 +137,16 @@ def parse_assignments(items: Iterable[str] | None, what: str) -> dict[str, str]:
 def config_dataclass(cls: type) -> type | None:
     """The config dataclass of a mapper class (or the class itself if it is a dataclass).
 
-    A mapper's config type is ``cls.config_class`` when declared, otherwise the
-    dataclass in the annotation of ``__init__``'s ``config`` (as
-    :func:`compare.harness.build_config` resolves it); None when there is none.
+    A mapper's config type is resolved by :func:`compare.harness.config_type`
+    (``cls.config_class`` when declared, otherwise the dataclass in the annotation of
+    ``__init__``'s ``config``); None when there is none.
     """
     if dataclasses.is_dataclass(cls) and isinstance(cls, type):
         return cls
-    explicit = getattr(cls, "config_class", None)
-    if isinstance(explicit, type) and dataclasses.is_dataclass(explicit):
-        return explicit
-    try:
-        hint = typing.get_type_hints(cls.__init__).get("config")
-    except Exception:  # noqa: BLE001 - unresolvable annotations: no config type known
-        return None
-    for t in (hint, *typing.get_args(hint)):
-        if isinstance(t, type) and dataclasses.is_dataclass(t):
-            return t
-    return None
+    from compare import harness  # lazily: compare.specs may come to import this module
+
+    found = harness.config_type(cls)
+    return found if isinstance(found, type) and dataclasses.is_dataclass(found) else None
 
 
 def field_hints(dc: type) -> dict[str, Any]:

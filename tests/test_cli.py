@@ -1,0 +1,629 @@
+"""The ``splam`` sweep commands' behaviour: exit status, validation before the first run,
+strict ``--method-config``, the dataset registry, ``--out`` reuse, ``--resume`` and Ctrl-C.
+
+Sweeps run in this process (``--jobs 0``) on the tiny test dataset so that each
+test takes well under a second or two.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shlex
+import signal
+import subprocess
+import sys
+import typing
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from compare import cli_harness, harness, scenarios
+from compare.cli import main
+from compare.configs import (
+    coerce_config,
+    coerce_value,
+    config_keys,
+    parse_method_configs,
+    split_method_config,
+)
+from compare.scenarios import Scenario, build_dataset, check_dataset
+from hybrid.mapper import HybridConfig, HybridMapper
+from hybrid.models import compose
+from tests.failing_mapper import FailingMapper
+
+TINY = "tests.harness_fixtures:tiny_dataset"
+FAILING = "tests.failing_mapper:FailingMapper"
+CONF = "tests.test_cli:ConfMapper"
+SPLAM = Path(sys.executable).parent / "splam"
+
+
+# ----------------------------------------------------------------------------- a configurable
+# test mapper: one field of every kind the parser handles
+@dataclasses.dataclass(frozen=True)
+class Inner:
+    depth: int = 1
+    on: bool = True
+
+
+@dataclasses.dataclass(frozen=True)
+class ConfConfig:
+    label: str = ""
+    weights: dict[str, float] = dataclasses.field(default_factory=dict)
+    flag: bool = False
+    pair: tuple[float, float] = (0.0, 0.0)
+    mode: typing.Literal["a", "b"] = "a"
+    limit: int | None = None
+    kernels: int | str = "auto"
+    inner: Inner = Inner()
+
+
+class ConfMapper(FailingMapper):
+    """Dead reckoning with a config of every field kind (never fails)."""
+
+    name = "conf"
+    config_class = ConfConfig
+
+    def step(self, step) -> None:
+        self._pose = compose(self._pose, step.odometry)
+
+
+def _run(argv, capsys) -> tuple[int, str, str]:
+    rc = main([str(a) for a in argv])
+    cap = capsys.readouterr()
+    return rc, cap.out, cap.err
+
+
+def _tiny(out: Path, *extra) -> list[str]:
+    return ["compare", "--scenario", TINY, "--param", "n_steps=12", "--param", "n_landmarks=4",
+            "--jobs", "0", "--quiet", "--no-figures", "--out", str(out), *map(str, extra)]
+
+
+@pytest.fixture
+def no_sweep(monkeypatch):
+    """Fail the test if a sweep starts (validation must reject the arguments first)."""
+    def boom(*a, **k):
+        raise AssertionError("run_sweep was called although the arguments are invalid")
+
+    monkeypatch.setattr(cli_harness, "run_sweep", boom)
+
+
+@pytest.fixture
+def captured(monkeypatch):
+    """Record the specs a sweep would run, run nothing, report nothing."""
+    seen: list = []
+
+    def fake(specs, out, **kw):
+        seen.extend(specs)
+        return [harness.RunResult(spec=s, status="ok") for s in specs]
+
+    monkeypatch.setattr(cli_harness, "run_sweep", fake)
+    monkeypatch.setattr("compare.report.write_report", lambda *a, **k: None)
+    monkeypatch.setattr("compare.report.paper_sections", lambda *a, **k: [])
+    return seen
+
+
+# ============================================================================ configs
+@pytest.mark.parametrize("item, expected", [
+    ("hybrid:estimator.gate=false", ("hybrid", "estimator.gate", "false")),
+    ("pkg.mod:Class:radius=2", ("pkg.mod:Class", "radius", "2")),
+    ('hybrid:estimator={"gate": false}', ("hybrid", "estimator", '{"gate": false}')),
+    ("m:label=a:b=c", ("m", "label", "a:b=c")),
+    ('tests.test_cli:ConfMapper:weights={"x:y": 1}',
+     ("tests.test_cli:ConfMapper", "weights", '{"x:y": 1}')),
+])
+def test_split_method_config(item, expected):
+    assert split_method_config(item) == expected
+
+
+@pytest.mark.parametrize("item", ["hybrid", "hybrid:gate", "gate=false", ":gate=1", "hybrid:=1",
+                                  "hybrid:estimator..gate=1"])
+def test_split_method_config_rejects_malformed(item):
+    with pytest.raises(ValueError, match="METHOD:KEY=VALUE|empty part"):
+        split_method_config(item)
+
+
+def test_dotted_keys_reach_nested_dataclasses():
+    raw = parse_method_configs(["hybrid:estimator.gate=false", "hybrid:estimator.estimator=E2",
+                                "hybrid:discretisation.map_refine=2",
+                                "hybrid:discretisation.localization.joint_anchors=none"])
+    cfg = coerce_config(HybridMapper, raw["hybrid"])
+    assert cfg == {"estimator": {"gate": False, "estimator": "E2"},
+                   "discretisation": {"map_refine": 2, "localization": {"joint_anchors": None}}}
+    built = harness.build_config(HybridMapper, cfg)
+    assert isinstance(built, HybridConfig)
+    assert built.estimator.gate is False and built.estimator.estimator == "E2"
+    assert built.discretisation.map_refine == 2
+    # a JSON object for a nested group is the same as its dotted keys
+    assert coerce_config(HybridMapper, {"estimator": '{"gate": false, "estimator": "E2"}'}) == \
+        {"estimator": {"gate": False, "estimator": "E2"}}
+
+
+@pytest.mark.parametrize("value", ["maybe", "1", "yes", "", "False1"])
+def test_boolean_fields_accept_true_false_only(value):
+    with pytest.raises(ValueError) as exc:
+        coerce_config(HybridMapper, {"estimator.gate": value}, owner="--method-config hybrid")
+    msg = str(exc.value)
+    assert "estimator.gate" in msg and "true or false" in msg and repr(value) in msg
+
+
+def test_unknown_key_lists_the_valid_dotted_keys():
+    with pytest.raises(ValueError) as exc:
+        coerce_config(HybridMapper, {"gate": "false"}, owner="--method-config hybrid")
+    msg = str(exc.value)
+    assert "unknown key 'gate'" in msg and "did you mean 'estimator.gate'" in msg
+    for key in config_keys(HybridConfig):
+        assert key in msg
+    assert "discretisation.map_refine" in msg and "estimator.gate" in msg
+
+
+@pytest.mark.parametrize("key, text, expected", [
+    ("label", "a:b", "a:b"),
+    ("weights", '{"x:y": 1.5}', {"x:y": 1.5}),
+    ("flag", "TRUE", True),
+    ("pair", "[1, 2.5]", (1.0, 2.5)),
+    ("pair", "1,2.5", (1.0, 2.5)),
+    ("mode", "b", "b"),
+    ("limit", "none", None),
+    ("limit", "7", 7),
+    ("kernels", "3", 3),
+    ("kernels", "auto", "auto"),
+    ("inner.depth", "4", 4),
+])
+def test_values_parsed_by_field_type(key, text, expected):
+    cfg = coerce_config(ConfMapper, {key: text})
+    got = cfg
+    for part in key.split("."):
+        got = got[part]
+    assert got == expected and type(got) is type(expected)
+
+
+@pytest.mark.parametrize("key, text, match", [
+    ("pair", "[1, 2, 3]", "expects a list of 2 items"),
+    ("pair", "[1, x]", "not valid JSON"),
+    ("mode", "c", "one of 'a', 'b'"),
+    ("limit", "1.5", "an integer or none"),
+    ("inner.depth", "true", "an integer"),
+    ("weights", "[1]", "JSON object"),
+    ("inner", "3", "group of settings"),
+    ("flag.x", "1", "has no field 'x'"),
+])
+def test_bad_values_name_the_field_and_what_it_takes(key, text, match):
+    with pytest.raises(ValueError, match=match) as exc:
+        coerce_config(ConfMapper, {key: text}, owner="--method-config conf")
+    assert key.split(".")[0] in str(exc.value)
+
+
+def test_typed_values_are_checked_not_parsed():
+    assert coerce_value(bool, True, where="x") is True
+    assert coerce_value(float, 3, where="x") == 3.0
+    for hint, bad in ((bool, "maybe"), (bool, 1), (int, True), (int, 2.5), (str, 3)):
+        with pytest.raises(ValueError, match="x expects"):
+            coerce_value(hint, bad, where="x")
+
+
+def test_method_without_config_dataclass_takes_no_keys():
+    assert coerce_config(FailingMapper, {}) == {}
+    with pytest.raises(ValueError, match="declares no config dataclass"):
+        coerce_config(FailingMapper, {"x": "1"})
+
+
+# ============================================================================ scenarios
+def test_registry_holds_every_dataset_and_builds_like_the_spec():
+    assert {"paper", "scaling", "victoria", "plaza1", "plaza2"} <= set(scenarios.SCENARIOS)
+    assert scenarios.scenario_names(simulated=True) == ["paper", "scaling"]
+    for src, params in (("paper", {"n_anchors": 3, "n_steps": 15}),
+                        ("scaling", {"family": "density", "size": 30, "n_steps": 12}),
+                        (TINY, {"n_steps": 9})):
+        a = build_dataset(src, 4, params, steps=None)
+        b = build_dataset(src, 4, params, steps=None)
+        np.testing.assert_array_equal(a.meas_z, b.meas_z)
+        ref = harness.DatasetSpec.make(src, seed=4, **params).build()
+        np.testing.assert_array_equal(a.meas_z, ref.meas_z)
+        np.testing.assert_array_equal(a.true_poses, ref.true_poses)
+    assert build_dataset("paper", 0, {}, steps=7).n_steps == 7
+
+
+@pytest.mark.parametrize("source, params, steps, match", [
+    ("paper", {"n_anchorz": 3}, None, r"unknown parameter 'n_anchorz' \(did you mean "
+                                      r"'n_anchors'\?\); valid parameters: .*n_steps"),
+    ("paper", {"n_anchors": "x"}, None, "n_anchors expects an integer"),
+    ("paper", {"n_anchors": 2}, None, "n_anchors must be 1"),
+    ("paper", {"anchors_known": "maybe"}, None, "true or false"),
+    ("paper", {}, 0, "at least 1"),
+    ("paper", {}, -3, "at least 1"),
+    ("paper", {"n_steps": 0}, None, "n_steps"),
+    ("scaling", {"size": 10}, None, "needs parameter.*family"),
+    ("scaling", {"family": "nope", "size": 10}, None, "family expects one of"),
+    ("scaling", {"family": "density", "size": 0}, None, "size"),
+    ("victoria", {"cell_sise": 2.0}, None, "did you mean 'cell_size'"),
+    ("plaza1", {"calibrate_ranges": "maybe"}, None, "calibrate_ranges expects true or false"),
+    ("moon", {}, None, "unknown scenario 'moon'.*paper, scaling, victoria"),
+    ("missing/file.npz", {}, None, "not found"),
+    (TINY, {"n_stepz": 3}, None, "did you mean 'n_steps'"),
+    ("tests.harness_fixtures:nope", {}, None, "cannot be imported"),
+])
+def test_check_dataset_names_the_bad_key(source, params, steps, match):
+    with pytest.raises(ValueError, match=match):
+        check_dataset(source, params, steps)
+
+
+def test_check_dataset_builds_no_data(monkeypatch):
+    import compare.datasets
+    import compare.simulate
+
+    def never(*a, **k):
+        raise AssertionError("check_dataset built data")
+
+    for mod, name in ((compare.simulate, "paper_scenario"), (compare.simulate, "scaling_scenario"),
+                      (compare.datasets, "victoria_park"), (compare.datasets, "plaza")):
+        monkeypatch.setattr(mod, name, never)
+    check_dataset("paper", {"n_anchors": 3}, 10)
+    check_dataset("scaling", {"family": "density", "size": 100000, "n_steps": 10})
+    check_dataset("victoria", {"n_anchors": 4})
+    check_dataset("plaza2", {"calibrate_ranges": True})
+
+
+def test_a_registered_scenario_is_usable_by_name(tmp_path, capsys, monkeypatch):
+    """Adding a dataset touches one place: the registry entry."""
+    from tests.harness_fixtures import tiny_dataset
+
+    sc = Scenario("tiny", "test data", lambda rng, p: tiny_dataset(rng, **p),
+                  lambda: {"n_steps": int, "n_landmarks": int}, steps_param="n_steps")
+    monkeypatch.setitem(scenarios.SCENARIOS, "tiny", sc)
+    rc, out, err = _run(["compare", "--scenario", "tiny", "--steps", 10, "--param",
+                         "n_landmarks=3", "--methods", "dead_reckoning", "--jobs", 0, "--quiet",
+                         "--no-figures", "--out", tmp_path / "o"], capsys)
+    assert rc == 0, err
+    res = json.loads((tmp_path / "o" / "results.json").read_text())
+    assert res["runs"][0]["spec"]["dataset"] == {"source": "tiny", "seed": 0, "steps": None,
+                                                 "params": {"n_landmarks": 3, "n_steps": 10}}
+    rc, _, err = _run(["compare", "--scenario", "tiny", "--param", "n_landmarks=many",
+                       "--out", tmp_path / "p"], capsys)
+    assert rc == 2 and "n_landmarks expects an integer" in err
+
+
+# ============================================================================ exit status
+@pytest.mark.parametrize("command", [[], ["compare"], ["scale"], ["paper"], ["main"]])
+def test_help_documents_the_exit_status(command, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main([*command, "--help"])
+    assert exc.value.code == 0
+    text = capsys.readouterr().out
+    assert "exit status:" in text
+    for code, words in ((0, "every run succeeded"), (1, "failed, timed out or were skipped"),
+                        (2, "usage or validation error"), (130, "interrupted")):
+        assert any(line.split()[:1] == [str(code)] and words in line
+                   for line in text.splitlines()), (code, text)
+
+
+def test_exit_status_from_run_statuses():
+    def rs(*statuses):
+        return [harness.RunResult(spec=None, status=s) for s in statuses]  # type: ignore[arg-type]
+
+    assert cli_harness.exit_status(rs("ok", "ok")) == 0
+    assert cli_harness.exit_status([]) == 0
+    for bad in ("failed", "skipped", "timeout"):
+        assert cli_harness.exit_status(rs("ok", bad)) == 1, bad
+
+
+def test_exit_status_1_when_a_run_fails_0_when_all_succeed(tmp_path, capsys):
+    rc, out, _ = _run(_tiny(tmp_path / "f", "--methods", "dead_reckoning", FAILING), capsys)
+    assert rc == 1
+    assert "1 run(s) failed, timed out or were skipped (exit status 1)" in out
+    rc, _, _ = _run(_tiny(tmp_path / "ok", "--methods", "dead_reckoning"), capsys)
+    assert rc == 0
+
+
+def test_exit_status_1_when_the_budget_stops_runs(tmp_path, capsys):
+    # a budget no run can meet: the runs are stopped (timeout) or skipped, never ok
+    rc, _, err = _run(["scale", "--family", "density", "--sizes", 20, 30, 40, "--steps", 5,
+                       "--methods", "dead_reckoning", "--budget", "1e-9", "--jobs", 0,
+                       "--quiet", "--no-figures", "--out", tmp_path / "s"], capsys)
+    res = json.loads((tmp_path / "s" / "results.json").read_text())
+    statuses = [r["status"] for r in res["runs"]]
+    assert "ok" not in statuses and set(statuses) <= {"skipped", "timeout"}, statuses
+    assert rc == 1, err
+
+
+# ============================================================================ validation
+@pytest.mark.parametrize("extra, match", [
+    (["--methods", "dead_reckonin"], "unknown method 'dead_reckonin'"),
+    (["--methods", "nopkg.nomod:Cls"], "cannot use 'nopkg.nomod:Cls'"),
+    (["--methods", "dead_reckoning", "dead_reckoning"], "more than once"),
+    (["--methods", "hybrid", "--method-config", "hybrid:gate=false"],
+     "unknown key 'gate' .*valid keys: .*estimator.gate"),
+    (["--methods", "hybrid", "--method-config", "hybrid:estimator.gate=maybe"],
+     "estimator.gate expects true or false, got 'maybe'"),
+    (["--methods", "hybrid", "--method-config", "hybrid:estimator.estimator=E9"],
+     "estimator must be one of"),
+    (["--methods", "hybrid", "--method-config", "hybrid:discretisation.map_refine=0"],
+     "map_refine must be a positive integer"),
+    (["--methods", "dead_reckoning", "--method-config", "hybrid:estimator.gate=false"],
+     "not among the methods"),
+    (["--methods", "dead_reckoning", "--method-config", "hybrid"], "METHOD:KEY=VALUE"),
+    (["--methods", "dead_reckoning", "--param", "n_stepz=3"], "unknown parameter 'n_stepz'"),
+    (["--methods", "dead_reckoning", "--param", "n_landmarks=x"], "n_landmarks expects"),
+    (["--methods", "dead_reckoning", "--param", "noequals"], "KEY=VALUE"),
+    (["--methods", "dead_reckoning", "--anchors", "2"], "--anchors only applies"),
+    (["--methods", "dead_reckoning", "--retry-failed"], "--retry-failed needs --resume"),
+    (["--methods", "dead_reckoning", "--resume", "--force"], "exclude each other"),
+])
+def test_compare_validates_before_the_first_run(tmp_path, capsys, no_sweep, extra, match):
+    import re
+
+    out = tmp_path / "never"
+    rc, _, err = _run(_tiny(out, *extra), capsys)
+    assert rc == 2, err
+    assert err.startswith("splam compare: error:") and re.search(match, err), err
+    assert "Traceback" not in err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["compare", "--scenario", "moon"], "unknown scenario 'moon'"),
+    (["compare", "--scenario", "victoria", "--anchors", "3", "--param", "n_anchors=3"],
+     "conflicts with --anchors"),
+    (["compare", "--scenario", "paper", "--steps", "5", "--param", "n_steps=5"],
+     "conflicts with --steps"),
+    (["compare", "--scenario", "paper", "--anchors", "2"], "n_anchors must be 1"),
+    (["compare", "--scenario", "plaza1", "--param", "calibrate_ranges=maybe"],
+     "calibrate_ranges expects true or false"),
+    (["scale", "--family", "density", "--sizes", "10", "--param", "size=3"],
+     "conflicts with --sizes"),
+    (["scale", "--family", "density", "--sizes", "10", "--param", "sidee=3"],
+     "did you mean 'side'"),
+    (["scale", "--family", "density", "--sizes", "10", "--methods", "hybrid",
+      "--method-config", "hybrid:estimator.gate=maybe"], "true or false"),
+    (["paper", "--anchors", "2"], "n_anchors must be 1"),
+    (["paper", "--baselines", "nope"], "unknown method 'nope'"),
+    (["main", "--methods", "nope"], "unknown method 'nope'"),
+])
+def test_every_command_validates_before_the_first_run(tmp_path, capsys, no_sweep, argv, match):
+    import re
+
+    out = tmp_path / "never"
+    rc, _, err = _run([*argv, "--out", out], capsys)
+    assert rc == 2 and re.search(match, err), err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("argv, option", [
+    (["compare", "--steps", "0"], "--steps"),
+    (["compare", "--steps", "-5"], "--steps"),
+    (["compare", "--steps", "ten"], "--steps"),
+    (["compare", "--seeds", "0"], "--seeds"),
+    (["compare", "--seed-base", "-1"], "--seed-base"),
+    (["compare", "--jobs", "-1"], "--jobs"),
+    (["compare", "--record-every", "0"], "--record-every"),
+    (["compare", "--anchors", "0"], "--anchors"),
+    (["compare", "--scheduler", "HOST:8786"], "--scheduler"),
+    (["scale", "--family", "density", "--sizes", "0"], "--sizes"),
+    (["scale", "--family", "density", "--sizes", "10", "--budget", "0"], "--budget"),
+    (["scale", "--family", "density", "--sizes", "10", "--budget", "-1"], "--budget"),
+    (["scale", "--family", "density", "--sizes", "10", "--budget", "nan"], "--budget"),
+    (["scale", "--family", "domain", "--sizes", "10"], "--family"),
+    (["paper", "--steps", "0"], "--steps"),
+    (["paper", "--seeds", "0"], "--seeds"),
+    (["main", "--jobs", "-2"], "--jobs"),
+])
+def test_numeric_arguments_are_range_checked(capsys, no_sweep, argv, option):
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert f"argument {option}" in err and "Traceback" not in err
+
+
+def test_method_config_reaches_the_specs(tmp_path, capsys, captured):
+    rc, _, err = _run(_tiny(tmp_path / "o", "--methods", "hybrid", CONF, "dead_reckoning",
+                            "--method-config", "hybrid:estimator.gate=false",
+                            "--method-config", "hybrid:estimator.estimator=E2",
+                            "--method-config", "hybrid:discretisation.map_refine=2",
+                            "--method-config", f"{CONF}:label=a:b",
+                            "--method-config", f'{CONF}:weights={{"x:y": 1.5}}',
+                            "--method-config", f"{CONF}:pair=[1, 2]",
+                            "--method-config", f"{CONF}:inner.on=false"), capsys)
+    assert rc == 0, err
+    by_method = {s.method: dict(s.config) for s in captured}
+    assert by_method["hybrid"] == {"estimator": {"gate": False, "estimator": "E2"},
+                                   "discretisation": {"map_refine": 2}}
+    assert by_method["dead_reckoning"] == {}
+    built = harness.build_config(ConfMapper, by_method[CONF])
+    assert built == ConfConfig(label="a:b", weights={"x:y": 1.5}, pair=(1.0, 2.0),
+                               inner=Inner(on=False))
+
+
+def test_scale_and_paper_specs(tmp_path, capsys, captured):
+    rc, _, err = _run(["scale", "--family", "density", "--sizes", 30, 10, "--steps", 8,
+                       "--param", "side=20", "--methods", "dead_reckoning", "--seeds", 2,
+                       "--out", tmp_path / "s"], capsys)
+    assert rc == 0, err
+    assert [(s.dataset.size, s.dataset.seed) for s in captured] == [(10, 0), (10, 1), (30, 0),
+                                                                    (30, 1)]
+    assert captured[0].dataset.param_dict["side"] == 20.0
+    captured.clear()
+    rc, _, err = _run(["paper", "--steps", 9, "--anchors", 3, "--out", tmp_path / "p"], capsys)
+    assert rc == 0, err
+    assert [dict(s.config)["estimator"]["gate"] for s in captured] == [False, True]
+    # the definitions live in compare.experiments; the old import path still works
+    from compare import experiments
+    from compare.cli_harness import compare_specs, paper_specs
+
+    assert compare_specs is experiments.compare_specs and paper_specs is experiments.paper_specs
+
+
+# ============================================================================ --out and --resume
+def test_a_non_empty_out_needs_resume_or_force(tmp_path, capsys):
+    out = tmp_path / "o"
+    # --resume on a folder that does not exist yet simply starts
+    assert _run(_tiny(out, "--methods", "dead_reckoning", "--resume"), capsys)[0] == 0
+    before = {p.name: p.stat().st_mtime_ns for p in (out / "runs").iterdir()}
+    # the same folder again, without --resume: refused, nothing touched
+    rc, _, err = _run(_tiny(out, "--methods", "dead_reckoning", "--steps", 5), capsys)
+    assert rc == 2 and "--resume" in err and "--force" in err and "1 run(s)" in err
+    assert {p.name: p.stat().st_mtime_ns for p in (out / "runs").iterdir()} == before
+    # a folder with anything in it is refused too
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "notes.txt").write_text("mine")
+    rc, _, err = _run(_tiny(other, "--methods", "dead_reckoning"), capsys)
+    assert rc == 2 and "not empty" in err
+    # --force deletes the earlier results (only those) and starts again
+    rc, _, err = _run(_tiny(out, "--methods", FAILING, "--force"), capsys)
+    assert rc == 1, err
+    runs = list((out / "runs").iterdir())
+    assert len(runs) == 1 and runs[0].name.startswith("FailingMapper")
+    res = json.loads((out / "results.json").read_text())
+    assert [r["spec"]["method"] for r in res["runs"]] == [FAILING]
+    assert _run(_tiny(other, "--methods", "dead_reckoning", "--force"), capsys)[0] == 0
+    assert (other / "notes.txt").read_text() == "mine"
+
+
+def test_resume_runs_only_what_is_missing_and_only_with_the_same_arguments(tmp_path, capsys):
+    out = tmp_path / "o"
+    argv = _tiny(out, "--methods", "dead_reckoning", CONF, "--seeds", 2)
+    assert _run(argv, capsys)[0] == 0
+    runs = sorted((out / "runs").iterdir())
+    assert len(runs) == 4
+    victim = runs[0]
+    victim.unlink()
+    kept = {p.name: p.stat().st_mtime_ns for p in runs[1:]}
+    # options that do not define the runs (--quiet, --no-figures, --jobs ...) may change
+    changed = [a for a in argv if a not in ("--quiet", "--no-figures")]
+    rc, _, err = _run([*changed, "--no-figures", "--resume"], capsys)
+    assert rc == 0, err
+    assert victim.is_file()
+    assert {p.name: p.stat().st_mtime_ns for p in runs[1:]} == kept
+    # ... the ones that do may not
+    rc, _, err = _run([*argv, "--seeds", "3", "--resume"], capsys)
+    assert rc == 2 and "--seeds: 2 in the folder, 3 now" in err, err
+    assert {p.name: p.stat().st_mtime_ns for p in runs[1:]} == kept
+
+
+@pytest.mark.parametrize("change", [
+    {"--steps": ["5"]},
+    {"--seeds": ["3"]},
+    {"--param": ["n_landmarks=4", "n_steps=13"]},
+    {"--methods": ["dead_reckoning"]},
+    {"--method-config": [f"{CONF}:flag=true"]},
+])
+def test_resume_with_different_arguments_says_what_differs(tmp_path, capsys, monkeypatch,
+                                                           change):
+    out = tmp_path / "o"
+    opts = {"--param": ["n_landmarks=4", "n_steps=12"], "--methods": ["dead_reckoning", CONF]}
+
+    def argv(o):
+        a = ["compare", "--scenario", TINY, "--jobs", "0", "--quiet", "--no-figures", "--out",
+             str(out)]
+        for flag, values in o.items():
+            if flag in ("--param", "--method-config"):
+                for v in values:
+                    a += [flag, v]
+            else:
+                a += [flag, *values]
+        return a
+
+    assert _run(argv(opts), capsys)[0] == 0
+    monkeypatch.setattr(cli_harness, "run_sweep", lambda *a, **k: pytest.fail("ran"))
+    rc, _, err = _run([*argv({**opts, **change}), "--resume"], capsys)
+    assert rc == 2 and "the arguments differ" in err, err
+    flag = next(iter(change))
+    assert f"{flag}:" in err and "in the folder" in err and "now" in err, err
+
+
+def test_resume_of_another_command_or_an_old_folder_is_refused(tmp_path, capsys, no_sweep):
+    from compare.report import SCHEMA_VERSION
+
+    # results of an older splam: runs as JSON files and an older (or no) schema version
+    for name, meta in (("old", {"schema_version": SCHEMA_VERSION - 1, "config": {}}),
+                       ("none", {"config": {"command": "splam compare"}})):
+        out = tmp_path / name
+        (out / "runs").mkdir(parents=True)
+        (out / "runs" / "dead_reckoning__x.json").write_text("{}")
+        (out / "results.json").write_text(json.dumps(meta))
+        rc, _, err = _run(_tiny(out, "--methods", "dead_reckoning", "--resume"), capsys)
+        assert rc == 2 and "schema version" in err and "--force" in err, err
+        assert "Traceback" not in err
+    # runs but no results.json: the arguments are unknown
+    out = tmp_path / "bare"
+    (out / "runs").mkdir(parents=True)
+    (out / "runs" / "x.npz").write_bytes(b"")
+    rc, _, err = _run(_tiny(out, "--methods", "dead_reckoning", "--resume"), capsys)
+    assert rc == 2 and "no results.json" in err
+    # a compare folder resumed as a scale sweep
+    out = tmp_path / "cmp"
+    out.mkdir()
+    (out / "results.json").write_text(json.dumps({
+        "schema_version": SCHEMA_VERSION, "config": {"arguments": {"command": "compare"}}}))
+    rc, _, err = _run(["scale", "--family", "density", "--sizes", "10", "--out", out,
+                       "--resume"], capsys)
+    assert rc == 2 and "'splam compare' sweep" in err
+
+
+# ============================================================================ Ctrl-C
+@pytest.mark.parametrize("plain", [False, True])
+def test_interrupt_keeps_finished_runs_writes_the_report_and_prints_resume(
+        tmp_path, capsys, monkeypatch, plain):
+    real = harness.run_sweep
+
+    def interrupted(specs, out, **kw):
+        done = real(specs[:1], out, **kw)  # the first run finishes, then Ctrl-C
+        if plain:
+            raise KeyboardInterrupt
+        raise harness.SweepInterrupted(done, Path(out))
+
+    monkeypatch.setattr(cli_harness, "run_sweep", interrupted)
+    out = tmp_path / "o"
+    rc, stdout, err = _run(_tiny(out, "--methods", "dead_reckoning", CONF), capsys)
+    assert rc == 130
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert "interrupted: 1 of 2 run(s) finished and kept" in lines[0]
+    assert str(out / "report.md") in lines[0]
+    report = (out / "report.md").read_text()
+    assert "interrupted" in report.splitlines()[0]
+    first = next((out / "runs").iterdir())
+    mtime = first.stat().st_mtime_ns
+    # the printed command continues the sweep: only the missing run is executed
+    cmd = shlex.split(lines[0].split("continue with: ", 1)[1])
+    assert cmd[0] == "splam" and "--resume" in cmd and str(out) in cmd
+    monkeypatch.setattr(cli_harness, "run_sweep", real)
+    rc, _, err = _run(cmd[1:], capsys)
+    assert rc == 0, err
+    assert len(list((out / "runs").iterdir())) == 2 and first.stat().st_mtime_ns == mtime
+
+
+def test_ctrl_c_on_the_console_script(tmp_path):
+    """A real SIGINT: one line on stderr, exit status 130, the finished runs kept."""
+    out = tmp_path / "o"
+    argv = [str(SPLAM), "compare", "--scenario", TINY, "--param", "n_steps=4000", "--param",
+            "n_landmarks=30", "--methods", "dead_reckoning", "isam2", "ekf_slam", "--seeds", "3",
+            "--jobs", "0", "--quiet", "--no-figures", "--out", str(out)]
+    root = Path(__file__).parents[1]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [str(root), *filter(None, [os.environ.get("PYTHONPATH")])])}
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=root, env=env, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        runs = out / "runs"
+        while proc.poll() is None and not (runs.is_dir() and any(runs.glob("*.npz"))):
+            try:
+                proc.wait(timeout=0.05)
+            except subprocess.TimeoutExpired:
+                pass
+        assert proc.poll() is None, "the sweep ended before it could be interrupted"
+        os.killpg(proc.pid, signal.SIGINT)
+        stdout, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err, err
+    line = err.strip().splitlines()[-1]
+    assert len(err.strip().splitlines()) == 1, err
+    assert "interrupted:" in line and "continue with: splam compare" in line and "--resume" in line
+    assert any(runs.glob("*.npz"))
