@@ -1,0 +1,238 @@
+"""Every command shown in README.md runs (design 8: every README example is an executable claim).
+
+The README's fenced code blocks are parsed; every line that runs ``splam`` (or
+``.venv/bin/splam``) is run through :func:`compare.cli.main` in a temporary folder
+at a tiny size, and every ``make TARGET`` line must name a target of the Makefile.
+A README edit therefore cannot silently break an example.
+
+The tiny form of a ``splam`` command (:func:`tiny_argv`):
+
+==================  ============================================================
+``--steps``         set to :data:`TINY_STEPS` (added to compare, scale, paper, simulate)
+``--seeds``         set to 1
+``--sizes``         the i-th size becomes ``TINY_SIZES[i]`` (at most 3 sizes)
+``--jobs N``        kept, at most 2
+``--out DIR``       the same relative path inside the temporary folder (added if absent)
+``-o/--output F``   the file name inside the temporary folder
+``--scheduler A``   the address of a local Dask cluster started for the test
+``--quiet``         added to the sweeps; ``--no-figures`` to compare and scale
+``main``            ``--quick`` added
+==================  ============================================================
+
+A command with a placeholder (``...``, ``DIR``, ``FILE``, ``HOST`` outside a
+scheduler address) or an unknown sub-command has no tiny form and fails its
+test: write the README example as a complete command.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import shlex
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from compare.cli import main
+
+ROOT = Path(__file__).parents[1]
+README = ROOT / "README.md"
+MAKEFILE = ROOT / "Makefile"
+
+TINY_STEPS = 12
+TINY_SIZES = (20, 30, 40)
+MAX_JOBS = 2
+#: sub-commands and what their tiny form adds
+SWEEPS = {"compare": ["--quiet", "--no-figures"], "scale": ["--quiet", "--no-figures"],
+          "paper": ["--quiet"], "main": ["--quiet", "--quick"]}
+PLACEHOLDER = re.compile(r"^(\.\.\.|DIR|FILE|PATH|NAME|METHOD|HOST(:\d+)?)$")
+
+
+@dataclass(frozen=True)
+class Command:
+    """One command line of a README code block."""
+
+    line: int
+    tokens: tuple[str, ...]
+
+    @property
+    def text(self) -> str:
+        return shlex.join(self.tokens)
+
+
+def readme_commands(text: str) -> list[Command]:
+    """Lines of fenced code blocks that run ``splam``, ``.venv/bin/splam`` or ``make``."""
+    out, in_block = [], False
+    for n, line in enumerate(text.splitlines(), 1):
+        if line.lstrip().startswith("```"):
+            in_block = not in_block
+            continue
+        if not in_block:
+            continue
+        tokens = shlex.split(line, comments=True)
+        if tokens and (tokens[0] in ("splam", "make") or tokens[0].endswith("/splam")):
+            out.append(Command(n, tuple(tokens)))
+    return out
+
+
+class NoTinyForm(ValueError):
+    """The command cannot be shrunk to a tiny run."""
+
+
+def _options(tokens: list[str]) -> tuple[list[str], list[tuple[str, list[str]]]]:
+    """Split ``tokens`` into positionals (before the first option) and ``(option, values)``."""
+    pos: list[str] = []
+    opts: list[tuple[str, list[str]]] = []
+    for t in tokens:
+        if t.startswith("-") and not re.fullmatch(r"-\d+(\.\d*)?", t):
+            opts.append((t, []))
+        elif opts:
+            opts[-1][1].append(t)
+        else:
+            pos.append(t)
+    return pos, opts
+
+
+def tiny_argv(tokens: tuple[str, ...] | list[str], tmp: Path, scheduler: str | None = None
+              ) -> list[str]:
+    """The tiny form of a README ``splam`` command (see the module docstring).
+
+    Raises
+    ------
+    NoTinyForm
+        A placeholder, an unknown sub-command, or too many sizes.
+    """
+    args = list(tokens[1:])
+    if "--help" in args or "-h" in args:
+        return args
+    for t in args:
+        if PLACEHOLDER.match(t):
+            raise NoTinyForm(f"placeholder {t!r}: write the example as a complete command")
+    pos, opts = _options(args)
+    if not pos:
+        raise NoTinyForm("no sub-command")
+    sub = pos[0]
+    if sub == "dataset":
+        if pos[1:2] != ["info"] or len(pos) != 3 or opts:
+            raise NoTinyForm(f"unknown dataset command {pos[1:]}")
+        return args
+    if sub not in (*SWEEPS, "simulate"):
+        raise NoTinyForm(f"no tiny form known for 'splam {sub}'")
+    if len(pos) != 1:
+        raise NoTinyForm(f"unexpected positional arguments {pos[1:]}")
+    new: list[tuple[str, list[str]]] = []
+    have = {o for o, _ in opts}
+    for opt, vals in opts:
+        if opt == "--steps":
+            vals = [str(TINY_STEPS)]
+        elif opt == "--seeds":
+            vals = ["1"]
+        elif opt == "--sizes":
+            if len(vals) > len(TINY_SIZES):
+                raise NoTinyForm(f"more than {len(TINY_SIZES)} sizes")
+            vals = [str(s) for s in TINY_SIZES[:len(vals)]]
+        elif opt == "--jobs":
+            vals = [str(min(int(vals[0]), MAX_JOBS))]
+        elif opt == "--out":
+            if Path(vals[0]).is_absolute():
+                raise NoTinyForm("absolute --out path")
+            vals = [str(tmp / vals[0])]
+        elif opt in ("-o", "--output"):
+            vals = [str(tmp / Path(vals[0]).name)]
+        elif opt == "--scheduler":
+            if scheduler is None:
+                raise NoTinyForm("--scheduler needs a cluster")
+            vals = [scheduler]
+        new.append((opt, vals))
+    if "--steps" not in have and sub != "main":
+        new.append(("--steps", [str(TINY_STEPS)]))
+    if sub in SWEEPS:
+        if "--out" not in have:
+            new.append(("--out", [str(tmp / "out")]))
+        if "--jobs" not in have and "--scheduler" not in have:
+            new.append(("--jobs", ["0"]))
+        new.extend((o, []) for o in SWEEPS[sub] if o not in have)
+    return [sub, *[t for o, vals in new for t in (o, *vals)]]
+
+
+COMMANDS = readme_commands(README.read_text())
+SPLAM_COMMANDS = [c for c in COMMANDS if c.tokens[0] != "make"]
+MAKE_COMMANDS = [c for c in COMMANDS if c.tokens[0] == "make"]
+
+
+def _makefile_targets() -> set[str]:
+    return set(re.findall(r"^([A-Za-z0-9_.-]+)\s*:(?!=)", MAKEFILE.read_text(), flags=re.M))
+
+
+def test_readme_has_the_commands_it_promises():
+    subs = {c.tokens[1] for c in SPLAM_COMMANDS if len(c.tokens) > 1}
+    assert {"compare", "scale", "paper", "simulate", "dataset", "--help"} <= subs, subs
+    assert {"main", "test"} <= {c.tokens[1] for c in MAKE_COMMANDS}
+
+
+def test_tiny_form_rules(tmp_path):
+    assert tiny_argv(["splam", "scale", "--family", "density", "--sizes", "100", "1000",
+                      "--seeds", "3", "--jobs", "8"], tmp_path) == [
+        "scale", "--family", "density", "--sizes", "20", "30", "--seeds", "1", "--jobs", "2",
+        "--steps", "12", "--out", str(tmp_path / "out"), "--quiet", "--no-figures"]
+    assert tiny_argv(["splam", "compare", "--out", "r/x", "--resume"], tmp_path)[:3] == [
+        "compare", "--out", str(tmp_path / "r/x")]
+    for bad in (["splam", "compare", "...", "--jobs", "2"], ["splam", "compare", "--out", "DIR"],
+                ["splam", "compare", "--scheduler", "tcp://HOST:8786"],
+                ["splam", "frobnicate"], ["splam", "scale", "--sizes", "1", "2", "3", "4"]):
+        with pytest.raises(NoTinyForm):
+            tiny_argv(bad, tmp_path)
+
+
+@pytest.mark.parametrize("cmd", MAKE_COMMANDS, ids=lambda c: f"L{c.line}: {c.text}")
+def test_make_targets_exist(cmd):
+    targets = _makefile_targets()
+    for target in cmd.tokens[1:]:
+        if not target.startswith("-"):
+            assert target in targets, f"README line {cmd.line}: no Makefile target {target!r}"
+
+
+@pytest.fixture(scope="module")
+def dask_scheduler():
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False,
+                                  dashboard_address=None) as cluster:
+        yield cluster.scheduler_address
+
+
+def _run_files(out: Path) -> dict[str, int]:
+    runs = out / "runs"
+    return {p.name: p.stat().st_mtime_ns for p in runs.iterdir()} if runs.is_dir() else {}
+
+
+@pytest.mark.parametrize("cmd", SPLAM_COMMANDS, ids=lambda c: f"L{c.line}: {c.text}")
+def test_readme_command_runs(cmd, tmp_path, monkeypatch, capsys, request):
+    monkeypatch.chdir(tmp_path)
+    scheduler = request.getfixturevalue("dask_scheduler") if "--scheduler" in cmd.tokens \
+        else None
+    try:
+        argv = tiny_argv(cmd.tokens, tmp_path, scheduler)
+    except NoTinyForm as exc:
+        pytest.fail(f"README line {cmd.line}: `{cmd.text}` has no tiny form: {exc}")
+    where = f"README line {cmd.line}: `{cmd.text}` as `splam {shlex.join(argv)}`"
+    if "--help" in argv or "-h" in argv:
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        assert exc.value.code == 0, where
+        assert "exit status" in capsys.readouterr().out
+        return
+    rc = main(argv)
+    err = capsys.readouterr().err
+    assert rc == 0, f"{where}: exit status {rc}\n{err}"
+    if argv[0] not in SWEEPS:
+        return
+    out = Path(argv[argv.index("--out") + 1]) if "--out" in argv else tmp_path / "out"
+    parts = [out / "compare", out / "scale"] if argv[0] == "main" else [out]
+    for part in parts:
+        res = json.loads((part / "results.json").read_text())
+        assert res["runs"] and all(r["status"] == "ok" for r in res["runs"]), where
+    if "--resume" in argv:  # again: the recorded runs are kept, nothing runs twice
+        before = _run_files(out)
+        assert main(argv) == 0, where
+        assert _run_files(out) == before, where
