@@ -413,6 +413,25 @@ class TestScalingScenario:
                                    atol=cfg.waypoint_tolerance + cfg.speed * cfg.dt)
         assert 0.9 < ds.n_steps * cfg.speed * cfg.dt / (2 * np.pi * 35) < 1.05
 
+    def test_lawnmower_repeats_lanes_without_leaving_the_domain(self):
+        """Beyond one pass the lanes are driven again in reverse order (each in its own
+        direction), never by a U-turn back along the last lane, which overshoots the edge."""
+        cfg = small(n_steps=None, n_passes=2.5, lane_spacing=8.0)
+        ds = scaling_scenario(cfg, rng=np.random.default_rng(14))
+        one = scaling_scenario(dataclasses.replace(cfg, n_passes=1.0),
+                               rng=np.random.default_rng(14))
+        np.testing.assert_array_equal(ds.true_poses[:one.n_steps + 1], one.true_poses)
+        assert 2.1 * one.n_steps < ds.n_steps < 2.7 * one.n_steps  # 22 of 9-leg passes
+        xy = ds.true_poses[:, :2]
+        assert np.all((xy > 0) & (xy < cfg.side))
+        # the lane being driven (nearest lane ordinate) ping-pongs 0..4, 3..0, 1..3
+        lanes = cfg.lane_ys()
+        lane = np.abs(xy[:, 1, None] - lanes[None]).argmin(1)
+        runs = lane[np.r_[True, np.diff(lane) != 0]]
+        assert runs.tolist() == [0, 1, 2, 3, 4, 3, 2, 1, 0, 1, 2, 3]
+        with pytest.raises(ValueError, match="n_passes"):
+            small(n_passes=0.5)
+
     def test_deterministic_and_trajectory_independent_of_map(self):
         for traj in TRAJECTORIES:
             cfg = small(trajectory=traj, n_steps=None)
