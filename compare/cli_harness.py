@@ -14,6 +14,7 @@ interrupted (the finished runs are kept and ``--resume`` continues).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import re
@@ -326,13 +327,17 @@ def validate_specs(specs: Sequence[RunSpec]) -> None:
         check_dataset(d.source, d.param_dict, d.steps)
 
 
-def _params(args: argparse.Namespace, source: str, *, reserved: Mapping[str, str]
-            ) -> dict[str, Any]:
+def _params(args: argparse.Namespace, source: str, *, reserved: Mapping[str, str],
+            fixed: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """``--param`` items typed by the schema of dataset ``source``; ``reserved`` keys are
+    set by other options (an error names the option to use); ``fixed`` are set here (and
+    checked with the rest) but not returned."""
     raw = parse_assignments(args.param, "--param")
     for key, option in reserved.items():
         if key in raw:
             raise ValueError(f"--param {key}=... conflicts with {option}; use {option}")
-    return coerce_dataset_params(source, raw)
+    typed = coerce_dataset_params(source, {**(fixed or {}), **raw})
+    return {k: v for k, v in typed.items() if k not in (fixed or {})}
 
 
 def _seeds(args: argparse.Namespace) -> list[int]:
@@ -577,10 +582,9 @@ def _run(specs: list[RunSpec], args: argparse.Namespace, command: str, config: d
 
 def cmd_compare(args: argparse.Namespace) -> int:
     """``splam compare``: validate everything, run the sweep, write the report."""
-    resolve_source(args.scenario)
+    sc = resolve_source(args.scenario)
     methods = _methods(args.methods)
     mc = method_configs(args.method_config, methods)
-    sc = resolve_source(args.scenario)
     reserved = {}
     if args.steps is not None and sc.steps_param:
         reserved[sc.steps_param] = "--steps"
@@ -601,16 +605,11 @@ def cmd_scale(args: argparse.Namespace) -> int:
     reserved = {"family": "--family", "size": "--sizes", "n_landmarks": "--sizes"}
     if args.steps is not None:
         reserved["n_steps"] = "--steps"
-    raw = parse_assignments(args.param, "--param")
-    for key, option in reserved.items():
-        if key in raw:
-            raise ValueError(f"--param {key}=... conflicts with {option}; use {option}")
-    typed = coerce_dataset_params("scaling", {"family": args.family, "size": 1, **raw})
-    overrides = {k: v for k, v in typed.items() if k not in ("family", "size")}
+    overrides = _params(args, "scaling", reserved=reserved,
+                        fixed={"family": args.family, "size": min(args.sizes)})
     specs = scaling_specs(methods, args.family, args.sizes, _seeds(args), steps=args.steps,
                           overrides=overrides)
-    specs = [RunSpec(s.method, s.dataset, seed=s.seed, config=mc.get(s.method, {}))
-             for s in specs]
+    specs = [dataclasses.replace(s, config=mc.get(s.method, {})) for s in specs]
     config = _config(args, "scale", methods=methods, method_config=mc, param=overrides)
     return _run(specs, args, "scale", config, f"splam scale: family {args.family}",
                 budget=args.budget)

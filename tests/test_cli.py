@@ -455,6 +455,20 @@ def test_scale_and_paper_specs(tmp_path, capsys, captured):
     assert compare_specs is experiments.compare_specs and paper_specs is experiments.paper_specs
 
 
+def test_main_job_parts_and_its_results_folder(tmp_path, capsys, captured):
+    out = tmp_path / "m"
+    rc, printed, err = _run(["main", "--quick", "--methods", "dead_reckoning", "--out", out],
+                            capsys)
+    assert rc == 0, err
+    assert {s.dataset.source for s in captured} == {"paper", "scaling"}
+    assert str(out / "compare" / "report.md") in printed
+    # a main job folder that is not empty needs --resume or --force as well
+    (out / "compare").mkdir(parents=True)
+    (out / "compare" / "results.json").write_text("{}")
+    rc, _, err = _run(["main", "--quick", "--methods", "dead_reckoning", "--out", out], capsys)
+    assert rc == 2 and "--resume" in err and "--force" in err
+
+
 # ============================================================================ --out and --resume
 def test_a_non_empty_out_needs_resume_or_force(tmp_path, capsys):
     out = tmp_path / "o"
