@@ -314,6 +314,24 @@ class FastSLAM(Mapper):
         ids = np.asarray(self.info.landmark_ids, dtype=np.int64)[keys[order]]
         return LandmarkEstimates(ids=ids, mean=mean, cov=symmetric_part(cov))
 
+    def landmark_means(self) -> LandmarkEstimates:
+        """Mixture mean of every initialised landmark, sorted by id (no covariances)."""
+        k = self._n_slots
+        keys = self._slot_key[:k]
+        order = np.argsort(keys, kind="stable")
+        mean = np.einsum("n,nsk->sk", self.weights(), self._mu[:, :k])[order]
+        ids = np.asarray(self.info.landmark_ids, dtype=np.int64)[keys[order]]
+        return LandmarkEstimates(ids=ids, mean=mean, cov=None)
+
+    def pose_mean(self) -> Array:
+        """Weighted mean pose (circular mean heading), shape (3,)."""
+        w = self.weights()
+        p = self._poses
+        mean = np.empty(3)
+        mean[:2] = w @ p[:, :2]
+        mean[2] = wrap_angle(np.arctan2(w @ np.sin(p[:, 2]), w @ np.cos(p[:, 2])))
+        return mean
+
     def stats(self) -> dict[str, float]:
         """Resampling count, last and smallest ESS, initialised / pending landmarks."""
         out = {k: float(v) for k, v in self._counts.items()}

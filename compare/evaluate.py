@@ -50,14 +50,14 @@ TAIL_FRACTION = 0.25
 #: The method whose converged solution is the reference on data without ground truth.
 REFERENCE_METHOD = "batch"
 #: Checkpoint at every step when steps x tracked landmarks stays below this.
-_EVERY_STEP_BUDGET = 2_000_000
+_EVERY_STEP_BUDGET = 100_000
 #: Otherwise about this many checkpoints.
-_CHECKPOINTS = 200
+_CHECKPOINTS = 100
 
 
 def checkpoint_interval(n_steps: int, n_tracked: int) -> int:
     """Steps between checkpoints: 1 (convergence at step resolution) for small runs, else
-    about 200 checkpoints (the report then states the resolution)."""
+    about 100 checkpoints (the report then states the resolution)."""
     if n_steps * max(n_tracked, 1) <= _EVERY_STEP_BUDGET:
         return 1
     return max(1, math.ceil(n_steps / _CHECKPOINTS))

@@ -298,6 +298,7 @@ def run_method(method: str, dataset: Dataset | DatasetSpec, *, seed: int = 0,
         Status ``ok`` or ``timeout``; exceptions propagate (:func:`execute` turns them
         into a failed record).
     """
+    env = {"host": platform.node(), "pid": os.getpid(), **environment()}  # before the clock
     t_wall = time.perf_counter()
     deadline = None if budget_s is None else t_wall + float(budget_s)
     if isinstance(dataset, DatasetSpec):
@@ -375,8 +376,7 @@ def run_method(method: str, dataset: Dataset | DatasetSpec, *, seed: int = 0,
                   f"{time.perf_counter() - t_wall:.3g} s (budget {budget_s:g} s)")
     rec = RunRecord(
         spec=spec, status=status,
-        environment={"host": platform.node(), "pid": os.getpid(), **environment()},
-        dataset=summary,
+        environment=env, dataset=summary,
         timings=Timings(step_ns=d["step_ns"], dataset_s=dataset_s, construct_s=d["construct_s"],
                         finish_s=d["finish_s"], query_s=d["query_s"],
                         final_query_s=d["final_query_s"]),

@@ -659,3 +659,21 @@ def test_progress_names_the_run_and_counts_its_steps(tmp_path, capsys, monkeypat
     err = capsys.readouterr().err
     assert "SlowMapper on tiny" in err or "SlowMapper on tests" in err, err[-500:]
     assert re.search(r"step \d+/150", err), err[-500:]
+
+
+@pytest.mark.parametrize("method", ["hybrid", "discrete_bayes", "ekf_slam", "fastslam", "isam2",
+                                    "batch", "dead_reckoning"])
+def test_mean_queries_agree_with_the_full_queries(method):
+    """pose_mean / landmark_means (the per-step and checkpoint queries) give exactly the
+    means of pose() / landmarks(), before and after finish()."""
+    ds = tiny_dataset(np.random.default_rng(3), n_steps=20)
+    m = resolve_method(method)(ds.info, rng=np.random.default_rng(0))
+    for s in ds.steps():
+        m.step(s)
+    for _ in range(2):
+        full, means = m.landmarks(), m.landmark_means()
+        np.testing.assert_array_equal(full.ids, means.ids)
+        np.testing.assert_allclose(means.mean, full.mean, rtol=0, atol=1e-12)
+        assert means.cov is None
+        np.testing.assert_allclose(m.pose_mean(), m.pose().mean, rtol=0, atol=1e-12)
+        m.finish()
