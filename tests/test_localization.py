@@ -6,6 +6,8 @@ import warnings
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy import stats
 
 from hybrid import models
@@ -127,3 +129,117 @@ def test_config_validation():
         LocalizationConfig(range_only_min_sightings=2)
     with pytest.raises(ValueError, match="a priori"):
         AnchorEKF(_info(known=False), LocalizationConfig(joint_anchors=False))
+
+
+@pytest.fixture(scope="module")
+def sparse_anchor_run():
+    """A constant-density lawnmower run with 9 lattice anchors: long stretches without any.
+
+    1,000 landmarks in 100 m x 100 m (0.1 per m^2), one lawnmower pass (1,588 steps);
+    anchors are in view at ~3% of the steps, so the position sd reaches ~10 m (well
+    beyond the 6 m range) before an anchor is re-sighted.
+    """
+    from compare.simulate import ScalingConfig, scaling_scenario
+    return scaling_scenario(ScalingConfig(n_landmarks=1000, side=100.0, n_anchors=9),
+                            rng=np.random.default_rng(2))
+
+
+def _anchor_only_nees(ds, config):
+    ekf = AnchorEKF(ds.info, config)
+    anchors = ds.anchor_ids
+    nees = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for s in ds.steps():
+            ekf.predict(s.odometry, s.odometry_cov)
+            a = np.isin(s.landmark_ids, anchors)
+            if a.any():
+                ekf.update(s.index, s.landmark_ids[a], s.z[a], s.z_cov[a])
+            truth = ds.true_poses[s.index + 1]
+            e = ekf.pose_mean - truth
+            e[2] = models.wrap_angle(e[2])
+            nees.append(e @ np.linalg.solve(ekf.pose_cov, e))
+    return np.array(nees), ekf
+
+
+def test_iterated_update_stays_consistent_after_long_gaps(sparse_anchor_run):
+    """The cause of the pose leaving the domain (issue 6/9, section 3) and its fix.
+
+    The plain EKF update (``max_iterations=1``), linearised at a prior whose position sd
+    exceeds the range to the anchor, is grossly overconfident after the first
+    re-sighting (measured: median NEES 600, 64% of the steps above the 99.9%
+    chi-square(3) quantile, 95 of 177 anchor updates failing the posterior test); the
+    iterated update stays consistent (measured: mean NEES 3.6, no step above the
+    quantile, no failed update). Per-step NEES are correlated, so the bounds are on
+    fractions with a wide margin rather than on a chi-square of the average.
+    """
+    q = stats.chi2.ppf(0.999, 3)
+    nees_plain, ekf_plain = _anchor_only_nees(sparse_anchor_run,
+                                              LocalizationConfig(max_iterations=1))
+    nees, ekf = _anchor_only_nees(sparse_anchor_run, LocalizationConfig())
+    assert np.mean(nees_plain > q) > 0.3
+    assert ekf_plain.n_inconsistent > 0.2 * ekf_plain.n_checked
+    assert np.mean(nees > q) < 0.01
+    assert 1.5 < nees.mean() < 6.0
+    assert ekf.n_inconsistent <= 0.02 * ekf.n_checked
+    d = ekf.diagnostics(sparse_anchor_run.n_steps - 1)
+    assert d["anchor_updates"] == ekf.n_checked and d["inconsistent_updates"] == ekf.n_inconsistent
+
+
+def _map_cost(ekf_prior_x, ekf_prior_P, x, z, R, lm):
+    e = x - ekf_prior_x
+    e[2] = models.wrap_angle(e[2])
+    r = z - models.range_bearing(x, lm)
+    r[..., 1] = models.wrap_angle(r[..., 1])
+    r = r.reshape(-1)
+    Rb = np.kron(np.eye(len(lm)), R)
+    return float(e @ np.linalg.solve(ekf_prior_P, e) + r @ np.linalg.solve(Rb, r))
+
+
+@settings(max_examples=40, deadline=None)
+@given(sx=st.floats(0.01, 8.0), sphi=st.floats(0.001, 0.3), seed=st.integers(0, 2**31 - 1),
+       n_anchor=st.integers(1, 3))
+def test_property_iterated_update_is_the_map_optimum(sx, sphi, seed, n_anchor):
+    """The iterated update minimises the MAP cost of its docstring (zero gradient) and is
+    never worse than the plain EKF update, for priors from tiny to far larger than the range."""
+    rng = np.random.default_rng(seed)
+    info = _info()
+    P0 = np.diag([sx ** 2, sx ** 2, sphi ** 2])
+    x0 = np.array([5.0, 4.0, 0.3])
+    truth = x0 + rng.multivariate_normal(np.zeros(3), P0)
+    lm = ANCHORS[:n_anchor]
+    if np.min(np.linalg.norm(lm - truth[:2], axis=1)) < 0.3:
+        return
+    z = models.range_bearing(truth, lm) + rng.multivariate_normal(np.zeros(2), R_RB, n_anchor)
+    out = {}
+    for it in (1, 50):
+        ekf = AnchorEKF(info, LocalizationConfig(max_iterations=it))
+        ekf.x[:], ekf.P[:] = x0, P0
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            ekf.update(0, np.arange(n_anchor), z, np.tile(R_RB, (n_anchor, 1, 1)))
+        out[it] = ekf.pose_mean
+        assert np.all(np.linalg.eigvalsh(ekf.pose_cov) > 0)
+    J = {k: _map_cost(x0, P0, v, z, R_RB, lm) for k, v in out.items()}
+    assert J[50] <= J[1] * (1 + 1e-9) + 1e-9
+    # zero gradient at the optimum (central differences, relative to the cost's scale)
+    x = out[50]
+    h = 1e-6 * np.array([max(sx, 1e-3), max(sx, 1e-3), max(sphi, 1e-4)])
+    grad = np.array([(_map_cost(x0, P0, x + h[i] * np.eye(3)[i], z, R_RB, lm)
+                      - _map_cost(x0, P0, x - h[i] * np.eye(3)[i], z, R_RB, lm)) / (2 * h[i])
+                     for i in range(3)])
+    assert np.all(np.abs(grad * np.sqrt(np.diag(P0))) < 1e-3 * (1 + J[50])), grad
+
+
+def test_odometry_cov_scale_equals_scaled_data():
+    info = _info()
+    a = AnchorEKF(info, LocalizationConfig(odometry_cov_scale=4.0))
+    b = AnchorEKF(info)
+    u = np.array([0.1, 0.0, 0.04])
+    a.predict(u, Q)
+    b.predict(u, 4.0 * Q)
+    np.testing.assert_array_equal(a.P, b.P)
+    with pytest.raises(ValueError, match="odometry_cov_scale"):
+        LocalizationConfig(odometry_cov_scale=0.0)
+    with pytest.raises(ValueError, match="max_iterations"):
+        LocalizationConfig(max_iterations=0)
