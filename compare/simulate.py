@@ -165,7 +165,11 @@ COVERAGE_DENSITY = 0.1
 COVERAGE_PASSES = 1.25
 
 #: Default along-row anchor pitch of the lane lattice, in units of ``max_range``
-#: (:func:`lane_lattice_anchors`; chosen from the accuracy sweep in :func:`scaling_family`).
+#: (:func:`lane_lattice_anchors`): below ``sqrt(3) / 2``, the largest pitch that keeps two
+#: anchors of the adjacent row in range from every point of a lane when lanes are up to
+#: ``max_range`` apart (rows ``s / 2`` from the lane: ``sqrt((s/2)^2 + a^2) <= max_range``).
+#: Sparser pitches (``anchor_spacing``) give fewer anchors in view; the hybrid's accuracy
+#: against the pitch is measured by the coverage-family sweep, not assumed here.
 ANCHOR_SPACING_FACTOR = 0.85
 
 _FULL_FOV = 2.0 * math.pi
