@@ -497,21 +497,37 @@ def exit_status(results: Iterable[Any]) -> int:
 
 
 def print_summary(results, out: Path, *, stream=None) -> None:
-    """A compact table of the results on stdout, and where the report is."""
+    """A compact table of the results on stdout (labels never cut), and where the report is.
+
+    Landmark RMSE and ATE are against the ground truth, or against the converged reference
+    on data without it (marked ``(ref)``; ``-`` when there is no reference).
+    """
     stream = stream or sys.stdout
-    head = f"{'method':<22} {'dataset':<34} {'seed':>4} {'status':<7} {'lm RMSE':>9} " \
-           f"{'ATE':>9} {'step med us':>11}"
-    print(head, file=stream)
+
+    def f(m, k):
+        v = m.get(k)
+        return f"{v:.4g}" if isinstance(v, int | float) and v == v else "-"
+
+    rows = []
     for r in results:
         m = r.metrics
+        truth = bool(m.get("has_truth", 1.0))
+        lm = f(m, "lm_rmse") if truth else f(m, "ref_lm_rmse") + " (ref)"
+        ate = f(m, "ate_rmse") if truth else f(m, "ref_ate_rmse_se2") + " (ref)"
+        rows.append([r.spec.display, r.spec.dataset.label(), str(r.spec.seed), r.status, lm,
+                     ate, f(m, "step_median_us")])
+    head = ["method", "dataset", "seed", "status", "lm RMSE (m)", "ATE (m)", "step median (us)"]
+    widths = [max(len(h), *(len(row[i]) for row in rows)) if rows else len(h)
+              for i, h in enumerate(head)]
+    right = {2, 4, 5, 6}
 
-        def f(k, m=m):
-            v = m.get(k)
-            return f"{v:9.4g}" if isinstance(v, int | float) and v == v else f"{'-':>9}"
+    def line(cells):
+        return "  ".join(c.rjust(w) if i in right else c.ljust(w)
+                         for i, (c, w) in enumerate(zip(cells, widths, strict=True))).rstrip()
 
-        lm = f("lm_rmse") if m.get("has_truth", True) else f("ref_lm_rmse")
-        print(f"{r.spec.display[:22]:<22} {r.spec.dataset.label()[:34]:<34} {r.spec.seed:>4} "
-              f"{r.status:<7} {lm} {f('ate_rmse')} {f('step_median_us'):>11}", file=stream)
+    print(line(head), file=stream)
+    for row in rows:
+        print(line(row), file=stream)
     n_bad = sum(r.status != STATUS_OK for r in results)
     if n_bad:
         print(f"{n_bad} run(s) failed, timed out or were skipped (exit status "

@@ -12,11 +12,13 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from compare.evaluate import REFERENCE_METHOD
 from compare.harness import DatasetSpec, RunSpec, scaling_specs
 from compare.scenarios import SCENARIOS, resolve_source
 
 __all__ = ["compare_specs", "paper_specs", "scaling_specs", "MainPart", "main_parts",
-           "MAIN_COMPARE", "MAIN_SCALE", "MAIN_QUICK", "PAPER_ESTIMATORS"]
+           "MAIN_COMPARE", "MAIN_SCALE", "MAIN_QUICK", "PAPER_ESTIMATORS", "reference_spec",
+           "REFERENCE_LABEL"]
 
 #: The hybrid estimators ``splam paper --estimator`` offers.
 PAPER_ESTIMATORS = ("E1", "E2", "E2_printed", "E2_lsq")
@@ -79,9 +81,26 @@ def compare_specs(scenario: str, methods: Sequence[str], seeds: Sequence[int], *
                 p[sc.steps_param] = int(steps)
                 cut = None
             datasets.append(DatasetSpec.make(scenario, seed=seed, steps=cut, **p))
-    return [RunSpec(method=m, dataset=d, seed=d.seed, config=dict(method_config.get(m, {})),
-                    record_every=record_every)
-            for d in datasets for m in methods]
+    out = [RunSpec(method=m, dataset=d, seed=d.seed, config=dict(method_config.get(m, {})),
+                   record_every=record_every)
+           for d in datasets for m in methods]
+    if not sc.ground_truth and REFERENCE_METHOD not in methods:
+        out += [reference_spec(d) for d in datasets]
+    return out
+
+
+#: Display name of the reference run added to comparisons on data without ground truth.
+REFERENCE_LABEL = "reference (batch LM from iSAM2)"
+
+
+def reference_spec(dataset: DatasetSpec) -> RunSpec:
+    """The reference run of a dataset without ground truth: batch Levenberg-Marquardt
+    initialised from iSAM2, without marginals (it is used only if it converges, see
+    :func:`compare.evaluate.choose_references`)."""
+    return RunSpec(method=REFERENCE_METHOD, dataset=dataset, seed=dataset.seed,
+                   label=REFERENCE_LABEL,
+                   config={"init": "isam2", "pose_covariance": False,
+                           "landmark_covariance": False})
 
 
 def paper_specs(seeds: Sequence[int], *, anchors: Sequence[int] = (1, 3),

@@ -65,6 +65,9 @@ class Scenario:
         The parameter that sets the number of anchors (for ``--anchors K``).
     simulated : bool
         Whether the scenario is a simulator (``splam simulate`` offers those).
+    ground_truth : bool
+        Whether its datasets carry ground truth; comparisons on those without it add a
+        reference run (:func:`compare.experiments.compare_specs`).
     """
 
     name: str
@@ -76,6 +79,7 @@ class Scenario:
     steps_param: str | None = None
     anchors_param: str | None = None
     simulated: bool = False
+    ground_truth: bool = True
 
 
 # ============================================================================ built-ins
@@ -195,7 +199,7 @@ for _s in (
              required=("family", "size"), steps_param="n_steps", anchors_param="n_anchors",
              simulated=True),
     Scenario("victoria", "Victoria Park range-bearing data (gtsam wheel, no ground truth)",
-             _victoria_build, _victoria_params, anchors_param="n_anchors"),
+             _victoria_build, _victoria_params, anchors_param="n_anchors", ground_truth=False),
     _plaza(1),
     _plaza(2),
 ):

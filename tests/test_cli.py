@@ -641,3 +641,34 @@ def test_ctrl_c_on_the_console_script(tmp_path):
     assert len(err.strip().splitlines()) == 1, err
     assert "interrupted:" in line and "continue with: splam compare" in line and "--resume" in line
     assert any(runs.glob("*.npz"))
+
+
+def test_reference_run_added_on_data_without_ground_truth():
+    """Victoria Park has no ground truth: a comparison without batch gets a reference run
+    (batch LM from iSAM2); with batch among the methods nothing is added."""
+    from compare.experiments import REFERENCE_LABEL, compare_specs
+
+    specs = compare_specs("victoria", ["isam2", "hybrid"], [0])
+    refs = [s for s in specs if s.method == "batch"]
+    assert len(specs) == 3 and len(refs) == 1
+    assert refs[0].display == REFERENCE_LABEL and dict(refs[0].config)["init"] == "isam2"
+    assert [s.method for s in compare_specs("victoria", ["isam2", "batch"], [0])] == \
+        ["isam2", "batch"]
+    assert all(s.method != "batch" for s in compare_specs("plaza1", ["isam2"], [0]))
+
+
+def test_summary_table_never_cuts_labels():
+    import io
+
+    from compare.cli_harness import print_summary
+    from compare.harness import DatasetSpec, RunRecord, RunSpec
+
+    label = "a rather long method label that used to be cut at 22 characters"
+    ds = DatasetSpec.make("scaling", family="coverage", size=1000, n_anchors=4,
+                          sigma_range=0.3)
+    recs = [RunRecord(spec=RunSpec("dead_reckoning", ds, label=label),
+                      metrics={"lm_rmse": 0.5, "has_truth": 1.0})]
+    buf = io.StringIO()
+    print_summary(recs, Path("out"), stream=buf)
+    text = buf.getvalue()
+    assert label in text and ds.label() in text and "lm RMSE (m)" in text
