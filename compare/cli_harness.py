@@ -29,19 +29,25 @@ from typing import Any
 from compare import harness
 from compare.configs import coerce_config, parse_assignments, parse_method_configs
 from compare.experiments import (  # noqa: F401 - re-exported for old imports
+    ANCHOR_COUNTS,
+    ANCHOR_METHODS,
     MAIN_COMPARE,
     MAIN_QUICK,
     MAIN_SCALE,
     PAPER_ESTIMATORS,
+    anchor_sets,
+    anchor_sweep_specs,
     compare_specs,
     main_parts,
     paper_specs,
+    reference_spec,
 )
 from compare.harness import RunSpec, run_sweep, scaling_specs
 from compare.scenarios import SCENARIOS, check_dataset, coerce_dataset_params, resolve_source
 
 __all__ = ["register", "compare_specs", "paper_specs", "cmd_compare", "cmd_scale",
-           "cmd_paper", "cmd_main", "parse_assignments", "print_summary", "exit_status",
+           "cmd_paper", "cmd_main", "cmd_anchors", "parse_assignments", "print_summary",
+           "exit_status",
            "validate_specs", "method_configs", "prepare_out", "SweepStopped", "EXIT_OK",
            "EXIT_RUNS_FAILED", "EXIT_USAGE", "EXIT_INTERRUPTED", "EXIT_CODES", "EXIT_EPILOG"]
 
@@ -76,6 +82,8 @@ IDENTITY = {
     "paper": ("anchors", "estimator", "baselines", "seeds", "seed_base", "steps",
               "record_every"),
     "main": ("methods", "quick"),
+    "anchors": ("scenario", "counts", "methods", "method_config", "param", "steps",
+                "min_sightings", "seed_base"),
 }
 
 
@@ -232,6 +240,37 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     help="checkpoint interval (default: ~100 checkpoints)")
     _run_options(pp, jobs=2, command="paper", figures=False)
     pp.set_defaults(func=cmd_paper, _parser=pp)
+
+    a = _subparser(
+        subparsers, "anchors",
+        help="accuracy against the number of a-priori anchors (real data without ground truth)",
+        description="Computes the converged reference (batch LM from iSAM2) of the data, "
+                    "picks K anchors from its map by farthest-point sampling among "
+                    "well-sighted trees, and runs every method with those anchors known a "
+                    "priori, for each K; the report tabulates landmark and pose error against "
+                    "the reference and step time against K (<out>/reference, <out>/sweep).")
+    a.add_argument("--scenario", default="victoria",
+                   help="a dataset whose loader takes anchor_ids and anchor_positions "
+                        "(default victoria)")
+    a.add_argument("--counts", type=positive_int, nargs="+", default=list(ANCHOR_COUNTS),
+                   metavar="K", help=f"numbers of anchors (default "
+                                     f"{' '.join(map(str, ANCHOR_COUNTS))})")
+    a.add_argument("--min-sightings", type=positive_int, default=5,
+                   help="anchors are chosen among trees sighted at least this often (default 5)")
+    a.add_argument("--methods", nargs="+", default=list(ANCHOR_METHODS), metavar="METHOD",
+                   help=f"default {' '.join(ANCHOR_METHODS)}")
+    a.add_argument("--method-config", action="append", default=None,
+                   metavar="METHOD:KEY=VALUE", help="as for compare")
+    a.add_argument("--param", action="append", default=None, metavar="KEY=VALUE",
+                   help="dataset parameter (loader option)")
+    a.add_argument("--steps", type=positive_int, default=None,
+                   help="use only the first steps of the data (>= 1)")
+    a.add_argument("--seed-base", type=non_negative_int, default=0,
+                   help="seed of the data and the mappers (default 0)")
+    a.add_argument("--budget", type=positive_float, default=None, metavar="SECONDS",
+                   help="per-run time budget (> 0)")
+    _run_options(a, jobs=1, command="anchors")
+    a.set_defaults(func=cmd_anchors, _parser=a)
 
     m = _subparser(
         subparsers, "main",
@@ -667,3 +706,55 @@ def cmd_main(args: argparse.Namespace) -> int:
         status = max(status, exit_status(results))
     print(f"main job done: {base / 'compare' / 'report.md'} and {base / 'scale' / 'report.md'}")
     return status
+
+
+def cmd_anchors(args: argparse.Namespace) -> int:
+    """``splam anchors``: the reference, then every method for each number of anchors."""
+    from compare.evaluate import choose_references
+    from compare.report import anchor_sweep_section, write_report
+
+    sc = resolve_source(args.scenario)
+    if "anchor_ids" not in (sc.parameters() or {}):
+        raise ValueError(f"dataset {args.scenario!r} takes no anchor_ids: splam anchors needs "
+                         f"a loader with anchor_ids and anchor_positions (victoria)")
+    methods = _methods(args.methods)
+    mc = method_configs(args.method_config, methods)
+    params = _params(args, args.scenario, reserved={"anchor_ids": "--counts",
+                                                    "anchor_positions": "--counts",
+                                                    "n_anchors": "--counts"})
+    base = harness.DatasetSpec.make(args.scenario, seed=args.seed_base, steps=args.steps,
+                                    **params)
+    ref_specs = [reference_spec(base)]
+    validate_specs(ref_specs + [RunSpec(m, base, config=mc.get(m, {})) for m in methods])
+    out = _out_dir(args, "anchors")
+    config = _config(args, "anchors", methods=methods, method_config=mc, param=params)
+    for part in ("reference", "sweep"):
+        prepare_out(out / part, args, config)
+    resume_cmd = _command_line(args, out=out, resume=True)
+    title = f"splam anchors: {args.scenario}"
+    ref = _sweep(ref_specs, out / "reference", args, config, f"{title} (reference)",
+                 resume_cmd, budget=args.budget)[0]
+    chosen = choose_references([ref])
+    usable = next(iter(chosen.values()), None)
+    if usable is None or usable.record is None:
+        why = usable.reason if usable is not None else f"the reference run {ref.status}"
+        print(f"splam anchors: {why}; no anchor sweep without a converged reference",
+              file=sys.stderr)
+        return EXIT_RUNS_FAILED
+    sets = anchor_sets(base, ref, args.counts, min_sightings=args.min_sightings)
+    specs = anchor_sweep_specs(sets, methods, method_config=mc)
+    validate_specs(specs)
+    interrupted = getattr(harness, "SweepInterrupted", KeyboardInterrupt)
+    try:
+        results = run_sweep(specs, out / "sweep", jobs=args.jobs, scheduler=args.scheduler,
+                            resume=args.resume, retry_failed=args.retry_failed,
+                            quiet=args.quiet, budget=args.budget, sweep_config=config)
+    except (interrupted, KeyboardInterrupt) as exc:
+        raise _stopped(exc, specs, out / "sweep", config, title, resume_cmd) from None
+    write_report(out / "sweep", results, config, title=title,
+                 figures=not args.no_figures, reference=ref,
+                 preamble=lambda: anchor_sweep_section(out / "sweep", results, sets, ref,
+                                                       figures=not args.no_figures),
+                 figure_kinds=("step_times",))
+    print_summary(results, out / "sweep")
+    return exit_status([ref, *results])

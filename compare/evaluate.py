@@ -349,7 +349,8 @@ def choose_references(records: Sequence[RunRecord]) -> dict[tuple[str, int], Ref
     return out
 
 
-def add_reference_metrics(records: Sequence[RunRecord]) -> dict[tuple[str, int], Reference]:
+def add_reference_metrics(records: Sequence[RunRecord], reference: RunRecord | None = None
+                          ) -> dict[tuple[str, int], Reference]:
     """``ref_*`` metrics of every run on data without ground truth, in place.
 
     Against the converged reference of :func:`choose_references`: landmark errors on
@@ -357,8 +358,19 @@ def add_reference_metrics(records: Sequence[RunRecord]) -> dict[tuple[str, int],
     the reference trajectory (the same rotation and translation applied to the
     landmarks), the aligned ATE and heading RMSE. Runs whose dataset has no usable
     reference get no ``ref_*`` metrics. Returns the references.
+
+    ``reference`` (a converged reference run, e.g. on the same data with other anchors)
+    is used for every run instead of choosing one per dataset.
     """
-    refs = choose_references(records)
+    if reference is None:
+        refs = choose_references(records)
+    else:
+        why = choose_references([reference]).get(
+            (dataset_group(reference), reference.spec.dataset.seed),
+            Reference(reference, f"`{reference.spec.display}`"))
+        if why.record is None:
+            raise ValueError(f"the given reference is not usable: {why.reason}")
+        refs = {(dataset_group(r), r.spec.dataset.seed): why for r in records}
     for r in records:
         for k in [k for k in r.metrics if k.startswith("ref_")]:
             del r.metrics[k]

@@ -12,13 +12,16 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from compare.evaluate import REFERENCE_METHOD
 from compare.harness import DatasetSpec, RunSpec, scaling_specs
 from compare.scenarios import SCENARIOS, resolve_source
 
 __all__ = ["compare_specs", "paper_specs", "scaling_specs", "MainPart", "main_parts",
            "MAIN_COMPARE", "MAIN_SCALE", "MAIN_QUICK", "PAPER_ESTIMATORS", "reference_spec",
-           "REFERENCE_LABEL"]
+           "REFERENCE_LABEL", "ANCHOR_METHODS", "ANCHOR_COUNTS", "AnchorSet", "anchor_sets",
+           "anchor_sweep_specs"]
 
 #: The hybrid estimators ``splam paper --estimator`` offers.
 PAPER_ESTIMATORS = ("E1", "E2", "E2_printed", "E2_lsq")
@@ -210,3 +213,94 @@ def main_parts(methods: Sequence[str], *, quick: bool = False) -> list[MainPart]
     parts.append(MainPart("scale", f"splam main: scaling family {sc['family']}", specs,
                           {"part": "scale", "methods": methods, **sc}, budget=sc["budget"]))
     return parts
+
+
+# ============================================================================ anchor sweep
+#: Methods of ``splam anchors`` by default: the hybrid beside the full-Bayesian filter and
+#: smoother, all given the same a-priori anchors.
+ANCHOR_METHODS: tuple[str, ...] = ("hybrid", "ekf_slam", "isam2")
+#: Numbers of anchors of ``splam anchors`` by default.
+ANCHOR_COUNTS: tuple[int, ...] = (4, 8, 16, 32)
+
+
+@dataclass(frozen=True)
+class AnchorSet:
+    """One member of an anchor sweep: K a-priori anchors chosen from the reference map.
+
+    Attributes
+    ----------
+    n_anchors : int
+    ids : tuple of int
+        The chosen landmark ids.
+    min_spacing : float
+        Smallest distance between two chosen anchors (m).
+    n_candidates : int
+        Landmarks of the reference map that could be chosen (sighted often enough).
+    dataset : DatasetSpec
+        The base recipe with these anchors known a priori at their reference positions.
+    """
+
+    n_anchors: int
+    ids: tuple[int, ...]
+    min_spacing: float
+    n_candidates: int
+    dataset: DatasetSpec
+
+
+def anchor_sets(base: DatasetSpec, reference: Any, counts: Sequence[int], *,
+                min_sightings: int = 5) -> list[AnchorSet]:
+    """A-priori anchor sets of increasing size chosen from a converged reference map.
+
+    Anchors are the reference map's landmarks (``reference.final``) picked by
+    farthest-point sampling among those sighted at least ``min_sightings`` times
+    (:func:`compare.datasets.choose_anchors`); each set is handed to the dataset as beacons
+    known a priori at their reference positions (``anchor_ids`` / ``anchor_positions``).
+
+    Parameters
+    ----------
+    base : DatasetSpec
+        A recipe whose loader takes ``anchor_ids`` and ``anchor_positions`` (``victoria``).
+    reference : RunRecord
+        The converged reference run on ``base``.
+    counts : sequence of int
+        Numbers of anchors K.
+    min_sightings : int
+        Candidates are sighted at least this often.
+
+    Raises
+    ------
+    ValueError
+        A count the reference map cannot supply, or a reference without a map.
+    """
+    from compare.datasets import choose_anchors, sighting_counts
+
+    if reference.final is None or not len(reference.final):
+        raise ValueError("the reference run has no landmark estimates")
+    ids, cnt = sighting_counts(base.build())
+    ref_ids, ref_xy = reference.final.ids, reference.final.mean
+    pos = np.minimum(np.searchsorted(ids, ref_ids), max(len(ids) - 1, 0))
+    hit = (len(ids) > 0) & (ids[pos] == ref_ids)
+    sightings = np.where(hit, cnt[pos], 0).astype(np.int64)
+    n_cand = int(np.count_nonzero(sightings >= min_sightings))
+    params = {k: v for k, v in base.param_dict.items() if k not in ("anchor_ids",
+                                                                    "anchor_positions")}
+    out = []
+    for k in sorted({int(c) for c in counts}):
+        a_ids, a_xy = choose_anchors(ref_ids, ref_xy, sightings, n_anchors=k,
+                                     min_sightings=min_sightings)
+        d = np.hypot(*(a_xy[:, None, :] - a_xy[None, :, :]).transpose(2, 0, 1))
+        spacing = float(d[~np.eye(len(a_xy), dtype=bool)].min()) if len(a_xy) > 1 else np.inf
+        ds = DatasetSpec.make(base.source, seed=base.seed, steps=base.steps, **params,
+                              anchor_ids=[int(i) for i in a_ids],
+                              anchor_positions=[[float(x), float(y)] for x, y in a_xy])
+        out.append(AnchorSet(k, tuple(int(i) for i in a_ids), spacing, n_cand, ds))
+    return out
+
+
+def anchor_sweep_specs(sets: Sequence[AnchorSet], methods: Sequence[str], *,
+                       method_config: Mapping[str, Mapping[str, Any]] | None = None
+                       ) -> list[RunSpec]:
+    """Every method on every anchor set (the same anchors for every method)."""
+    mc = method_config or {}
+    return [RunSpec(m, a.dataset, seed=a.dataset.seed, config=dict(mc.get(m, {})))
+            for a in sets for m in methods]

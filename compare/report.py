@@ -21,7 +21,7 @@ import csv
 import io
 import json
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -41,7 +41,8 @@ from compare.record import (
 )
 from compare.runner import environment
 
-__all__ = ["flat_row", "write_aggregates", "write_report", "paper_sections", "LEAD_COLUMNS",
+__all__ = ["flat_row", "write_aggregates", "write_report", "paper_sections",
+           "anchor_sweep_section", "LEAD_COLUMNS",
            "SCHEMA_VERSION", "FIGURE_KINDS", "PAPER_LABELS"]
 
 #: Version of ``results.json`` and of the run records (:data:`compare.record.SCHEMA_VERSION`).
@@ -181,13 +182,15 @@ def _results_json(results: Sequence[RunRecord], config: Mapping[str, Any],
 
 
 def write_aggregates(out_dir: str | Path, results: Sequence[RunRecord],
-                     config: Mapping[str, Any] | None = None
+                     config: Mapping[str, Any] | None = None, *,
+                     reference: RunRecord | None = None
                      ) -> dict[tuple[str, int], E.Reference]:
     """Write ``runs.csv`` and ``results.json`` atomically (reference metrics added first);
-    returns the references of the datasets without ground truth."""
+    returns the references of the datasets without ground truth (``reference``: one
+    given reference for every run, see :func:`compare.evaluate.add_reference_metrics`)."""
     out = Path(out_dir)
     _add_gate_fraction(results)
-    refs = E.add_reference_metrics(results)
+    refs = E.add_reference_metrics(results, reference)
     atomic_write_text(out / "runs.csv", _csv_text([flat_row(r) for r in results]))
     atomic_write_text(out / "results.json",
                       json.dumps(_strict_json(_results_json(results, config or {}, refs)),
@@ -431,16 +434,21 @@ def _reference_lines(refs: Mapping[tuple[str, int], E.Reference]) -> list[str]:
 
 def write_report(out_dir: str | Path, results: Sequence[RunRecord],
                  config: Mapping[str, Any] | None = None, *, title: str | None = None,
-                 figures: bool = True, preamble: Sequence[str] | None = None,
-                 figure_kinds: Sequence[str] = FIGURE_KINDS) -> Path:
+                 figures: bool = True, preamble: Sequence[str] | Callable[[], Sequence[str]]
+                 | None = None, figure_kinds: Sequence[str] = FIGURE_KINDS,
+                 reference: RunRecord | None = None) -> Path:
     """Write every output of a results folder; returns the path of ``report.md``.
 
-    ``preamble`` lines (Markdown) are placed after the header, before the tables;
-    ``figure_kinds`` selects the per-dataset figures (a subset of :data:`FIGURE_KINDS`).
+    ``preamble`` lines (Markdown, or a function giving them, called after the reference
+    metrics are computed) are placed after the header, before the tables;
+    ``figure_kinds`` selects the per-dataset figures (a subset of :data:`FIGURE_KINDS`);
+    ``reference`` is one reference run for every run (the anchor sweep).
     """
     out = Path(out_dir)
     config = dict(config or {})
-    refs = write_aggregates(out, results, config)
+    refs = write_aggregates(out, results, config, reference=reference)
+    if callable(preamble):
+        preamble = preamble()
     tum = _tum_files(out, results)
     from compare.plots import method_colours
 
@@ -746,4 +754,67 @@ def paper_sections(out_dir: str | Path, results: Sequence[RunRecord]) -> list[st
                   "K** (with one range-bearing anchor, rotation of the trajectory about it is "
                   "unobservable).", "",
                   "![observability](figures/paper_observability.png)", ""]
+    return lines
+
+
+# ============================================================================ anchor sweep
+def anchor_sweep_section(out_dir: str | Path, results: Sequence[RunRecord], sets: Sequence[Any],
+                         reference: RunRecord, *, figures: bool = True) -> list[str]:
+    """Accuracy against anchor density (``splam anchors``): one row per K and method.
+
+    ``sets`` are :class:`compare.experiments.AnchorSet`; every run's ``ref_*`` metrics must
+    already be against ``reference`` (:func:`write_aggregates` with ``reference``).
+    """
+    from compare import plots
+
+    out = Path(out_dir)
+    n_ref = len(reference.final) if reference.final is not None else 0
+    st = reference.stats
+    lines = ["## Accuracy against the number of a-priori anchors", "",
+             f"Anchors are trees of the converged reference map (`{reference.spec.display}`: "
+             f"Levenberg-Marquardt converged in {st.get('lm_iterations', math.nan):.0f} "
+             f"iterations, error {st.get('lm_final_error', math.nan):.6g}; {n_ref} trees), "
+             f"picked by farthest-point sampling among the "
+             f"{sets[0].n_candidates if sets else 0} trees sighted often enough, and handed "
+             f"to every method as beacons known a priori at their reference positions. "
+             f"Errors are against the reference after an SE(2) alignment of each trajectory "
+             f"onto it; anchors are excluded from the landmark errors.", ""]
+    by: dict[tuple[int, str], RunRecord] = {}
+    for a in sets:
+        for r in results:
+            if r.spec.dataset == a.dataset:
+                by[(a.n_anchors, r.spec.display)] = r
+    methods = list(dict.fromkeys(r.spec.display for r in results))
+    body = []
+    for a in sets:
+        for m in methods:
+            r = by.get((a.n_anchors, m))
+            if r is None:
+                continue
+            mt = r.metrics
+            body.append([str(a.n_anchors), _fmt(a.min_spacing, ".0f"),
+                         _fmt(a.n_anchors / n_ref if n_ref else math.nan, ".2f"), m, r.status,
+                         _fmt(mt.get("ref_lm_rmse"), ".3g"), _fmt(mt.get("ref_lm_median"),
+                                                                    ".3g"),
+                         _fmt(mt.get("ref_ate_rmse_se2"), ".3g"),
+                         _fmt(mt.get("step_median_us"), ".4g"),
+                         _fmt(mt.get("gate_rejected_frac"), ".2f")])
+    lines.append(_md_table(["K", "min anchor spacing (m)", "K / trees", "method", "status",
+                            "lm RMSE vs reference (m)", "lm median vs reference (m)",
+                            "ATE vs reference (m)", "step median (us)",
+                            "gate rejected (fraction)"], body))
+    if figures and body:
+        fig, axes = plots.new_figure(1, 2, width=5.6, height=4.2)
+        for ax, key, lab in ((axes[0, 0], "ref_lm_rmse", "landmark RMSE vs reference (m)"),
+                             (axes[0, 1], "ref_ate_rmse_se2", "ATE vs reference (m)")):
+            data = {m: (np.array([a.n_anchors for a in sets if (a.n_anchors, m) in by]),
+                        np.array([by[(a.n_anchors, m)].metrics.get(key, np.nan)
+                                  for a in sets if (a.n_anchors, m) in by]))
+                    for m in methods}
+            plots.plot_anchor_sweep(ax, data, ylabel=lab, logy=True)
+        plots.set_title(axes[0, 0], "Landmarks")
+        plots.set_title(axes[0, 1], "Trajectory")
+        plots.save_figure(fig, out / "figures" / "anchor_sweep")
+        lines += ["**Accuracy against the number of a-priori anchors K**", "",
+                  "![anchor sweep](figures/anchor_sweep.png)", ""]
     return lines

@@ -46,6 +46,15 @@ def _slug(s: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.=-]+", "-", s).strip("-")[:60]
 
 
+def _short(value: Any) -> str:
+    """A parameter value for labels: long sequences as ``[n: first, ...]``."""
+    text = str(value)
+    if isinstance(value, tuple | list) and len(text) > 24:
+        first = value[0] if value else ""
+        return f"[{len(value)}: {_short(first)}, ...]"
+    return text
+
+
 @dataclass(frozen=True)
 class DatasetSpec:
     """A recipe that builds a :class:`Dataset` deterministically.
@@ -107,15 +116,19 @@ class DatasetSpec:
         return self.param_dict.get("family")
 
     def label(self, with_seed: bool = False) -> str:
-        """Human-readable name, e.g. ``paper(n_anchors=3)`` or ``scaling(density, 1000)``."""
+        """Human-readable name, e.g. ``paper(n_anchors=3)`` or ``scaling(density, 1000)``.
+
+        A long list value shows as its length and first item, e.g. ``anchor_ids=[8: 32, ...]``
+        (the run id's hash tells such recipes apart).
+        """
         p = self.param_dict
         if self.source == "scaling":
             rest = {k: v for k, v in p.items() if k not in ("family", "size")}
             s = f"scaling({p['family']}, {p['size']}"
-            s += "".join(f", {k}={v}" for k, v in rest.items()) + ")"
+            s += "".join(f", {k}={_short(v)}" for k, v in rest.items()) + ")"
         else:
             name = Path(self.source).name if os.sep in self.source else self.source
-            s = name + (f"({', '.join(f'{k}={v}' for k, v in p.items())})" if p else "")
+            s = name + (f"({', '.join(f'{k}={_short(v)}' for k, v in p.items())})" if p else "")
         if self.steps is not None:
             s += f"[:{self.steps}]"
         return s + (f" seed {self.seed}" if with_seed else "")

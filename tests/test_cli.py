@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 import shlex
 import signal
 import subprocess
@@ -672,3 +673,26 @@ def test_summary_table_never_cuts_labels():
     print_summary(recs, Path("out"), stream=buf)
     text = buf.getvalue()
     assert label in text and ds.label() in text and "lm RMSE (m)" in text
+
+
+def test_anchors_needs_a_loader_with_anchor_ids(tmp_path, capsys):
+    rc, _, err = _run(["anchors", "--scenario", "plaza1", "--out", tmp_path / "o"], capsys)
+    assert rc == 2 and "takes no anchor_ids" in err
+    assert not (tmp_path / "o").exists()
+    rc, _, err = _run(["anchors", "--methods", "no_such", "--out", tmp_path / "o"], capsys)
+    assert rc == 2 and "no_such" in err and not (tmp_path / "o").exists()
+
+
+def test_anchors_sweep_report(tmp_path, capsys):
+    """A short prefix: the reference converges, K = 2 and 3 anchors from its map, one row
+    per K and method in the report's anchor table."""
+    out = tmp_path / "a"
+    rc, printed, err = _run(["anchors", "--counts", "2", "3", "--steps", "250",
+                             "--min-sightings", "2", "--methods", "ekf_slam", "isam2",
+                             "--jobs", "0", "--quiet", "--no-figures", "--out", out], capsys)
+    assert rc == 0, err
+    text = (out / "sweep" / "report.md").read_text()
+    assert "## Accuracy against the number of a-priori anchors" in text
+    rows = [ln for ln in text.splitlines() if re.match(r"\| [23] \| \d+ \|", ln)]
+    assert len(rows) == 4 and all("| ok |" in ln for ln in rows)
+    assert "Reference: `reference (batch LM from iSAM2)`" in text

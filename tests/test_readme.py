@@ -17,6 +17,8 @@ The tiny form of a ``splam`` command (:func:`tiny_argv`):
 ``--scheduler A``   the address of a local Dask cluster started for the test
 ``--quiet``         added to the sweeps; ``--no-figures`` to compare and scale
 ``main``            ``--quick`` added
+``anchors``         ``--steps`` :data:`ANCHOR_STEPS`, ``--counts`` the first two of
+                    :data:`ANCHOR_COUNTS`, ``--min-sightings 2`` (anchors need sightings)
 ==================  ============================================================
 
 A command with a placeholder (``...``, ``DIR``, ``FILE``, ``HOST`` outside a
@@ -41,11 +43,14 @@ README = ROOT / "README.md"
 MAKEFILE = ROOT / "Makefile"
 
 TINY_STEPS = 12
+ANCHOR_STEPS = 300
+ANCHOR_COUNTS = (2, 3)
 TINY_SIZES = (20, 30, 40)
 MAX_JOBS = 2
 #: sub-commands and what their tiny form adds
 SWEEPS = {"compare": ["--quiet", "--no-figures"], "scale": ["--quiet", "--no-figures"],
-          "paper": ["--quiet"], "main": ["--quiet", "--quick"]}
+          "paper": ["--quiet"], "main": ["--quiet", "--quick"],
+          "anchors": ["--quiet", "--no-figures"]}
 PLACEHOLDER = re.compile(r"^(\.\.\.|DIR|FILE|PATH|NAME|METHOD|HOST(:\d+)?)$")
 
 
@@ -125,7 +130,11 @@ def tiny_argv(tokens: tuple[str, ...] | list[str], tmp: Path, scheduler: str | N
     have = {o for o, _ in opts}
     for opt, vals in opts:
         if opt == "--steps":
-            vals = [str(TINY_STEPS)]
+            vals = [str(ANCHOR_STEPS if sub == "anchors" else TINY_STEPS)]
+        elif opt == "--counts":
+            vals = [str(k) for k in ANCHOR_COUNTS[:max(1, min(len(vals), 2))]]
+        elif opt == "--min-sightings":
+            vals = ["2"]
         elif opt == "--seeds":
             vals = ["1"]
         elif opt == "--sizes":
@@ -146,7 +155,12 @@ def tiny_argv(tokens: tuple[str, ...] | list[str], tmp: Path, scheduler: str | N
             vals = [scheduler]
         new.append((opt, vals))
     if "--steps" not in have and sub != "main":
-        new.append(("--steps", [str(TINY_STEPS)]))
+        new.append(("--steps", [str(ANCHOR_STEPS if sub == "anchors" else TINY_STEPS)]))
+    if sub == "anchors":
+        if "--counts" not in have:
+            new.append(("--counts", [str(k) for k in ANCHOR_COUNTS]))
+        if "--min-sightings" not in have:
+            new.append(("--min-sightings", ["2"]))
     if sub in SWEEPS:
         if "--out" not in have:
             new.append(("--out", [str(tmp / "out")]))
@@ -167,7 +181,8 @@ def _makefile_targets() -> set[str]:
 
 def test_readme_has_the_commands_it_promises():
     subs = {c.tokens[1] for c in SPLAM_COMMANDS if len(c.tokens) > 1}
-    assert {"compare", "scale", "paper", "simulate", "dataset", "--help"} <= subs, subs
+    assert {"compare", "scale", "paper", "anchors", "simulate", "dataset", "--help"} <= subs, \
+        subs
     assert {"main", "test"} <= {c.tokens[1] for c in MAKE_COMMANDS}
 
 
@@ -228,7 +243,8 @@ def test_readme_command_runs(cmd, tmp_path, monkeypatch, capsys, request):
     if argv[0] not in SWEEPS:
         return
     out = Path(argv[argv.index("--out") + 1]) if "--out" in argv else tmp_path / "out"
-    parts = [out / "compare", out / "scale"] if argv[0] == "main" else [out]
+    parts = {"main": [out / "compare", out / "scale"],
+             "anchors": [out / "reference", out / "sweep"]}.get(argv[0], [out])
     for part in parts:
         res = json.loads((part / "results.json").read_text())
         assert res["runs"] and all(r["status"] == "ok" for r in res["runs"]), where
