@@ -220,11 +220,14 @@ def evaluate(rec: RunRecord) -> dict[str, float]:
         acc = M.landmark_accuracy(final, ds.truth_ids, ds.truth_xy, exclude_ids=ds.anchor_ids)
         acc.pop("per_landmark")
         out.update(acc)
-        if len(ds.anchor_ids) and bool(np.isin(ds.anchor_ids, final.ids).any()):
-            i, j = M.match_ids(final.ids, ds.anchor_ids)
+        anc = rec.anchors if rec.anchors is not None else final
+        if len(ds.anchor_ids) and not ds.anchors_known and \
+                bool(np.isin(ds.anchor_ids, anc.ids).any()):
+            i, j = M.match_ids(anc.ids, ds.anchor_ids)
             k = np.searchsorted(ds.truth_ids, ds.anchor_ids[j])
             out["anchor_rmse"] = M.summarize_errors(
-                M.landmark_errors(final.mean[i], ds.truth_xy[k])).rmse
+                M.landmark_errors(anc.mean[i], ds.truth_xy[k])).rmse
+            out["anchor_n"] = float(len(i))
     cp = rec.checkpoints
     if cp is not None and final is not None:
         seen = np.isin(cp.ids, final.ids)

@@ -76,6 +76,8 @@ class DatasetSummary:
         Landmarks in the dataset, of them non-anchor landmarks with a true position, and
         measurements.
     anchor_ids : ndarray of int64, shape (K,)
+    anchors_known : bool
+        The anchors' positions are given a priori (no anchor error to report then).
     truth_ids, truth_xy : ndarray, shapes (L,) and (L, 2), or None
         True landmark positions (m), kept for maps of at most ``CURVE_CAP`` landmarks.
     true_poses : ndarray, shape (T + 1, 3), or None
@@ -97,6 +99,7 @@ class DatasetSummary:
     n_mapped_truth: int
     n_measurements: int
     anchor_ids: IntArray
+    anchors_known: bool = False
     truth_ids: IntArray | None = None
     truth_xy: Array | None = None
     true_poses: Array | None = None
@@ -272,8 +275,9 @@ class RunRecord:
     memory : Memory
     trajectory : TrajectoryRecord or None
     final : LandmarkEstimates or None
-        The map at the end (covariances and cell distributions where the method has them;
-        cell distributions kept for at most ``CURVE_CAP`` landmarks).
+        The map at the end (covariances and cell distributions where the method has them).
+    anchors : LandmarkEstimates or None
+        The anchors at the end (:meth:`hybrid.contract.Mapper.anchors`).
     checkpoints : CheckpointSeries or None
     diagnostics : Diagnostics
     metrics : dict of str to float
@@ -288,6 +292,7 @@ class RunRecord:
     memory: Memory = field(default_factory=Memory)
     trajectory: TrajectoryRecord | None = None
     final: LandmarkEstimates | None = None
+    anchors: LandmarkEstimates | None = None
     checkpoints: CheckpointSeries | None = None
     diagnostics: Diagnostics = field(default_factory=Diagnostics)
     metrics: dict[str, float] = field(default_factory=dict)
@@ -383,6 +388,7 @@ def record_to_bytes(record: RunRecord) -> bytes:
     for name in _NESTED:
         doc[name] = _split(getattr(record, name), name, arrays)
     doc["final"] = _split(record.final, "final", arrays)
+    doc["anchors"] = _split(record.anchors, "anchors", arrays)
     buf = io.BytesIO()
     keys = {f"a{i}": k for i, k in enumerate(arrays)}
     doc["array_keys"] = keys
@@ -418,6 +424,7 @@ def record_from_bytes(data: bytes, *, where: str = "run record") -> RunRecord:
         v = _join(doc.get(name), arrays)
         kw[name] = None if v is None else cls(**v)
     kw["final"] = _join(doc.get("final"), arrays)
+    kw["anchors"] = _join(doc.get("anchors"), arrays)
     return RunRecord(spec=RunSpec.from_dict(doc["spec"]), status=doc["status"],
                      environment=_join(doc.get("environment") or {}, arrays),
                      metrics={k: _join(v, arrays) for k, v in (doc.get("metrics") or {}).items()},

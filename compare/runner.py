@@ -172,11 +172,26 @@ def _summary(ds: Dataset, spec_ds: DatasetSpec) -> DatasetSummary:
         sensor=ds.sensor.value, grid=ds.domain, has_truth=bool(ds.has_ground_truth),
         n_landmarks=int(len(ds.landmark_ids)),
         n_mapped_truth=int(map_mask.sum()) if ds.true_landmarks is not None else 0,
-        n_measurements=int(ds.n_measurements), anchor_ids=anchors, truth_ids=truth_ids,
+        n_measurements=int(ds.n_measurements), anchor_ids=anchors,
+        anchors_known=ds.anchor_positions is not None, truth_ids=truth_ids,
         truth_xy=truth_xy,
         true_poses=None if ds.true_poses is None else np.asarray(ds.true_poses, dtype=float),
         times=None if ds.times is None else np.asarray(ds.times, dtype=float),
         n_in_map=n_in_map, n_seen=n_seen)
+
+
+def _anchor_estimates(mapper: Any) -> Any:
+    """``mapper.anchors()`` as :class:`~hybrid.contract.LandmarkEstimates` (an ``(ids, mean,
+    cov)`` tuple is accepted from mappers that return one)."""
+    from hybrid.contract import LandmarkEstimates
+
+    est = mapper.anchors()
+    if isinstance(est, tuple):
+        ids, mean, cov = est
+        est = LandmarkEstimates(np.asarray(ids, dtype=np.int64),
+                                np.asarray(mean, dtype=float).reshape(-1, 2),
+                                None if cov is None else np.asarray(cov, float).reshape(-1, 2, 2))
+    return est
 
 
 def _drive(cls, cfg, ds: Dataset, seed: int, tracker: E.CheckpointTracker | None, every: int,
@@ -249,6 +264,7 @@ def _drive(cls, cfg, ds: Dataset, seed: int, tracker: E.CheckpointTracker | None
     final = mapper.landmarks() if not timed_out else mapper.landmark_means()
     if not online or not timed_out:
         poses[done] = mapper.pose_mean()
+    anchors = _anchor_estimates(mapper)
     final_query_s = time.perf_counter() - t0
     if tracker is not None and T > 0 and (online or not timed_out):
         # the state after finish() replaces the last checkpoint (smoothers move at finish)
@@ -258,7 +274,8 @@ def _drive(cls, cfg, ds: Dataset, seed: int, tracker: E.CheckpointTracker | None
     return {"mapper": mapper, "construct_s": construct_s, "finish_s": finish_s,
             "poses": poses[: done + 1], "cov_steps": cov_steps[:c],
             "covs": covs[:c] if any_cov else None, "step_ns": step_ns[:done],
-            "final": final, "query_s": q_ns * 1e-9, "final_query_s": final_query_s,
+            "final": final, "anchors": anchors, "query_s": q_ns * 1e-9,
+            "final_query_s": final_query_s,
             "done": done, "timed_out": timed_out, "online": online}
 
 
@@ -384,7 +401,8 @@ def run_method(method: str, dataset: Dataset | DatasetSpec, *, seed: int = 0,
         trajectory=TrajectoryRecord(online=d["poses"], smoothed=smoothed,
                                     cov_steps=d["cov_steps"], cov=d["covs"],
                                     online_valid=d["online"]),
-        final=d["final"], checkpoints=None if tracker is None else tracker.series(),
+        final=d["final"], anchors=d["anchors"],
+        checkpoints=None if tracker is None else tracker.series(),
         diagnostics=Diagnostics(warnings=list(seen_w)[:20], stats=stats,
                                 steps_done=d["done"], reason=reason))
     rec.timings.wall_s = time.perf_counter() - t_wall

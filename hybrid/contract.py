@@ -175,6 +175,18 @@ class Mapper(abc.ABC):
         est = self.landmarks()
         return LandmarkEstimates(est.ids, est.mean, None, est.argmax, est.cells)
 
+    def anchors(self) -> LandmarkEstimates:
+        """The anchors placed so far (sorted ids): a priori positions where known, the
+        method's estimates (with covariances where it has them) where estimated.
+
+        The default takes the anchors out of :meth:`landmarks` (methods that map anchors
+        like any landmark); methods that keep them apart override it.
+        """
+        est = self.landmarks()
+        sel = np.isin(est.ids, np.asarray(self.info.anchor_ids, dtype=np.int64))
+        return LandmarkEstimates(est.ids[sel], est.mean[sel],
+                                 None if est.cov is None else est.cov[sel])
+
     def finish(self) -> None:  # noqa: B027 - optional hook, default does nothing
         """Called once after the last step (smoothers run their final optimisation)."""
 

@@ -677,3 +677,18 @@ def test_mean_queries_agree_with_the_full_queries(method):
         assert means.cov is None
         np.testing.assert_allclose(m.pose_mean(), m.pose().mean, rtol=0, atol=1e-12)
         m.finish()
+
+
+@pytest.mark.parametrize("method", ["hybrid", "ekf_slam", "isam2", "fastslam",
+                                    "dead_reckoning"])
+def test_anchor_errors_for_every_method_that_estimates_anchors(method):
+    """Anchors estimated jointly (no a-priori positions): every method reports them and the
+    run gets an anchor RMSE; with a-priori anchors there is no anchor error to report."""
+    ds = tiny_dataset(np.random.default_rng(5), n_steps=25, n_anchors=2)
+    assert ds.anchor_positions is None
+    r = run_method(method, ds)
+    assert r.anchors is not None and set(r.anchors.ids) <= set(ds.anchor_ids)
+    assert r.metrics["anchor_n"] == 2 and r.metrics["anchor_rmse"] < 0.5
+    known = dataclasses.replace(ds, anchor_positions=ds.true_landmarks[
+        np.searchsorted(ds.landmark_ids, ds.anchor_ids)])
+    assert "anchor_rmse" not in run_method(method, known).metrics
