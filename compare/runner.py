@@ -180,11 +180,16 @@ def _summary(ds: Dataset, spec_ds: DatasetSpec) -> DatasetSummary:
         n_in_map=n_in_map, n_seen=n_seen)
 
 
-def _anchor_estimates(mapper: Any) -> Any:
+def _anchor_estimates(mapper: Any, final: Any) -> Any:
     """``mapper.anchors()`` as :class:`~hybrid.contract.LandmarkEstimates` (an ``(ids, mean,
-    cov)`` tuple is accepted from mappers that return one)."""
-    from hybrid.contract import LandmarkEstimates
+    cov)`` tuple is accepted from mappers that return one); the contract's default is
+    taken from ``final`` rather than by a second ``landmarks()`` query."""
+    from hybrid.contract import LandmarkEstimates, Mapper
 
+    if type(mapper).anchors is Mapper.anchors:
+        sel = np.isin(final.ids, np.asarray(mapper.info.anchor_ids, dtype=np.int64))
+        return LandmarkEstimates(final.ids[sel], final.mean[sel],
+                                 None if final.cov is None else final.cov[sel])
     est = mapper.anchors()
     if isinstance(est, tuple):
         ids, mean, cov = est
@@ -264,7 +269,7 @@ def _drive(cls, cfg, ds: Dataset, seed: int, tracker: E.CheckpointTracker | None
     final = mapper.landmarks() if not timed_out else mapper.landmark_means()
     if not online or not timed_out:
         poses[done] = mapper.pose_mean()
-    anchors = _anchor_estimates(mapper)
+    anchors = _anchor_estimates(mapper, final)
     final_query_s = time.perf_counter() - t0
     if tracker is not None and T > 0 and (online or not timed_out):
         # the state after finish() replaces the last checkpoint (smoothers move at finish)
