@@ -103,8 +103,12 @@ class DiscreteBayesMapper(Mapper):
         return self.front.map_grid
 
     def stats(self) -> dict[str, float]:
-        """Update counters."""
-        return {"components": float(self.front.n_components),
+        """Update counters and the shared front end's A1 and domain diagnostics.
+
+        ``a1_violated_frac`` is the fraction of this mapper's updates made with a model
+        violating A1 (it has no gate); see :meth:`hybrid.mapper.HybridMapper.stats`.
+        """
+        return {**self.front.a1_summary(), "components": float(self.front.n_components),
                 "updates": float(self.n_updates),
                 "impossible_observations": float(self.n_impossible),
                 "first_sightings_outside_domain": float(self.front.n_outside),

@@ -30,6 +30,7 @@ from hybrid.data import DatasetInfo, Grid, SensorKind, Step
 from hybrid.errors import DataError
 from hybrid.localization import AnchorEKF, LocalizationConfig
 from hybrid.obsmodel import (
+    a1_cell_size,
     observation_models_faithful,
     observation_models_fast,
     observed_symbols,
@@ -37,13 +38,24 @@ from hybrid.obsmodel import (
 )
 
 __all__ = ["DiscretisationConfig", "StepObservations", "DiscreteFrontEnd", "DomainWarning",
-           "pose_lattice"]
+           "ReliableSensorWarning", "pose_lattice", "grid_with_cell"]
 
 MODELS = ("faithful", "fast")
 
 
 class DomainWarning(UserWarning):
     """The pose estimate or a first sighting fell outside the domain (valid data; counted)."""
+
+
+class ReliableSensorWarning(UserWarning):
+    """Assumption A1 (diagonal of ``A^(k)`` above 0.5) fails for most of a landmark's updates."""
+
+
+def grid_with_cell(domain: Grid, cell: float) -> Grid:
+    """The domain split into ``max(1, floor(extent / cell))`` cells per axis (cells >= ``cell``)."""
+    nx = max(1, int(math.floor((domain.x_max - domain.x_min) / cell + 1e-9)))
+    ny = max(1, int(math.floor((domain.y_max - domain.y_min) / cell + 1e-9)))
+    return Grid(domain.x_min, domain.y_min, domain.x_max, domain.y_max, nx, ny)
 
 
 def pose_lattice(domain: Grid, mean_xy: NDArray[np.float64], cov_xy: NDArray[np.float64],
@@ -123,6 +135,27 @@ class DiscretisationConfig:
         Pose cells with at most this mass are dropped from the faithful sum.
     localization : LocalizationConfig
         The anchor EKF's parameters.
+    map_cell : float, "auto" or None
+        Map cell side (world units). None (default): ``map_refine`` decides. A number:
+        the domain is split into ``floor(extent / map_cell)`` cells per axis (cells at
+        least that large; ``map_refine`` must then be 1). ``"auto"``: chosen from the
+        sensor model so that assumption A1 holds at the typical range ``auto_range``:
+        the smallest cell whose eq.-8 diagonal reaches ``auto_diagonal`` there
+        (:func:`hybrid.obsmodel.a1_cell_size`), with the median measurement noise and
+        the EKF pose covariance of the first step that measures a mapped landmark (the
+        grid is fixed at that step, before any landmark is registered).
+    auto_range : float or None
+        Typical range for ``map_cell="auto"``; None: three quarters of the dataset's
+        ``max_range`` (56% of the landmarks in a uniform disc are nearer) or, if that is
+        infinite, the median range measured at that first step.
+    auto_diagonal : float
+        Diagonal ``map_cell="auto"`` aims for, in (0.5, 1); 0.6 leaves a 0.1 margin
+        over A1's 0.5 for the pose uncertainty the run adds.
+    a1_warn_after : int
+        A landmark whose models violate A1 (some diagonal entry <= 0.5) in more than
+        half of at least this many observations is reported
+        (:class:`ReliableSensorWarning`, once per run); ``a1_failing_landmarks`` counts
+        those in that state at the time of asking.
     """
 
     map_refine: int = 1
@@ -133,8 +166,30 @@ class DiscretisationConfig:
     belief_n_sigma: float = 4.0
     belief_min_mass: float = 1e-9
     localization: LocalizationConfig = field(default_factory=LocalizationConfig)
+    map_cell: float | str | None = None
+    auto_range: float | None = None
+    auto_diagonal: float = 0.6
+    a1_warn_after: int = 10
 
     def __post_init__(self) -> None:
+        if self.map_cell is not None:
+            if isinstance(self.map_cell, str):
+                if self.map_cell != "auto":
+                    raise ValueError(f"map_cell must be a positive number, 'auto' or None, "
+                                     f"got {self.map_cell!r}")
+            elif not (np.isfinite(self.map_cell) and self.map_cell > 0):
+                raise ValueError(f"map_cell must be a positive number, 'auto' or None, got "
+                                 f"{self.map_cell!r}")
+            if self.map_refine != 1:
+                raise ValueError("give either map_cell or map_refine, not both")
+        if self.auto_range is not None and not (np.isfinite(self.auto_range)
+                                                and self.auto_range > 0):
+            raise ValueError(f"auto_range must be positive, got {self.auto_range}")
+        if not 0.5 < self.auto_diagonal < 1.0:
+            raise ValueError(f"auto_diagonal must be in (0.5, 1), got {self.auto_diagonal}")
+        if int(self.a1_warn_after) != self.a1_warn_after or self.a1_warn_after < 1:
+            raise ValueError(f"a1_warn_after must be a positive integer, got "
+                             f"{self.a1_warn_after}")
         if int(self.map_refine) != self.map_refine or self.map_refine < 1:
             raise ValueError(f"map_refine must be a positive integer, got {self.map_refine}")
         if int(self.candidate_halfwidth) != self.candidate_halfwidth or \
@@ -194,7 +249,11 @@ class DiscreteFrontEnd:
         self.info = info
         self.config = config or DiscretisationConfig()
         self.ekf = AnchorEKF(info, self.config.localization)
-        self.map_grid: Grid = info.domain.refine(self.config.map_refine)
+        mc = self.config.map_cell
+        self.map_grid: Grid = (info.domain.refine(self.config.map_refine) if mc in (None, "auto")
+                               else grid_with_cell(info.domain, float(mc)))
+        self._grid_pending = mc == "auto"  # fixed at the first step measuring a mapped landmark
+        self.auto_cell: float | None = None  # the cell "auto" asked for (world units)
         w = self.config.candidate_halfwidth
         self.D = (2 * w + 1) ** 2
         self._lids = np.asarray(info.landmark_ids, dtype=np.int64)
@@ -215,6 +274,12 @@ class DiscreteFrontEnd:
         self.n_steps_pose_outside = 0  # steps with landmarks and belief mass outside > 0.5
         self._warned_first_outside = False
         self._warned_pose_outside = False
+        # assumption A1 per component: observations, violations, sum of the min diagonal
+        self._a1_n = np.zeros(0, dtype=np.int64)
+        self._a1_fail = np.zeros(0, dtype=np.int64)
+        self._a1_dsum = np.zeros(0)
+        self._a1_flag = np.zeros(0, dtype=bool)
+        self._warned_a1 = False
 
     # ------------------------------------------------------------------ access
     @property
@@ -281,6 +346,8 @@ class DiscreteFrontEnd:
                       z: NDArray[np.float64], R: NDArray[np.float64]) -> StepObservations:
         mu, P = self.ekf.pose_mean, self.ekf.pose_cov
         D = self.D
+        if self._grid_pending and len(ids):
+            self._resolve_auto_grid(z, R, P)
         comp = self._comp_of[pos]
         fresh = comp < 0
         # design 2.3: candidate block around the cell the first observation points to
@@ -335,9 +402,11 @@ class DiscreteFrontEnd:
                     heading_kernels=self.config.heading_kernels, step=t, landmark_ids=lids)
             sym = observed_symbols(self.map_grid, mu, zs, cand)
             A, sym = _to_estimator_layout(models.A, sym, (cand >= 0).sum(axis=1))
+            dmin = np.where(models.valid, models.diagonal(), np.inf).min(axis=1)   # (n,)
         else:
             A = np.zeros((0, D + 1, D))
             sym = np.zeros(0, dtype=np.int64)
+            dmin = np.zeros(0)
         # commit (nothing above changed the front end's arrays)
         n_new = len(new_n)
         if n_new:
@@ -348,6 +417,8 @@ class DiscreteFrontEnd:
             self._comp_of[pos[fresh]] = comp[fresh]
             self.n_components += n_new
         self.n_outside += n_out
+        if len(sel):
+            self._a1_record(t, comps, dmin, zs, Rs, P)
         if n_out and not self._warned_first_outside:
             lid = int(ids[np.flatnonzero(comp < 0)[0]]) if (comp < 0).any() else -1
             warnings.warn(f"step {t}, landmark {lid}: first sighting projects outside the "
@@ -369,12 +440,89 @@ class DiscreteFrontEnd:
         return StepObservations(components=comps.astype(np.intp),
                                 new=np.arange(m0, m0 + n_new, dtype=np.intp), A=A, symbols=sym)
 
+    # ------------------------------------------------------------------ A1 (design 2.7, 2.11)
+    def _resolve_auto_grid(self, z: NDArray[np.float64], R: NDArray[np.float64],
+                           P: NDArray[np.float64]) -> None:
+        """Fix the ``map_cell="auto"`` grid from this step's sensor noise and pose covariance."""
+        rng = self.config.auto_range
+        if rng is None:
+            rng = 0.75 * self.info.max_range if np.isfinite(self.info.max_range) else \
+                float(np.median(z[:, 0]))
+        zc = np.median(R, axis=0)
+        zc = 0.5 * (zc + zc.T)
+        w = a1_cell_size(max(float(rng), 1e-9), zc, P, target=self.config.auto_diagonal)
+        self.auto_cell = w
+        self.map_grid = grid_with_cell(self.info.domain, w)
+        self._grid_pending = False
+
+    def _a1_record(self, t: int, comps: NDArray[np.intp], dmin: NDArray[np.float64],
+                   z: NDArray[np.float64], R: NDArray[np.float64],
+                   P: NDArray[np.float64]) -> None:
+        """Count A1 per component; report landmarks whose models mostly violate it."""
+        fail = dmin <= 0.5
+        self._a1_n[comps] += 1
+        self._a1_fail[comps] += fail
+        self._a1_dsum[comps] += np.where(np.isfinite(dmin), dmin, 0.0)
+        n = self._a1_n[comps]
+        bad = (n >= self.config.a1_warn_after) & (2 * self._a1_fail[comps] > n) & \
+            ~self._a1_flag[comps]
+        if not bad.any():
+            return
+        self._a1_flag[comps[bad]] = True
+        if self._warned_a1:
+            return
+        self._warned_a1 = True
+        i = int(np.flatnonzero(bad)[0])
+        k = int(comps[i])
+        warnings.warn(f"step {t}: {self.a1_explain(k, z[i], R[i], P)}", ReliableSensorWarning,
+                      stacklevel=5)
+
+    def a1_explain(self, k: int, z: NDArray[np.float64], R: NDArray[np.float64],
+                   P: NDArray[np.float64]) -> str:
+        """Why A1 fails for component ``k`` observed with ``z`` (2,), ``R`` (2, 2), pose cov ``P``.
+
+        The sizes compared are standard deviations of the projected point (world
+        units): range noise, bearing noise times range, heading uncertainty times
+        range, and the position uncertainty (largest axis), against the map cell.
+        """
+        lid = int(self._comp_lid[k])
+        n, nf = int(self._a1_n[k]), int(self._a1_fail[k])
+        typ = float(self._a1_dsum[k]) / max(n, 1)
+        rho = float(z[0])
+        parts = {"range noise": float(np.sqrt(R[0, 0])),
+                 "bearing noise x range": rho * float(np.sqrt(R[1, 1])),
+                 "heading uncertainty x range": rho * float(np.sqrt(max(P[2, 2], 0.0))),
+                 "position uncertainty": float(np.sqrt(max(np.linalg.eigvalsh(P[:2, :2])[-1],
+                                                           0.0)))}
+        main = max(parts, key=parts.get)
+        w = min(self.map_grid.cell_size)
+        need = a1_cell_size(max(rho, 1e-9), R, P, target=self.config.auto_diagonal)
+        detail = ", ".join(f"{k_} {v:.3g}" for k_, v in parts.items())
+        return (f"landmark {lid}: assumption A1 fails in {nf} of its {n} observations so far "
+                f"(typical smallest diagonal of A {typ:.3g}, needs > 0.5); at range {rho:.3g} "
+                f"the projected point's error sd ({detail}; largest: {main}) is too large for "
+                f"map cells of {w:.3g}: the diagonal reaches {self.config.auto_diagonal} at "
+                f"this range with cells of {need:.3g} (map_cell='auto' chooses the cell from "
+                f"the sensor model)")
+
+    def a1_summary(self) -> dict[str, float]:
+        """A1 counters over every observation so far (keys as in the mappers' ``stats()``)."""
+        m = self.n_components
+        n = int(self._a1_n[:m].sum())
+        return {"a1_violated_frac": float(self._a1_fail[:m].sum()) / n if n else 0.0,
+                "a1_min_diagonal_mean": float(self._a1_dsum[:m].sum()) / n if n else 0.0,
+                "a1_failing_landmarks": float(np.count_nonzero(
+                    (self._a1_n[:m] >= self.config.a1_warn_after)
+                    & (2 * self._a1_fail[:m] > self._a1_n[:m]))),
+                "map_cell": float(min(self.map_grid.cell_size))}
+
     def _grow(self, need: int) -> None:
         cap = len(self._ncand)
         if need <= cap:
             return
         new = max(need, 2 * cap, 16)
-        for name, fill in (("_cand", -1), ("_ncand", 0), ("_comp_lid", -1)):
+        for name, fill in (("_cand", -1), ("_ncand", 0), ("_comp_lid", -1), ("_a1_n", 0),
+                           ("_a1_fail", 0), ("_a1_dsum", 0.0), ("_a1_flag", False)):
             old = getattr(self, name)
             arr = np.full((new,) + old.shape[1:], fill, dtype=old.dtype)
             arr[:cap] = old

@@ -151,7 +151,18 @@ class HybridMapper(Mapper):
         return self.front.map_grid
 
     def stats(self) -> dict[str, float]:
-        """Gate and update counters, and the observability diagnostic."""
+        """Gate and update counters, A1 and domain diagnostics, the observability diagnostic.
+
+        Keys (all floats): ``components``; ``updates_accepted``, ``updates_rejected_gate``,
+        ``updates_degenerate`` (estimator counts); ``gate_rejected_frac`` (rejected over
+        accepted + rejected); ``a1_violated_frac`` (fraction of observations whose
+        ``A^(k)`` has a diagonal entry <= 0.5), ``a1_min_diagonal_mean`` (mean of each
+        observation's smallest diagonal entry), ``a1_failing_landmarks`` (landmarks
+        reported by :class:`hybrid.frontend.ReliableSensorWarning`), ``map_cell`` (map
+        cell side); ``first_sightings_outside_domain``, ``steps_pose_outside_domain``,
+        ``belief_outside_mass_last`` / ``_max``; ``anchor_measurements``;
+        ``observability_*`` (:meth:`hybrid.localization.AnchorEKF.diagnostics`).
+        """
         f = self.front
         c = self.estimator.counters() if f.n_components else None
         out = {
@@ -165,6 +176,9 @@ class HybridMapper(Mapper):
             "belief_outside_mass_max": float(f.max_outside_mass),
             "steps_pose_outside_domain": float(f.n_steps_pose_outside),
         }
+        tried = out["updates_accepted"] + out["updates_rejected_gate"]
+        out["gate_rejected_frac"] = out["updates_rejected_gate"] / tried if tried else 0.0
+        out.update(f.a1_summary())
         out.update({f"observability_{k}": v
                     for k, v in f.ekf.diagnostics(max(self._last_step, 0)).items()})
         return out

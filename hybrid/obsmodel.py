@@ -124,6 +124,7 @@ __all__ = [
     "observed_symbols",
     "observation_models_fast",
     "observation_models_faithful",
+    "a1_cell_size",
 ]
 
 Array = NDArray[np.float64]
@@ -782,3 +783,69 @@ def _check_options(geometry: str, heading_kernels, quad_nodes: int) -> None:
                          f"got {heading_kernels!r}")
     if int(quad_nodes) != quad_nodes or quad_nodes < 2:
         raise ValueError(f"quad_nodes must be an integer >= 2, got {quad_nodes}")
+
+
+# ----------------------------------------------------------------------------- A1 and cell size
+def a1_cell_size(range_: float, z_cov: ArrayLike, pose_cov: ArrayLike | None = None, *,
+                 target: float = 0.6, rtol: float = 1e-6) -> float:
+    """Smallest square map cell for which assumption A1 holds at a given range.
+
+    A1 (the reliable-sensor gate, design 2.7) needs every diagonal entry
+    ``A[j, j] = P(qhat = j | q = j)`` of eq. 8's model above 0.5. For a landmark
+    uniform in a cell of side ``w`` at distance ``range_`` from the pose estimate,
+    ``A[j, j]`` grows monotonically with ``w`` (the error ``e = p - l`` is fixed while
+    the cell grows); this returns the ``w`` at which the smaller of the two values
+    for the landmark along a cell axis (bearing 0) and along a diagonal (bearing
+    pi/4) equals ``target``, computed with :func:`observation_models_fast` (the
+    same model the gate inspects), by bisection in ``log w`` to relative ``rtol``.
+
+    Parameters
+    ----------
+    range_ : float
+        Typical range (world units), ``> 0``.
+    z_cov : array_like, shape (2, 2)
+        Range-bearing noise covariance (m^2, rad^2).
+    pose_cov : array_like, shape (3, 3), optional
+        Pose covariance of the estimate (default: exact pose).
+    target : float
+        Diagonal to reach, in ``(0.5, 1)`` (0.6: A1 with a 0.1 margin).
+    rtol : float
+        Relative tolerance of the returned size.
+
+    Returns
+    -------
+    float
+        Cell side ``w`` (world units).
+    """
+    if not range_ > 0 or not np.isfinite(range_):
+        raise ValueError(f"range_ must be positive and finite, got {range_}")
+    if not 0.5 < target < 1.0:
+        raise ValueError(f"target must be in (0.5, 1), got {target}")
+    zc = np.asarray(z_cov, dtype=float).reshape(2, 2)
+    P = np.zeros((3, 3)) if pose_cov is None else np.asarray(pose_cov, dtype=float)
+    ang = np.array([0.0, 0.25 * np.pi])
+
+    def diag(w: float) -> float:
+        out = 1.0
+        for a in ang:  # two one-cell problems (a Python loop of length 2, not a hot path)
+            c = range_ * np.array([np.cos(a), np.sin(a)])
+            g = Grid(c[0] - 0.5 * w, c[1] - 0.5 * w, c[0] + 0.5 * w, c[1] + 0.5 * w, 1, 1)
+            m = observation_models_fast(g, np.zeros(3), P, np.zeros((1, 1), dtype=np.int64),
+                                        zc[None])
+            out = min(out, float(m.A[0, 0, 0]))
+        return out
+
+    # scale of the projected-point error: bracket around it
+    s = float(np.sqrt(zc[0, 0] + range_ ** 2 * (zc[1, 1] + P[2, 2]) + P[0, 0] + P[1, 1]))
+    lo, hi = 0.05 * s, 4.0 * s
+    while diag(hi) < target:
+        lo, hi = hi, 2.0 * hi
+    while diag(lo) >= target:
+        lo, hi = 0.5 * lo, lo
+    while hi / lo - 1.0 > rtol:
+        mid = np.sqrt(lo * hi)
+        if diag(mid) >= target:
+            hi = mid
+        else:
+            lo = mid
+    return float(hi)
