@@ -301,8 +301,8 @@ class Reference:
 
 
 def _batch_init(rec: RunRecord) -> str:
-    init = dict(rec.spec.config).get("init")
-    return str(init) if init is not None else "dead_reckoning"
+    init = rec.config.get("init", dict(rec.spec.config).get("init"))
+    return str(init) if init is not None else "unknown initial values"
 
 
 def choose_references(records: Sequence[RunRecord]) -> dict[tuple[str, int], Reference]:

@@ -270,6 +270,9 @@ class RunRecord:
     status : {"ok", "failed", "skipped", "timeout"}
     environment : dict
         Host, process id, library versions.
+    config : dict
+        The configuration the method ran with (its defaults, the comparison defaults and
+        the spec's overrides applied; ``dataclasses.asdict`` of the mapper's config).
     dataset : DatasetSummary or None
     timings : Timings or None
     memory : Memory
@@ -287,6 +290,7 @@ class RunRecord:
     spec: RunSpec
     status: str = STATUS_OK
     environment: dict[str, Any] = field(default_factory=dict)
+    config: dict[str, Any] = field(default_factory=dict)
     dataset: DatasetSummary | None = None
     timings: Timings | None = None
     memory: Memory = field(default_factory=Memory)
@@ -384,6 +388,7 @@ def record_to_bytes(record: RunRecord) -> bytes:
     doc = {"schema_version": SCHEMA_VERSION, "run_id": record.run_id,
            "spec": record.spec.to_dict(), "status": record.status,
            "environment": _split(record.environment, "environment", arrays),
+           "config": _split(record.config, "config", arrays),
            "metrics": {k: _split(v, f"metrics/{k}", arrays) for k, v in record.metrics.items()}}
     for name in _NESTED:
         doc[name] = _split(getattr(record, name), name, arrays)
@@ -427,6 +432,7 @@ def record_from_bytes(data: bytes, *, where: str = "run record") -> RunRecord:
     kw["anchors"] = _join(doc.get("anchors"), arrays)
     return RunRecord(spec=RunSpec.from_dict(doc["spec"]), status=doc["status"],
                      environment=_join(doc.get("environment") or {}, arrays),
+                     config=_join(doc.get("config") or {}, arrays),
                      metrics={k: _join(v, arrays) for k, v in (doc.get("metrics") or {}).items()},
                      **kw)
 

@@ -396,8 +396,11 @@ def run_method(method: str, dataset: Dataset | DatasetSpec, *, seed: int = 0,
         status = STATUS_TIMEOUT
         reason = (f"timeout: stopped after step {d['done']} of {T} at "
                   f"{time.perf_counter() - t_wall:.3g} s (budget {budget_s:g} s)")
+    used = getattr(mapper, "config", None)
+    used_cfg = dataclasses.asdict(used) if dataclasses.is_dataclass(used) and \
+        not isinstance(used, type) else dict(cfg_items)
     rec = RunRecord(
-        spec=spec, status=status,
+        spec=spec, status=status, config=used_cfg,
         environment=env, dataset=summary,
         timings=Timings(step_ns=d["step_ns"], dataset_s=dataset_s, construct_s=d["construct_s"],
                         finish_s=d["finish_s"], query_s=d["query_s"],

@@ -692,3 +692,13 @@ def test_anchor_errors_for_every_method_that_estimates_anchors(method):
     known = dataclasses.replace(ds, anchor_positions=ds.true_landmarks[
         np.searchsorted(ds.landmark_ids, ds.anchor_ids)])
     assert "anchor_rmse" not in run_method(method, known).metrics
+
+
+def test_record_holds_the_configuration_the_method_ran_with():
+    """The comparison defaults are applied and recorded: batch starts from iSAM2."""
+    ds = tiny_dataset(np.random.default_rng(0), n_steps=8)
+    r = run_method("batch", ds)
+    assert r.config["init"] == "isam2" and r.config["max_iterations"] == 100
+    assert run_method("batch", ds, config={"init": "dead_reckoning"}).config["init"] == \
+        "dead_reckoning"
+    assert run_method("ekf_slam", ds).config["use_anchor_positions"] is True
