@@ -49,6 +49,7 @@ __all__ = ["register", "compare_specs", "paper_specs", "cmd_compare", "cmd_scale
            "cmd_paper", "cmd_main", "cmd_anchors", "parse_assignments", "print_summary",
            "exit_status",
            "validate_specs", "method_configs", "prepare_out", "SweepStopped", "EXIT_OK",
+           "run_options", "experiment_config", "run_experiment",
            "EXIT_RUNS_FAILED", "EXIT_USAGE", "EXIT_INTERRUPTED", "EXIT_CODES", "EXIT_EPILOG"]
 
 EXIT_OK = 0
@@ -604,7 +605,9 @@ def _stopped(exc: BaseException, specs: Sequence[RunSpec], out: Path,
 
 def _sweep(specs: Sequence[RunSpec], out: Path, args: argparse.Namespace,
            config: Mapping[str, Any], title: str, resume_cmd: str, *, paper: bool = False,
-           budget: float | None = None) -> list:
+           budget: float | None = None,
+           preamble: Callable[[list], Sequence[str]] | None = None,
+           figure_kinds: Sequence[str] | None = None) -> list:
     from compare.report import FIGURE_KINDS, paper_sections, write_report
 
     interrupted = getattr(harness, "SweepInterrupted", KeyboardInterrupt)
@@ -614,11 +617,14 @@ def _sweep(specs: Sequence[RunSpec], out: Path, args: argparse.Namespace,
                             quiet=args.quiet, budget=budget, sweep_config=config)
     except (interrupted, KeyboardInterrupt) as exc:
         raise _stopped(exc, specs, out, config, title, resume_cmd) from None
+    if paper:
+        preamble = lambda rs: paper_sections(out, rs)  # noqa: E731
+        # the paper's figures already show the map and the convergence curves
+        figure_kinds = ("error_vs_time", "step_times")
     write_report(out, results, config, title=title,
                  figures=not getattr(args, "no_figures", False),
-                 preamble=paper_sections(out, results) if paper else None,
-                 # the paper's figures already show the map and the convergence curves
-                 figure_kinds=("error_vs_time", "step_times") if paper else FIGURE_KINDS)
+                 preamble=None if preamble is None else (lambda: preamble(results)),
+                 figure_kinds=FIGURE_KINDS if figure_kinds is None else figure_kinds)
     print_summary(results, out)
     return results
 
@@ -633,6 +639,32 @@ def _run(specs: list[RunSpec], args: argparse.Namespace, command: str, config: d
     results = _sweep(specs, out, args, config, title, _command_line(args, out=out, resume=True),
                      **kw)
     return exit_status(results)
+
+
+def run_options(p: argparse.ArgumentParser, *, jobs: int, command: str,
+                figures: bool = True) -> None:
+    """Add the options every sweep command shares (``--jobs``, ``--scheduler``, ``--out``,
+    ``--resume``, ``--retry-failed``, ``--force``, ``--quiet``, ``--no-figures``)."""
+    _run_options(p, jobs=jobs, command=command, figures=figures)
+
+
+def experiment_config(args: argparse.Namespace, command: str, identity: Sequence[str],
+                      **resolved: Any) -> dict[str, Any]:
+    """What ``results.json`` records for an experiment command: ``identity`` names the
+    arguments that define its runs (``--resume`` refuses when one of them differs)."""
+    IDENTITY.setdefault(command, tuple(identity))
+    return _config(args, command, **resolved)
+
+
+def run_experiment(specs: list[RunSpec], args: argparse.Namespace, command: str,
+                   config: dict, title: str, *, budget: float | None = None,
+                   preamble: Callable[[list], Sequence[str]] | None = None,
+                   figure_kinds: Sequence[str] | None = None) -> int:
+    """Validate, run and report an experiment's sweep the way every command does (exit
+    status, ``--out`` rules, ``--resume``, Ctrl-C); ``preamble(results)`` gives the
+    experiment's own report sections (Markdown lines, figures written by it)."""
+    return _run(specs, args, command, config, title, budget=budget, preamble=preamble,
+                figure_kinds=figure_kinds)
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
