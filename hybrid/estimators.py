@@ -377,7 +377,8 @@ class DiscreteComponentEstimator:
 
     # ------------------------------------------------------------------ update
     def update(self, indices: ArrayLike, models: ArrayLike, symbols: ArrayLike, *,
-               step: int | None = None) -> NDArray[np.int8]:
+               step: int | None = None, gate_margin: ArrayLike | None = None
+               ) -> NDArray[np.int8]:
         """Apply one step's observations (eqs. 11-12 for E1, eq. 13 / its SA form for E2).
 
         Parameters
@@ -390,6 +391,10 @@ class DiscreteComponentEstimator:
             Observed symbols ``qhat`` (eq. 9).
         step : int, optional
             Step number, used in error messages only.
+        gate_margin : array_like, shape (n,), optional
+            Extra per-observation margin of the gate (a stated bound on the model's own
+            error, :func:`hybrid.obsmodel.near_field_excess`): accept only if every
+            valid diagonal entry exceeds ``0.5 + gate_epsilon + gate_margin``.
 
         Returns
         -------
@@ -437,7 +442,14 @@ class DiscreteComponentEstimator:
         valid = finite & nonneg & cols & sym_ok
         diag = A[:, np.arange(d), np.arange(d)]  # (n, D); S_max >= D_max
         if cfg.gate:
-            gate_ok = np.all((diag > 0.5 + cfg.gate_epsilon) | ~smask, axis=1)
+            thr = 0.5 + cfg.gate_epsilon
+            if gate_margin is not None:
+                gm = np.asarray(gate_margin, dtype=float)
+                if gm.shape != (n,) or not np.all(np.isfinite(gm)) or np.any(gm < 0):
+                    raise DataError(f"gate_margin must be finite, non-negative, shape {(n,)}",
+                                    step=step)
+                thr = thr + gm[:, None]
+            gate_ok = np.all((diag > thr) | ~smask, axis=1)
         else:
             gate_ok = np.ones(n, dtype=bool)
         accept = valid & gate_ok

@@ -25,12 +25,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hybrid.belief import gaussian_rect_prob, pose_belief
-from hybrid.cells import candidate_blocks
+from hybrid.cells import candidate_blocks, cell_coords
 from hybrid.data import DatasetInfo, Grid, SensorKind, Step
 from hybrid.errors import DataError
 from hybrid.localization import AnchorEKF, LocalizationConfig
 from hybrid.obsmodel import (
     a1_cell_size,
+    near_field_excess,
     observation_models_faithful,
     observation_models_fast,
     observed_symbols,
@@ -151,6 +152,11 @@ class DiscretisationConfig:
     auto_diagonal : float
         Diagonal ``map_cell="auto"`` aims for, in (0.5, 1); 0.6 leaves a 0.1 margin
         over A1's 0.5 for the pose uncertainty the run adds.
+    near_field_margin : bool
+        Add the stated near-field model error (:func:`hybrid.obsmodel.near_field_excess`
+        of the distance from the estimate to the block and the range noise in cells)
+        to the gate's threshold, so that a model accepted as satisfying A1 does so
+        for the true process too (default on).
     a1_warn_after : int
         A landmark whose models violate A1 (some diagonal entry <= 0.5) in more than
         half of at least this many observations is reported
@@ -169,6 +175,7 @@ class DiscretisationConfig:
     map_cell: float | str | None = None
     auto_range: float | None = None
     auto_diagonal: float = 0.6
+    near_field_margin: bool = True
     a1_warn_after: int = 10
 
     def __post_init__(self) -> None:
@@ -228,12 +235,17 @@ class StepObservations:
         "other"; zero padding beyond.
     symbols : ndarray of int64, shape (n,)
         Observed symbols in ``0..D_k``.
+    model_error : ndarray, shape (n,)
+        Stated bound on ``A``'s near-field excess error per observation
+        (:func:`hybrid.obsmodel.near_field_excess`; zeros when ``near_field_margin``
+        is off): the reliable-sensor gate's extra margin.
     """
 
     components: NDArray[np.intp]
     new: NDArray[np.intp]
     A: NDArray[np.float64]
     symbols: NDArray[np.int64]
+    model_error: NDArray[np.float64] | None = None
 
 
 class DiscreteFrontEnd:
@@ -403,10 +415,16 @@ class DiscreteFrontEnd:
             sym = observed_symbols(self.map_grid, mu, zs, cand)
             A, sym = _to_estimator_layout(models.A, sym, (cand >= 0).sum(axis=1))
             dmin = np.where(models.valid, models.diagonal(), np.inf).min(axis=1)   # (n,)
+            if self.config.near_field_margin:
+                err = near_field_excess(self._block_distance(mu, cand),
+                                        np.sqrt(Rs[:, 0, 0]) / min(self.map_grid.cell_size))
+            else:
+                err = np.zeros(len(sel))
         else:
             A = np.zeros((0, D + 1, D))
             sym = np.zeros(0, dtype=np.int64)
             dmin = np.zeros(0)
+            err = np.zeros(0)
         # commit (nothing above changed the front end's arrays)
         n_new = len(new_n)
         if n_new:
@@ -438,7 +456,24 @@ class DiscreteFrontEnd:
                                   f"steps_pose_outside_domain)", DomainWarning, stacklevel=4)
                     self._warned_pose_outside = True
         return StepObservations(components=comps.astype(np.intp),
-                                new=np.arange(m0, m0 + n_new, dtype=np.intp), A=A, symbols=sym)
+                                new=np.arange(m0, m0 + n_new, dtype=np.intp), A=A, symbols=sym,
+                                model_error=err)
+
+    def _block_distance(self, mu: NDArray[np.float64], cand: NDArray[np.int64]
+                        ) -> NDArray[np.float64]:
+        """Distance (map cells) from the estimate to each candidate block's rectangle, (n,)."""
+        g = self.map_grid
+        ix, iy = cell_coords(g, cand)
+        valid = cand >= 0
+        big = np.iinfo(np.int64).max
+        wx, wy = g.cell_size
+        x0 = g.x_min + wx * np.where(valid, ix, big).min(axis=1)
+        x1 = g.x_min + wx * (np.where(valid, ix, -1).max(axis=1) + 1)
+        y0 = g.y_min + wy * np.where(valid, iy, big).min(axis=1)
+        y1 = g.y_min + wy * (np.where(valid, iy, -1).max(axis=1) + 1)
+        dx = np.maximum(np.maximum(x0 - mu[0], mu[0] - x1), 0.0)
+        dy = np.maximum(np.maximum(y0 - mu[1], mu[1] - y1), 0.0)
+        return np.hypot(dx, dy) / min(wx, wy)
 
     # ------------------------------------------------------------------ A1 (design 2.7, 2.11)
     def _resolve_auto_grid(self, z: NDArray[np.float64], R: NDArray[np.float64],

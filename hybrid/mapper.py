@@ -123,7 +123,8 @@ class HybridMapper(Mapper):
             idx = self.estimator.add_components(n, n + 1)
             if not np.array_equal(idx, obs.new):
                 raise AssertionError("front-end and estimator component indices diverged")
-        self.estimator.update(obs.components, obs.A, obs.symbols, step=step.index)
+        self.estimator.update(obs.components, obs.A, obs.symbols, step=step.index,
+                              gate_margin=obs.model_error)
         self._last_step = step.index
 
     def pose(self) -> PoseEstimate:

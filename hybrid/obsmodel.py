@@ -68,8 +68,15 @@ pose-heading covariances, a 2x finer map grid, a clipped corner block): with
 cells (heading sd up to 0.2 rad, finer map grid) and 0.005-0.0075 in the
 near field, for the columns within about one cell of the vehicle (there the
 range-noise direction sweeps across the landmark's cell and the error is
-far from Gaussian). ``geometry="block"`` is within 0.03 only while ``sd(eps)`` times the
-block radius is small (heading sd ~0.01 rad); at heading sd 0.1-0.2 rad its
+far from Gaussian). That near-field figure holds for the small range noise of those
+tests (0.05 m on 0.5 m cells); it grows with the range noise in cells and shrinks
+with the distance from the estimate to the block: measured 0.024 with the paper's
+0.1 m and 0.10 with 0.3 m when the vehicle is inside the block (0.019 at 2.5 cells).
+The stated bound as a function of both is :func:`model_error_bound`
+(:func:`near_field_excess` on top of 0.008), tested against Monte Carlo, and the
+reliable-sensor gate adds the excess to its threshold so that an accepted model's
+true diagonal still exceeds 0.5. ``geometry="block"`` is within 0.03 only while
+``sd(eps)`` times the block radius is small (heading sd ~0.01 rad); at heading sd 0.1-0.2 rad its
 entries are off by up to 0.17.
 
 Two versions
@@ -125,6 +132,8 @@ __all__ = [
     "observation_models_fast",
     "observation_models_faithful",
     "a1_cell_size",
+    "model_error_bound",
+    "near_field_excess",
 ]
 
 Array = NDArray[np.float64]
@@ -849,3 +858,54 @@ def a1_cell_size(range_: float, z_cov: ArrayLike, pose_cov: ArrayLike | None = N
         else:
             lo = mid
     return float(hi)
+
+
+def model_error_bound(dist_cells: ArrayLike, range_sd_cells: ArrayLike) -> NDArray[np.float64]:
+    """Stated bound on ``|A - A_true|`` per entry, as a function of distance (both versions).
+
+    ``0.008 + near_field_excess(dist_cells, range_sd_cells)``: the far-field accuracy
+    of the module docstring (0.008, heading sd up to 0.2 rad) plus
+    :func:`near_field_excess`, the error of the Gaussian approximation when the
+    vehicle is inside or next to the candidate block.
+
+    Parameters
+    ----------
+    dist_cells : array_like
+        Distance from the pose estimate to the candidate block's rectangle, in map
+        cells (0 when the estimate is inside the block).
+    range_sd_cells : array_like
+        Range-noise standard deviation in map cells.
+
+    Returns
+    -------
+    ndarray
+        The bound, broadcast shape.
+    """
+    return 0.008 + near_field_excess(dist_cells, range_sd_cells)
+
+
+def near_field_excess(dist_cells: ArrayLike, range_sd_cells: ArrayLike) -> NDArray[np.float64]:
+    """Extra model error near the vehicle: ``0.2 s^1.2 / (1 + d)^1.5``.
+
+    ``d``: distance (cells) from the estimate to the candidate block, ``s``: range-noise
+    sd in cells. Why: near the vehicle the range noise acts along a direction that
+    sweeps across the landmark's cell (all directions when the vehicle is in it), so
+    the projected point's error is a ring-like, far from Gaussian distribution, which
+    both versions moment-match by one Gaussian per heading kernel.
+
+    Measured (largest entry error against a 2e5-draw Monte Carlo of the generative
+    process per column, standard error <= 0.0011; 3 x 3 and 5 x 5 blocks; heading sd
+    0.02 rad; ``tests/test_obsmodel.py::test_near_field_bound``)::
+
+        s \\ d      0 (inside)  0.4     1.4     2.4-2.5   3.5
+        0.1        0.008       0.006   0.003   0.003     0.002
+        0.2        0.024       0.015   0.008   0.005     0.003
+        0.6        0.104       0.042   0.023   0.019     0.010
+
+    (``s = 0.2`` is the paper's 0.1 m range noise on 0.5 m cells.) The bound holds
+    every row with a margin; the gate adds this excess to its threshold
+    (:class:`hybrid.frontend.DiscretisationConfig` ``near_field_margin``).
+    """
+    d = np.maximum(np.asarray(dist_cells, dtype=float), 0.0)
+    s = np.maximum(np.asarray(range_sd_cells, dtype=float), 0.0)
+    return 0.2 * s ** 1.2 / (1.0 + d) ** 1.5

@@ -540,3 +540,15 @@ def test_unconverged_e1_solve_is_flagged(monkeypatch):
 def test_e1_running_average_only_for_e1():
     with pytest.raises(ValueError, match="E1"):
         make(3, 3, 1, estimator="E2").running_average()
+
+
+def test_gate_margin_raises_the_threshold_per_observation():
+    """The front end's stated near-field model error is added to the gate's 0.5 + eps."""
+    from hybrid.estimators import DiscreteComponentEstimator, EstimatorConfig, UpdateStatus
+    est = DiscreteComponentEstimator(2, 2, EstimatorConfig())
+    est.add_components(np.array([2, 2]))
+    A = np.array([[[0.52, 0.48], [0.48, 0.52]]] * 2)
+    st = est.update(np.array([0, 1]), A, np.array([0, 1]), gate_margin=np.array([0.0, 0.03]))
+    assert st.tolist() == [UpdateStatus.ACCEPTED, UpdateStatus.REJECTED_GATE]
+    with pytest.raises(DataError, match="gate_margin"):
+        est.update(np.array([0]), A[:1], np.array([0]), gate_margin=np.array([-0.1]))

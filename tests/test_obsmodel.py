@@ -307,3 +307,63 @@ def test_property_models_are_column_stochastic(x, y, phi, lx, ly, pos, corr, sph
     assert np.all(np.isfinite(A)) and np.all(A >= 0) and np.all(A <= 1)
     np.testing.assert_allclose(A.sum(axis=0)[mask[0]], 1.0, rtol=0, atol=1e-12)
     assert np.all(A[:, ~mask[0]] == 0)
+
+
+# ----------------------------------------------------------------------------- near field
+def _block_distance_cells(mg, mu, cand_row):
+    from hybrid.cells import cell_coords
+    ix, iy = cell_coords(mg, cand_row[cand_row >= 0])
+    w = mg.cell_size[0]
+    x0, x1 = mg.x_min + ix.min() * w, mg.x_min + (ix.max() + 1) * w
+    y0, y1 = mg.y_min + iy.min() * w, mg.y_min + (iy.max() + 1) * w
+    dx = max(x0 - mu[0], 0.0, mu[0] - x1)
+    dy = max(y0 - mu[1], 0.0, mu[1] - y1)
+    return float(np.hypot(dx, dy) / w)
+
+
+R_PAPER = np.diag([0.1 ** 2, np.deg2rad(1.0) ** 2])
+R_3X = np.diag([0.3 ** 2, np.deg2rad(3.0) ** 2])
+NEAR_CASES = {
+    "paper_inside_block": dict(r_cells=0.0, R=R_PAPER, w=1),
+    "paper_next_to_block": dict(r_cells=2.0, R=R_PAPER, w=1),
+    "3x_inside_block": dict(r_cells=0.7, R=R_3X, w=1),
+    "3x_next_to_block": dict(r_cells=2.5, R=R_3X, w=1),
+    "3x_1.4_cells_5x5": dict(r_cells=4.0, R=R_3X, w=2),
+    "3x_3.5_cells": dict(r_cells=6.0, R=R_3X, w=1),
+}
+
+
+@pytest.mark.parametrize("version", ["fast", "faithful"])
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n.startswith("3x")
+                                  and n != "3x_inside_block" else n for n in NEAR_CASES])
+def test_near_field_bound(name, version):
+    """Issue 6/9 section 6: the stated bound as a function of distance, against Monte Carlo.
+
+    The largest entry error beyond 5 binomial standard errors (2e5 draws per column)
+    stays below ``model_error_bound(d, s)`` (d: cells from the estimate to the block,
+    s: range sd in cells). Inside the block with 3x the paper's noise the raw error
+    exceeds 0.05: the far-field figure 0.008 does not hold there.
+    """
+    from hybrid.obsmodel import model_error_bound
+    kw = NEAR_CASES[name]
+    mg, mu, P, cand, R = make_case(sig_phi=0.02, pos_std=0.05, **kw)
+    n = 200_000
+    A = model(version, "column", mg, mu, P, cand, R).A[0]
+    A_mc = mc_observation_model(mg, mu, P, cand[0], R[0], n,
+                                np.random.default_rng(zlib.crc32(name.encode())))
+    excess, raw = excess_error(A, A_mc, n)
+    d = _block_distance_cells(mg, mu, cand[0])
+    s = float(np.sqrt(R[0, 0, 0])) / mg.cell_size[0]
+    bound = float(model_error_bound(d, s))
+    assert excess <= bound, (excess, raw, d, s, bound)
+    if name == "3x_inside_block":
+        assert raw > 0.05
+
+
+def test_near_field_excess_shape():
+    from hybrid.obsmodel import model_error_bound, near_field_excess
+    d = np.array([0.0, 1.0, 4.0, 100.0])
+    e = near_field_excess(d, 0.2)
+    assert np.all(np.diff(e) < 0) and e[-1] < 1e-4
+    assert np.all(near_field_excess(1.0, np.array([0.1, 0.2, 0.6])) > 0)
+    np.testing.assert_allclose(model_error_bound(d, 0.2) - e, 0.008)
