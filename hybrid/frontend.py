@@ -116,7 +116,9 @@ class DiscretisationConfig:
     model : {"fast", "faithful"}
         ``"faithful"``: eq. 8 summed over the pose cells of the belief.
         ``"fast"`` (default): the pose belief folded into one Gaussian (no sum
-        over cells). Both agree with Monte Carlo to 0.008 per entry; on the paper
+        over cells). Both agree with Monte Carlo to 0.008 per entry in the far field and
+        to :func:`hybrid.obsmodel.model_error_bound` near the vehicle (up to 0.10 inside
+        the block with range noise 0.6 cell); on the paper
         scenario their final cell distributions differ by at most 0.026 (K = 1)
         and 0 (K = 3), and fast is 1.8x (K = 3) to 10x (K = 1) cheaper per step
         (tests/benchmarks/test_bench_hybrid.py).
@@ -125,7 +127,7 @@ class DiscretisationConfig:
         ``"auto"`` picks enough for the current range and heading uncertainty.
     geometry : {"column", "block"}
         ``"column"``: each candidate column with its own geometry (validated
-        against Monte Carlo to 0.008 per entry up to heading sd 0.2 rad).
+        against Monte Carlo to 0.008 per entry up to heading sd 0.2 rad, far field).
         ``"block"``: one geometry per landmark, Toeplitz structure, ~10x cheaper,
         accurate only for small heading uncertainty (error up to 0.03 at heading
         sd 0.01-0.05 rad); meant for very large scaling runs.
