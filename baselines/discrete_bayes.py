@@ -102,6 +102,11 @@ class DiscreteBayesMapper(Mapper):
         """The map grid of the cell distributions."""
         return self.front.map_grid
 
+    def anchors(self) -> LandmarkEstimates:
+        """The anchors from the shared front end's EKF (zero covariance when known)."""
+        ids, pos, cov = self.front.ekf.anchor_estimates()
+        return LandmarkEstimates(ids, pos, cov)
+
     def stats(self) -> dict[str, float]:
         """Update counters and the shared front end's A1 and domain diagnostics.
 

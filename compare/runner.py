@@ -181,22 +181,15 @@ def _summary(ds: Dataset, spec_ds: DatasetSpec) -> DatasetSummary:
 
 
 def _anchor_estimates(mapper: Any, final: Any) -> Any:
-    """``mapper.anchors()`` as :class:`~hybrid.contract.LandmarkEstimates` (an ``(ids, mean,
-    cov)`` tuple is accepted from mappers that return one); the contract's default is
-    taken from ``final`` rather than by a second ``landmarks()`` query."""
+    """``mapper.anchors()``; the contract's default is taken from ``final`` rather than by a
+    second ``landmarks()`` query."""
     from hybrid.contract import LandmarkEstimates, Mapper
 
     if type(mapper).anchors is Mapper.anchors:
         sel = np.isin(final.ids, np.asarray(mapper.info.anchor_ids, dtype=np.int64))
         return LandmarkEstimates(final.ids[sel], final.mean[sel],
                                  None if final.cov is None else final.cov[sel])
-    est = mapper.anchors()
-    if isinstance(est, tuple):
-        ids, mean, cov = est
-        est = LandmarkEstimates(np.asarray(ids, dtype=np.int64),
-                                np.asarray(mean, dtype=float).reshape(-1, 2),
-                                None if cov is None else np.asarray(cov, float).reshape(-1, 2, 2))
-    return est
+    return mapper.anchors()
 
 
 def _drive(cls, cfg, ds: Dataset, seed: int, tracker: E.CheckpointTracker | None, every: int,

@@ -142,9 +142,11 @@ class HybridMapper(Mapper):
         return cell_distribution_estimates(f.component_ids, P, f.candidates, f.n_states,
                                            f.map_grid)
 
-    def anchors(self) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
-        """Anchor ids, positions (n, 2) and covariances (n, 2, 2) from the EKF."""
-        return self.front.ekf.anchor_estimates()
+    def anchors(self) -> LandmarkEstimates:
+        """The anchors from the EKF: ids (n,), positions (n, 2) and covariances (n, 2, 2)
+        (zero for anchors known a priori)."""
+        ids, pos, cov = self.front.ekf.anchor_estimates()
+        return LandmarkEstimates(ids, pos, cov)
 
     @property
     def map_grid(self) -> Grid:

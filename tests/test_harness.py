@@ -679,8 +679,8 @@ def test_mean_queries_agree_with_the_full_queries(method):
         m.finish()
 
 
-@pytest.mark.parametrize("method", ["hybrid", "ekf_slam", "isam2", "fastslam",
-                                    "dead_reckoning"])
+@pytest.mark.parametrize("method", ["hybrid", "discrete_bayes", "ekf_slam", "isam2",
+                                    "fastslam", "dead_reckoning"])
 def test_anchor_errors_for_every_method_that_estimates_anchors(method):
     """Anchors estimated jointly (no a-priori positions): every method reports them and the
     run gets an anchor RMSE; with a-priori anchors there is no anchor error to report."""
