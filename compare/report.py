@@ -62,6 +62,7 @@ TABLE = [
                                                           ".2f"),
     ("conv_p_step_median", "P-conv. step (median)", "conv_p"),
     ("gate_rejected_frac", "gate rejected (fraction)", ".2f"),
+    ("a1_violated_frac", "A1 violated (fraction of observations)", ".2f"),
     ("step_median_us", "step median (us)", ".4g"), ("step_p95_us", "step p95 (us)", ".4g"),
     ("step_total_s", "steps total (s)", ".3g"), ("finish_s", "finish (s)", ".3g"),
     ("harness_frac", "harness / method time", ".2f"),
@@ -74,6 +75,8 @@ REF_TABLE = [
     ("ref_ate_rmse_se2", "ATE vs reference, SE(2) (m)", ".3g"),
     ("ref_heading_rmse_se2", "heading vs reference (rad)", ".3g"),
     ("gate_rejected_frac", "gate rejected (fraction)", ".2f"),
+    ("a1_violated_frac", "A1 violated (fraction of observations)", ".2f"),
+    ("observability_inconsistent_updates", "inconsistent anchor updates", ".0f"),
     ("step_median_us", "step median (us)", ".4g"), ("step_p95_us", "step p95 (us)", ".4g"),
     ("step_total_s", "steps total (s)", ".3g"), ("finish_s", "finish (s)", ".3g"),
     ("harness_frac", "harness / method time", ".2f"),
@@ -142,10 +145,18 @@ def _strict_json(x: Any) -> Any:
     return x
 
 
+#: Mapper counters shown in the tables as metrics (the hybrid's reliable-sensor diagnosis).
+STAT_COLUMNS = ("a1_violated_frac", "observability_inconsistent_updates")
+
+
 def _add_gate_fraction(records: Sequence[RunRecord]) -> None:
-    """``gate_rejected_frac`` from the hybrid's counters, where it has them."""
+    """``gate_rejected_frac`` (and :data:`STAT_COLUMNS`) from the mappers' counters, where
+    they have them."""
     for r in records:
         st = r.stats
+        for k in STAT_COLUMNS:
+            if isinstance(st.get(k), int | float):
+                r.metrics[k] = float(st[k])
         if "gate_rejected_frac" in st:
             r.metrics["gate_rejected_frac"] = float(st["gate_rejected_frac"])
         elif "updates_rejected_gate" in st and "updates_accepted" in st:
