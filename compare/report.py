@@ -604,19 +604,26 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
                   f"{len(tum)} trajectories in TUM format (`timestamp x y z qx qy qz qw`, "
                   f"z = 0, rotation about z) under `trajectories/`; {truth_note}.", ""]
     mem = next((r.memory.method for r in _ok(results) if r.memory.method), None)
+    any_truth = any(r.dataset is not None and r.dataset.has_truth for r in _ok(results))
+    any_ref = any(r.dataset is not None and not r.dataset.has_truth for r in _ok(results))
+    against = " or ".join(w for w, on in (("its simulated position", any_truth),
+                                          ("the reference's estimate", any_ref)) if on) \
+        or "its reference position"
     lines += ["## Definitions", "",
               "- Landmark error (m): Euclidean distance of each mapped landmark's point "
               "estimate (posterior mean; probability-weighted mean of cell centres for "
-              "discrete methods) to its true position (or the reference's); anchors excluded; "
+              f"discrete methods) to {against}; anchors excluded; "
               "`mapped` is the fraction of landmarks with an estimate. `argmax RMSE` uses the "
               "most probable cell's centre.",
               "- ATE (m): RMSE of the position error over the final trajectory (smoothed for "
-              "smoothers, else the pose after each step), no alignment in simulation; heading "
+              "smoothers, else the pose after each step), no alignment in simulation, an SE(2) "
+              "alignment onto the reference trajectory on data without ground truth; heading "
               "RMSE (rad) of the wrapped heading error.",
-              "- Convergence step: first checkpoint after which the landmark's error stays "
-              "below the threshold (half the smaller side of a domain-grid cell); `converged` "
-              "is the fraction of seen landmarks that did; for discrete methods `P-conv. step` "
-              "is the first checkpoint after which P(true cell) stays above 0.5.",
+              *(["- Convergence step (simulation): first checkpoint after which the "
+                 "landmark's error stays below the threshold (half the smaller side of a "
+                 "domain-grid cell); `converged` is the fraction of seen landmarks that did; for "
+                 "discrete methods `P-conv. step` is the first checkpoint after which P(true "
+                 "cell) stays above 0.5."] if any_truth else []),
               "- Time (us, s): `time.perf_counter_ns` around each `step` call only, in a "
               "fresh worker process per run; the harness's own queries (pose mean after each "
               "step, pose covariance and landmark means at checkpoints, one final landmark "

@@ -702,3 +702,14 @@ def test_record_holds_the_configuration_the_method_ran_with():
     assert run_method("batch", ds, config={"init": "dead_reckoning"}).config["init"] == \
         "dead_reckoning"
     assert run_method("ekf_slam", ds).config["use_anchor_positions"] is True
+
+
+def test_nothing_is_called_truth_on_data_without_it(tmp_path):
+    ds = DatasetSpec.make(NO_TRUTH, seed=0, n_steps=15)
+    results = run_sweep([RunSpec("isam2", ds), RunSpec("batch", ds)], tmp_path, jobs=0,
+                        quiet=True)
+    text = write_report(tmp_path, results, figures=True).read_text()
+    body = text.replace("without ground truth", "").replace("No ground truth", "") \
+        .replace("no ground truth", "")
+    assert not re.search(r"\btruth\b|\btrue\b", body, flags=re.I), \
+        [ln for ln in body.splitlines() if re.search(r"truth|true", ln, flags=re.I)]
