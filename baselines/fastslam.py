@@ -342,7 +342,7 @@ class FastSLAM(Mapper):
     # ------------------------------------------------------------------ inspection
     def weights(self) -> Array:
         """Normalised particle weights, shape (N,)."""
-        w = np.exp(self._logw - logsumexp(self._logw))
+        w = np.exp(self._logw - self._logw.max())  # the max shift keeps exp in range
         return w / w.sum()
 
     def particle_poses(self) -> Array:

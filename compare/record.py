@@ -143,12 +143,13 @@ class Timings:
 
     @property
     def method_s(self) -> float:
-        """The method's own work: steps plus ``finish`` (s)."""
-        return self.step_total_s + self.finish_s
+        """The method's own work: construction, steps and ``finish`` (s)."""
+        return self.construct_s + self.step_total_s + self.finish_s
 
     @property
     def harness_s(self) -> float:
-        """Wall time that is neither the method's work nor the dataset build (s)."""
+        """Wall time that is neither the method's work nor the dataset build (s): the
+        harness's queries, bookkeeping and the evaluation."""
         return max(self.wall_s - self.dataset_s - self.method_s, 0.0)
 
 

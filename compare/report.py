@@ -580,8 +580,8 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
         lines += ["(`run wall` includes building the dataset, construction, `finish()`, the "
                   "harness's queries and the evaluation; for the batch smoother the "
                   "optimisation happens in `finish()`. `harness / method time` is the wall "
-                  "time spent outside the dataset build, the steps and `finish()`, relative "
-                  "to the steps plus `finish()`.)", ""]
+                  "time spent outside the dataset build and the method's own work "
+                  "(construction, steps, `finish()`), relative to that work.)", ""]
     if figures:
         for cap, path in _scaling_figures(out, results, colours):
             lines += [f"**{cap}**", "", f"![{cap}]({path})", ""]

@@ -314,6 +314,7 @@ def run_method(method: str, dataset: Dataset | DatasetSpec, *, seed: int = 0,
         into a failed record).
     """
     env = {"host": platform.node(), "pid": os.getpid(), **environment()}  # before the clock
+    cls = resolve_method(method)  # importing the method's code is not part of the run
     t_wall = time.perf_counter()
     deadline = None if budget_s is None else t_wall + float(budget_s)
     if isinstance(dataset, DatasetSpec):
@@ -333,7 +334,6 @@ def run_method(method: str, dataset: Dataset | DatasetSpec, *, seed: int = 0,
     spec = RunSpec(method=method, dataset=spec_ds, seed=seed, config=cfg_items, label=label,
                    record_every=record_every, error_threshold=error_threshold,
                    p_threshold=p_threshold)
-    cls = resolve_method(method)
     cfg = build_config(cls, config)
     summary = _summary(ds, spec_ds)
     T = ds.n_steps
