@@ -434,8 +434,21 @@ def _reference_lines(refs: Mapping[tuple[str, int], E.Reference]) -> list[str]:
     if not refs:
         return []
     lines = ["**Reference on data without ground truth.**", ""]
+    shared: dict[str, list[tuple[str, int]]] = {}
+    for key, ref in sorted(refs.items()):
+        if ref.record is not None:
+            shared.setdefault(ref.record.run_id, []).append(key)
+    done: set[str] = set()
     for (dkey, seed), ref in sorted(refs.items()):
         why = ref.reason[:1].upper() + ref.reason[1:]
+        rid = ref.record.run_id if ref.record is not None else None
+        if rid is not None and len(shared[rid]) > 1:
+            if rid in done:
+                continue
+            done.add(rid)
+            lines.append(f"- every dataset here ({len(shared[rid])} recipes): Reference: "
+                         f"{ref.reason}.")
+            continue
         lines.append(f"- {dkey} (dataset seed {seed}): "
                      + (f"Reference: {ref.reason}." if ref.usable else f"{why}; the "
                         f"'vs reference' columns are left empty."))
