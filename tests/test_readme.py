@@ -50,7 +50,8 @@ MAX_JOBS = 2
 #: sub-commands and what their tiny form adds
 SWEEPS = {"compare": ["--quiet", "--no-figures"], "scale": ["--quiet", "--no-figures"],
           "paper": ["--quiet"], "main": ["--quiet", "--quick"],
-          "anchors": ["--quiet", "--no-figures"]}
+          "anchors": ["--quiet", "--no-figures"],
+          "separation": ["--quiet", "--no-figures"]}
 PLACEHOLDER = re.compile(r"^(\.\.\.|DIR|FILE|PATH|NAME|METHOD|HOST(:\d+)?)$")
 
 
