@@ -415,17 +415,20 @@ class InformationPolicy(Policy):
     keeping anchors within sensor range.
 
     Goals are a lattice (pitch ``max_range / 2``) over the domain inset by
-    :func:`interior_margin`; only goals with at least ``min(2, K)`` a-priori anchors
-    within ``0.8 max_range`` are eligible (all goals if none is). Every ``replan_every``
-    steps, or when the goal is reached, the policy picks the goal maximising
+    :func:`interior_margin`; only goals with an a-priori anchor within ``0.9 max_range``
+    are eligible (all goals if none is), and a goal's score is weighted by
+    ``(1 + a) / (1 + min(2, K))`` with ``a`` the anchors within that distance (at most
+    2), so the vehicle keeps anchors in view and prefers places where two are. Every
+    ``replan_every`` steps, or when the goal is reached, the policy picks the goal
+    maximising
 
-        gain(goal) / (1 + distance(pose estimate, goal) / side)
+        anchor weight * gain(goal) / (1 + distance(pose estimate, goal) / side)
 
     where ``gain`` sums, with weight ``w(r)`` (1 within half the sensor range, falling
     linearly to 0 at ``0.9 max_range``), the uncertainty of every estimated component
     (:func:`component_uncertainty`) and the expected number of unseen components in
     unexplored map cells (cells never within ``0.8 max_range`` of an estimated pose;
-    density: components seen per explored area). Goals within the reach tolerance of
+    density: components seen per explored area). Goals within twice the reach tolerance of
     the current pose are skipped, so the vehicle moves on.
 
     Parameters
@@ -455,12 +458,15 @@ class InformationPolicy(Policy):
         xs = np.arange(g.x_min + m, g.x_max - m + 1e-9, pitch)
         ys = np.arange(g.y_min + m, g.y_max - m + 1e-9, pitch)
         goals = np.stack(np.meshgrid(xs, ys), axis=-1).reshape(-1, 2)
+        self.anchor_factor = np.ones(len(goals))
         if self.anchor_positions is not None and len(self.anchor_positions):
             need = min(2, len(self.anchor_positions))
             da = np.hypot(*(goals[:, None, :] - self.anchor_positions[None]).transpose(2, 0, 1))
-            ok = (da <= 0.8 * r).sum(axis=1) >= need
+            n_in = np.minimum((da <= 0.9 * r).sum(axis=1), need)
+            ok = n_in >= 1
             if ok.any():
-                goals = goals[ok]
+                goals, n_in = goals[ok], n_in[ok]
+            self.anchor_factor = (1.0 + n_in) / (1.0 + need)
         self.goals = goals
         self.cells_xy = g.centres()
         self.cell_area = float(np.prod(g.cell_size))
@@ -487,7 +493,7 @@ class InformationPolicy(Policy):
             d = np.hypot(*(self.goals[:, None, :] - c[None]).transpose(2, 0, 1))
             gain += rho * self.cell_area * self._weight(d).sum(axis=1)
         dist = np.hypot(*(self.goals - p).T)
-        score = gain / (1.0 + dist / self.side)
+        score = self.anchor_factor * gain / (1.0 + dist / self.side)
         tol = max(self.limits.min_turn_radius, 2.0 * self.limits.speed * self.limits.dt)
         score[dist <= 2.0 * tol] = -np.inf
         if not np.isfinite(score).any():
