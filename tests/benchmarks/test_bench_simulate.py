@@ -2,12 +2,12 @@
 
 Run the timing pass with
 ``pytest tests/benchmarks/test_bench_simulate.py --benchmark-enable -m benchmark``
-(add ``-m "benchmark"`` without ``not slow`` to include the domain-family run).
+(add ``-m "benchmark"`` without ``not slow`` to include the coverage-family run).
 
 * ``scaling_100k_density``: 100,000 landmarks in the reference 100 m x 100 m domain,
   one lawnmower pass (about 1,590 steps, 1.7 million measurements).
-* ``scaling_100k_domain``: 100,000 landmarks at the reference density (a 1 km x 1 km
-  domain), one lawnmower pass (about 166,000 steps, 1.9 million measurements).
+* ``scaling_100k_coverage``: 100,000 landmarks at 0.1 per m^2 (a 1 km x 1 km domain),
+  the coverage family's lawnmower driven 1.25 times, anchors on the lane lattice.
 * ``paper``: the paper's section 3 scenario (1,006 steps, 13 landmarks).
 """
 
@@ -29,18 +29,18 @@ def test_bench_scaling_100k_density(benchmark):
     ds = benchmark.pedantic(scaling_scenario, args=(cfg,),
                             kwargs={"rng": np.random.default_rng(2026)}, rounds=1,
                             iterations=1)
-    assert len(ds.landmark_ids) == 100_000
+    assert ds.meta["n_mapped"] == 100_000  # the anchors come on top
     assert ds.n_measurements > 1_000_000
 
 
 @pytest.mark.benchmark
 @pytest.mark.slow
-def test_bench_scaling_100k_domain(benchmark):
-    cfg = scaling_family("domain", 100_000)
+def test_bench_scaling_100k_coverage(benchmark):
+    cfg = scaling_family("coverage", 100_000)
     ds = benchmark.pedantic(scaling_scenario, args=(cfg,),
                             kwargs={"rng": np.random.default_rng(2026)}, rounds=1,
                             iterations=1)
-    assert len(ds.landmark_ids) == 100_000
+    assert ds.meta["n_mapped"] == 100_000
     assert cfg.side == 1000.0 and ds.n_steps > 100_000
 
 
