@@ -40,12 +40,13 @@ __all__ = [
     "CURVE_CAP", "TAIL_FRACTION", "CheckpointTracker", "checkpoint_interval",
     "evaluate", "Reference", "choose_references", "add_reference_metrics", "consistency",
     "summary_table", "scaling_fits", "per_size_table", "by_dataset_method", "dataset_group",
-    "pose_errors", "pose_nees", "REFERENCE_METHOD",
+    "pose_errors", "pose_nees", "REFERENCE_METHOD", "full_map_window",
 ]
 
 #: Per-landmark curves are kept for at most this many landmarks.
 CURVE_CAP = 400
-#: Per-step time "once the map is full": the median over this last fraction of the steps.
+#: Per-step time "once the map is full" when the map never stops growing: the median over
+#: this last fraction of the steps (see :func:`full_map_window`).
 TAIL_FRACTION = 0.25
 #: The method whose converged solution is the reference on data without ground truth.
 REFERENCE_METHOD = "batch"
@@ -164,6 +165,27 @@ class CheckpointTracker:
 
 
 # ============================================================================ one run
+def full_map_window(n_in_map: NDArray[np.int64] | None, n_steps: int) -> int:
+    """First step of the "map full" window: the steps after the last landmark entered the
+    map, if they are at least 5 % of the run (and 10 steps); else the last
+    :data:`TAIL_FRACTION` of the steps.
+
+    Parameters
+    ----------
+    n_in_map : ndarray of int64, shape (n_steps,), or None
+        Landmarks in the map after each step.
+    n_steps : int
+    """
+    fallback = n_steps - max(1, int(round(TAIL_FRACTION * n_steps))) if n_steps else 0
+    if n_in_map is None or not len(n_in_map):
+        return fallback
+    first_full = int(np.argmax(n_in_map == n_in_map[-1])) + 1  # steps after it see no new one
+    if n_steps - first_full >= max(10, 0.05 * n_steps):
+        return first_full
+    return fallback
+
+
+
 def _conv_metrics(out: dict[str, Any], prefix: str, conv: NDArray[np.int64],
                   resolution: int) -> None:
     done = conv[conv >= 0]
@@ -177,7 +199,8 @@ def evaluate(rec: RunRecord) -> dict[str, float]:
     """Scalar metrics of one run (NaN where not applicable).
 
     Keys: time (``step_*`` from :func:`compare.metrics.time_summary`, ``step_median_full_us``
-    over the last :data:`TAIL_FRACTION` of the steps, when the map is full; ``construct_s``,
+    over the steps once the map is full (:func:`full_map_window`, first step
+    ``full_from_step``); ``construct_s``,
     ``finish_s``, ``dataset_s``, ``query_s``, ``final_query_s``, ``method_s``, ``harness_s``,
     ``harness_frac`` = harness / method time, ``wall_s``); memory (``*_rss_mb``); sizes
     (``n_landmarks``, ``n_mapped_truth``, ``n_estimated``, ``n_measurements``,
@@ -193,9 +216,11 @@ def evaluate(rec: RunRecord) -> dict[str, float]:
     if t is not None:
         out.update(M.time_summary(t.step_ns))
         n = len(t.step_ns)
-        tail = np.asarray(t.step_ns[n - max(1, int(round(TAIL_FRACTION * n))):], float) \
-            if n else np.zeros(0)
+        start = full_map_window(rec.dataset.n_in_map[:n] if rec.dataset is not None and
+                                rec.dataset.n_in_map is not None else None, n)
+        tail = np.asarray(t.step_ns[start:], float)
         out["step_median_full_us"] = float(np.median(tail) / 1e3) if len(tail) else math.nan
+        out["full_from_step"] = float(start)
         out.update(construct_s=t.construct_s, finish_s=t.finish_s, dataset_s=t.dataset_s,
                    query_s=t.query_s, final_query_s=t.final_query_s, method_s=t.method_s,
                    harness_s=t.harness_s, wall_s=t.wall_s,

@@ -560,8 +560,9 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
     for fam, by_m in fits.items():
         lines += [f"## Scaling: family `{fam}`", "",
                   "Least-squares slopes in log-log over every seed's run: per-step time is the "
-                  f"median of the last {E.TAIL_FRACTION:.0%} of the run's step calls (the map "
-                  "full), against the size parameter M, the landmarks actually in the map at "
+                  "median over the steps after the last landmark entered the map (or the last "
+                  f"{E.TAIL_FRACTION:.0%} of the steps when that window is shorter than 5 % of "
+                  "the run), against the size parameter M, the landmarks actually in the map at "
                   "the end, and the landmarks seen per step.", ""]
         body = [[m, ", ".join(map(str, e["sizes"])) or "-", str(e["n_seeds"]),
                  _fmt(e["slope_step_median_full_us"], ".2f"),

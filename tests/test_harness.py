@@ -713,3 +713,13 @@ def test_nothing_is_called_truth_on_data_without_it(tmp_path):
         .replace("no ground truth", "")
     assert not re.search(r"\btruth\b|\btrue\b", body, flags=re.I), \
         [ln for ln in body.splitlines() if re.search(r"truth|true", ln, flags=re.I)]
+
+
+def test_full_map_window():
+    from compare.evaluate import full_map_window
+
+    grow = np.r_[np.arange(1, 81), np.full(20, 80)]  # full after step 80 of 100
+    assert full_map_window(grow, 100) == 80
+    assert full_map_window(np.arange(1, 101), 100) == 75  # never full: the last quarter
+    assert full_map_window(np.r_[np.arange(1, 98), [97] * 3], 100) == 75  # too short a window
+    assert full_map_window(None, 40) == 30
