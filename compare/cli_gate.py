@@ -24,11 +24,12 @@ from compare.cli_harness import (
 __all__ = ["register", "cmd_gate", "IDENTITY", "RUN_SECONDS"]
 
 #: arguments that define the runs (``--resume`` refuses when one of them differs)
-IDENTITY = ("variants", "anchors", "estimators", "eps", "no_gate_off", "seeds", "seed_base",
-            "steps", "record_every")
-#: wall time of one default run (503 steps, checkpoints every 5) on one busy core of the
-#: development machine, seconds: the basis of the estimate in ``--help``
-RUN_SECONDS = 3.5
+IDENTITY = ("variants", "anchors", "estimators", "eps", "no_gate_off", "full_grid", "seeds",
+            "seed_base", "steps", "record_every")
+#: wall time of one default run (400 steps, checkpoints every 5) on one core, seconds:
+#: measured 4-11 s (503 steps) with two sweep workers on a 2-core machine shared with
+#: other work (load 4), so about 3 s on a free core; the basis of ``--help``'s estimate
+RUN_SECONDS = 3.0
 
 
 def _eps(text: str) -> float:
@@ -43,9 +44,7 @@ def _eps(text: str) -> float:
 
 
 def _default_runs() -> int:
-    n_set = 1 + len(G.DEFAULT_EPS)
-    return (G.DEFAULT_SEEDS * len(G.VARIANTS) * len(G.DEFAULT_ANCHORS)
-            * len(G.GATE_ESTIMATORS) * n_set)
+    return len(G.gate_specs(range(G.DEFAULT_SEEDS)))
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -65,9 +64,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "0.9), the final P(true cell) and the fraction of updates rejected, "
                     "states whether 'converges without the gate, but slower' holds, and "
                     "draws Figs. 1(b)-(c)/2(b)-(c) with bands over seeds. The default grid "
-                    f"is {n} runs of {G.DEFAULT_STEPS} steps: about {minutes:.0f} minutes "
-                    f"with --jobs 2 on 2 cores (about {RUN_SECONDS:g} s per run measured on a "
-                    f"busy machine).")
+                    f"is {n} runs of {G.DEFAULT_STEPS} steps (E1 at every gate setting, E2 "
+                    f"without the gate and at the smallest eps, E2_printed at the smallest "
+                    f"eps; --full-grid: every estimator at every setting): about "
+                    f"{minutes:.0f} minutes with --jobs 2 on 2 free cores (about "
+                    f"{RUN_SECONDS:g} s per run), twice that on a machine busy with other "
+                    f"work.")
     p.add_argument("--variants", nargs="+", choices=tuple(G.VARIANTS),
                    default=list(G.VARIANTS), metavar="VARIANT",
                    help=f"{' | '.join(G.VARIANTS)} (default: both)")
@@ -82,12 +84,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         f"{' '.join(f'{e:g}' for e in G.DEFAULT_EPS)})")
     p.add_argument("--no-gate-off", action="store_true",
                    help="skip the runs without the gate (then no verdict)")
+    p.add_argument("--full-grid", action="store_true",
+                   help="every estimator at every gate setting (default: E1 at every "
+                        "setting, E2 off and at the smallest eps, E2_printed at the smallest "
+                        "eps)")
     p.add_argument("--seeds", type=positive_int, default=G.DEFAULT_SEEDS,
                    help=f"Monte Carlo runs per setting (default {G.DEFAULT_SEEDS})")
     p.add_argument("--seed-base", type=non_negative_int, default=0,
                    help="first seed (default 0)")
     p.add_argument("--steps", type=positive_int, default=G.DEFAULT_STEPS,
-                   help=f"steps per run (default {G.DEFAULT_STEPS}, two laps; the scenario's "
+                   help=f"steps per run (default {G.DEFAULT_STEPS}, 1.6 laps; the scenario's "
                         f"4 laps are 1006)")
     p.add_argument("--record-every", type=positive_int, default=G.DEFAULT_RECORD_EVERY,
                    help=f"checkpoint interval in steps: the resolution of the convergence "
@@ -107,7 +113,8 @@ def cmd_gate(args: argparse.Namespace) -> int:
     seeds = list(range(args.seed_base, args.seed_base + args.seeds))
     specs = G.gate_specs(seeds, variants=args.variants, anchors=args.anchors,
                          estimators=args.estimators, eps=args.eps,
-                         gate_off=not args.no_gate_off, steps=args.steps,
+                         gate_off=not args.no_gate_off, full_grid=args.full_grid,
+                         steps=args.steps,
                          record_every=args.record_every)
     config = experiment_config(args, "gate", IDENTITY,
                                variant_params={v: G.VARIANTS[v] for v in args.variants})

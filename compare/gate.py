@@ -74,9 +74,9 @@ DEFAULT_EPS: tuple[float, ...] = (0.0, 0.1)
 DEFAULT_ANCHORS: tuple[int, ...] = (1, 3)
 #: seeds of the default grid (Monte Carlo runs per setting)
 DEFAULT_SEEDS = 20
-#: steps per run of the default grid: two laps of the circle (every landmark is first
+#: steps per run of the default grid: 1.6 laps of the circle (every landmark is first
 #: seen within the first lap; the scenario's full length is 4 laps = 1006 steps)
-DEFAULT_STEPS = 503
+DEFAULT_STEPS = 400
 #: checkpoint interval (steps) of the default grid: convergence steps are exact to it
 DEFAULT_RECORD_EVERY = 5
 #: the two P(true cell) thresholds of the convergence-step distributions
@@ -103,11 +103,21 @@ def _check_eps(eps: Sequence[float]) -> tuple[float, ...]:
     return tuple(out)
 
 
+def _settings_of(est: str, lead: str | None, settings: Sequence[float | None],
+                 gated: Sequence[float], full_grid: bool) -> list[float | None]:
+    if full_grid or est == lead:
+        return list(settings)
+    low = [min(gated)] if gated else []
+    if est == "E2_printed":
+        return low or list(settings)
+    return [e for e in settings if e is None] + low
+
+
 def gate_specs(seeds: Sequence[int], *, variants: Sequence[str] = ("paper", "slow"),
                anchors: Sequence[int] = DEFAULT_ANCHORS,
                estimators: Sequence[str] = GATE_ESTIMATORS,
                eps: Sequence[float] = DEFAULT_EPS, gate_off: bool = True,
-               steps: int | None = DEFAULT_STEPS,
+               full_grid: bool = False, steps: int | None = DEFAULT_STEPS,
                record_every: int = DEFAULT_RECORD_EVERY) -> list[RunSpec]:
     """Run specs of ``splam gate``: the hybrid mapper on the paper scenario and its slow
     variant for every K, estimator and gate setting, one run per seed.
@@ -126,6 +136,12 @@ def gate_specs(seeds: Sequence[int], *, variants: Sequence[str] = ("paper", "slo
         Gate margins in [0, 0.5): one gated setting per value.
     gate_off : bool
         Also run without the gate.
+    full_grid : bool
+        Every estimator at every gate setting. False (default, the affordable grid):
+        E1 (the paper's estimator; else the first of ``estimators``) at every setting,
+        the other estimators without the gate and at the smallest ``eps`` only, and
+        ``E2_printed`` (whose bias does not depend on the gate) at the smallest ``eps``
+        only.
     steps : int or None
         Steps per run (None: the scenario's 4 laps).
     record_every : int
@@ -156,6 +172,8 @@ def gate_specs(seeds: Sequence[int], *, variants: Sequence[str] = ("paper", "slo
     settings: list[float | None] = ([None] if gate_off else []) + list(_check_eps(eps))
     if not settings:
         raise ValueError("no gate setting: give eps values or keep the run without the gate")
+    gated = [e for e in settings if e is not None]
+    lead = "E1" if "E1" in estimators else (estimators[0] if estimators else None)
     out = []
     for seed in seeds:
         for v in variants:
@@ -165,7 +183,7 @@ def gate_specs(seeds: Sequence[int], *, variants: Sequence[str] = ("paper", "slo
                     p["n_steps"] = int(steps)
                 ds = DatasetSpec.make("paper", seed=int(seed), **p)
                 for est in estimators:
-                    for e in settings:
+                    for e in _settings_of(est, lead, settings, gated, full_grid):
                         cfg: dict[str, Any] = {"estimator": est, "gate": e is not None}
                         if e is not None:
                             cfg["gate_epsilon"] = e
