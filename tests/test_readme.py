@@ -51,7 +51,8 @@ MAX_JOBS = 2
 SWEEPS = {"compare": ["--quiet", "--no-figures"], "scale": ["--quiet", "--no-figures"],
           "paper": ["--quiet"], "main": ["--quiet", "--quick"],
           "anchors": ["--quiet", "--no-figures"],
-          "separation": ["--quiet", "--no-figures"]}
+          "separation": ["--quiet", "--no-figures"],
+          "gate": ["--quiet", "--no-figures"]}
 PLACEHOLDER = re.compile(r"^(\.\.\.|DIR|FILE|PATH|NAME|METHOD|HOST(:\d+)?)$")
 
 
