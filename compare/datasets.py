@@ -565,7 +565,8 @@ def choose_anchors(landmark_ids: ArrayLike, positions: ArrayLike,
 def victoria_park(path: str | Path | None = None, *, n_anchors: int | None = None,
                   anchor_separation: float = 60.0, cell_size: float = 5.0,
                   padding: float = 20.0, anchor_ids: ArrayLike | None = None,
-                  anchor_positions: ArrayLike | None = None) -> Dataset:
+                  anchor_positions: ArrayLike | None = None,
+                  domain: str = "rotation") -> Dataset:
     """Victoria Park as a range-bearing :class:`Dataset` in odometry-chain order.
 
     The text file (default: the one in the gtsam wheel) is first scanned line by line (see
@@ -596,8 +597,13 @@ def victoria_park(path: str | Path | None = None, *, n_anchors: int | None = Non
     dataset's ``anchor_positions`` holds them). The hybrid mapper needs K >= 3 spread-out
     anchors (design section 2.10).
 
-    Domain. Square ``cell_size`` cells over the bounding box of the dead-reckoned path and of
-    every sighting projected from its dead-reckoned pose, padded by ``padding`` metres.
+    Domain. Square ``cell_size`` cells, padded by ``padding`` metres, over (``"rotation"``,
+    the default) the square about the start that holds the dead-reckoned path and every
+    sighting projected from it under any rotation about the start, i.e. of half-side their
+    largest distance from the start: the odometry's drift is mostly a rotation (the
+    estimated trajectory reaches y = 226 m where the dead-reckoned one stays below 100 m,
+    outside its bounding box), or (``"box"``) their bounding box. A-priori anchor positions
+    are always inside.
 
     Parameters
     ----------
@@ -615,6 +621,8 @@ def victoria_park(path: str | Path | None = None, *, n_anchors: int | None = Non
         ``anchor_ids``, rows aligned with ``anchor_ids`` as given; requires ``anchor_ids``.
     cell_size, padding : float
         Grid cell side and margin in metres.
+    domain : {"rotation", "box"}
+        How the domain is sized (see Domain above).
 
     Returns
     -------
@@ -694,21 +702,29 @@ def victoria_park(path: str | Path | None = None, *, n_anchors: int | None = Non
                                 anchor_separation) if n_anchors else np.zeros(0, dtype=np.int64)
         known_xy = None
         rule = "most-sighted, greedy spread"
-    domain = bounding_grid(np.concatenate([dr[:, :2], proj]), cell_size=cell_size,
-                           padding=padding)
+    if domain not in ("rotation", "box"):
+        raise ValueError(f"domain must be 'rotation' or 'box', got {domain!r}")
+    pts = np.concatenate([dr[:, :2], proj])
+    if domain == "rotation":
+        r = float(np.hypot(*(pts - dr[0, :2]).T).max())
+        pts = dr[0, :2] + np.array([[-r, -r], [r, r]])
+    if known_xy is not None:
+        pts = np.concatenate([pts, known_xy])
+    grid = bounding_grid(pts, cell_size=cell_size, padding=padding)
     return Dataset(
         name="victoria", sensor=SensorKind.RANGE_BEARING,
         initial_pose=initial_pose, initial_cov=np.diag([1e-4, 1e-4, 1e-6]),
         odometry=odometry, odometry_cov=odometry_cov,
         meas_offsets=meas_offsets, meas_ids=meas_ids, meas_z=meas_z, meas_cov=meas_cov,
-        landmark_ids=landmark_ids, anchor_ids=anchors, domain=domain,
+        landmark_ids=landmark_ids, anchor_ids=anchors, domain=grid,
         max_range=float(meas_z[:, 0].max()) if meas_z.size else float("inf"),
         times=None, true_poses=None, true_landmarks=None, anchor_positions=known_xy,
         pose_ids=pose_ids,
         meta={"source": str(path), "anchor_rule": rule,
               "anchors": "known a priori" if known_xy is not None else "joint (estimated)",
               "anchor_separation_m": float(anchor_separation), "cell_size_m": float(cell_size),
-              "padding_m": float(padding), "first_pose_id": int(pose_ids[0])},
+              "padding_m": float(padding), "domain_rule": domain,
+              "first_pose_id": int(pose_ids[0])},
     )
 
 

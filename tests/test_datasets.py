@@ -659,3 +659,20 @@ class TestVictoriaGivenAnchors:
             ds = victoria_park(anchor_ids=a_ids, anchor_positions=a_xy)
             np.testing.assert_array_equal(ds.anchor_ids, a_ids)
             np.testing.assert_array_equal(ds.anchor_positions, a_xy)
+
+
+def test_victoria_domain_holds_any_rotation_of_the_dead_reckoned_path():
+    """The default domain is the square about the start that holds the dead-reckoned path
+    and the projected sightings under any rotation about the start (the odometry's drift is
+    mostly a rotation); the bounding box does not."""
+    from compare.datasets import victoria_park
+
+    ds = victoria_park()
+    box = victoria_park(domain="box")
+    g, b = ds.domain, box.domain
+    assert g.x_min <= b.x_min and g.y_min <= b.y_min and g.x_max >= b.x_max and \
+        g.y_max >= b.y_max
+    pts = np.array([[0.0, 226.0], [200.0, 240.0]])  # where the batch trajectory goes
+    assert np.all(g.contains(pts)) and not np.all(b.contains(pts))
+    with pytest.raises(ValueError, match="domain must be"):
+        victoria_park(domain="disc")
