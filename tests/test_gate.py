@@ -164,7 +164,7 @@ def test_command_tiny_writes_report_and_resumes(tmp_path, capsys):
     assert "E2 (corrected eq. 13) against" not in report  # no E2 in this sweep
     assert (out / "figures" / "gate__slow__K3.png").is_file()
     res = json.loads((out / "results.json").read_text())
-    assert {r["label"] for r in res["runs"]} >= {"E1, no gate", "E1, gate eps=0",
+    assert {r["spec"]["label"] for r in res["runs"]} >= {"E1, no gate", "E1, gate eps=0",
                                                  "E1, gate eps=0.05", "E2_printed, gate eps=0"}
     assert res["config"]["arguments"]["command"] == "gate"
     before = sorted(p.name for p in (out / "runs").iterdir())
