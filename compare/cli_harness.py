@@ -277,8 +277,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         subparsers, "main",
         help="the README main job: compare on the paper scenario + a small scaling sweep",
         description="splam compare on the paper scenario (K = 1 and K = 3, 2 seeds, every "
-                    "available method) and a small density scaling sweep in a 30 m square "
-                    "(M = 100, 300, 1000; 200 steps; 2 seeds; budget 120 s per run); prints "
+                    "available method) and a small scaling sweep on the coverage family "
+                    "(M = 100, 300, 1000; whole runs; 2 seeds; budget 120 s per run); prints "
                     "where the reports are (<out>/compare and <out>/scale).")
     m.add_argument("--methods", nargs="+", default=None, metavar="METHOD")
     m.add_argument("--quick", action="store_true",

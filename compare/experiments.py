@@ -149,10 +149,10 @@ def paper_specs(seeds: Sequence[int], *, anchors: Sequence[int] = (1, 3),
 # ============================================================================ the main job
 #: The main job's comparison (a few minutes on 2 cores with every method).
 MAIN_COMPARE: dict[str, Any] = {"anchors": [1, 3], "seeds": 2}
-#: The main job's scaling sweep: a 30 m square that 200 lawnmower steps cover, so every
-#: landmark enters the map and the full-Bayesian methods' growth with M shows.
-MAIN_SCALE: dict[str, Any] = {"family": "density", "sizes": [100, 300, 1000], "seeds": 2,
-                              "steps": 200, "budget": 120.0, "side": 30.0}
+#: The main job's scaling sweep: the coverage family (constant density in a growing square,
+#: anchors known a priori, a lawnmower that sees every landmark), whole runs.
+MAIN_SCALE: dict[str, Any] = {"family": "coverage", "sizes": [100, 300, 1000], "seeds": 2,
+                              "steps": None, "budget": 120.0}
 #: ``splam main --quick``: a much smaller configuration (smoke test).
 MAIN_QUICK: dict[str, Any] = {"compare_steps": 150, "anchors": [3], "seeds": 1,
                               "sizes": [50, 100], "scale_steps": 60, "budget": 20.0}
@@ -209,7 +209,8 @@ def main_parts(methods: Sequence[str], *, quick: bool = False) -> list[MainPart]
     if q:
         sc.update(sizes=q["sizes"], seeds=q["seeds"], steps=q["scale_steps"], budget=q["budget"])
     specs = scaling_specs(methods, sc["family"], sc["sizes"], list(range(sc["seeds"])),
-                          steps=sc["steps"], overrides={"side": sc["side"]})
+                          steps=sc["steps"],
+                          overrides={k: sc[k] for k in ("side",) if k in sc})
     parts.append(MainPart("scale", f"splam main: scaling family {sc['family']}", specs,
                           {"part": "scale", "methods": methods, **sc}, budget=sc["budget"]))
     return parts
