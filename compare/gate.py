@@ -21,7 +21,7 @@ no dynamics to compare. This module defines
   P(true cell) over time) with medians and 10-90 % bands over seeds, E1 beside E2
   (corrected eq. 13) and the printed eq. 13 (``E2_printed``) so that its bias shows.
 
-The variant, measured (K = 3, seeds 0-1, E1, 1006 steps, 0.5 m cells): at the paper
+The variant, measured (K = 3, seed 0, 1006 steps, 0.5 m cells): at the paper
 defaults the mean over observations of the smallest candidate diagonal of ``A^(k)``
 (``a1_min_diagonal_mean``) is 0.73, the gate rejects nothing and the median landmark
 reaches P(true cell) > 0.9 at step 6; at twice the noise the diagonal is 0.51, the gate
