@@ -44,6 +44,7 @@ mapper of a :class:`~compare.specs.RunSpec` whose ``seed`` equals its dataset's 
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 from typing import Any
 
@@ -145,6 +146,36 @@ def _measure_at(pose: NDArray[np.float64], world: Dataset, rng: np.random.Genera
     return ids, z, cov
 
 
+def _loop(m: Mapper, pol: Any, limits: VehicleLimits, world: Dataset, Q: NDArray,
+          sightings: NDArray, true_poses: NDArray, pose_means: NDArray, controls: NDArray,
+          odo: NDArray, offsets: NDArray, lists: tuple[list, list, list], times: NDArray,
+          view_info: DatasetInfo, rng_path: np.random.Generator, rng_z: np.random.Generator,
+          *, min_range: float, sigma_range: float, sigma_bearing: float) -> None:
+    """The closed loop proper: fills the arrays and lists in place (one step per row)."""
+    from compare.simulate import arc_increment
+
+    ids_l, z_l, c_l = lists
+    lids = np.asarray(view_info.landmark_ids, dtype=np.int64)
+    sig = np.sqrt(np.diag(Q))
+    dt = limits.dt
+    for t in range(len(controls)):
+        view = MapperView.snapshot(m, t, sightings, info=view_info)
+        v, om = limits.clip(*pol.control(view, t))
+        controls[t] = (v, om)
+        odo[t] = arc_increment(v, om, float(dt))
+        true_poses[t + 1] = compose(true_poses[t], odo[t] + rng_path.standard_normal(3) * sig)
+        ids, z, zc = _measure_at(true_poses[t + 1], world, rng_z, min_range=min_range,
+                                 sigma_range=sigma_range, sigma_bearing=sigma_bearing)
+        ids_l.append(ids)
+        z_l.append(z)
+        c_l.append(zc)
+        offsets[t + 1] = offsets[t] + len(ids)
+        sightings[np.searchsorted(lids, ids)] += 1
+        m.step(Step(index=t, odometry=odo[t], odometry_cov=Q, landmark_ids=ids, z=z,
+                    z_cov=zc, time=float(times[t + 1])))
+        pose_means[t + 1] = m.pose_mean()
+
+
 @dataclass(frozen=True, eq=False)
 class ClosedLoopRun:
     """A closed-loop run: the dataset it recorded and what the mapper estimated.
@@ -238,10 +269,7 @@ def run_closed_loop(rng: np.random.Generator, *, policy: str = "info",
                          f"finish() are not estimates, so no policy can plan from them")
     view_info = read_only_info(info)
     pol = make_policy(policy, limits, view_info, rng=rng_policy)
-    from compare.simulate import arc_increment
-
     Q = np.diag(np.asarray(odometry_sigma, dtype=float) ** 2)
-    sig = np.sqrt(np.diag(Q))
     lids = np.asarray(info.landmark_ids, dtype=np.int64)
     sightings = np.zeros(len(lids), dtype=np.int64)
     true_poses = np.empty((T + 1, 3))
@@ -255,25 +283,15 @@ def run_closed_loop(rng: np.random.Generator, *, policy: str = "info",
     z_l: list[NDArray[np.float64]] = []
     c_l: list[NDArray[np.float64]] = []
     times = np.arange(T + 1) * float(dt)
-    for t in range(T):
-        view = MapperView.snapshot(m, t, sightings, info=view_info)
-        v, om = limits.clip(*pol.control(view, t))
-        controls[t] = (v, om)
-        odo[t] = arc_increment(v, om, float(dt))
-        true_poses[t + 1] = compose(true_poses[t], odo[t] + rng_path.standard_normal(3) * sig)
-        ids, z, zc = _measure_at(true_poses[t + 1], world, rng_z, min_range=min_range,
-                                 sigma_range=sigma_range, sigma_bearing=sigma_bearing)
-        ids_l.append(ids)
-        z_l.append(z)
-        c_l.append(zc)
-        offsets[t + 1] = offsets[t] + len(ids)
-        sightings[np.searchsorted(lids, ids)] += 1
-        m.step(Step(index=t, odometry=odo[t], odometry_cov=Q, landmark_ids=ids, z=z,
-                    z_cov=zc, time=float(times[t + 1])))
-        pose_means[t + 1] = m.pose_mean()
-    m.finish()
-    final = m.landmarks()
-    stats = dict(m.stats() or {})
+    with warnings.catch_warnings():
+        # the mapper's diagnostics: the harness's replay raises and records the same ones
+        warnings.simplefilter("ignore")
+        _loop(m, pol, limits, world, Q, sightings, true_poses, pose_means, controls, odo,
+              offsets, (ids_l, z_l, c_l), times, view_info, rng_path, rng_z,
+              min_range=min_range, sigma_range=sigma_range, sigma_bearing=sigma_bearing)
+        m.finish()
+        final = m.landmarks()
+        stats = dict(m.stats() or {})
     meta = {k: v for k, v in world.meta.items()
             if k not in ("n_steps", "n_steps_run", "trajectory", "n_passes", "map_full_step",
                          "n_mapped_seen", "frac_steps_two_anchors_in_view",
