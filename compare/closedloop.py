@@ -28,13 +28,13 @@ generator's circle (left of the centre, heading down). Motion: the commanded arc
 (:func:`compare.simulate.arc_increment`) plus ``N(0, diag(odometry_sigma)^2)`` in the
 body frame, as the scalable generator; the methods are told the commanded increment and
 that covariance. Sensing: range-bearing, every landmark within ``[min_range,
-max_range]``, Gaussian noise (``compare.simulate._measure``, the generator's sensor).
+max_range]``, Gaussian noise (``compare.simulate.measure``, the generator's sensor).
 
 Seeds
 -----
 The dataset's ``rng`` (the harness's ``default_rng(dataset seed)``) is split with
 ``rng.spawn(4)`` into the world, the motion noise, the measurement noise and the
-policy's own generator. The mapper in the loop gets ``compare.runner._mapper_rng(s)``
+policy's own generator. The mapper in the loop gets ``compare.runner.mapper_rng(s)``
 with ``s = mapper_seed``, or, when ``mapper_seed`` is None, ``s`` = the integer seed of
 ``rng`` itself (its ``SeedSequence`` entropy): the same seed the harness gives the
 mapper of a :class:`~compare.specs.RunSpec` whose ``seed`` equals its dataset's seed
@@ -92,12 +92,12 @@ def build_mapper(method: str, info: DatasetInfo, seed: int,
         Overrides, merged over :data:`compare.methods.COMPARISON_DEFAULTS`.
     """
     from compare.methods import COMPARISON_DEFAULTS
-    from compare.runner import _mapper_rng  # private in compare.runner; see the module note
+    from compare.runner import mapper_rng
     from compare.specs import build_config, resolve_method
 
     items = {**COMPARISON_DEFAULTS.get(method, {}), **dict(config or {})}
     cls = resolve_method(method)
-    return cls(info, build_config(cls, items), rng=_mapper_rng(int(seed)))
+    return cls(info, build_config(cls, items), rng=mapper_rng(int(seed)))
 
 
 def closed_loop_world(rng: np.random.Generator, *, side: float, cell_size: float,
@@ -136,9 +136,9 @@ def _measure_at(pose: NDArray[np.float64], world: Dataset, rng: np.random.Genera
                 *, min_range: float, sigma_range: float, sigma_bearing: float
                 ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
     """Range-bearing measurements at one true pose (the scalable generator's sensor)."""
-    from compare.simulate import _measure  # private in compare.simulate; see the module note
+    from compare.simulate import measure
 
-    _, ids, z, cov = _measure(pose[None, :], world.true_landmarks, world.landmark_ids,
+    _, ids, z, cov = measure(pose[None, :], world.true_landmarks, world.landmark_ids,
                               sensor=SensorKind.RANGE_BEARING, max_range=world.max_range,
                               min_range=min_range, fov=2.0 * math.pi,
                               sigma_range=sigma_range, sigma_bearing=sigma_bearing,

@@ -62,13 +62,13 @@ from compare.specs import DatasetSpec, RunSpec, build_config, resolve_method
 from hybrid.data import Dataset
 
 __all__ = ["run_method", "execute", "execute_subprocess", "environment", "worker_init",
-           "ProgressFile", "decode"]
+           "mapper_rng", "ProgressFile", "decode"]
 
 #: Seconds between progress-file updates inside a run.
 PROGRESS_EVERY_S = 1.0
 
 
-def _mapper_rng(seed: int) -> np.random.Generator:
+def mapper_rng(seed: int) -> np.random.Generator:
     """The mapper's generator: independent of the dataset's stream for the same seed."""
     return np.random.default_rng(np.random.SeedSequence(entropy=int(seed), spawn_key=(1,)))
 
@@ -198,7 +198,7 @@ def _drive(cls, cfg, ds: Dataset, seed: int, tracker: E.CheckpointTracker | None
     T = ds.n_steps
     clock = time.perf_counter_ns
     t0 = time.perf_counter()
-    mapper = cls(ds.info, cfg, rng=_mapper_rng(seed))
+    mapper = cls(ds.info, cfg, rng=mapper_rng(seed))
     construct_s = time.perf_counter() - t0
     online = bool(getattr(cls, "online", True))
     poses = np.full((T + 1, 3), np.nan)

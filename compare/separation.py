@@ -129,7 +129,7 @@ def sightings(rec: RunRecord) -> NDArray[np.int64]:
     ``checkpoints.ids[l]`` was measured. The sensor of the closed loop measures every
     landmark within ``[min_range, max_range]`` of the true pose, so the sightings follow
     from the recorded true path and map (the sensor function itself,
-    ``compare.simulate._measure``, is applied to them).
+    ``compare.simulate.measure``, is applied to them).
 
     Raises
     ------
@@ -137,7 +137,7 @@ def sightings(rec: RunRecord) -> NDArray[np.int64]:
         A record without truth or checkpoints, or a reconstruction that disagrees with
         the record's per-step count of landmarks measured (``dataset.n_seen``).
     """
-    from compare.simulate import _measure  # private in compare.simulate; see the module note
+    from compare.simulate import measure
     from hybrid.data import SensorKind
 
     ds, ck = rec.dataset, rec.checkpoints
@@ -146,7 +146,7 @@ def sightings(rec: RunRecord) -> NDArray[np.int64]:
     p = _factory_params(rec.spec)
     poses = np.asarray(ds.true_poses, dtype=float)
     T = poses.shape[0] - 1
-    offsets, mids, _, _ = _measure(poses[1:], np.asarray(ds.truth_xy, dtype=float),
+    offsets, mids, _, _ = measure(poses[1:], np.asarray(ds.truth_xy, dtype=float),
                                    np.asarray(ds.truth_ids, dtype=np.int64),
                                    sensor=SensorKind.RANGE_BEARING,
                                    max_range=float(p["max_range"]),

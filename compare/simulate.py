@@ -107,6 +107,7 @@ from hybrid.data import Dataset, Grid, SensorKind
 from hybrid.models import range_bearing, range_only, wrap_angle
 
 __all__ = [
+    "measure",
     "PAPER_LANDMARKS",
     "PAPER_THREE_ANCHORS",
     "PaperScenarioConfig",
@@ -276,7 +277,7 @@ def _compose_chain(start: NDArray[np.float64], inc: NDArray[np.float64]) -> NDAr
     return out
 
 
-def _measure(poses: NDArray[np.float64], landmarks: NDArray[np.float64],
+def measure(poses: NDArray[np.float64], landmarks: NDArray[np.float64],
              ids: NDArray[np.int64], *, sensor: SensorKind, max_range: float,
              min_range: float, fov: float, sigma_range: float, sigma_bearing: float,
              max_per_step: int | None, rng: np.random.Generator
@@ -524,7 +525,7 @@ def paper_scenario(config: PaperScenarioConfig | None = None, *,
 
     lm = np.asarray(cfg.landmarks, dtype=float)
     ids = np.arange(lm.shape[0], dtype=np.int64)
-    offsets, mids, z, zcov = _measure(
+    offsets, mids, z, zcov = measure(
         true_poses[1:], lm, ids, sensor=SensorKind.RANGE_BEARING, max_range=cfg.max_range,
         min_range=0.0, fov=cfg.fov, sigma_range=cfg.sigma_range,
         sigma_bearing=cfg.sigma_bearing, max_per_step=None, rng=rng_z)
@@ -1038,7 +1039,7 @@ def scaling_scenario(config: ScalingConfig | None = None, *,
         anchors = np.sort(seen[_farthest_point(lm[seen], K)])
     ids = np.arange(M, dtype=np.int64)
     sensor = SensorKind(cfg.sensor)
-    offsets, mids, z, zcov = _measure(
+    offsets, mids, z, zcov = measure(
         true_poses[1:], lm, ids, sensor=sensor, max_range=cfg.max_range,
         min_range=cfg.min_range, fov=cfg.fov, sigma_range=cfg.sigma_range,
         sigma_bearing=cfg.sigma_bearing, max_per_step=cfg.max_per_step, rng=rng_z)
