@@ -75,7 +75,9 @@ DEFAULT_ANCHORS: tuple[int, ...] = (1, 3)
 #: seeds of the default grid (Monte Carlo runs per setting)
 DEFAULT_SEEDS = 20
 #: steps per run of the default grid: 1.6 laps of the circle (every landmark is first
-#: seen within the first lap; the scenario's full length is 4 laps = 1006 steps)
+#: seen within the first lap; the scenario's full length is 4 laps = 1006 steps). With
+#: K = 1 the unobservable rotation about the anchor grows over the laps and with it the
+#: share of updates that violate A1: the gate's effect on the final map needs 1006 steps.
 DEFAULT_STEPS = 400
 #: checkpoint interval (steps) of the default grid: convergence steps are exact to it
 DEFAULT_RECORD_EVERY = 5
