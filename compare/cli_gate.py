@@ -13,9 +13,9 @@ import math
 from compare import gate as G
 from compare.cli_harness import (
     EXIT_EPILOG,
-    _out_dir,  # the harness's default-folder rule
     experiment_config,
     non_negative_int,
+    out_dir,  # the harness's default-folder rule
     positive_int,
     run_experiment,
     run_options,
@@ -108,7 +108,7 @@ def cmd_gate(args: argparse.Namespace) -> int:
         if k not in (1, 3):
             raise ValueError(f"--anchors: the paper scenario has 1 or 3 anchors, got {k}")
     if args.out is None:  # fixed here: the report section writes its figures into it
-        args.out = _out_dir(args, "gate")
+        args.out = out_dir(args, "gate")
     out = args.out
     seeds = list(range(args.seed_base, args.seed_base + args.seeds))
     specs = G.gate_specs(seeds, variants=args.variants, anchors=args.anchors,

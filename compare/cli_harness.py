@@ -49,7 +49,7 @@ __all__ = ["register", "compare_specs", "paper_specs", "cmd_compare", "cmd_scale
            "cmd_paper", "cmd_main", "cmd_anchors", "parse_assignments", "print_summary",
            "exit_status",
            "validate_specs", "method_configs", "prepare_out", "SweepStopped", "EXIT_OK",
-           "run_options", "experiment_config", "run_experiment",
+           "run_options", "experiment_config", "run_experiment", "out_dir",
            "EXIT_RUNS_FAILED", "EXIT_USAGE", "EXIT_INTERRUPTED", "EXIT_CODES", "EXIT_EPILOG"]
 
 EXIT_OK = 0
@@ -522,6 +522,11 @@ def _config(args: argparse.Namespace, command: str, **resolved: Any) -> dict[str
     values.update(resolved)
     ident = {"command": command, **{k: values.get(k) for k in IDENTITY[command]}}
     return {**values, "command": _command_line(args), "arguments": _jsonable(ident)}
+
+
+def out_dir(args: argparse.Namespace, command: str) -> Path:
+    """``--out``, or the default ``results/<command>-<time>``."""
+    return _out_dir(args, command)
 
 
 def _out_dir(args: argparse.Namespace, command: str) -> Path:

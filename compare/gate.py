@@ -573,7 +573,7 @@ def _conv_cell(d: ConvergenceDistribution) -> str:
 
 
 def _table(summaries: Mapping[GateKey, SettingSummary]) -> str:
-    from compare.report import _md_table
+    from compare.report import md_table
 
     rows = []
     for k, s in summaries.items():
@@ -581,7 +581,7 @@ def _table(summaries: Mapping[GateKey, SettingSummary]) -> str:
                      _conv_cell(s.conv[0.5]), _conv_cell(s.conv[0.9]),
                      _q(s.p_final, ".2f"), _q(s.rejected_frac, ".2f"),
                      _q(s.a1_violated_frac, ".2f"), _q(s.a1_diagonal, ".3f")])
-    return _md_table(["variant", "K", "estimator", "gate", "seeds",
+    return md_table(["variant", "K", "estimator", "gate", "seeds",
                       "step to P > 0.5: median [10 %, 90 %]", "step to P > 0.9: median "
                       "[10 %, 90 %]", "final P(true cell)", "rejected by the gate (fraction)",
                       "A1 violated (fraction)", "A1 diagonal (mean min)"], rows)

@@ -41,7 +41,8 @@ from compare.record import (
 )
 from compare.runner import environment
 
-__all__ = ["flat_row", "write_aggregates", "write_report", "paper_sections",
+__all__ = ["flat_row", "write_aggregates", "write_report", "paper_sections", "md_table",
+           "fmt_value",
            "anchor_sweep_section", "LEAD_COLUMNS",
            "SCHEMA_VERSION", "FIGURE_KINDS", "PAPER_LABELS"]
 
@@ -232,13 +233,20 @@ def _ok(results: Sequence[RunRecord]) -> list[RunRecord]:
     return [r for r in results if r.ok]
 
 
-def _fmt(v: Any, fmt: str, std: Any = None) -> str:
+def fmt_value(v: Any, fmt: str, std: Any = None) -> str:
+    """A table cell: ``format(v, fmt)`` (``± std`` when positive), ``-`` for missing or
+    non-finite values, strings unchanged."""
+    if isinstance(v, str):
+        return v
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return "-"
     s = format(v, fmt)
     if std is not None and isinstance(std, float) and math.isfinite(std) and std > 0:
         s += f" ± {format(std, fmt)}"
     return s
+
+
+_fmt = fmt_value
 
 
 def _cell(row: Mapping[str, Any], key: str, fmt: str) -> str:
@@ -252,7 +260,8 @@ def _cell(row: Mapping[str, Any], key: str, fmt: str) -> str:
     return _fmt(row.get(key), fmt, row.get(f"{key}_std"))
 
 
-def _md_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+def md_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    """A Markdown table (one string per cell)."""
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
     return "\n".join(lines) + "\n"
@@ -520,7 +529,7 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
         header = ["method", "ok/runs"] + [h for _, h, _ in cols]
         body = [[s["method"], f"{s['ok']}/{s['runs']}"] + [_cell(s, k, f) for k, _, f in cols]
                 for s in rows]
-        lines.append(_md_table(header, body))
+        lines.append(md_table(header, body))
         res_ = {s.get("conv_resolution") for s in rows if s.get("conv_resolution")}
         if res_ and max(res_) > 1:
             lines += [f"Convergence steps marked `<= N` are known to checkpoint resolution "
@@ -542,7 +551,7 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
                 la = (f"{_fmt(s.get('lm_anees'), '.3g')} [{_fmt(s.get('lm_anees_lo'), '.3g')}, "
                       f"{_fmt(s.get('lm_anees_hi'), '.3g')}]") if "lm_anees" in s else "-"
                 body.append([s["method"], pa, _fmt(s.get("pose_frac_inside"), ".2f"), la])
-            lines.append(_md_table(["method", "pose ANEES (3 dof) [bounds]",
+            lines.append(md_table(["method", "pose ANEES (3 dof) [bounds]",
                                     "checkpoints inside bounds",
                                     "landmark ANEES (2 dof) [bounds]"], body))
         diag = {m: sorted({d for r in _ok(rs) for d in r.diagnostics.warnings})
@@ -574,7 +583,7 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
                  ", ".join(map(str, e["timeout_sizes"])) or "-",
                  ", ".join(map(str, e["skipped_sizes"])) or "-",
                  ", ".join(map(str, e["failed_sizes"])) or "-"] for m, e in by_m.items()]
-        lines.append(_md_table(["method", "sizes run", "seeds", "slope: time/step vs M",
+        lines.append(md_table(["method", "sizes run", "seeds", "slope: time/step vs M",
                                 "vs map size", "vs seen per step", "R^2", "slope: run wall",
                                 "slope: lm RMSE", "slope: memory", "timed-out sizes",
                                 "skipped sizes", "failed sizes"], body))
@@ -587,7 +596,7 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
                  _fmt(r["peak_rss_mb"], ".4g"), _fmt(r["wall_s"], ".3g"),
                  _fmt(r["harness_frac"], ".2f"),
                  ", ".join(s for s in r["statuses"] if s != STATUS_OK) or "-"] for r in rows]
-        lines.append(_md_table(["method", "M", "ok/runs", "in map (end)", "seen per step",
+        lines.append(md_table(["method", "M", "ok/runs", "in map (end)", "seen per step",
                                 "step median, map full (us)", "lm RMSE (m)", "P(true cell)",
                                 "ATE (m)", "peak RSS (MB)", "run wall (s)",
                                 "harness / method time", "other statuses"], body))
@@ -602,7 +611,7 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
     bad = [r for r in results if not r.ok]
     if bad:
         lines += ["## Failed, timed-out and skipped runs", ""]
-        lines.append(_md_table(
+        lines.append(md_table(
             ["method", "dataset", "seed", "status", "why"],
             [[r.spec.display, r.spec.dataset.label(), str(r.spec.seed), r.status,
               ((r.error or r.reason or "").splitlines() or [""])[0].replace("|", "/")]
@@ -762,7 +771,7 @@ def paper_sections(out_dir: str | Path, results: Sequence[RunRecord]) -> list[st
                 std = np.sqrt(np.maximum(tr.cov[:, 0, 0] + tr.cov[:, 1, 1], 0.0))
                 obs_series[f"K = {K}"] = (tr.cov_steps, std)
         if rows:
-            lines.append(_md_table(
+            lines.append(md_table(
                 ["landmark", "no gate: conv. step", "no gate: P-conv. step",
                  "no gate: error (m)", "no gate: P(true)", "gate: conv. step",
                  "gate: P-conv. step", "gate: error (m)", "gate: P(true)"],
@@ -831,7 +840,7 @@ def anchor_sweep_section(out_dir: str | Path, results: Sequence[RunRecord], sets
                          _fmt(mt.get("ref_ate_rmse_se2"), ".3g"),
                          _fmt(mt.get("step_median_us"), ".4g"),
                          _fmt(mt.get("gate_rejected_frac"), ".2f")])
-    lines.append(_md_table(["K", "min anchor spacing (m)", "K / trees", "method", "status",
+    lines.append(md_table(["K", "min anchor spacing (m)", "K / trees", "method", "status",
                             "lm RMSE vs reference (m)", "lm median vs reference (m)",
                             "ATE vs reference (m)", "step median (us)",
                             "gate rejected (fraction)"], body))

@@ -42,6 +42,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from compare.record import STATUS_OK, RunRecord
+from compare.report import fmt_value, md_table
 from compare.specs import DatasetSpec, RunSpec
 
 __all__ = ["FACTORY", "DEFAULT_POLICIES", "DEFAULT_STEPS", "P_CONVERGED", "MIN_SIGHTINGS",
@@ -410,19 +411,6 @@ def verdict(curves: Mapping[str, PolicyCurves]) -> tuple[bool, str]:
 
 
 # ============================================================================ report
-def _md_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows]) + "\n"
-
-
-def _fmt(v: Any, spec: str) -> str:
-    if isinstance(v, str):
-        return v
-    if v is None or not math.isfinite(float(v)):
-        return "-"
-    return format(float(v), spec)
-
-
 def separation_section(out_dir: str | Path, results: Sequence[RunRecord], *,
                        figures: bool = True) -> list[str]:
     """The report section of ``splam separation``: verdict, table and figures (Markdown
@@ -445,13 +433,14 @@ def separation_section(out_dir: str | Path, results: Sequence[RunRecord], *,
     if not curves:
         return lines
     rows = summary_rows(curves)
-    body = [[r["policy"], str(r["runs"]), str(r["mapped"]), _fmt(r["sighted"], ".1f"),
-             _fmt(r["well_sighted"], ".1f"), _fmt(r["frac_well"], ".2f"),
-             _fmt(r["p_well"], ".3f"), _fmt(r["frac_end"], ".2f"), _fmt(r["p_end"], ".3f"),
-             _fmt(r["steps_frac"], ".0f"), _fmt(r["steps_p"], ".0f"),
-             _fmt(r["sightings_frac"], ".0f"), _fmt(r["sightings_p"], ".0f"),
-             _fmt(r["sight_rate"], ".3f"), _fmt(r["gate_rejected"], ".3f")] for r in rows]
-    lines.append(_md_table(
+    body = [[r["policy"], str(r["runs"]), str(r["mapped"]), fmt_value(r["sighted"], ".1f"),
+             fmt_value(r["well_sighted"], ".1f"), fmt_value(r["frac_well"], ".2f"),
+             fmt_value(r["p_well"], ".3f"), fmt_value(r["frac_end"], ".2f"),
+             fmt_value(r["p_end"], ".3f"),
+             fmt_value(r["steps_frac"], ".0f"), fmt_value(r["steps_p"], ".0f"),
+             fmt_value(r["sightings_frac"], ".0f"), fmt_value(r["sightings_p"], ".0f"),
+             fmt_value(r["sight_rate"], ".3f"), fmt_value(r["gate_rejected"], ".3f")] for r in rows]
+    lines.append(md_table(
         ["policy", "runs", "mapped components", "sighted", f"sighted >= {MIN_SIGHTINGS}",
          "converged of those (fraction)", "their mean P(true cell)",
          "converged at the end (all, fraction)", "mean P(true cell) at the end (all)",
