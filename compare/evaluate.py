@@ -493,12 +493,25 @@ def summary_table(records: Sequence[RunRecord]) -> list[dict[str, Any]]:
     return rows
 
 
+#: A log-log slope is fitted only when the abscissa spans at least this factor (a family
+#: of constant density keeps the landmarks seen per step nearly constant: no slope then).
+MIN_SPREAD = 2.0
+
+
+def _slope_if_spread(x: NDArray[np.float64], y: NDArray[np.float64]) -> float:
+    ok = np.isfinite(x) & (x > 0)
+    if not ok.any() or x[ok].max() < MIN_SPREAD * x[ok].min():
+        return math.nan
+    return M.fit_loglog(x, y)[0]
+
+
 def scaling_fits(records: Sequence[RunRecord]) -> dict[str, dict[str, dict[str, Any]]]:
     """Log-log least-squares slopes per scaling family and method.
 
     Slopes are fitted against the size parameter M and against the landmarks actually in
     the map at the end (``n_in_map_final``) and seen per step (``n_seen_mean``); per-step
-    time is the median over the last :data:`TAIL_FRACTION` of the steps (the map full).
+    time is the median over the steps once the map is full. Slopes against an abscissa that
+    spans less than :data:`MIN_SPREAD` are NaN.
 
     Returns
     -------
@@ -533,8 +546,8 @@ def scaling_fits(records: Sequence[RunRecord]) -> dict[str, dict[str, dict[str, 
             y = np.array([r.metrics.get(key, math.nan) for r in ok], dtype=float)
             slope, b, r2 = M.fit_loglog(x, y)
             entry[f"slope_{key}"] = slope
-            entry[f"slope_{key}_vs_map"] = M.fit_loglog(xm, y)[0]
-            entry[f"slope_{key}_vs_seen"] = M.fit_loglog(xs, y)[0]
+            entry[f"slope_{key}_vs_map"] = _slope_if_spread(xm, y)
+            entry[f"slope_{key}_vs_seen"] = _slope_if_spread(xs, y)
             if key == "step_median_full_us":
                 entry["intercept_step_median_full_us"] = b
                 entry["r2_step_median_full_us"] = r2

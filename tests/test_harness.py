@@ -723,3 +723,11 @@ def test_full_map_window():
     assert full_map_window(np.arange(1, 101), 100) == 75  # never full: the last quarter
     assert full_map_window(np.r_[np.arange(1, 98), [97] * 3], 100) == 75  # too short a window
     assert full_map_window(None, 40) == 30
+
+
+def test_no_slope_against_a_nearly_constant_abscissa():
+    from compare.evaluate import _slope_if_spread
+
+    y = np.array([1.0, 2.0, 4.0])
+    assert math.isnan(_slope_if_spread(np.array([10.4, 10.8, 11.1]), y))
+    assert _slope_if_spread(np.array([1.0, 2.0, 4.0]), y) == pytest.approx(1.0)
