@@ -291,10 +291,7 @@ class FastSLAM(Mapper):
         """Weighted mean pose (circular mean heading), shape (3,), and covariance (3, 3)."""
         w = self.weights()
         p = self._poses
-        mean = np.empty(3)
-        mean[:2] = w @ p[:, :2]
-        mean[2] = np.arctan2(w @ np.sin(p[:, 2]), w @ np.cos(p[:, 2]))
-        mean[2] = wrap_angle(mean[2])
+        mean = self.pose_mean()
         d = p - mean
         d[:, 2] = wrap_angle(d[:, 2])
         cov = symmetric_part((d * w[:, None]).T @ d)
@@ -303,24 +300,25 @@ class FastSLAM(Mapper):
     def landmarks(self) -> LandmarkEstimates:
         """Mixture mean and covariance of every initialised landmark, sorted by id."""
         k = self._n_slots
-        keys = self._slot_key[:k]
-        order = np.argsort(keys, kind="stable")
+        ids, order = self._landmark_order()
         w = self.weights()
         mu = self._mu[:, :k][:, order]
         Sig = self._Sig[:, :k][:, order]
         mean = np.einsum("n,nsk->sk", w, mu)
         d = mu - mean
         cov = np.einsum("n,nskl->skl", w, Sig) + np.einsum("n,nsk,nsl->skl", w, d, d)
-        ids = np.asarray(self.info.landmark_ids, dtype=np.int64)[keys[order]]
         return LandmarkEstimates(ids=ids, mean=mean, cov=symmetric_part(cov))
+
+    def _landmark_order(self) -> tuple[NDArray[np.int64], NDArray[np.intp]]:
+        """Ids of the initialised landmarks, sorted, and the slot order that sorts them."""
+        keys = self._slot_key[:self._n_slots]
+        order = np.argsort(keys, kind="stable")
+        return np.asarray(self.info.landmark_ids, dtype=np.int64)[keys[order]], order
 
     def landmark_means(self) -> LandmarkEstimates:
         """Mixture mean of every initialised landmark, sorted by id (no covariances)."""
-        k = self._n_slots
-        keys = self._slot_key[:k]
-        order = np.argsort(keys, kind="stable")
-        mean = np.einsum("n,nsk->sk", self.weights(), self._mu[:, :k])[order]
-        ids = np.asarray(self.info.landmark_ids, dtype=np.int64)[keys[order]]
+        ids, order = self._landmark_order()
+        mean = np.einsum("n,nsk->sk", self.weights(), self._mu[:, :self._n_slots])[order]
         return LandmarkEstimates(ids=ids, mean=mean, cov=None)
 
     def pose_mean(self) -> Array:

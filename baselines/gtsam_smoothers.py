@@ -707,9 +707,8 @@ class ISAM2Mapper(Mapper):
 
     def pose(self) -> PoseEstimate:
         """Newest pose; covariance from ``isam.marginalCovariance`` when configured."""
-        self._check_usable()
+        mean = self.pose_mean()
         p = self._current
-        mean = np.array([p.x(), p.y(), float(wrap_angle(p.theta()))])
         if not self.config.pose_covariance:
             return PoseEstimate(mean, None)
         if self._t == 0:
@@ -887,6 +886,7 @@ class BatchMapper(Mapper):
         self._result: gtsam.Values | None = None
         self._warm: gtsam.Values | None = None
         self._marginals: gtsam.Marginals | None = None
+        self._lm_cov: Array | None = None  # landmark marginals of the current optimum
         self._lm: dict[str, float] = {}
 
     # ------------------------------------------------------------------ contract
@@ -914,6 +914,7 @@ class BatchMapper(Mapper):
             self._warm = self._result
             self._result = None
             self._marginals = None
+            self._lm_cov = None
         self._t += 1
 
     def _graph_and_initial(self) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
@@ -956,6 +957,7 @@ class BatchMapper(Mapper):
                 raise _gtsam_failure(err, self._t - 1, "Marginals") from err
         self._result = result
         self._marginals = marginals
+        self._lm_cov = None
         self._warm = None
         converged = opt.iterations() < cfg.max_iterations
         self._lm = {"lm_iterations": float(opt.iterations()), "lm_initial_error": float(err0),
@@ -986,22 +988,14 @@ class BatchMapper(Mapper):
         """Every estimated landmark: optimum and marginals after :meth:`finish`."""
         if self._result is None and self._isam is not None:
             return self._isam.landmarks()
-        ids = self._builder.reported_ids()
-        with_cov = self._result is not None and self._marginals is not None and \
-            self.config.landmark_covariance
-        if ids.size == 0:
-            return LandmarkEstimates(ids, np.zeros((0, 2)),
-                                     np.zeros((0, 2, 2)) if with_cov else None)
-        if self._result is None and self._warm is None:
-            mean = np.array([self._lm_init[int(i)] for i in ids], dtype=float)
-        else:
-            values = self._result if self._result is not None else self._graph_and_initial()[1]
-            all_ids = np.array(sorted(self._builder.known), dtype=np.int64)
-            mean = _points_of(values, ids, all_ids)
-        cov = None
-        if with_cov:
-            cov = _joint_marginal_blocks(self._marginals, [landmark_key(int(i)) for i in ids])
-        return LandmarkEstimates(ids, mean, cov)
+        est = self.landmark_means()
+        if not (self._result is not None and self._marginals is not None
+                and self.config.landmark_covariance):
+            return est
+        if self._lm_cov is None:  # the optimum's marginals: computed once per finish()
+            self._lm_cov = _joint_marginal_blocks(
+                self._marginals, [landmark_key(int(i)) for i in est.ids])
+        return LandmarkEstimates(est.ids, est.mean, self._lm_cov.copy())
 
     def landmark_means(self) -> LandmarkEstimates:
         """Every estimated landmark's mean (no marginals): as :meth:`landmarks`."""

@@ -134,8 +134,10 @@ positive_float = _float_type(0.0, True, "a finite number > 0")
 
 
 # ============================================================================ parser
-def _run_options(p: argparse.ArgumentParser, *, jobs: int, command: str,
-                 figures: bool = True) -> None:
+def run_options(p: argparse.ArgumentParser, *, jobs: int, command: str,
+                figures: bool = True) -> None:
+    """Add the options every sweep command shares (``--jobs``, ``--scheduler``, ``--out``,
+    ``--resume``, ``--retry-failed``, ``--force``, ``--quiet``, ``--no-figures``)."""
     p.add_argument("--jobs", type=non_negative_int, default=jobs,
                    help=f"local worker processes (default {jobs}; 0 runs in this process)")
     p.add_argument("--scheduler", type=_address, default=None, metavar="ADDR",
@@ -176,7 +178,7 @@ def _sweep_options(p: argparse.ArgumentParser, command: str) -> None:
     p.add_argument("--param", action="append", default=None, metavar="KEY=VALUE",
                    help="dataset parameter (simulator config field or loader option), "
                         "parsed by its type")
-    _run_options(p, jobs=1, command=command)
+    run_options(p, jobs=1, command=command)
 
 
 def _subparser(subparsers: argparse._SubParsersAction, name: str, **kw: Any
@@ -239,7 +241,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     help="number of steps (>= 1; default: the scenario's 4 laps)")
     pp.add_argument("--record-every", type=positive_int, default=None,
                     help="checkpoint interval (default: ~100 checkpoints)")
-    _run_options(pp, jobs=2, command="paper", figures=False)
+    run_options(pp, jobs=2, command="paper", figures=False)
     pp.set_defaults(func=cmd_paper, _parser=pp)
 
     a = _subparser(
@@ -270,7 +272,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="seed of the data and the mappers (default 0)")
     a.add_argument("--budget", type=positive_float, default=None, metavar="SECONDS",
                    help="per-run time budget (> 0)")
-    _run_options(a, jobs=1, command="anchors")
+    run_options(a, jobs=1, command="anchors")
     a.set_defaults(func=cmd_anchors, _parser=a)
 
     m = _subparser(
@@ -283,7 +285,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     m.add_argument("--methods", nargs="+", default=None, metavar="METHOD")
     m.add_argument("--quick", action="store_true",
                    help="a much smaller configuration (smoke test)")
-    _run_options(m, jobs=2, command="main")
+    run_options(m, jobs=2, command="main")
     m.set_defaults(func=cmd_main, _parser=m)
 
 
@@ -526,10 +528,6 @@ def _config(args: argparse.Namespace, command: str, **resolved: Any) -> dict[str
 
 def out_dir(args: argparse.Namespace, command: str) -> Path:
     """``--out``, or the default ``results/<command>-<time>``."""
-    return _out_dir(args, command)
-
-
-def _out_dir(args: argparse.Namespace, command: str) -> Path:
     if args.out is not None:
         return Path(args.out)
     return Path("results") / f"{command}-{time.strftime('%Y%m%d-%H%M%S')}"
@@ -612,7 +610,7 @@ def _sweep(specs: Sequence[RunSpec], out: Path, args: argparse.Namespace,
            config: Mapping[str, Any], title: str, resume_cmd: str, *, paper: bool = False,
            budget: float | None = None,
            preamble: Callable[[list], Sequence[str]] | None = None,
-           figure_kinds: Sequence[str] | None = None) -> list:
+           figure_kinds: Sequence[str] | None = None, reference: Any = None) -> list:
     from compare.report import FIGURE_KINDS, paper_sections, write_report
 
     interrupted = getattr(harness, "SweepInterrupted", KeyboardInterrupt)
@@ -629,7 +627,8 @@ def _sweep(specs: Sequence[RunSpec], out: Path, args: argparse.Namespace,
     write_report(out, results, config, title=title,
                  figures=not getattr(args, "no_figures", False),
                  preamble=None if preamble is None else (lambda: preamble(results)),
-                 figure_kinds=FIGURE_KINDS if figure_kinds is None else figure_kinds)
+                 figure_kinds=FIGURE_KINDS if figure_kinds is None else figure_kinds,
+                 reference=reference)
     print_summary(results, out)
     return results
 
@@ -639,18 +638,11 @@ def _run(specs: list[RunSpec], args: argparse.Namespace, command: str, config: d
     if not specs:
         raise ValueError("the arguments define no runs")
     validate_specs(specs)
-    out = _out_dir(args, command)
+    out = out_dir(args, command)
     prepare_out(out, args, config)
     results = _sweep(specs, out, args, config, title, _command_line(args, out=out, resume=True),
                      **kw)
     return exit_status(results)
-
-
-def run_options(p: argparse.ArgumentParser, *, jobs: int, command: str,
-                figures: bool = True) -> None:
-    """Add the options every sweep command shares (``--jobs``, ``--scheduler``, ``--out``,
-    ``--resume``, ``--retry-failed``, ``--force``, ``--quiet``, ``--no-figures``)."""
-    _run_options(p, jobs=jobs, command=command, figures=figures)
 
 
 def experiment_config(args: argparse.Namespace, command: str, identity: Sequence[str],
@@ -720,7 +712,7 @@ def cmd_paper(args: argparse.Namespace) -> int:
 def cmd_main(args: argparse.Namespace) -> int:
     """``splam main``: the paper-scenario comparison and a small scaling sweep
     (``<out>/compare`` and ``<out>/scale``)."""
-    base = _out_dir(args, "main")
+    base = out_dir(args, "main")
     methods = _methods(args.methods)
     parts = main_parts(methods, quick=args.quick)
     config = _config(args, "main", methods=methods)
@@ -748,7 +740,7 @@ def cmd_main(args: argparse.Namespace) -> int:
 def cmd_anchors(args: argparse.Namespace) -> int:
     """``splam anchors``: the reference, then every method for each number of anchors."""
     from compare.evaluate import choose_references
-    from compare.report import anchor_sweep_section, write_report
+    from compare.report import anchor_sweep_section
 
     sc = resolve_source(args.scenario)
     if "anchor_ids" not in (sc.parameters() or {}):
@@ -763,7 +755,7 @@ def cmd_anchors(args: argparse.Namespace) -> int:
                                     **params)
     ref_specs = [reference_spec(base)]
     validate_specs(ref_specs + [RunSpec(m, base, config=mc.get(m, {})) for m in methods])
-    out = _out_dir(args, "anchors")
+    out = out_dir(args, "anchors")
     config = _config(args, "anchors", methods=methods, method_config=mc, param=params)
     for part in ("reference", "sweep"):
         prepare_out(out / part, args, config)
@@ -781,17 +773,8 @@ def cmd_anchors(args: argparse.Namespace) -> int:
     sets = anchor_sets(base, ref, args.counts, min_sightings=args.min_sightings)
     specs = anchor_sweep_specs(sets, methods, method_config=mc)
     validate_specs(specs)
-    interrupted = getattr(harness, "SweepInterrupted", KeyboardInterrupt)
-    try:
-        results = run_sweep(specs, out / "sweep", jobs=args.jobs, scheduler=args.scheduler,
-                            resume=args.resume, retry_failed=args.retry_failed,
-                            quiet=args.quiet, budget=args.budget, sweep_config=config)
-    except (interrupted, KeyboardInterrupt) as exc:
-        raise _stopped(exc, specs, out / "sweep", config, title, resume_cmd) from None
-    write_report(out / "sweep", results, config, title=title,
-                 figures=not args.no_figures, reference=ref,
-                 preamble=lambda: anchor_sweep_section(out / "sweep", results, sets, ref,
-                                                       figures=not args.no_figures),
-                 figure_kinds=("step_times",))
-    print_summary(results, out / "sweep")
+    results = _sweep(specs, out / "sweep", args, config, title, resume_cmd,
+                     budget=args.budget, reference=ref, figure_kinds=("step_times",),
+                     preamble=lambda rs: anchor_sweep_section(out / "sweep", rs, sets, ref,
+                                                              figures=not args.no_figures))
     return exit_status([ref, *results])

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -195,6 +195,19 @@ def _conv_metrics(out: dict[str, Any], prefix: str, conv: NDArray[np.int64],
     out[f"{prefix}_resolution"] = float(resolution)
 
 
+#: Mapper counters that are also metrics (the hybrid's reliable-sensor diagnosis).
+STAT_METRICS = ("gate_rejected_frac", "a1_violated_frac", "observability_inconsistent_updates")
+
+
+def _stat_metrics(stats: Mapping[str, Any]) -> dict[str, float]:
+    out = {k: float(stats[k]) for k in STAT_METRICS if isinstance(stats.get(k), int | float)}
+    if "gate_rejected_frac" not in out and "updates_rejected_gate" in stats \
+            and "updates_accepted" in stats:
+        n = stats["updates_rejected_gate"] + stats["updates_accepted"]
+        out["gate_rejected_frac"] = stats["updates_rejected_gate"] / n if n else math.nan
+    return out
+
+
 def evaluate(rec: RunRecord) -> dict[str, float]:
     """Scalar metrics of one run (NaN where not applicable).
 
@@ -209,7 +222,8 @@ def evaluate(rec: RunRecord) -> dict[str, float]:
     anchors excluded), ``anchor_rmse`` (estimated anchors), ``ate_rmse`` (final
     trajectory: smoothed for smoothers), ``ate_max``, ``ate_rmse_se2``, ``heading_rmse``,
     ``online_ate_rmse`` (pose after each step; not for offline smoothers),
-    ``pose_nees_mean`` (at the checkpoints), convergence ``conv_*`` / ``conv_p_*``.
+    ``pose_nees_mean`` (at the checkpoints), convergence ``conv_*`` / ``conv_p_*``; the
+    counters of :data:`STAT_METRICS` where the mapper reports them.
     """
     out: dict[str, float] = {}
     t = rec.timings
@@ -228,6 +242,7 @@ def evaluate(rec: RunRecord) -> dict[str, float]:
     m = rec.memory
     out.update(peak_rss_mb=m.peak_rss_mb, baseline_rss_mb=m.baseline_rss_mb,
                mapper_rss_mb=m.mapper_rss_mb)
+    out.update(_stat_metrics(rec.diagnostics.stats))
     ds = rec.dataset
     out["steps_done"] = float(rec.diagnostics.steps_done)
     if ds is None:

@@ -770,13 +770,18 @@ def plot_scaling(ax: Axes, data: Mapping[str, tuple[ArrayLike, ArrayLike]], *,
         if fit and np.isfinite(slope):
             xx = np.geomspace(us.min(), us.max(), 20)
             ax.plot(xx, np.exp(b) * xx ** slope, ls=":", color=c, lw=1)
+    _finish_loglog(ax, xlabel, ylabel)
+    return slopes
+
+
+def _finish_loglog(ax: Axes, xlabel: str, ylabel: str) -> None:
+    """Log-log axes with labels, a grid on both scales and the legend."""
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.grid(True, which="both", alpha=0.3)
     _legend(ax)
-    return slopes
 
 
 def _compact(n: float) -> str:
@@ -829,12 +834,7 @@ def plot_accuracy_vs_cost(ax: Axes,
                 ax.annotate(f"M={_compact(si)}", (xi, yi), xytext=(4, 4),
                             textcoords="offset points", fontsize="x-small",
                             color=st[name]["color"])
-    ax.set_xscale("log")
-    ax.set_yscale("log")
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
-    ax.grid(True, which="both", alpha=0.3)
-    _legend(ax)
+    _finish_loglog(ax, xlabel, ylabel)
     return ax
 
 

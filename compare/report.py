@@ -146,25 +146,6 @@ def _strict_json(x: Any) -> Any:
     return x
 
 
-#: Mapper counters shown in the tables as metrics (the hybrid's reliable-sensor diagnosis).
-STAT_COLUMNS = ("a1_violated_frac", "observability_inconsistent_updates")
-
-
-def _add_gate_fraction(records: Sequence[RunRecord]) -> None:
-    """``gate_rejected_frac`` (and :data:`STAT_COLUMNS`) from the mappers' counters, where
-    they have them."""
-    for r in records:
-        st = r.stats
-        for k in STAT_COLUMNS:
-            if isinstance(st.get(k), int | float):
-                r.metrics[k] = float(st[k])
-        if "gate_rejected_frac" in st:
-            r.metrics["gate_rejected_frac"] = float(st["gate_rejected_frac"])
-        elif "updates_rejected_gate" in st and "updates_accepted" in st:
-            n = st["updates_rejected_gate"] + st["updates_accepted"]
-            r.metrics["gate_rejected_frac"] = st["updates_rejected_gate"] / n if n else math.nan
-
-
 def _references_json(refs: Mapping[tuple[str, int], E.Reference]) -> list[dict[str, Any]]:
     return [{"dataset_key": k[0], "dataset_seed": k[1], "usable": v.usable,
              "run_id": v.record.run_id if v.record is not None else None, "reason": v.reason}
@@ -201,7 +182,6 @@ def write_aggregates(out_dir: str | Path, results: Sequence[RunRecord],
     returns the references of the datasets without ground truth (``reference``: one
     given reference for every run, see :func:`compare.evaluate.add_reference_metrics`)."""
     out = Path(out_dir)
-    _add_gate_fraction(results)
     refs = E.add_reference_metrics(results, reference)
     atomic_write_text(out / "runs.csv", _csv_text([flat_row(r) for r in results]))
     atomic_write_text(out / "results.json",

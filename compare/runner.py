@@ -156,22 +156,28 @@ class ProgressFile:
 
 
 # ============================================================================ one run
-def _summary(ds: Dataset, spec_ds: DatasetSpec) -> DatasetSummary:
+def _mapped_truth(ds: Dataset) -> tuple[np.ndarray, np.ndarray] | None:
+    """Ids and true positions of the mapped (non-anchor) landmarks with a true position."""
+    if ds.true_landmarks is None:
+        return None
+    mask = ~np.isin(ds.landmark_ids, ds.anchor_ids) & np.isfinite(ds.true_landmarks).all(1)
+    return ds.landmark_ids[mask], ds.true_landmarks[mask]
+
+
+def _summary(ds: Dataset, spec_ds: DatasetSpec, mapped: tuple | None) -> DatasetSummary:
     from compare.simulate import map_growth  # one home: any dataset, anchors excluded
 
     n_in_map, n_seen = map_growth(ds)
     anchors = np.asarray(ds.anchor_ids, dtype=np.int64)
-    map_mask = ~np.isin(ds.landmark_ids, anchors)
     truth_ids = truth_xy = None
     if ds.true_landmarks is not None:
-        map_mask &= np.isfinite(ds.true_landmarks).all(1)
         truth_ids = np.asarray(ds.landmark_ids, dtype=np.int64)
         truth_xy = np.asarray(ds.true_landmarks, dtype=float)
     return DatasetSummary(
         name=str(ds.name), label=spec_ds.label(), n_steps=int(ds.n_steps),
         sensor=ds.sensor.value, grid=ds.domain, has_truth=bool(ds.has_ground_truth),
         n_landmarks=int(len(ds.landmark_ids)),
-        n_mapped_truth=int(map_mask.sum()) if ds.true_landmarks is not None else 0,
+        n_mapped_truth=0 if mapped is None else int(len(mapped[0])),
         n_measurements=int(ds.n_measurements), anchor_ids=anchors,
         anchors_known=ds.anchor_positions is not None, truth_ids=truth_ids,
         truth_xy=truth_xy,
@@ -183,12 +189,10 @@ def _summary(ds: Dataset, spec_ds: DatasetSpec) -> DatasetSummary:
 def _anchor_estimates(mapper: Any, final: Any) -> Any:
     """``mapper.anchors()``; the contract's default is taken from ``final`` rather than by a
     second ``landmarks()`` query."""
-    from hybrid.contract import LandmarkEstimates, Mapper
+    from hybrid.contract import Mapper
 
     if type(mapper).anchors is Mapper.anchors:
-        sel = np.isin(final.ids, np.asarray(mapper.info.anchor_ids, dtype=np.int64))
-        return LandmarkEstimates(final.ids[sel], final.mean[sel],
-                                 None if final.cov is None else final.cov[sel])
+        return final.subset(mapper.info.anchor_ids)
     return mapper.anchors()
 
 
@@ -335,19 +339,15 @@ def run_method(method: str, dataset: Dataset | DatasetSpec, *, seed: int = 0,
                    record_every=record_every, error_threshold=error_threshold,
                    p_threshold=p_threshold)
     cfg = build_config(cls, config)
-    summary = _summary(ds, spec_ds)
+    mapped = _mapped_truth(ds)
+    summary = _summary(ds, spec_ds, mapped)
     T = ds.n_steps
     thr = float(error_threshold) if error_threshold is not None else \
         0.5 * min(ds.domain.cell_size)
-    tracker = None
-    tracked = 0
-    if ds.true_landmarks is not None:
-        mask = ~np.isin(ds.landmark_ids, ds.anchor_ids) & np.isfinite(ds.true_landmarks).all(1)
-        tracked = int(mask.sum())
+    tracked = summary.n_mapped_truth
     every = int(record_every) if record_every else E.checkpoint_interval(T, tracked)
-    if ds.true_landmarks is not None:
-        tracker = E.CheckpointTracker(ds.landmark_ids[mask], ds.true_landmarks[mask], thr,
-                                      p_threshold, every, keep_curves=tracked <= E.CURVE_CAP)
+    tracker = None if mapped is None else E.CheckpointTracker(
+        *mapped, thr, p_threshold, every, keep_curves=tracked <= E.CURVE_CAP)
     gc.collect()
     reset = _reset_peak_rss()
     baseline_mb = (_status_kb("VmRSS") or 0) / 1024.0 if reset else _ru_maxrss_mb()

@@ -307,7 +307,6 @@ def run_sweep(specs: Sequence[RunSpec], out_dir: str | Path, *, jobs: int = 1,
               scheduler: str | None = None, resume: bool = False, retry_failed: bool = False,
               quiet: bool = False, budget: float | None = None,
               sweep_config: Mapping[str, Any] | None = None,
-              prior_slope: float | None = None,
               on_result: Callable[[RunRecord], None] | None = None) -> list[RunRecord]:
     """Execute runs in worker processes, writing each result as it finishes.
 
@@ -333,9 +332,6 @@ def run_sweep(specs: Sequence[RunSpec], out_dir: str | Path, *, jobs: int = 1,
         Seconds of wall time per run (module notes).
     sweep_config : dict, optional
         Recorded in ``results.json``.
-    prior_slope : float, optional
-        Ignored: projections use measured slopes only (accepted so that older callers
-        keep working).
     on_result : callable, optional
         Called with each finished (or skipped) record.
 

@@ -113,6 +113,13 @@ class LandmarkEstimates:
     def __len__(self) -> int:
         return int(len(self.ids))
 
+    def subset(self, ids: NDArray[np.int64]) -> LandmarkEstimates:
+        """The estimates of the landmarks whose id is in ``ids`` (point estimates and
+        covariances; cell distributions are not carried over)."""
+        sel = np.isin(self.ids, np.asarray(ids, dtype=np.int64))
+        return LandmarkEstimates(self.ids[sel], self.mean[sel],
+                                 None if self.cov is None else self.cov[sel])
+
 
 class Mapper(abc.ABC):
     """Base class of every mapper, hybrid and baseline alike.
@@ -182,10 +189,7 @@ class Mapper(abc.ABC):
         The default takes the anchors out of :meth:`landmarks` (methods that map anchors
         like any landmark); methods that keep them apart override it.
         """
-        est = self.landmarks()
-        sel = np.isin(est.ids, np.asarray(self.info.anchor_ids, dtype=np.int64))
-        return LandmarkEstimates(est.ids[sel], est.mean[sel],
-                                 None if est.cov is None else est.cov[sel])
+        return self.landmarks().subset(self.info.anchor_ids)
 
     def finish(self) -> None:  # noqa: B027 - optional hook, default does nothing
         """Called once after the last step (smoothers run their final optimisation)."""
