@@ -17,8 +17,10 @@ dead-reckoned poses:
   linearised covariance of the estimator including the pose correlations.
   ``range_only="none"`` switches landmark estimation off for range-only data.
 
-Known anchors (``info.anchor_positions`` given) are not estimated and not
-reported; without a priori positions anchors are placed like any landmark.
+Known anchors (``info.anchor_positions`` given) are not estimated: once measured
+they are reported by ``anchors()`` at their a-priori positions; without a priori
+positions anchors are placed like any landmark and reported by ``anchors()``.
+``landmarks()`` never holds an anchor.
 
 Correlated pose errors
 ----------------------
@@ -117,14 +119,10 @@ class DeadReckoning(Mapper):
     """
 
     name: ClassVar[str] = "dead_reckoning"
-    has_pose_covariance: ClassVar[bool] = True
     config_class: ClassVar[type] = DeadReckoningConfig
 
     def __init__(self, info: DatasetInfo, config: DeadReckoningConfig | None = None, *,
                  rng: np.random.Generator | None = None) -> None:
-        config = DeadReckoningConfig() if config is None else config
-        if not isinstance(config, DeadReckoningConfig):
-            raise TypeError(f"config must be a DeadReckoningConfig, got {type(config).__name__}")
         super().__init__(info, config, rng=rng)
         self._mean = np.array(info.initial_pose, dtype=float)
         self._mean[2] = wrap_angle(self._mean[2])
@@ -132,9 +130,9 @@ class DeadReckoning(Mapper):
         self._c = np.zeros(2)  # Phi_t = [[I, c], [0, 1]]
         self._t = 0
         self._ids = np.asarray(info.landmark_ids, dtype=np.int64)
-        self._known_anchor = np.zeros(len(self._ids), dtype=bool)
-        if info.anchor_positions is not None and len(info.anchor_ids):
-            self._known_anchor[np.searchsorted(self._ids, info.anchor_ids)] = True
+        self._anchor = np.zeros(len(self._ids), dtype=bool)
+        self._anchor[np.searchsorted(self._ids, info.anchor_ids)] = True
+        self._known_anchor = self._anchor & (info.anchor_positions is not None)
         L = len(self._ids)
         self._count = np.zeros(L, dtype=np.int64)
         if info.sensor is SensorKind.RANGE_BEARING:
@@ -147,9 +145,8 @@ class DeadReckoning(Mapper):
             self._ro_cache: tuple[int, LandmarkEstimates] | None = None
 
     # ---------------------------------------------------------------- contract
-    def step(self, step: Step) -> None:
+    def _update(self, step: Step) -> None:
         """Integrate the odometry, then add the step's sightings."""
-        self.info.check_step(step)
         new, J_x, J_u = compose_jacobians(self._mean, step.odometry)
         Q = np.asarray(step.odometry_cov, dtype=float)
         P = symmetric_part(J_x @ self._cov @ J_x.T + J_u @ Q @ J_u.T)
@@ -206,26 +203,40 @@ class DeadReckoning(Mapper):
         return PoseEstimate(self._mean.copy(), self._cov.copy())
 
     def landmarks(self) -> LandmarkEstimates:
-        """Every placeable seen landmark (see the module docstring)."""
+        """Every placeable seen landmark but the anchors (see the module docstring)."""
+        return self._placed(anchors=False)
+
+    def anchors(self) -> LandmarkEstimates:
+        """The anchors placed so far: measured anchors at their a-priori positions (zero
+        covariance) when known, else those placed from dead reckoning like any landmark."""
+        if self.info.anchor_positions is not None:
+            ids = np.asarray(self.info.anchor_ids, dtype=np.int64)
+            known = LandmarkEstimates(ids, np.asarray(self.info.anchor_positions, dtype=float),
+                                      np.zeros((len(ids), 2, 2)))
+            return LandmarkEstimates.empty().merged(known.subset(self.anchors_measured()))
+        return self._placed(anchors=True)
+
+    def _placed(self, anchors: bool) -> LandmarkEstimates:
+        """The placed landmarks that are (``anchors``) or are not anchors."""
         if self.info.sensor is SensorKind.RANGE_BEARING:
-            sel = np.flatnonzero((self._count > 0) & ~self._known_anchor)
+            sel = np.flatnonzero((self._count > 0) & (self._anchor == anchors))
             n = self._count[sel].astype(float)
             mean = self._sum[sel] / n[:, None]
             cov = symmetric_part((self._D[sel] + self._Rz[sel]) / (n * n)[:, None, None])
             return LandmarkEstimates(ids=self._ids[sel].copy(), mean=mean, cov=cov)
-        return self._range_only_landmarks()
+        est = self._range_only_landmarks()
+        return est.subset(est.ids[self.is_anchor(est.ids) == anchors])
 
     def stats(self) -> dict[str, float]:
         """Counters: steps integrated, sightings, landmarks seen and placed."""
-        seen = int(np.count_nonzero((self._count > 0) & ~self._known_anchor))
+        seen = int(np.count_nonzero((self._count > 0) & ~self._anchor))
         return {"steps": float(self._t), "sightings": float(self._count.sum()),
                 "landmarks_seen": float(seen),
                 "landmarks_placed": float(len(self.landmarks()))}
 
     # -------------------------------------------------------------- range only
     def _range_only_landmarks(self) -> LandmarkEstimates:
-        empty = LandmarkEstimates(ids=np.zeros(0, dtype=np.int64), mean=np.zeros((0, 2)),
-                                  cov=np.zeros((0, 2, 2)))
+        empty = LandmarkEstimates.empty()
         if self.config.range_only == "none" or not self._ro:
             return empty
         if self._ro_cache is not None and self._ro_cache[0] == len(self._ro):

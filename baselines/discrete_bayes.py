@@ -22,7 +22,7 @@ from typing import ClassVar
 import numpy as np
 
 from hybrid.contract import LandmarkEstimates, Mapper, PoseEstimate
-from hybrid.data import DatasetInfo, Grid, Step
+from hybrid.data import DatasetInfo, Step
 from hybrid.frontend import DiscreteFrontEnd, DiscretisationConfig
 from hybrid.mapper import cell_distribution_estimates
 
@@ -55,16 +55,18 @@ class DiscreteBayesMapper(Mapper):
 
     name: ClassVar[str] = "discrete_bayes"
 
+    config_class: ClassVar[type] = DiscreteBayesConfig
+
     def __init__(self, info: DatasetInfo, config: DiscreteBayesConfig | None = None, *,
                  rng: np.random.Generator | None = None) -> None:
-        config = config or DiscreteBayesConfig()
         super().__init__(info, config, rng=rng)
+        config = self.config
         self.front = DiscreteFrontEnd(info, config.discretisation)
         self._post = np.zeros((0, self.front.D))
         self.n_updates = 0
         self.n_impossible = 0  # observations with zero likelihood under every candidate
 
-    def step(self, step: Step) -> None:
+    def _update(self, step: Step) -> None:
         """Consume one step: EKF on the anchors, Bayes update of the observed landmarks."""
         obs = self.front.process(step)
         if len(obs.new):
@@ -97,15 +99,11 @@ class DiscreteBayesMapper(Mapper):
         return cell_distribution_estimates(f.component_ids, self._post[:f.n_components].copy(),
                                            f.candidates, f.n_states, f.map_grid)
 
-    @property
-    def map_grid(self) -> Grid:
-        """The map grid of the cell distributions."""
-        return self.front.map_grid
-
     def anchors(self) -> LandmarkEstimates:
-        """The anchors from the shared front end's EKF (zero covariance when known)."""
+        """The anchors placed so far from the shared front end's EKF (zero covariance when
+        known a priori)."""
         ids, pos, cov = self.front.ekf.anchor_estimates()
-        return LandmarkEstimates(ids, pos, cov)
+        return LandmarkEstimates(ids, pos, cov).subset(self.anchors_measured())
 
     def stats(self) -> dict[str, float]:
         """Update counters and the shared front end's A1 and domain diagnostics.

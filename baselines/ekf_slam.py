@@ -103,8 +103,9 @@ Known anchors
 By default every landmark, anchors included, is unknown (the full-Bayesian
 baseline). With ``use_anchor_positions=True`` and ``info.anchor_positions``
 given, the anchors enter the state at construction with covariance
-``anchor_std**2 I``, uncorrelated with the pose, and are reported from the
-start.
+``anchor_std**2 I``, uncorrelated with the pose. Either way the anchors are
+reported by :meth:`EKFSLAM.anchors` once measured (and, when estimated,
+initialised), never by :meth:`EKFSLAM.landmarks`.
 """
 
 from __future__ import annotations
@@ -553,14 +554,12 @@ class EKFSLAM(Mapper):
     """
 
     name = "ekf_slam"
-    has_pose_covariance = True
+    config_class = EKFSLAMConfig
 
     def __init__(self, info: DatasetInfo, config: EKFSLAMConfig | None = None, *,
                  rng: np.random.Generator | None = None) -> None:
-        config = EKFSLAMConfig() if config is None else config
-        if not isinstance(config, EKFSLAMConfig):
-            raise TypeError(f"config must be an EKFSLAMConfig, got {type(config).__name__}")
         super().__init__(info, config, rng=rng)
+        config = self.config
         self._sensor = SensorKind(info.sensor)
         self._L = int(len(info.landmark_ids))
         cap = 3 + 2 * max(1, min(self._L, config.initial_capacity))
@@ -632,18 +631,15 @@ class EKFSLAM(Mapper):
         self._n = need
 
     # ------------------------------------------------------------------ contract
-    def step(self, step: Step) -> None:
+    def _update(self, step: Step) -> None:
         """Predict with the step's odometry, then update with its measurements.
 
         Raises
         ------
-        DataError
-            Bad input (checked before anything changes).
         EstimationError
             A numerical failure (non-PD innovation covariance, zero range to an
             estimate); the state is left unchanged.
         """
-        self.info.check_step(step)
         ids, z, R = fuse_duplicates(np.asarray(step.landmark_ids, dtype=np.int64),
                                     np.asarray(step.z, dtype=float),
                                     np.asarray(step.z_cov, dtype=float), self._sensor)
@@ -658,19 +654,29 @@ class EKFSLAM(Mapper):
         return PoseEstimate(self._x[:3].copy(), symmetric_part(self._P[:3, :3]))
 
     def landmarks(self) -> LandmarkEstimates:
-        """Means and marginal 2 x 2 covariances of every landmark in the state, sorted by id.
+        """Means and marginal 2 x 2 covariances of every landmark in the state but the
+        anchors, sorted by id.
 
         Range-only landmarks still pending (not yet initialisable) are not
         reported; ``stats()["pending"]`` counts them.
         """
+        return self._slot_estimates(anchors=False)
+
+    def anchors(self) -> LandmarkEstimates:
+        """The anchors placed so far (in the state and measured at least once): means and
+        marginal 2 x 2 covariances, sorted by id."""
+        return self._slot_estimates(anchors=True)
+
+    def _slot_estimates(self, anchors: bool) -> LandmarkEstimates:
         k = self._n_slots
         keys = self._slot_key[:k]
-        order = np.argsort(keys, kind="stable")
+        ids = np.asarray(self.info.landmark_ids, dtype=np.int64)[keys]
+        sel = np.isin(ids, self.anchors_measured()) if anchors else ~self.is_anchor(ids)
+        order = np.flatnonzero(sel)[np.argsort(keys[sel], kind="stable")]
         dims = self._slot_dims[:k][order]
-        ids = np.asarray(self.info.landmark_ids, dtype=np.int64)[keys[order]]
-        mean = self._x[dims]
-        cov = symmetric_part(self._P[dims[:, :, None], dims[:, None, :]])
-        return LandmarkEstimates(ids=ids, mean=mean, cov=cov)
+        mean = self._x[dims].reshape(-1, 2)
+        cov = symmetric_part(self._P[dims[:, :, None], dims[:, None, :]]).reshape(-1, 2, 2)
+        return LandmarkEstimates(ids=ids[order], mean=mean, cov=cov)
 
     def stats(self) -> dict[str, float]:
         """Counters: state dimension, capacity, landmarks, pending, updates, clones, growths."""

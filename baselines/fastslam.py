@@ -221,14 +221,12 @@ class FastSLAM(Mapper):
     """
 
     name = "fastslam"
-    has_pose_covariance = True
+    config_class = FastSLAMConfig
 
     def __init__(self, info: DatasetInfo, config: FastSLAMConfig | None = None, *,
                  rng: np.random.Generator | None = None) -> None:
-        config = FastSLAMConfig() if config is None else config
-        if not isinstance(config, FastSLAMConfig):
-            raise TypeError(f"config must be a FastSLAMConfig, got {type(config).__name__}")
         super().__init__(info, config, rng=rng)
+        config = self.config
         self._sensor = SensorKind(info.sensor)
         self._L = int(len(info.landmark_ids))
         N = self._N = int(config.n_particles)
@@ -263,17 +261,14 @@ class FastSLAM(Mapper):
             self._n_slots = k
 
     # ------------------------------------------------------------------ contract
-    def step(self, step: Step) -> None:
+    def _update(self, step: Step) -> None:
         """Sample the motion, weight by the measurements, resample on low ESS.
 
         Raises
         ------
-        DataError
-            Bad input (checked before anything changes).
         EstimationError
             Numerical failure (e.g. all weights vanish); state and rng unchanged.
         """
-        self.info.check_step(step)
         ids, z, R = fuse_duplicates(np.asarray(step.landmark_ids, dtype=np.int64),
                                     np.asarray(step.z, dtype=float),
                                     np.asarray(step.z_cov, dtype=float), self._sensor)
@@ -298,27 +293,38 @@ class FastSLAM(Mapper):
         return PoseEstimate(mean, cov)
 
     def landmarks(self) -> LandmarkEstimates:
-        """Mixture mean and covariance of every initialised landmark, sorted by id."""
-        k = self._n_slots
-        ids, order = self._landmark_order()
+        """Mixture mean and covariance of every initialised landmark but the anchors,
+        sorted by id."""
+        return self._mixture(*self._landmark_order(anchors=False))
+
+    def anchors(self) -> LandmarkEstimates:
+        """Mixture mean and covariance of the anchors placed so far (initialised and
+        measured at least once), sorted by id."""
+        return self._mixture(*self._landmark_order(anchors=True))
+
+    def _mixture(self, ids: NDArray[np.int64], order: NDArray[np.intp]) -> LandmarkEstimates:
         w = self.weights()
-        mu = self._mu[:, :k][:, order]
-        Sig = self._Sig[:, :k][:, order]
+        mu = self._mu[:, order]
+        Sig = self._Sig[:, order]
         mean = np.einsum("n,nsk->sk", w, mu)
         d = mu - mean
         cov = np.einsum("n,nskl->skl", w, Sig) + np.einsum("n,nsk,nsl->skl", w, d, d)
         return LandmarkEstimates(ids=ids, mean=mean, cov=symmetric_part(cov))
 
-    def _landmark_order(self) -> tuple[NDArray[np.int64], NDArray[np.intp]]:
-        """Ids of the initialised landmarks, sorted, and the slot order that sorts them."""
+    def _landmark_order(self, anchors: bool) -> tuple[NDArray[np.int64], NDArray[np.intp]]:
+        """Ids of the initialised landmarks (``anchors``: the anchors placed so far; else
+        the others), sorted, and the slots that hold them in that order."""
         keys = self._slot_key[:self._n_slots]
-        order = np.argsort(keys, kind="stable")
-        return np.asarray(self.info.landmark_ids, dtype=np.int64)[keys[order]], order
+        ids = np.asarray(self.info.landmark_ids, dtype=np.int64)[keys]
+        sel = np.isin(ids, self.anchors_measured()) if anchors else ~self.is_anchor(ids)
+        order = np.flatnonzero(sel)[np.argsort(keys[sel], kind="stable")]
+        return ids[order], order
 
     def landmark_means(self) -> LandmarkEstimates:
-        """Mixture mean of every initialised landmark, sorted by id (no covariances)."""
-        ids, order = self._landmark_order()
-        mean = np.einsum("n,nsk->sk", self.weights(), self._mu[:, :self._n_slots])[order]
+        """Mixture mean of every initialised landmark but the anchors, sorted by id (no
+        covariances)."""
+        ids, order = self._landmark_order(anchors=False)
+        mean = np.einsum("n,nsk->sk", self.weights(), self._mu[:, order])
         return LandmarkEstimates(ids=ids, mean=mean, cov=None)
 
     def pose_mean(self) -> Array:

@@ -10,7 +10,8 @@ Both mappers build the same factor graph from the same :class:`~hybrid.data.Step
   (range-only data);
 * when the anchors' positions are known a priori (``info.anchor_positions``), a tight
   ``PriorFactorPoint2`` (isotropic, ``anchor_sigma``) on each anchor at its first sighting;
-  known anchors are not reported by :meth:`landmarks` (they are not estimated).
+* anchors, known or estimated, are reported by ``anchors()`` once they have a variable in
+  the graph (estimate and marginal), never by ``landmarks()``.
 
 Frames of the covariances (gtsam's error conventions, checked by the tests)
 ---------------------------------------------------------------------------
@@ -539,12 +540,11 @@ class _GraphBuilder:
             else:
                 self.pending.pop(lid, None)
 
-    def reported_ids(self) -> NDArray[np.int64]:
-        """Sorted ids of the estimated landmarks (known anchors excluded)."""
+    def reported_ids(self, anchors: bool = False) -> NDArray[np.int64]:
+        """Sorted ids of the landmarks with a variable in the graph: the anchors with
+        ``anchors``, else every other landmark."""
         ids = np.array(sorted(self.known), dtype=np.int64)
-        if self.anchor_pos and ids.size:
-            ids = ids[~np.isin(ids, np.fromiter(self.anchor_pos, dtype=np.int64))]
-        return ids
+        return ids[np.isin(ids, self.info.anchor_ids) == anchors]
 
 
 def _check_sequence(step: Step, expected: int) -> None:
@@ -618,14 +618,12 @@ class ISAM2Mapper(Mapper):
     """
 
     name = "isam2"
-    has_pose_covariance = True
+    config_class = ISAM2Config
 
     def __init__(self, info: DatasetInfo, config: ISAM2Config | None = None, *,
                  rng: np.random.Generator | None = None) -> None:
-        cfg = config if config is not None else ISAM2Config()
-        if not isinstance(cfg, ISAM2Config):
-            raise ValueError(f"config must be an ISAM2Config, got {type(cfg).__name__}")
-        super().__init__(info, cfg, rng=rng)
+        super().__init__(info, config, rng=rng)
+        cfg = self.config
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(float(cfg.relinearize_threshold))
         params.relinearizeSkip = int(cfg.relinearize_skip)
@@ -655,7 +653,7 @@ class ISAM2Mapper(Mapper):
             out[j] = (p.x(), p.y(), p.theta())
         return out
 
-    def _update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+    def _solve(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
                 step: int | None, what: str,
                 params: gtsam.ISAM2UpdateParams | None = None) -> gtsam.ISAM2Result:
         try:
@@ -674,10 +672,9 @@ class ISAM2Mapper(Mapper):
         return res
 
     # ------------------------------------------------------------------ contract
-    def step(self, step: Step) -> None:
+    def _update(self, step: Step) -> None:
         """Add one step's factors and update iSAM2 (see the class notes)."""
         self._check_usable()
-        self.info.check_step(step)
         _check_sequence(step, self._t)
         t = self._t
         u = np.asarray(step.odometry, dtype=float)
@@ -688,11 +685,11 @@ class ISAM2Mapper(Mapper):
             g0.push_back(b.graph)
             v0.insert(b.values)
             b.graph, b.values = g0, v0
-        self._update(b.graph, b.values, t, "ISAM2.update")
+        self._solve(b.graph, b.values, t, "ISAM2.update")
         self._counts["updates"] += 1
         empty_g, empty_v = gtsam.NonlinearFactorGraph(), gtsam.Values()
         for _ in range(self.config.extra_updates):
-            self._update(empty_g, empty_v, t, "ISAM2.update (extra)")
+            self._solve(empty_g, empty_v, t, "ISAM2.update (extra)")
             self._counts["extra_updates"] += 1
         self._builder.commit(b)
         self._t = t + 1
@@ -755,8 +752,14 @@ class ISAM2Mapper(Mapper):
         all_ids = np.array(sorted(self._builder.known), dtype=np.int64)
         return LandmarkEstimates(ids, _points_of(values, ids, all_ids), None)
 
-    def _compute_landmarks(self) -> LandmarkEstimates:
-        ids = self._builder.reported_ids()
+    def anchors(self) -> LandmarkEstimates:
+        """The anchors with a variable in the graph (known ones get theirs at their first
+        sighting): estimates and, when configured, marginals (as :meth:`landmarks`)."""
+        self._check_usable()
+        return self._compute_landmarks(self._builder.reported_ids(anchors=True))
+
+    def _compute_landmarks(self, ids: NDArray[np.int64] | None = None) -> LandmarkEstimates:
+        ids = self._builder.reported_ids() if ids is None else ids
         if ids.size == 0:
             return LandmarkEstimates(ids, np.zeros((0, 2)),
                                      np.zeros((0, 2, 2)) if self.config.landmark_covariance
@@ -793,7 +796,7 @@ class ISAM2Mapper(Mapper):
         empty_g, empty_v = gtsam.NonlinearFactorGraph(), gtsam.Values()
         try:
             for _ in range(self.config.finish_max_updates):
-                res = self._update(empty_g, empty_v, self._t - 1, "final relinearisation", up)
+                res = self._solve(empty_g, empty_v, self._t - 1, "final relinearisation", up)
                 self._counts["finish_updates"] += 1
                 if res.getVariablesRelinearized() == 0:
                     break
@@ -860,15 +863,13 @@ class BatchMapper(Mapper):
     """
 
     name = "batch"
-    has_pose_covariance = True
+    config_class = BatchConfig
     online = False
 
     def __init__(self, info: DatasetInfo, config: BatchConfig | None = None, *,
                  rng: np.random.Generator | None = None) -> None:
-        cfg = config if config is not None else BatchConfig()
-        if not isinstance(cfg, BatchConfig):
-            raise ValueError(f"config must be a BatchConfig, got {type(cfg).__name__}")
-        super().__init__(info, cfg, rng=rng)
+        super().__init__(info, config, rng=rng)
+        cfg = self.config
         self._t = 0
         self._isam: ISAM2Mapper | None = None
         if cfg.init == "isam2":
@@ -890,12 +891,11 @@ class BatchMapper(Mapper):
         self._lm: dict[str, float] = {}
 
     # ------------------------------------------------------------------ contract
-    def step(self, step: Step) -> None:
+    def _update(self, step: Step) -> None:
         """Accumulate one step's factors and initial values (no optimisation)."""
-        self.info.check_step(step)
         _check_sequence(step, self._t)
         if self._isam is not None:
-            self._isam.step(step)
+            self._isam._update(step)  # validated once, by this mapper's step
         else:
             u = np.asarray(step.odometry, dtype=float)
             last = self._dr[-1]
@@ -985,23 +985,40 @@ class BatchMapper(Mapper):
         return PoseEstimate(mean, cov)
 
     def landmarks(self) -> LandmarkEstimates:
-        """Every estimated landmark: optimum and marginals after :meth:`finish`."""
+        """Every estimated landmark but the anchors: optimum and marginals after
+        :meth:`finish`."""
         if self._result is None and self._isam is not None:
             return self._isam.landmarks()
         est = self.landmark_means()
-        if not (self._result is not None and self._marginals is not None
-                and self.config.landmark_covariance):
+        if not self._has_marginals():
             return est
         if self._lm_cov is None:  # the optimum's marginals: computed once per finish()
             self._lm_cov = _joint_marginal_blocks(
                 self._marginals, [landmark_key(int(i)) for i in est.ids])
         return LandmarkEstimates(est.ids, est.mean, self._lm_cov.copy())
 
+    def anchors(self) -> LandmarkEstimates:
+        """The anchors with a variable in the graph, as :meth:`landmarks` gives the others."""
+        if self._result is None and self._isam is not None:
+            return self._isam.anchors()
+        est = self._means(self._builder.reported_ids(anchors=True))
+        if not self._has_marginals():
+            return est
+        return LandmarkEstimates(est.ids, est.mean, _joint_marginal_blocks(
+            self._marginals, [landmark_key(int(i)) for i in est.ids]))
+
+    def _has_marginals(self) -> bool:
+        return (self._result is not None and self._marginals is not None
+                and self.config.landmark_covariance)
+
     def landmark_means(self) -> LandmarkEstimates:
-        """Every estimated landmark's mean (no marginals): as :meth:`landmarks`."""
+        """Every estimated landmark's mean but the anchors' (no marginals): as
+        :meth:`landmarks`."""
         if self._result is None and self._isam is not None:
             return self._isam.landmark_means()
-        ids = self._builder.reported_ids()
+        return self._means(self._builder.reported_ids())
+
+    def _means(self, ids: NDArray[np.int64]) -> LandmarkEstimates:
         if ids.size == 0:
             return LandmarkEstimates(ids, np.zeros((0, 2)), None)
         if self._result is None and self._warm is None:
@@ -1056,7 +1073,7 @@ def batch_reference(dataset: Dataset, config: BatchConfig | None = None
     -------
     trajectory : ndarray, shape (T + 1, 3)
     ids : ndarray of int64, shape (n,)
-        Sorted ids of the estimated landmarks.
+        Sorted ids of every landmark in the solution, anchors included.
     positions : ndarray, shape (n, 2)
     """
     cfg = config if config is not None else BatchConfig(init="isam2", pose_covariance=False,
@@ -1065,5 +1082,5 @@ def batch_reference(dataset: Dataset, config: BatchConfig | None = None
     for s in dataset.steps():
         mapper.step(s)
     mapper.finish()
-    est = mapper.landmarks()
+    est = mapper.landmarks().merged(mapper.anchors())
     return mapper.trajectory(), est.ids, est.mean

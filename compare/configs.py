@@ -137,9 +137,8 @@ def parse_assignments(items: Iterable[str] | None, what: str) -> dict[str, str]:
 def config_dataclass(cls: type) -> type | None:
     """The config dataclass of a mapper class (or the class itself if it is a dataclass).
 
-    A mapper's config type is resolved by :func:`compare.harness.config_type`
-    (``cls.config_class`` when declared, otherwise the dataclass in the annotation of
-    ``__init__``'s ``config``); None when there is none.
+    A mapper's config type is the ``config_class`` it declares
+    (:func:`compare.harness.config_type`); None when there is none.
     """
     if dataclasses.is_dataclass(cls) and isinstance(cls, type):
         return cls

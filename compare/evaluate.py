@@ -40,7 +40,7 @@ __all__ = [
     "CURVE_CAP", "TAIL_FRACTION", "CheckpointTracker", "checkpoint_interval",
     "evaluate", "Reference", "choose_references", "add_reference_metrics", "consistency",
     "summary_table", "scaling_fits", "per_size_table", "by_dataset_method", "dataset_group",
-    "pose_errors", "pose_nees", "REFERENCE_METHOD", "full_map_window",
+    "pose_errors", "pose_nees", "REFERENCE_METHOD", "full_map_window", "solution_map",
 ]
 
 #: Per-landmark curves are kept for at most this many landmarks.
@@ -257,11 +257,12 @@ def evaluate(rec: RunRecord) -> dict[str, float]:
     if final is not None:
         out["n_estimated"] = float(len(final))
     if ds.truth_xy is not None and final is not None:
-        acc = M.landmark_accuracy(final, ds.truth_ids, ds.truth_xy, exclude_ids=ds.anchor_ids)
+        mapped = ~np.isin(ds.truth_ids, ds.anchor_ids)  # the map: every landmark but anchors
+        acc = M.landmark_accuracy(final, ds.truth_ids[mapped], ds.truth_xy[mapped])
         acc.pop("per_landmark")
         out.update(acc)
-        anc = rec.anchors if rec.anchors is not None else final
-        if len(ds.anchor_ids) and not ds.anchors_known and \
+        anc = rec.anchors
+        if anc is not None and len(ds.anchor_ids) and not ds.anchors_known and \
                 bool(np.isin(ds.anchor_ids, anc.ids).any()):
             i, j = M.match_ids(anc.ids, ds.anchor_ids)
             k = np.searchsorted(ds.truth_ids, ds.anchor_ids[j])
@@ -314,6 +315,17 @@ def pose_nees(rec: RunRecord) -> NDArray[np.float64] | None:
 
 
 # ============================================================================ reference
+def solution_map(record: RunRecord) -> LandmarkEstimates | None:
+    """Every landmark a run placed, anchors included: its final map merged with its anchors
+    (point estimates, sorted by id), e.g. a reference solution; None without a final map."""
+    if record.final is None:
+        return None
+    if record.anchors is None or not len(record.anchors):
+        return LandmarkEstimates(record.final.ids, record.final.mean)
+    return LandmarkEstimates(record.final.ids, record.final.mean).merged(
+        LandmarkEstimates(record.anchors.ids, record.anchors.mean))
+
+
 def dataset_group(rec: RunRecord) -> str:
     """Runs on the same dataset recipe (any seed) share this key."""
     return rec.spec.dataset.key(with_seed=False)
@@ -428,11 +440,11 @@ def add_reference_metrics(records: Sequence[RunRecord], reference: RunRecord | N
         te = M.trajectory_error(est, rt, align="se2")
         theta, t = te["align_theta"], np.array([te["align_tx"], te["align_ty"]])
         r.metrics.update(ref_ate_rmse_se2=te["ate_rmse"], ref_heading_rmse_se2=te["heading_rmse"])
-        if r.final is not None and len(r.final) and rr.final is not None and len(rr.final):
+        ref_map = solution_map(rr)
+        if r.final is not None and len(r.final) and ref_map is not None and len(ref_map):
             mean = M.apply_se2(theta, t, r.final.mean)
             acc = M.landmark_accuracy(LandmarkEstimates(ids=r.final.ids, mean=mean),
-                                      rr.final.ids, rr.final.mean,
-                                      exclude_ids=r.dataset.anchor_ids if r.dataset else None)
+                                      ref_map.ids, ref_map.mean)
             acc.pop("per_landmark")
             r.metrics.update({f"ref_{k}": v for k, v in acc.items()})
     return refs

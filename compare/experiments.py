@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from compare.evaluate import REFERENCE_METHOD
+from compare.evaluate import REFERENCE_METHOD, solution_map
 from compare.harness import DatasetSpec, RunSpec, scaling_specs
 from compare.scenarios import SCENARIOS, resolve_source
 
@@ -252,7 +252,8 @@ def anchor_sets(base: DatasetSpec, reference: Any, counts: Sequence[int], *,
                 min_sightings: int = 5) -> list[AnchorSet]:
     """A-priori anchor sets of increasing size chosen from a converged reference map.
 
-    Anchors are the reference map's landmarks (``reference.final``) picked by
+    Anchors are the reference solution's landmarks (its map and its anchors,
+    :func:`compare.evaluate.solution_map`) picked by
     farthest-point sampling among those sighted at least ``min_sightings`` times
     (:func:`compare.datasets.choose_anchors`); each set is handed to the dataset as beacons
     known a priori at their reference positions (``anchor_ids`` / ``anchor_positions``).
@@ -275,10 +276,11 @@ def anchor_sets(base: DatasetSpec, reference: Any, counts: Sequence[int], *,
     """
     from compare.datasets import choose_anchors, sighting_counts
 
-    if reference.final is None or not len(reference.final):
+    ref = solution_map(reference)
+    if ref is None or not len(ref):
         raise ValueError("the reference run has no landmark estimates")
     ids, cnt = sighting_counts(base.build())
-    ref_ids, ref_xy = reference.final.ids, reference.final.mean
+    ref_ids, ref_xy = ref.ids, ref.mean
     pos = np.minimum(np.searchsorted(ids, ref_ids), max(len(ids) - 1, 0))
     hit = (len(ids) > 0) & (ids[pos] == ref_ids)
     sightings = np.where(hit, cnt[pos], 0).astype(np.int64)

@@ -146,8 +146,8 @@ def nees(error: ArrayLike, cov: ArrayLike) -> Array:
     return out
 
 
-def landmark_accuracy(estimates: LandmarkEstimates, ref_ids: ArrayLike, ref_xy: ArrayLike, *,
-                      exclude_ids: ArrayLike | None = None) -> dict[str, float]:
+def landmark_accuracy(estimates: LandmarkEstimates, ref_ids: ArrayLike,
+                      ref_xy: ArrayLike) -> dict[str, float]:
     """Landmark metrics of one estimate against truth (or a reference solution).
 
     Parameters
@@ -157,8 +157,6 @@ def landmark_accuracy(estimates: LandmarkEstimates, ref_ids: ArrayLike, ref_xy: 
         Sorted ids of the reference landmarks.
     ref_xy : array_like, shape (L, 2)
         Reference positions (NaN rows are ignored).
-    exclude_ids : array_like of int, optional
-        Ids left out (e.g. anchors known a priori).
 
     Returns
     -------
@@ -173,8 +171,6 @@ def landmark_accuracy(estimates: LandmarkEstimates, ref_ids: ArrayLike, ref_xy: 
     ref_ids = np.asarray(ref_ids, dtype=np.int64)
     ref_xy = np.asarray(ref_xy, dtype=float)
     keep = np.isfinite(ref_xy).all(1)
-    if exclude_ids is not None:
-        keep &= ~np.isin(ref_ids, np.asarray(exclude_ids, dtype=np.int64))
     ref_ids, ref_xy = ref_ids[keep], ref_xy[keep]
     i, j = match_ids(estimates.ids, ref_ids)
     truth = ref_xy[j]

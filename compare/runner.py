@@ -186,16 +186,6 @@ def _summary(ds: Dataset, spec_ds: DatasetSpec, mapped: tuple | None) -> Dataset
         n_in_map=n_in_map, n_seen=n_seen)
 
 
-def _anchor_estimates(mapper: Any, final: Any) -> Any:
-    """``mapper.anchors()``; the contract's default is taken from ``final`` rather than by a
-    second ``landmarks()`` query."""
-    from hybrid.contract import Mapper
-
-    if type(mapper).anchors is Mapper.anchors:
-        return final.subset(mapper.info.anchor_ids)
-    return mapper.anchors()
-
-
 def _drive(cls, cfg, ds: Dataset, seed: int, tracker: E.CheckpointTracker | None, every: int,
            deadline: float | None, progress: ProgressFile, bar: Any) -> dict[str, Any]:
     """Construct the mapper, feed the steps (timing only ``step``), finish, final query."""
@@ -266,7 +256,7 @@ def _drive(cls, cfg, ds: Dataset, seed: int, tracker: E.CheckpointTracker | None
     final = mapper.landmarks() if not timed_out else mapper.landmark_means()
     if not online or not timed_out:
         poses[done] = mapper.pose_mean()
-    anchors = _anchor_estimates(mapper, final)
+    anchors = mapper.anchors()
     final_query_s = time.perf_counter() - t0
     if tracker is not None and T > 0 and (online or not timed_out):
         # the state after finish() replaces the last checkpoint (smoothers move at finish)

@@ -270,19 +270,9 @@ def resolve_method(method: str) -> type[Mapper]:
 
 
 def config_type(cls: type) -> type | None:
-    """The config dataclass of a mapper class (``config_class``, else the annotation of
-    ``__init__``'s ``config``), or None."""
+    """The config dataclass a mapper class declares (``cls.config_class``), or None."""
     explicit = getattr(cls, "config_class", None)
-    if isinstance(explicit, type):
-        return explicit
-    try:
-        hint = typing.get_type_hints(cls.__init__).get("config")
-    except Exception:  # noqa: BLE001 - unresolvable annotations: no config type known
-        return None
-    for t in (hint, *typing.get_args(hint)):
-        if isinstance(t, type) and dataclasses.is_dataclass(t):
-            return t
-    return None
+    return explicit if isinstance(explicit, type) else None
 
 
 def _build_dataclass(target: type, values: Mapping[str, Any]) -> Any:
@@ -306,9 +296,8 @@ def _build_dataclass(target: type, values: Mapping[str, Any]) -> Any:
 def build_config(cls: type[Mapper], config: Any) -> Any:
     """The config object for ``cls`` from ``None``, a config instance or a dict of fields.
 
-    The config dataclass is ``cls.config_class`` when the class declares one,
-    otherwise the dataclass in the annotation of ``__init__``'s ``config``.
-    Nested dataclass fields may be given as dicts.
+    The config dataclass is ``cls.config_class``. Nested dataclass fields may be given as
+    dicts.
     """
     if config is None or (isinstance(config, Mapping | tuple) and len(config) == 0):
         return None
@@ -318,6 +307,6 @@ def build_config(cls: type[Mapper], config: Any) -> Any:
         return config
     target = config_type(cls)
     if target is None:
-        raise TypeError(f"{cls.__name__} declares no config dataclass (config_class or the "
-                        f"annotation of __init__'s config); cannot apply {dict(config)}")
+        raise TypeError(f"{cls.__name__} declares no config dataclass (config_class); "
+                        f"cannot apply {dict(config)}")
     return _build_dataclass(target, config)

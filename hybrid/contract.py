@@ -7,11 +7,18 @@ The harness only ever calls this contract:
 ...     mapper.step(step)            # the only timed call
 >>> mapper.finish()                  # optional final smoothing / optimisation
 >>> mean, cov = mapper.pose()
->>> est = mapper.landmarks()
+>>> est = mapper.landmarks()         # the map: every landmark but the anchors
+>>> anc = mapper.anchors()           # the anchors placed so far
 
 Constructors store parameters and build the initial state; they do no I/O.
 Learned state lives on the instance, never in globals. The same seed gives
 the same results bit for bit.
+
+A subclass declares its config dataclass in ``config_class`` (the base class
+applies the default and the type check) and implements ``_update``; the base
+class's :meth:`Mapper.step` validates each step once
+(:meth:`hybrid.data.DatasetInfo.check_step`) before handing it on.
+:func:`hybrid.checks.check_mapper` runs the whole contract against a class.
 """
 
 from __future__ import annotations
@@ -113,12 +120,40 @@ class LandmarkEstimates:
     def __len__(self) -> int:
         return int(len(self.ids))
 
+    @staticmethod
+    def empty(cov: bool = True) -> LandmarkEstimates:
+        """No landmarks: ids (0,), mean (0, 2) and, with ``cov``, covariances (0, 2, 2)."""
+        return LandmarkEstimates(np.zeros(0, dtype=np.int64), np.zeros((0, 2)),
+                                 np.zeros((0, 2, 2)) if cov else None)
+
     def subset(self, ids: NDArray[np.int64]) -> LandmarkEstimates:
         """The estimates of the landmarks whose id is in ``ids`` (point estimates and
         covariances; cell distributions are not carried over)."""
         sel = np.isin(self.ids, np.asarray(ids, dtype=np.int64))
         return LandmarkEstimates(self.ids[sel], self.mean[sel],
                                  None if self.cov is None else self.cov[sel])
+
+    def merged(self, other: LandmarkEstimates) -> LandmarkEstimates:
+        """The union with ``other`` (disjoint ids), sorted by id: point estimates, and
+        covariances where both have them (cell distributions are not carried over).
+
+        Raises
+        ------
+        ValueError
+            When an id is in both.
+        """
+        ids = np.concatenate([self.ids, other.ids]).astype(np.int64)
+        order = np.argsort(ids, kind="stable")
+        ids = ids[order]
+        if len(ids) > 1 and np.any(np.diff(ids) == 0):
+            dup = int(ids[np.flatnonzero(np.diff(ids) == 0)[0]])
+            raise ValueError(f"landmark {dup} is in both estimate sets")
+        mean = np.concatenate([self.mean.reshape(-1, 2), other.mean.reshape(-1, 2)])[order]
+        cov = None
+        if self.cov is not None and other.cov is not None:
+            cov = np.concatenate([self.cov.reshape(-1, 2, 2),
+                                  other.cov.reshape(-1, 2, 2)])[order]
+        return LandmarkEstimates(ids, mean, cov)
 
 
 class Mapper(abc.ABC):
@@ -128,34 +163,75 @@ class Mapper(abc.ABC):
     ----------
     info : DatasetInfo
         Static information of the run (no ground truth).
-    config : object, optional
-        A frozen dataclass of the method's parameters; ``None`` for defaults.
+    config : config_class, optional
+        A frozen dataclass of the method's parameters, an instance of
+        :attr:`config_class`; ``None`` gives ``config_class()``.
     rng : numpy.random.Generator, optional
         The only source of randomness the mapper may use.
+
+    Raises
+    ------
+    TypeError
+        ``config`` is not an instance of :attr:`config_class` (or not None for a mapper
+        without one), naming the mapper and the expected class.
+
+    Notes
+    -----
+    Subclasses implement :meth:`_update`, :meth:`pose`, :meth:`landmarks` and, when they
+    use anchors, :meth:`anchors`; they call ``super().__init__`` first and read the
+    resolved config from ``self.config``.
     """
 
     name: ClassVar[str] = "mapper"
+    #: The config dataclass (None: the mapper takes no parameters).
+    config_class: ClassVar[type | None] = None
     #: False for offline smoothers: before :meth:`finish` their pose and landmark estimates
     #: are only the optimiser's initial values, not estimates.
     online: ClassVar[bool] = True
-    #: whether :meth:`pose` returns a covariance
-    has_pose_covariance: ClassVar[bool] = True
 
     def __init__(self, info: DatasetInfo, config: Any = None, *,
                  rng: np.random.Generator | None = None) -> None:
+        cls = type(self)
+        expected = cls.config_class
+        if config is None:
+            config = expected() if expected is not None else None
+        elif expected is None or not isinstance(config, expected):
+            want = "no config (None)" if expected is None else f"a {expected.__name__}"
+            raise TypeError(f"{cls.__name__}: config must be {want}, got "
+                            f"{type(config).__name__}")
         self.info = info
         self.config = config
         self.rng = rng if rng is not None else np.random.default_rng(0)
+        self._anchor_measured = np.zeros(len(info.anchor_ids), dtype=bool)
 
-    @abc.abstractmethod
     def step(self, step: Step) -> None:
         """Consume one step (odometry, then the measurements at the new pose).
+
+        Validates the step once (:meth:`hybrid.data.DatasetInfo.check_step`), then hands
+        it to :meth:`_update`.
 
         Raises
         ------
         hybrid.errors.DataError
             On bad input, naming the step and landmark; the state is left as it
             was before the call.
+        """
+        self.info.check_step(step)
+        self._update(step)
+        if len(self._anchor_measured) and len(step.landmark_ids):
+            self._anchor_measured |= np.isin(self.info.anchor_ids, step.landmark_ids)
+
+    @abc.abstractmethod
+    def _update(self, step: Step) -> None:
+        """The method's own update with a step :meth:`step` has validated.
+
+        Raises
+        ------
+        hybrid.errors.DataError
+            Bad input only the method can detect (e.g. steps out of order); the state is
+            left as it was.
+        hybrid.errors.EstimationError
+            A numerical failure; the state is left as it was where the method can.
         """
 
     @abc.abstractmethod
@@ -164,7 +240,8 @@ class Mapper(abc.ABC):
 
     @abc.abstractmethod
     def landmarks(self) -> LandmarkEstimates:
-        """Estimates for every landmark seen so far (anchors included when estimated)."""
+        """The map: estimates for every landmark seen so far that the method has placed,
+        sorted by id; never an anchor (see :meth:`anchors`)."""
 
     def pose_mean(self) -> NDArray[np.float64]:
         """The current pose mean ``(x, y, phi)``, shape (3,), without its covariance.
@@ -183,13 +260,24 @@ class Mapper(abc.ABC):
         return LandmarkEstimates(est.ids, est.mean, None, est.argmax, est.cells)
 
     def anchors(self) -> LandmarkEstimates:
-        """The anchors placed so far (sorted ids): a priori positions where known, the
-        method's estimates (with covariances where it has them) where estimated.
+        """The anchors placed so far, sorted by id, with covariances (n, 2, 2).
 
-        The default takes the anchors out of :meth:`landmarks` (methods that map anchors
-        like any landmark); methods that keep them apart override it.
+        An anchor is placed once the mapper has used a measurement of it (an anchor
+        estimated from range-only measurements: once it has been initialised). Where the
+        method holds the anchor as a state variable (estimated jointly, or known a priori
+        and held by a tight prior) this is its current estimate and marginal covariance;
+        where it uses the a-priori position as a constant, that position with zero
+        covariance. The default reports none: a mapper that does not use anchors.
         """
-        return self.landmarks().subset(self.info.anchor_ids)
+        return LandmarkEstimates.empty()
+
+    def anchors_measured(self) -> NDArray[np.int64]:
+        """Sorted ids of the anchors measured in the steps consumed so far, shape (k,)."""
+        return np.sort(np.asarray(self.info.anchor_ids, dtype=np.int64)[self._anchor_measured])
+
+    def is_anchor(self, ids: NDArray[np.int64]) -> NDArray[np.bool_]:
+        """Which of the landmark ``ids`` (shape (n,)) are anchors, shape (n,)."""
+        return np.isin(np.asarray(ids, dtype=np.int64), self.info.anchor_ids)
 
     def finish(self) -> None:  # noqa: B027 - optional hook, default does nothing
         """Called once after the last step (smoothers run their final optimisation)."""
@@ -204,8 +292,3 @@ class Mapper(abc.ABC):
     def stats(self) -> dict[str, float]:
         """Method-specific counters (e.g. gate acceptances), for the report."""
         return {}
-
-    @property
-    def map_grid(self) -> Grid | None:
-        """The grid of discrete methods' cell distributions (None for continuous ones)."""
-        return None

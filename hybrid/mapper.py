@@ -104,18 +104,19 @@ class HybridMapper(Mapper):
     """
 
     name: ClassVar[str] = "hybrid"
+    config_class: ClassVar[type] = HybridConfig
 
     def __init__(self, info: DatasetInfo, config: HybridConfig | None = None, *,
                  rng: np.random.Generator | None = None) -> None:
-        config = config or HybridConfig()
         super().__init__(info, config, rng=rng)
+        config = self.config
         self.front = DiscreteFrontEnd(info, config.discretisation)
         D = self.front.D
         self.estimator = DiscreteComponentEstimator(D, D + 1, config.estimator)
         self._last_step = -1
 
     # ------------------------------------------------------------------ contract
-    def step(self, step: Step) -> None:
+    def _update(self, step: Step) -> None:
         """Consume one step (EKF on the anchors, then E1/E2 on the other landmarks)."""
         obs = self.front.process(step)
         if len(obs.new):
@@ -134,8 +135,7 @@ class HybridMapper(Mapper):
     def landmarks(self) -> LandmarkEstimates:
         """Every mapped landmark: distribution over its candidate cells and point estimates.
 
-        Anchors estimated jointly by the EKF are not included (known anchors are
-        not estimated at all); see :meth:`anchors`.
+        The anchors are not map components (see :meth:`anchors`).
         """
         f = self.front
         P = self.estimator.estimate() if f.n_components else np.zeros((0, f.D))
@@ -143,15 +143,11 @@ class HybridMapper(Mapper):
                                            f.map_grid)
 
     def anchors(self) -> LandmarkEstimates:
-        """The anchors from the EKF: ids (n,), positions (n, 2) and covariances (n, 2, 2)
-        (zero for anchors known a priori)."""
+        """The anchors placed so far from the EKF (eq. 3): ids (n,), positions (n, 2) and
+        covariances (n, 2, 2); known anchors, once measured, at their a-priori positions
+        with zero covariance."""
         ids, pos, cov = self.front.ekf.anchor_estimates()
-        return LandmarkEstimates(ids, pos, cov)
-
-    @property
-    def map_grid(self) -> Grid:
-        """The map grid of the cell distributions."""
-        return self.front.map_grid
+        return LandmarkEstimates(ids, pos, cov).subset(self.anchors_measured())
 
     def stats(self) -> dict[str, float]:
         """Gate and update counters, A1 and domain diagnostics, the observability diagnostic.

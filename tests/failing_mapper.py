@@ -15,16 +15,15 @@ from hybrid.models import compose
 
 
 class FailingMapper(Mapper):
-    """Raises inside ``step`` at step ``fail_at`` (3 by default): the harness must record it."""
+    """Raises inside ``_update`` at step ``fail_at`` (3 by default): the harness must record it."""
 
     name = "failing"
-    has_pose_covariance = False
 
     def __init__(self, info, config=None, *, rng=None):
         super().__init__(info, config, rng=rng)
         self._pose = np.array(info.initial_pose, dtype=float)
 
-    def step(self, step: Step) -> None:
+    def _update(self, step: Step) -> None:
         if step.index >= 3:
             raise RuntimeError(f"deliberate failure at step {step.index}")
         self._pose = compose(self._pose, step.odometry)
@@ -37,14 +36,14 @@ class FailingMapper(Mapper):
 
 
 class CrashingMapper(FailingMapper):
-    """Kills its own process in ``step`` (as an out-of-memory kill would)."""
+    """Kills its own process in ``_update`` (as an out-of-memory kill would)."""
 
     name = "crashing"
 
-    def step(self, step: Step) -> None:
+    def _update(self, step: Step) -> None:
         if step.index >= 2:
             os._exit(3)
-        super().step(step)
+        super()._update(step)
 
 
 class WarningMapper(FailingMapper):
@@ -58,7 +57,7 @@ class WarningMapper(FailingMapper):
         super().__init__(info, config, rng=rng)
         warnings.warn("test diagnostic: only one anchor", UserWarning, stacklevel=2)
 
-    def step(self, step: Step) -> None:
+    def _update(self, step: Step) -> None:
         self._pose = compose(self._pose, step.odometry)
 
 
@@ -75,11 +74,11 @@ class SlowMapper(WarningMapper):
             with open(path, "w") as f:
                 f.write(str(os.getpid()))
 
-    def step(self, step: Step) -> None:
+    def _update(self, step: Step) -> None:
         import time
 
         time.sleep(float(os.environ.get("SPLAM_TEST_SLEEP", "0.05")))
-        super().step(step)
+        super()._update(step)
 
 
 class CountingMapper(WarningMapper):

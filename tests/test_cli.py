@@ -67,7 +67,7 @@ class ConfMapper(FailingMapper):
     name = "conf"
     config_class = ConfConfig
 
-    def step(self, step) -> None:
+    def _update(self, step) -> None:
         self._pose = compose(self._pose, step.odometry)
 
 

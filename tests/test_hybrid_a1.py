@@ -92,7 +92,7 @@ def _run(ds, mapper):
         mapper.step(step)
     est = mapper.landmarks()
     truth = ds.true_landmark(est.ids)
-    return est.cells.prob_of_cell(mapper.map_grid.cell_index(truth)), mapper.stats()
+    return est.cells.prob_of_cell(est.cells.grid.cell_index(truth)), mapper.stats()
 
 
 @pytest.mark.slow

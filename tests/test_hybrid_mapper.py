@@ -34,7 +34,7 @@ def _run(ds, mapper, every=25):
         if (step.index + 1) % every == 0 or step.index == ds.n_steps - 1:
             est = mapper.landmarks()
             truth = ds.true_landmark(est.ids)
-            p_true = est.cells.prob_of_cell(mapper.map_grid.cell_index(truth))
+            p_true = est.cells.prob_of_cell(est.cells.grid.cell_index(truth))
             st = mapper.stats()
             trace.append((step.index, est.ids, est.mean, p_true,
                           st.get("updates_accepted", 0.0), st.get("updates_rejected_gate", 0.0)))
@@ -80,8 +80,8 @@ def test_paper_k3_maps_every_landmark(paper_k3, run_k3):
     frac = np.abs(truth / CELL - np.round(truth / CELL)) * CELL
     far = frac.min(axis=1) >= CELL / 4
     assert far.sum() >= 6  # the scenario keeps landmarks away from boundaries
-    true_cell = mapper.map_grid.cell_index(truth)
-    assert np.all(mapper.map_grid.cell_index(est.argmax[far]) == true_cell[far])
+    true_cell = est.cells.grid.cell_index(truth)
+    assert np.all(est.cells.grid.cell_index(est.argmax[far]) == true_cell[far])
     # distributions stay on the simplex
     c = est.cells
     np.testing.assert_allclose(np.add.reduceat(c.probs, c.offsets[:-1]), 1.0, atol=1e-9)
@@ -119,7 +119,7 @@ def test_gate_on_and_off_converge(paper_k3, gate):
                        estimator=EstimatorConfig(gate=gate))
     m = HybridMapper(paper_k3.info, cfg)
     trace = _run(paper_k3, m)
-    half = m.map_grid.cell_size[0] / 2
+    half = m.landmarks().cells.grid.cell_size[0] / 2
     conv = _convergence_step(trace, paper_k3.true_landmark, threshold=half)
     st = m.stats()
     print(f"gate={gate}: convergence step {conv}, accepted {st['updates_accepted']:.0f}, "
