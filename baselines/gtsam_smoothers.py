@@ -540,6 +540,11 @@ class _GraphBuilder:
             else:
                 self.pending.pop(lid, None)
 
+    def n_estimated(self) -> int:
+        """Landmark variables that are estimated: the map's and the jointly estimated
+        anchors' (known anchors, held by their prior, are not counted)."""
+        return len(self.known) - sum(1 for a in self.anchor_pos if a in self.known)
+
     def reported_ids(self, anchors: bool = False) -> NDArray[np.int64]:
         """Sorted ids of the landmarks with a variable in the graph: the anchors with
         ``anchors``, else every other landmark."""
@@ -818,7 +823,7 @@ class ISAM2Mapper(Mapper):
     def stats(self) -> dict[str, float]:
         """Update counts, relinearised variables, pending range-only landmarks."""
         out = {k: float(v) for k, v in self._counts.items()}
-        out["landmarks"] = float(len(self._builder.reported_ids()))
+        out["landmarks"] = float(self._builder.n_estimated())
         out["pending_landmarks"] = float(len(self._builder.pending))
         out["finish_seconds"] = float(self._finish_seconds)
         return out
@@ -1043,7 +1048,7 @@ class BatchMapper(Mapper):
     def stats(self) -> dict[str, float]:
         """LM iterations, errors and time; pending range-only landmarks."""
         out = dict(self._lm)
-        out["landmarks"] = float(len(self._builder.reported_ids()))
+        out["landmarks"] = float(self._builder.n_estimated())
         out["pending_landmarks"] = float(len(self._builder.pending))
         return out
 

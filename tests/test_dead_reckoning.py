@@ -49,7 +49,8 @@ def test_noise_free_data_recovers_truth(sensor):
     ds = tiny_dataset(np.random.default_rng(3), sensor=sensor, n_steps=40, noise_free=True)
     m = _run(ds)
     np.testing.assert_allclose(m.pose().mean, ds.true_poses[-1], atol=1e-12)
-    est = m.landmarks()
+    assert not np.isin(m.landmarks().ids, ds.anchor_ids).any()
+    est = m.landmarks().merged(m.anchors())
     assert len(est) == len(ds.landmark_ids)  # anchors have no a priori position here
     np.testing.assert_allclose(est.mean, ds.true_landmark(est.ids), atol=1e-8)
     assert est.cov.shape == (len(est), 2, 2)
@@ -144,9 +145,15 @@ def test_range_only_needs_three_spread_sightings():
 def test_known_anchors_not_reported():
     ds = tiny_dataset(np.random.default_rng(2), n_anchors=2)
     ds = dataclasses.replace(ds, anchor_positions=ds.true_landmark(ds.anchor_ids))
-    est = _run(ds).landmarks()
+    m = _run(ds)
+    est = m.landmarks()
     assert not np.isin(ds.anchor_ids, est.ids).any()
     assert len(est) == len(ds.landmark_ids) - 2
+    anc = m.anchors()  # the measured anchors, at their a-priori positions
+    measured = np.intersect1d(ds.anchor_ids, ds.meas_ids)
+    np.testing.assert_array_equal(anc.ids, measured)
+    np.testing.assert_array_equal(anc.mean, ds.true_landmark(measured))
+    np.testing.assert_array_equal(anc.cov, np.zeros((len(measured), 2, 2)))
 
 
 def test_bad_input_leaves_state_unchanged():

@@ -180,7 +180,7 @@ class TestMonteCarlo:
         f = self._filter_with_landmarks()
         x, P = f.state_mean(), f.full_covariance()
         n = x.size
-        seen = set(f.landmarks().ids.tolist())
+        seen = set(f.landmarks().merged(f.anchors()).ids.tolist())
         new_id = next(i for i in f.info.landmark_ids if i not in seen)
         z = np.array([2.0, 0.4])
         R = np.diag([0.05 ** 2, 0.03 ** 2])
@@ -352,7 +352,7 @@ def _nees_runs(n_runs, q_scale=1.0, sensor=RB, n_steps=150, initial_sigma=0.0):
             e = mean - ds.true_poses[step.index + 1]
             e[2] = wrap_angle(e[2])
             pose_nees[k, step.index] = e @ np.linalg.solve(cov, e)
-        est = f.landmarks()
+        est = f.landmarks().merged(f.anchors())  # the anchors are landmarks to EKF-SLAM
         dims = np.concatenate([f.landmark_dims(int(i)) for i in est.ids])
         e = (est.mean - ds.true_landmark(est.ids)).ravel()
         Pl = f.full_covariance()[np.ix_(dims, dims)]
@@ -401,10 +401,11 @@ class TestInvariants:
     def test_estimates_for_seen_only(self):
         ds = circle_dataset(rng=np.random.default_rng(4), n_steps=80, extra_ids=2)
         f = _run(ds)
-        est = f.landmarks()
+        est = f.landmarks().merged(f.anchors())
         seen = np.unique(ds.meas_ids)
         np.testing.assert_array_equal(est.ids, seen)
         assert est.cov.shape == (len(seen), 2, 2)
+        assert not np.isin(f.landmarks().ids, ds.anchor_ids).any()
         never = ds.landmark_ids[-1]
         assert never not in est.ids and f.landmark_dims(int(never)) is None
         err = np.hypot(*(est.mean - ds.true_landmark(est.ids)).T)
@@ -495,17 +496,18 @@ class TestInvariants:
     def test_known_anchor_positions_option(self):
         ds = circle_dataset(rng=np.random.default_rng(4), n_steps=30, n_anchors=2)
         f = EKFSLAM(ds.info, EKFSLAMConfig(use_anchor_positions=True, anchor_std=1e-3))
-        est = f.landmarks()
-        np.testing.assert_array_equal(est.ids, ds.anchor_ids)
-        np.testing.assert_array_equal(est.mean, ds.anchor_positions)
-        np.testing.assert_allclose(est.cov, 1e-6 * np.eye(2)[None].repeat(2, 0))
+        # in the state from the start, reported by anchors() once measured
+        dims = np.concatenate([f.landmark_dims(int(a)) for a in ds.anchor_ids])
+        np.testing.assert_array_equal(f.state_mean()[dims], ds.anchor_positions.ravel())
+        np.testing.assert_allclose(f.full_covariance()[np.ix_(dims, dims)], 1e-6 * np.eye(4))
+        assert len(f.landmarks()) == 0 and len(f.anchors()) == 0
         default = EKFSLAM(ds.info)
         assert len(default.landmarks()) == 0
         for step in ds.steps():
             f.step(step)
-        est = f.landmarks()
-        i = np.searchsorted(est.ids, ds.anchor_ids)
-        np.testing.assert_allclose(est.mean[i], ds.anchor_positions, atol=1e-2)
+        assert not np.isin(f.landmarks().ids, ds.anchor_ids).any()
+        assert len(f.anchors()) == 0  # these 30 steps never measure the two anchors
+        np.testing.assert_allclose(f.state_mean()[dims], ds.anchor_positions.ravel(), atol=1e-2)
 
 
 # --------------------------------------------------------------------- bad input
@@ -604,7 +606,7 @@ class TestRangeOnly:
                             sensor=RO, sigma_r=0.05, extra_ids=1)
         f = _run(ds)
         s = f.stats()
-        est = f.landmarks()
+        est = f.landmarks().merged(f.anchors())
         seen = np.unique(ds.meas_ids)
         assert s["pending"] == 0 and s["initialised"] == len(seen)
         np.testing.assert_array_equal(est.ids, seen)

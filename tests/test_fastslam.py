@@ -245,7 +245,8 @@ class TestInvariants:
     def test_estimates_for_seen_only_and_psd(self):
         ds = circle_dataset(rng=np.random.default_rng(4), n_steps=80, extra_ids=2)
         f = _run(ds)
-        est = f.landmarks()
+        est = f.landmarks().merged(f.anchors())  # the anchors are landmarks to FastSLAM
+        assert not np.isin(f.landmarks().ids, ds.anchor_ids).any()
         np.testing.assert_array_equal(est.ids, np.unique(ds.meas_ids))
         assert ds.landmark_ids[-1] not in est.ids
         assert f.particle_landmarks(int(ds.landmark_ids[-1])) is None
@@ -287,10 +288,16 @@ class TestInvariants:
         ds = circle_dataset(rng=np.random.default_rng(4), n_steps=30, n_anchors=2)
         f = FastSLAM(ds.info, FastSLAMConfig(use_anchor_positions=True),
                      rng=np.random.default_rng(0))
-        est = f.landmarks()
-        np.testing.assert_array_equal(est.ids, ds.anchor_ids)
-        np.testing.assert_allclose(est.mean, ds.anchor_positions)
+        # every particle holds the anchors from the start; anchors() reports them once measured
+        for a, pos in zip(ds.anchor_ids, ds.anchor_positions, strict=True):
+            np.testing.assert_allclose(f.particle_landmarks(int(a))[0], np.broadcast_to(pos, (
+                f.config.n_particles, 2)))
+        assert len(f.landmarks()) == 0 and len(f.anchors()) == 0
         assert len(FastSLAM(ds.info, rng=np.random.default_rng(0)).landmarks()) == 0
+        for step in ds.steps():
+            f.step(step)
+        assert len(f.anchors()) == 0  # these 30 steps never measure the two anchors
+        assert not np.isin(f.landmarks().ids, ds.anchor_ids).any()
 
 
 class TestBadInput:
@@ -333,7 +340,7 @@ class TestRangeOnly:
         ds = circle_dataset(rng=np.random.default_rng(21), n_steps=300, n_landmarks=6,
                             sensor=RO, sigma_r=0.05)
         f = _run(ds, 2, FastSLAMConfig(n_particles=50))
-        est = f.landmarks()
+        est = f.landmarks().merged(f.anchors())
         assert f.stats()["initialised"] == len(est) >= 5
         err = np.hypot(*(est.mean - ds.true_landmark(est.ids)).T)
         assert err.max() < 0.4, err

@@ -351,7 +351,8 @@ def test_contract_determinism_psd_and_seen_landmarks(cls):
     outs = []
     for _ in range(2):
         m = run(cls(ds.info, rng=np.random.default_rng(0)), ds)
-        outs.append((m.pose(), m.landmarks(), m.trajectory()))
+        assert not np.isin(m.landmarks().ids, ds.anchor_ids).any()
+        outs.append((m.pose(), m.landmarks().merged(m.anchors()), m.trajectory()))
     (p1, l1, t1), (p2, l2, t2) = outs
     np.testing.assert_array_equal(p1.mean, p2.mean)
     np.testing.assert_array_equal(p1.cov, p2.cov)
@@ -414,7 +415,7 @@ def test_config_validation():
         BatchConfig(init="zero")
     with pytest.raises(ValueError, match="range_only_min_count"):
         BatchConfig(range_only_min_count=2)
-    with pytest.raises(ValueError, match="ISAM2Config"):
+    with pytest.raises(TypeError, match="ISAM2Config"):
         ISAM2Mapper(simulate(np.random.default_rng(0), n_steps=1).info, BatchConfig())
 
 
@@ -455,7 +456,7 @@ def test_range_only_delayed_initialisation():
     isam = run(ISAM2Mapper(ds.info), ds)
     batch = run(BatchMapper(ds.info), ds)
     for m in (isam, batch):
-        est = m.landmarks()
+        est = m.landmarks().merged(m.anchors())
         assert len(est) >= 10
         err = np.linalg.norm(est.mean - ds.true_landmark(est.ids), axis=1)
         assert err.max() < 0.2, err
@@ -482,7 +483,8 @@ def test_real_data_prefixes_isam2_equals_batch():
     for ds in (victoria_park().truncated(300), plaza(1, calibrate_ranges=True).truncated(600)):
         isam = run(ISAM2Mapper(ds.info), ds)
         batch = run(BatchMapper(ds.info, BatchConfig(landmark_covariance=False)), ds)
-        li, lb = isam.landmarks(), batch.landmarks()
+        # Plaza's beacons are all anchors: compare the map and the anchors
+        li, lb = isam.landmarks().merged(isam.anchors()), batch.landmarks().merged(batch.anchors())
         assert len(li) > 0
         np.testing.assert_array_equal(li.ids, lb.ids)
         assert np.abs(isam.trajectory()[:, :2] - batch.trajectory()[:, :2]).max() < 1e-4

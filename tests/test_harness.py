@@ -362,13 +362,19 @@ def test_resolve_method_and_build_config():
     with pytest.raises(ValueError, match="unknown DeadReckoningConfig fields"):
         build_config(DeadReckoning, {"nope": 1})
 
-    class Annotated(DeadReckoning):  # config type found from the annotation only
+    class Annotated(DeadReckoning):  # an annotation alone declares no config type
         config_class = None
 
         def __init__(self, info, config: Cfg | None = None, *, rng=None):
             Mapper.__init__(self, info, config, rng=rng)
 
-    got = build_config(Annotated, {"inner": {"a": 7}, "b": 2.5})
+    with pytest.raises(TypeError, match="declares no config dataclass"):
+        build_config(Annotated, {"inner": {"a": 7}, "b": 2.5})
+
+    class Declared(Annotated):
+        config_class = Cfg
+
+    got = build_config(Declared, {"inner": {"a": 7}, "b": 2.5})
     assert got == Cfg(inner=Inner(7), b=2.5)
 
 
@@ -382,7 +388,8 @@ def test_run_method_on_noise_free_data():
     assert m["conv_frac"] == 1.0 and m["conv_step_median"] == 5 and m["conv_resolution"] == 5
     np.testing.assert_array_equal(r.checkpoints.steps, [0, 5, 10, 15, 20])
     assert len(r.timings.step_ns) == 20 and (r.timings.step_ns > 0).all()
-    assert m["n_estimated"] == len(ds.landmark_ids)  # anchors unknown a priori: estimated
+    # the map holds every landmark but the anchors (unknown a priori: in anchors())
+    assert m["n_estimated"] == len(ds.landmark_ids) - len(ds.anchor_ids)
     assert m["anchor_rmse"] < 1e-9 and m["lm_n"] == len(ds.landmark_ids) - 1
 
 

@@ -163,9 +163,9 @@ def test_landmark_accuracy_discrete_and_gaussian():
                             cells=CellDistribution(cd.grid, np.array([0, 2, 3, 4]),
                                                    np.array([0, 3, 1, 1]),
                                                    np.array([0.25, 0.75, 1.0, 1.0])))
-    ref_ids = np.array([1, 2, 3, 9])
-    ref_xy = np.array([[1.5, 1.5], [1.5, 0.5], [0.2, 0.2], [1.0, 1.0]])
-    out = M.landmark_accuracy(est, ref_ids, ref_xy, exclude_ids=[9])
+    ref_ids = np.array([1, 2, 3])
+    ref_xy = np.array([[1.5, 1.5], [1.5, 0.5], [0.2, 0.2]])
+    out = M.landmark_accuracy(est, ref_ids, ref_xy)
     # landmark 1: mean (1.25, 1.25) -> error sqrt(2)/4, argmax exact; landmark 2 exact
     assert out["lm_n"] == 2 and out["lm_coverage"] == pytest.approx(2 / 3)
     assert out["lm_rmse"] == pytest.approx(np.sqrt((2 / 16) / 2))
