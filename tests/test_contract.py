@@ -1,8 +1,6 @@
-"""One contract suite run against every registered mapper (design section 7, sklearn style).
-
-Checks: determinism per seed (bit for bit), symmetric PSD covariances, an
-estimate for every landmark seen and none for a landmark never seen, and
-clear errors on bad input that leave the mapper's state unchanged.
+"""The contract checks (:mod:`hybrid.checks`) run against every registered mapper, with its
+own defaults and with the comparison defaults (design section 7, scikit-learn style), and
+the checks themselves shown to catch broken mappers.
 """
 
 from __future__ import annotations
@@ -14,9 +12,13 @@ import warnings
 import numpy as np
 import pytest
 
-from compare.methods import METHODS, get_method
-from hybrid.data import Dataset, Step
-from hybrid.errors import DataError
+from compare.methods import COMPARISON_DEFAULTS, METHODS, get_method
+from compare.specs import build_config
+from hybrid import checks
+from hybrid.checks import ContractViolation, check_mapper, parametrize_with_checks
+from hybrid.contract import LandmarkEstimates
+from hybrid.data import Dataset
+from tests.failing_mapper import FailingMapper, WarningMapper
 
 N_STEPS = 60
 
@@ -26,18 +28,6 @@ def _mapper_class(name):
     if importlib.util.find_spec(module) is None:
         pytest.skip(f"{module} is not written yet")
     return get_method(name)
-
-
-@pytest.fixture(scope="module")
-def dataset() -> Dataset:
-    from compare.simulate import PaperScenarioConfig, paper_scenario
-
-    ds = paper_scenario(PaperScenarioConfig(n_anchors=3), rng=np.random.default_rng(7))
-    ds = ds.truncated(N_STEPS)
-    # add a landmark that is never measured
-    ids = np.append(ds.landmark_ids, ds.landmark_ids.max() + 100)
-    truth = np.vstack([ds.true_landmarks, [[9.3, 9.3]]])
-    return dataclasses.replace(ds, landmark_ids=ids, true_landmarks=truth)
 
 
 def _run(cls, ds, seed):
@@ -50,18 +40,6 @@ def _run(cls, ds, seed):
     return mapper
 
 
-def _snapshot(mapper):
-    pose = mapper.pose()
-    est = mapper.landmarks()
-    out = [pose.mean, est.ids, est.mean]
-    for arr in (pose.cov, est.cov, est.argmax):
-        if arr is not None:
-            out.append(arr)
-    if est.cells is not None:
-        out += [est.cells.offsets, est.cells.cells, est.cells.probs]
-    return [np.array(a, copy=True) for a in out]
-
-
 def _assert_psd(cov, what):
     cov = np.asarray(cov)
     np.testing.assert_allclose(cov, np.swapaxes(cov, -1, -2), atol=1e-9, err_msg=what)
@@ -70,70 +48,157 @@ def _assert_psd(cov, what):
     assert np.all(eig >= -1e-9 * scale[..., None]), f"{what} not PSD: {eig.min()}"
 
 
+def _registered():
+    out = {}
+    for name, target in METHODS.items():
+        if importlib.util.find_spec(target.split(":")[0]) is not None:
+            out[get_method(name)] = name
+    return out
+
+
+REGISTERED = _registered()
+
+
+@pytest.fixture(scope="module")
+def dataset() -> Dataset:
+    """A tiny paper scenario (3 anchors known a priori) plus a landmark never measured."""
+    from compare.simulate import PaperScenarioConfig, paper_scenario
+
+    ds = paper_scenario(PaperScenarioConfig(n_anchors=3), rng=np.random.default_rng(7))
+    ds = ds.truncated(N_STEPS)
+    ids = np.append(ds.landmark_ids, ds.landmark_ids.max() + 100)
+    truth = np.vstack([ds.true_landmarks, [[9.3, 9.3]]])
+    return dataclasses.replace(ds, landmark_ids=ids, true_landmarks=truth)
+
+
+@parametrize_with_checks(sorted(REGISTERED, key=lambda c: REGISTERED[c]))
+def test_registered_mappers_meet_the_contract(mapper_class, check, dataset):
+    """Every registered mapper with its own defaults."""
+    check(mapper_class, dataset)
+
+
+@parametrize_with_checks(sorted((c for c, n in REGISTERED.items() if n in COMPARISON_DEFAULTS),
+                                key=lambda c: REGISTERED[c]))
+def test_registered_mappers_meet_the_contract_with_comparison_defaults(mapper_class, check,
+                                                                        dataset):
+    """The mappers the harness configures differently in a comparison
+    (:data:`compare.methods.COMPARISON_DEFAULTS`), with that configuration."""
+    name = REGISTERED[mapper_class]
+    check(mapper_class, dataset, build_config(mapper_class, COMPARISON_DEFAULTS[name]))
+
+
+def test_the_dataset_exercises_the_anchor_checks(dataset):
+    """Known anchors, some measured: anchors() must report exactly those once measured."""
+    assert dataset.anchor_positions is not None
+    assert len(np.intersect1d(dataset.anchor_ids, dataset.meas_ids)) >= 1
+    assert len(np.unique(dataset.meas_ids)) < len(dataset.landmark_ids)  # one never measured
+
+
 @pytest.mark.parametrize("name", sorted(METHODS))
-class TestContract:
-    def test_deterministic_per_seed(self, name, dataset):
-        cls = _mapper_class(name)
-        a = _snapshot(_run(cls, dataset, 3))
-        b = _snapshot(_run(cls, dataset, 3))
-        assert len(a) == len(b)
-        for x, y in zip(a, b, strict=True):
-            np.testing.assert_array_equal(x, y)
+def test_every_seen_landmark_is_mapped(name, dataset):
+    """Beyond the contract (a method may keep a landmark pending): on this easy dataset
+    every mapper maps every measured landmark but the anchors."""
+    mapper = _run(_mapper_class(name), dataset, 0)
+    seen = np.setdiff1d(np.unique(dataset.meas_ids), dataset.anchor_ids)
+    np.testing.assert_array_equal(mapper.landmarks().ids, seen)
 
-    def test_estimates_and_covariances(self, name, dataset):
-        cls = _mapper_class(name)
-        mapper = _run(cls, dataset, 0)
-        pose = mapper.pose()
-        assert pose.mean.shape == (3,) and np.all(np.isfinite(pose.mean))
-        assert -np.pi < pose.mean[2] <= np.pi
-        if pose.cov is not None:
-            assert pose.cov.shape == (3, 3)
-            _assert_psd(pose.cov, "pose covariance")
-        est = mapper.landmarks()
-        seen = np.unique(dataset.meas_ids)
-        non_anchor_seen = np.setdiff1d(seen, dataset.anchor_ids)
-        assert np.all(np.isin(non_anchor_seen, est.ids)), "a seen landmark has no estimate"
-        assert np.all(np.isin(est.ids, seen)), "an estimate for a landmark never seen"
-        assert np.all(np.diff(est.ids) > 0)
-        assert est.mean.shape == (len(est.ids), 2) and np.all(np.isfinite(est.mean))
-        if est.cov is not None:
-            assert est.cov.shape == (len(est.ids), 2, 2)
-            _assert_psd(est.cov, "landmark covariance")
-        if est.cells is not None:
-            c = est.cells
-            assert c.offsets.shape == (len(est.ids) + 1,)
-            sums = np.add.reduceat(c.probs, c.offsets[:-1]) if len(c.probs) else np.zeros(0)
-            np.testing.assert_allclose(sums, 1.0, atol=1e-9)
-            assert np.all(c.probs >= 0)
 
-    @pytest.mark.parametrize("bad", ["nan", "unknown_id", "negative_range"])
-    def test_bad_input_raises_and_leaves_state(self, name, dataset, bad):
-        cls = _mapper_class(name)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            mapper = cls(dataset.info, rng=np.random.default_rng(0))
-            for step in dataset.steps(0, 20):
-                mapper.step(step)
-        before = _snapshot(mapper)
-        good = dataset.step(20)
-        assert len(good.landmark_ids) >= 1
-        z = good.z.copy()
-        ids = good.landmark_ids.copy()
-        if bad == "nan":
-            z[0, 0] = np.nan
-        elif bad == "unknown_id":
-            ids[0] = 10_000_000
-        else:
-            z[0, 0] = -1.0
-        step = Step(index=20, odometry=good.odometry, odometry_cov=good.odometry_cov,
-                    landmark_ids=ids, z=z, z_cov=good.z_cov, time=good.time)
-        with pytest.raises(DataError, match="step 20, landmark"):
-            mapper.step(step)
-        after = _snapshot(mapper)
-        for x, y in zip(before, after, strict=True):
-            np.testing.assert_array_equal(x, y)
-        # and it still works on good data afterwards
-        mapper.step(good)
+# --------------------------------------------------------------------------- the checks fail
+class OverridesStep(FailingMapper):
+    def step(self, step):
+        self._update(step)
+
+
+class AnchorsInMap(FailingMapper):
+    """Reports every measured landmark, anchors included, in landmarks()."""
+
+    def _update(self, step):
+        self._pose = self._pose.copy()
+        self._seen = np.union1d(getattr(self, "_seen", np.zeros(0, np.int64)), step.landmark_ids)
+
+    def landmarks(self):
+        ids = getattr(self, "_seen", np.zeros(0, np.int64)).astype(np.int64)
+        return LandmarkEstimates(ids, np.zeros((len(ids), 2)))
+
+
+class AnchorsUnseen(FailingMapper):
+    """Reports the known anchors before they are measured (the old EKF-SLAM behaviour)."""
+
+    def _update(self, step):
+        pass
+
+    def anchors(self):
+        ids = np.sort(np.asarray(self.info.anchor_ids, dtype=np.int64))
+        return LandmarkEstimates(ids, np.zeros((len(ids), 2)), np.zeros((len(ids), 2, 2)))
+
+
+class NotDeterministic(FailingMapper):
+    """Draws from a generator it seeds itself (not from ``rng``)."""
+
+    def _update(self, step):
+        self._pose = self._pose + np.array([np.random.default_rng().random(), 0.0, 0.0])
+
+
+class ValidatesLate(FailingMapper):
+    """Moves, then validates: a rejected step has changed the state."""
+
+    def step(self, step):  # bypasses the base class's validation
+        self._update(step)
+
+    def _update(self, step):
+        self._pose = self._pose + np.array([1.0, 0.0, 0.0])
+        self.info.check_step(step)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Cfg:
+    a: int = 1
+
+
+class AcceptsAnyConfig(FailingMapper):
+    config_class = _Cfg
+
+    def __init__(self, info, config=None, *, rng=None):
+        super().__init__(info, None, rng=rng)
+        self.config = config if config is not None else _Cfg()
+
+    def _update(self, step):
+        pass
+
+
+class NonPSDPose(FailingMapper):
+    def _update(self, step):
+        pass
+
+    def pose(self):
+        from hybrid.contract import PoseEstimate
+        return PoseEstimate(self._pose.copy(), -np.eye(3))
+
+
+@pytest.mark.parametrize("cls, check, message", [
+    (OverridesStep, checks.check_declaration, "overrides step"),
+    (AnchorsInMap, checks.check_run, "holds anchors"),
+    (AnchorsUnseen, checks.check_run, "before any step"),
+    (NotDeterministic, checks.check_deterministic, "differ"),
+    (AcceptsAnyConfig, checks.check_config, "wrong type was accepted"),
+    (NonPSDPose, checks.check_run, "pose covariance not positive semi-definite"),
+])
+def test_checks_catch_broken_mappers(cls, check, message, dataset):
+    with pytest.raises(ContractViolation, match=message) as err:
+        check(cls, dataset)
+    assert cls.__name__ in str(err.value)
+    with pytest.raises(ContractViolation):
+        check_mapper(cls, dataset)
+
+
+def test_check_bad_step_catches_a_state_change(dataset):
+    with pytest.raises(ContractViolation, match="changed the state"):
+        checks.check_bad_step(ValidatesLate, dataset)
+
+
+def test_check_mapper_passes_a_plugin_mapper(dataset):
+    """A mapper outside the registry (the harness's test plug-in) meets the contract."""
+    check_mapper(WarningMapper, dataset)
 
 
 # --------------------------------------------------------------------------- long runs
