@@ -260,3 +260,22 @@ def test_long_run_completes(name, which, long_datasets):
         np.testing.assert_allclose(np.add.reduceat(c.probs, c.offsets[:-1]), 1.0, atol=1e-9)
     else:
         assert len(missing) == 0, missing[:10]
+
+
+def test_readme_plugin_example_runs():
+    """The README's plug-in example (both code blocks) runs as written."""
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = text.split("### Writing a mapper: the contract and its checks", 1)[1]
+    blocks = [b.split("```", 1)[0] for b in section.split("```python\n")[1:3]]
+    assert len(blocks) == 2
+    ns: dict = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        exec(compile(blocks[0], "README.md", "exec"), ns)  # noqa: S102 - the README's claim
+        exec(compile(blocks[1], "README.md", "exec"), ns)  # noqa: S102
+    mark = ns["test_contract"].pytestmark[0]
+    assert mark.name == "parametrize" and len(mark.args[1]) == len(checks.CHECKS)
+    for param in mark.args[1]:
+        ns["test_contract"](*param.values)
