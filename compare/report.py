@@ -270,7 +270,8 @@ def _dataset_figures(out: Path, dkey: str, by_m: Mapping[str, list[RunRecord]], 
     if has_truth:
         ref_xy, ref_ids, ref_path = ds.truth_xy, ds.truth_ids, ds.true_poses
     elif ref is not None and ref.record is not None and ref.record.final is not None:
-        ref_xy, ref_ids = ref.record.final.mean, ref.record.final.ids
+        ref_map = E.solution_map(ref.record)  # the reference's map and its anchors
+        ref_xy, ref_ids = ref_map.mean, ref_map.ids
         ref_path = ref.record.trajectory.final if ref.record.trajectory is not None else None
     else:
         ref_xy = ref_ids = ref_path = None

@@ -635,7 +635,7 @@ def test_victoria_park_prefix_against_batch():
     for step in ds.steps():
         f.step(step)
         poses.append(f.pose().mean)
-    est = f.landmarks()
+    est = f.landmarks().merged(f.anchors())  # the beacons / default trees are anchors
     np.testing.assert_array_equal(est.ids, ids)
     d = np.hypot(*(est.mean - pos).T)
     assert np.sqrt(np.mean(d ** 2)) < 2.5, d
@@ -657,7 +657,7 @@ def test_plaza1_prefix_against_ground_truth():
     for step in ds.steps():
         f.step(step)
         poses.append(f.pose().mean)
-    est = f.landmarks()
+    est = f.landmarks().merged(f.anchors())  # the beacons / default trees are anchors
     np.testing.assert_array_equal(est.ids, ds.landmark_ids)
     assert f.state_dim == 3 + 2 * 4
     err = np.hypot(*(est.mean - ds.true_landmark(est.ids)).T)

@@ -415,7 +415,7 @@ def test_victoria_park_prefix_against_batch():
     for step in ds.steps():
         f.step(step)
         poses.append(f.pose().mean)
-    est = f.landmarks()
+    est = f.landmarks().merged(f.anchors())  # the beacons / default trees are anchors
     np.testing.assert_array_equal(est.ids, ids)
     d = np.hypot(*(est.mean - pos).T)
     assert np.sqrt(np.mean(d ** 2)) < 6.0, d
@@ -435,7 +435,7 @@ def test_plaza1_prefix_against_ground_truth():
     for step in ds.steps():
         f.step(step)
         poses.append(f.pose().mean)
-    est = f.landmarks()
+    est = f.landmarks().merged(f.anchors())  # the beacons / default trees are anchors
     np.testing.assert_array_equal(est.ids, ds.landmark_ids)
     err = np.hypot(*(est.mean - ds.true_landmark(est.ids)).T)
     assert err.max() < 6.0, err

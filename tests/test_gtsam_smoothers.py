@@ -504,7 +504,8 @@ def test_victoria_park_batch_full_and_isam2_prefix():
                                              landmark_covariance=False)), ds)
     seconds = time.perf_counter() - start
     st = m.stats()
-    traj, ids = m.trajectory(), m.landmarks().ids
+    est = m.landmarks().merged(m.anchors())  # every tree: the map and the 4 anchors
+    traj, ids = m.trajectory(), est.ids
     assert traj.shape == (ds.n_steps + 1, 3)
     np.testing.assert_array_equal(ids, np.unique(ds.meas_ids))
     assert st["lm_converged"] == 1.0 and st["lm_final_error"] <= st["lm_initial_error"]
@@ -516,7 +517,6 @@ def test_victoria_park_batch_full_and_isam2_prefix():
     v = gtsam.Values()
     for t, pid in enumerate(ds.pose_ids):
         v.insert(int(pid), gtsam.Pose2(*traj[t]))
-    est = m.landmarks()
     for lid, p in zip(est.ids, est.mean, strict=True):
         v.insert(landmark_key(int(lid)), p)
     prior_free = st["lm_final_error"] - m.graph.at(0).error(m._result)
@@ -526,7 +526,7 @@ def test_victoria_park_batch_full_and_isam2_prefix():
     isam = run(ISAM2Mapper(pre.info, ISAM2Config(landmark_covariance=False)), pre)
     tb, ib, pb = batch_reference(pre, BatchConfig(init="dead_reckoning", pose_covariance=False,
                                                   landmark_covariance=False))
-    li = isam.landmarks()
+    li = isam.landmarks().merged(isam.anchors())
     np.testing.assert_array_equal(li.ids, ib)
     assert np.abs(isam.trajectory()[:, :2] - tb[:, :2]).max() < 1e-3
     assert np.abs(li.mean - pb).max() < 1e-3
@@ -553,7 +553,7 @@ def test_plaza1_range_only_against_ground_truth():
         ds = plaza(1, calibrate_ranges=cal)
         assert ds.sensor is SensorKind.RANGE_ONLY
         batch = run(BatchMapper(ds.info, BatchConfig(landmark_covariance=False)), ds)
-        est = batch.landmarks()
+        est = batch.landmarks().merged(batch.anchors())  # Plaza's beacons are anchors
         assert len(est) == 4
         out[cal] = (ate(batch.trajectory(), ds.true_poses),
                     np.linalg.norm(est.mean - ds.true_landmark(est.ids), axis=1),
