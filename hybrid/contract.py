@@ -202,7 +202,9 @@ class Mapper(abc.ABC):
         self.info = info
         self.config = config
         self.rng = rng if rng is not None else np.random.default_rng(0)
-        self._anchor_measured = np.zeros(len(info.anchor_ids), dtype=bool)
+        lids = np.asarray(info.landmark_ids, dtype=np.int64)  # sorted (DatasetInfo)
+        self._is_anchor_lm = np.isin(lids, info.anchor_ids)  # per landmark index
+        self._anchor_measured = np.zeros(len(lids), dtype=bool)  # per landmark index
 
     def step(self, step: Step) -> None:
         """Consume one step (odometry, then the measurements at the new pose).
@@ -218,8 +220,9 @@ class Mapper(abc.ABC):
         """
         self.info.check_step(step)
         self._update(step)
-        if len(self._anchor_measured) and len(step.landmark_ids):
-            self._anchor_measured |= np.isin(self.info.anchor_ids, step.landmark_ids)
+        if len(step.landmark_ids):  # ids are known landmarks: check_step passed
+            idx = np.searchsorted(self.info.landmark_ids, step.landmark_ids)
+            self._anchor_measured[idx[self._is_anchor_lm[idx]]] = True
 
     @abc.abstractmethod
     def _update(self, step: Step) -> None:
@@ -273,7 +276,7 @@ class Mapper(abc.ABC):
 
     def anchors_measured(self) -> NDArray[np.int64]:
         """Sorted ids of the anchors measured in the steps consumed so far, shape (k,)."""
-        return np.sort(np.asarray(self.info.anchor_ids, dtype=np.int64)[self._anchor_measured])
+        return np.asarray(self.info.landmark_ids, dtype=np.int64)[self._anchor_measured]
 
     def is_anchor(self, ids: NDArray[np.int64]) -> NDArray[np.bool_]:
         """Which of the landmark ``ids`` (shape (n,)) are anchors, shape (n,)."""
