@@ -227,7 +227,7 @@ def coerce_config(cls: type, overrides: Mapping[str, Any], *, owner: str | None 
         if not overrides:
             return {}
         raise ValueError(f"{owner}: {getattr(cls, '__name__', cls)} declares no config "
-                         f"dataclass (config_class or the annotation of __init__'s config), "
+                         f"dataclass (config_class), "
                          f"so it takes no config keys; got {sorted(overrides)}")
     out: dict[str, Any] = {}
     for key, value in overrides.items():
