@@ -59,12 +59,15 @@ def _registered():
 REGISTERED = _registered()
 
 
-@pytest.fixture(scope="module")
-def dataset() -> Dataset:
-    """A tiny paper scenario (3 anchors known a priori) plus a landmark never measured."""
+@pytest.fixture(scope="module", params=["known_anchors", "estimated_anchors"])
+def dataset(request) -> Dataset:
+    """A tiny paper scenario (3 anchors, known a priori or estimated jointly) plus a
+    landmark never measured."""
     from compare.simulate import PaperScenarioConfig, paper_scenario
 
-    ds = paper_scenario(PaperScenarioConfig(n_anchors=3), rng=np.random.default_rng(7))
+    known = request.param == "known_anchors"
+    ds = paper_scenario(PaperScenarioConfig(n_anchors=3, anchors_known=known),
+                        rng=np.random.default_rng(7))
     ds = ds.truncated(N_STEPS)
     ids = np.append(ds.landmark_ids, ds.landmark_ids.max() + 100)
     truth = np.vstack([ds.true_landmarks, [[9.3, 9.3]]])
@@ -88,8 +91,7 @@ def test_registered_mappers_meet_the_contract_with_comparison_defaults(mapper_cl
 
 
 def test_the_dataset_exercises_the_anchor_checks(dataset):
-    """Known anchors, some measured: anchors() must report exactly those once measured."""
-    assert dataset.anchor_positions is not None
+    """Some anchors measured: anchors() may report only those (known or estimated)."""
     assert len(np.intersect1d(dataset.anchor_ids, dataset.meas_ids)) >= 1
     assert len(np.unique(dataset.meas_ids)) < len(dataset.landmark_ids)  # one never measured
 
@@ -101,6 +103,22 @@ def test_every_seen_landmark_is_mapped(name, dataset):
     mapper = _run(_mapper_class(name), dataset, 0)
     seen = np.setdiff1d(np.unique(dataset.meas_ids), dataset.anchor_ids)
     np.testing.assert_array_equal(mapper.landmarks().ids, seen)
+
+
+@pytest.mark.parametrize("name", sorted(METHODS))
+def test_mappers_agree_on_anchors(name, dataset):
+    """On range-bearing data every mapper places an anchor at its first measurement: all
+    report the same anchors, the measured ones; an anchor reported with zero covariance is
+    at its a-priori position."""
+    mapper = _run(_mapper_class(name), dataset, 0)
+    anc = mapper.anchors()
+    np.testing.assert_array_equal(anc.ids, np.intersect1d(dataset.anchor_ids,
+                                                          dataset.meas_ids))
+    assert anc.cov is not None
+    exact = np.all(anc.cov == 0, axis=(1, 2))
+    if exact.any():
+        assert dataset.anchor_positions is not None
+        np.testing.assert_array_equal(anc.mean[exact], dataset.true_landmark(anc.ids[exact]))
 
 
 # --------------------------------------------------------------------------- the checks fail
