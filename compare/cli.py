@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from compare import cli_data, cli_gate, cli_harness, cli_separation
+from compare import cli_data, cli_gate, cli_harness, cli_separation, cli_stochastic
 from compare.cli_harness import (
     EXIT_EPILOG,
     EXIT_INTERRUPTED,
@@ -19,7 +19,7 @@ __all__ = ["build_parser", "main", "EXIT_OK", "EXIT_RUNS_FAILED", "EXIT_USAGE",
            "EXIT_INTERRUPTED"]
 
 #: modules that contribute sub-commands through ``register(subparsers)``
-COMMAND_MODULES = [cli_data, cli_harness, cli_separation, cli_gate]
+COMMAND_MODULES = [cli_data, cli_harness, cli_separation, cli_gate, cli_stochastic]
 
 
 def build_parser() -> argparse.ArgumentParser:
