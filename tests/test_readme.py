@@ -52,7 +52,8 @@ SWEEPS = {"compare": ["--quiet", "--no-figures"], "scale": ["--quiet", "--no-fig
           "paper": ["--quiet"], "main": ["--quiet", "--quick"],
           "anchors": ["--quiet", "--no-figures"],
           "separation": ["--quiet", "--no-figures"],
-          "gate": ["--quiet", "--no-figures"]}
+          "gate": ["--quiet", "--no-figures"],
+          "stochastic": ["--quiet", "--no-figures"]}
 PLACEHOLDER = re.compile(r"^(\.\.\.|DIR|FILE|PATH|NAME|METHOD|HOST(:\d+)?)$")
 
 
