@@ -26,8 +26,10 @@ __all__ = ["register", "cmd_stochastic", "IDENTITY", "RUN_SECONDS"]
 #: arguments that define the runs (``--resume`` refuses when one of them differs)
 IDENTITY = ("methods", "seeds", "seed_base", "steps", "param", "method_config")
 #: wall time of one default run (1500 steps) on one free core, seconds; the basis of
-#: ``--help``'s estimate (the anchor EKF's iterated update is most of it)
-RUN_SECONDS = 8.0
+#: ``--help``'s estimate (the anchor EKF's iterated update is most of it). Measured: the
+#: default 40 runs took 9 min with --jobs 2 on 2 cores shared with other work (load 9,
+#: 15-20 ms per step), and 5-7 ms per step in one process at load 6
+RUN_SECONDS = 10.0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -81,6 +81,7 @@ from hybrid.errors import DataError
 
 __all__ = ["FREE", "OCCUPIED", "NOT_OBSERVED", "N_STATES", "N_SYMBOLS", "METHODS",
            "METHOD_LABELS", "FACTORY", "MAPPER", "DEFAULT_STEPS", "DEFAULT_SEEDS",
+           "HISTORY_POINTS", "HISTORY_DECIMALS", "RECOVERY_MAE", "SATURATION_CLAIM",
            "SATURATION_BAND", "SATURATION_EPS", "OccupancySensor", "check_p_star",
            "draw_occupancy", "sense", "OccupancyInfo", "OccupancyStep", "OccupancyDataset",
            "occupancy_grid", "stochastic_dataset", "check_params", "observation_models",
@@ -101,6 +102,11 @@ MAPPER = "compare.stochastic:OccupancyMapper"
 #: steps per run and seeds of the default experiment
 DEFAULT_STEPS = 1500
 DEFAULT_SEEDS = 10
+#: map estimates kept per run for the error curves (``history_every = steps // this``):
+#: the history (rounded to :data:`HISTORY_DECIMALS`) goes into every run's stats, hence
+#: into ``results.json``
+HISTORY_DECIMALS = 2
+HISTORY_POINTS = 30
 #: saturation is measured on cells with p* in this open interval ...
 SATURATION_BAND: tuple[float, float] = (0.1, 0.9)
 #: ... as the fraction whose estimate is below eps or above 1 - eps
@@ -465,7 +471,8 @@ class OccupancyMapper(Mapper):
 
     Needs an :class:`OccupancyInfo` (an :class:`OccupancyDataset`'s ``info``) and
     :class:`OccupancyStep` steps. :meth:`stats` carries the estimated map ``p_hat``
-    (M,) and its history (C, M) at ``history_steps`` (C,).
+    (M,) and its history (C, M, rounded to :data:`HISTORY_DECIMALS` decimals) at
+    ``history_steps`` (C,).
     """
 
     name: ClassVar[str] = "occupancy"
@@ -594,7 +601,8 @@ class OccupancyMapper(Mapper):
     def stats(self) -> dict[str, Any]:
         """Counters and the estimated map with its history (arrays, see the class)."""
         n = max(self._n_obs, 1)
-        return {"p_hat": self.occupancy(), "history": np.stack(self._hist),
+        return {"p_hat": self.occupancy(),
+                "history": np.round(np.stack(self._hist).astype(float), HISTORY_DECIMALS),
                 "history_steps": np.asarray(self._hist_steps, dtype=np.int64),
                 "occ_observations": float(self._n_obs),
                 "occ_accepted_frac": self._n_accepted / n,
@@ -643,7 +651,7 @@ def stochastic_specs(seeds: Sequence[int], *, methods: Sequence[str] = METHODS,
         Other parameters of :func:`stochastic_dataset`.
     method_config : mapping, optional
         Overrides of :class:`OccupancyMapperConfig` shared by every method (not
-        ``method``).
+        ``method``); ``history_every`` defaults to ``steps // HISTORY_POINTS``.
 
     Raises
     ------
@@ -666,6 +674,7 @@ def stochastic_specs(seeds: Sequence[int], *, methods: Sequence[str] = METHODS,
     mc = dict(method_config or {})
     if "method" in mc:
         raise ValueError("the method is set by --methods, not by a config override")
+    mc.setdefault("history_every", max(1, int(steps) // HISTORY_POINTS))
     return [RunSpec(method=MAPPER, config={**mc, "method": m}, label=METHOD_LABELS[m],
                     dataset=DatasetSpec.make(FACTORY, seed=int(s), n_steps=int(steps),
                                              **params),

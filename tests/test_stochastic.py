@@ -321,3 +321,20 @@ def test_readme_command_runs_tiny(tmp_path, monkeypatch):
     for c in cmds:
         argv = tiny_argv(c.tokens, tmp_path)
         assert main(argv) == 0, argv
+
+
+@pytest.mark.slow
+def test_stochastic_command_through_dask(tmp_path):
+    distributed = pytest.importorskip("distributed")
+    from compare.cli import main
+
+    out = tmp_path / "dask"
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False,
+                                  dashboard_address=None) as cluster:
+        argv = ["stochastic", "--seeds", "1", "--steps", "20", "--methods", "E2", "logodds",
+                "--quiet", "--no-figures", "--out", str(out),
+                "--scheduler", cluster.scheduler_address]
+        assert main(argv) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert [r["status"] for r in res["runs"]] == ["ok", "ok"]
+    assert "**Verdict.** Stationary random environment" in (out / "report.md").read_text()
