@@ -540,8 +540,7 @@ class OccupancyMapper(Mapper):
         the estimated pose (eq. 8 models, eqs. 10-13 or the baselines' rules)."""
         t = step.index
         self.info.check_step(step)
-        sym = np.asarray(getattr(step, "symbols", None) if isinstance(step, OccupancyStep)
-                         else None)
+        sym = np.asarray(step.symbols if isinstance(step, OccupancyStep) else None)
         if sym.shape != (self.M,) or not np.issubdtype(sym.dtype, np.integer):
             raise DataError(f"an occupancy step needs integer symbols of shape ({self.M},), "
                             f"got {sym.shape} {sym.dtype}", step=t)
