@@ -231,6 +231,21 @@ class OccupancyInfo(DatasetInfo):
     occ_grid: Grid | None = None
     occ_sensor: OccupancySensor = field(default_factory=OccupancySensor)
 
+    def check_step(self, step: Step) -> None:
+        """:meth:`DatasetInfo.check_step`, plus the occupancy symbols: an
+        :class:`OccupancyStep` with integer symbols in ``0..2``, one per cell."""
+        super().check_step(step)
+        t = step.index
+        n = 0 if self.occ_grid is None else self.occ_grid.n_cells
+        sym = np.asarray(step.symbols if isinstance(step, OccupancyStep) else None)
+        if sym.shape != (n,) or not np.issubdtype(sym.dtype, np.integer):
+            raise DataError(f"an occupancy step needs integer symbols of shape ({n},), "
+                            f"got {sym.shape} {sym.dtype}", step=t)
+        bad = np.flatnonzero((sym < 0) | (sym >= N_SYMBOLS))
+        if bad.size:
+            raise DataError(f"cell {int(bad[0])}: symbol {int(sym[bad[0]])} not in 0..2",
+                            step=t)
+
 
 @dataclass(frozen=True, eq=False)
 class OccupancyStep(Step):
@@ -535,19 +550,12 @@ class OccupancyMapper(Mapper):
         self._hist_steps.append(self._t)
 
     # ------------------------------------------------------------------ contract
-    def step(self, step: Step) -> None:
+    def _update(self, step: Step) -> None:
         """Anchor EKF prediction and update, then the occupancy update of the cells near
-        the estimated pose (eq. 8 models, eqs. 10-13 or the baselines' rules)."""
+        the estimated pose (eq. 8 models, eqs. 10-13 or the baselines' rules); the step
+        was validated by :meth:`OccupancyInfo.check_step`."""
         t = step.index
-        self.info.check_step(step)
-        sym = np.asarray(step.symbols if isinstance(step, OccupancyStep) else None)
-        if sym.shape != (self.M,) or not np.issubdtype(sym.dtype, np.integer):
-            raise DataError(f"an occupancy step needs integer symbols of shape ({self.M},), "
-                            f"got {sym.shape} {sym.dtype}", step=t)
-        bad = np.flatnonzero((sym < 0) | (sym >= N_SYMBOLS))
-        if bad.size:
-            raise DataError(f"cell {int(bad[0])}: symbol {int(sym[bad[0]])} not in 0..2",
-                            step=t)
+        sym = np.asarray(step.symbols)  # type: ignore[attr-defined]
         self.ekf.predict(np.asarray(step.odometry, float), np.asarray(step.odometry_cov, float))
         self.ekf.update(t, np.asarray(step.landmark_ids), np.asarray(step.z, float),
                         np.asarray(step.z_cov, float))
