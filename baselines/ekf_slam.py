@@ -68,24 +68,19 @@ One range does not locate a landmark. While a landmark is pending, each range
 to it taken at least ``min_spacing`` from the positions already kept for it
 clones the current pose into the state (3 dims with the exact
 cross-covariances of the pose, so later updates keep the clone's correlations
-right). With at least ``min_poses`` clones, :func:`locate_from_ranges`
-trilaterates the landmark by Gauss-Newton over ``sum_i (|l - c_i| - r_i)^2 /
-sigma_i^2`` from every local minimum found on the circle of the shortest
-range; it accepts only if the runner-up solution is worse by at least
-``mirror_margin`` in normalised squared residual (no mirror or
-which-side-of-the-path ambiguity), the residual passes a chi-square gate
-(clone position uncertainty included) and the directions are well
-conditioned (``lambda_min(mean u u^T) >= min_conditioning``). The landmark is then
-initialised exactly like a range-bearing one, by linearising the
-least-squares solution with respect to its inputs (implicit-function
-theorem): ``dl = M J^T W (J_c dc + dr)``, ``M = (J^T W J)^-1``, giving ``G_c``
-and ``G_r`` with ``P_ll = G_c P_cc G_c^T + G_r R G_r^T`` and
-``P_l* = G_c P_c*``; then its clones are removed (marginalised). The ranges
-are consumed by the initialisation only (the information redundant ranges
-carry about the clones is not used: conservative, never overconfident). A
-pending landmark keeps at most ``max_poses`` clones; beyond that the clone
-closest to another one is dropped (keeping the set spread out), and ranges
-closer than ``min_spacing`` to a kept position are discarded. Both are
+right). Which ranges are kept and when the landmark is placed is the shared rule of
+:mod:`hybrid.ranging` (``config.range_only``, a :class:`~hybrid.ranging.RangingConfig`):
+a range joins only if taken at least ``min_spacing`` from the kept positions, and with
+at least ``min_ranges`` clones :func:`~hybrid.ranging.fix_from_ranges` trilaterates the
+landmark (mirror scan, chi-square gate with the clones' position uncertainty, direction
+conditioning). The landmark is then initialised exactly like a range-bearing one, by
+linearising the least-squares solution with respect to its inputs (the fix's
+Jacobians): ``P_ll = G_c P_cc G_c^T + G_r R G_r^T`` and ``P_l* = G_c P_c*``; then its
+clones are removed (marginalised). The ranges are consumed by the initialisation only
+(the information redundant ranges carry about the clones is not used: conservative,
+never overconfident). A pending landmark keeps at most ``max_ranges`` clones; beyond
+that the clone closest to another one is dropped (keeping the set spread out), and
+ranges closer than ``min_spacing`` to a kept position are discarded. Both are
 counted in :meth:`EKFSLAM.stats`.
 
 Atomicity
@@ -112,7 +107,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.stats
 from numpy.typing import NDArray
 
 from hybrid.contract import LandmarkEstimates, Mapper, PoseEstimate
@@ -125,15 +119,12 @@ from hybrid.models import (
     range_only_jacobians,
     wrap_angle,
 )
+from hybrid.ranging import ANCHOR_STD, RangingConfig, admit, fix_from_ranges, most_redundant
 
 __all__ = [
-    "RangeOnlyInitConfig",
     "EKFSLAMConfig",
     "EKFSLAM",
     "fuse_duplicates",
-    "linear_trilateration",
-    "gauss_newton_trilateration",
-    "locate_from_ranges",
     "symmetric_rank_downdate",
     "symmetrize_inplace",
 ]
@@ -144,75 +135,6 @@ _POSE = np.arange(3)
 
 # ---------------------------------------------------------------------- configs
 @dataclass(frozen=True)
-class RangeOnlyInitConfig:
-    """Delayed initialisation of landmarks seen by range only.
-
-    Attributes
-    ----------
-    min_poses : int
-        Ranges (from distinct poses) needed before trilaterating; >= 3.
-    max_poses : int
-        Most ranges kept per pending landmark; beyond it the most redundant
-        (closest to another kept position) is dropped.
-    min_spacing : float
-        A range is kept only if taken at least this far (dataset length unit)
-        from every position already kept for that landmark.
-    mirror_margin : float
-        Required excess of the mirror solution's normalised squared residual
-        over the accepted one's (>= 0); 9 is a likelihood ratio of about 90.
-    min_conditioning : float
-        Smallest eigenvalue of ``mean(u u^T)`` over the unit directions from
-        the kept positions to the solution, in (0, 0.5]; for two directions
-        it is ``(1 - cos a) / 2``, so the default 0.05 asks for an angular
-        spread of about 26 degrees. In simulation (tests) 0.02 gave a pose
-        NEES of about 4 (3 expected) from initialisations linearised on a
-        banana-shaped likelihood, 0.05 about 3.2; larger values delay the
-        initialisation (on Plaza the vehicle never sees some beacons over
-        53 degrees, i.e. 0.2).
-    gate_probability : float
-        Chi-square gate on the normalised residual of the fit (pose uncertainty
-        included), in (0, 1); a fit failing it waits for more ranges.
-    iterations : int
-        Gauss-Newton iterations (stops earlier on convergence).
-    n_scan : int
-        Points on the shortest range's circle scanned for local minima (>= 8).
-    """
-
-    min_poses: int = 3
-    max_poses: int = 12
-    min_spacing: float = 0.5
-    mirror_margin: float = 9.0
-    min_conditioning: float = 0.05
-    gate_probability: float = 0.999
-    iterations: int = 30
-    n_scan: int = 180
-
-    def __post_init__(self) -> None:
-        if int(self.min_poses) != self.min_poses or self.min_poses < 3:
-            raise ValueError(f"min_poses must be an integer >= 3, got {self.min_poses}")
-        if int(self.max_poses) != self.max_poses or self.max_poses < self.min_poses:
-            raise ValueError(f"max_poses must be an integer >= min_poses ({self.min_poses}), "
-                             f"got {self.max_poses}")
-        for name in ("min_spacing", "mirror_margin"):
-            v = getattr(self, name)
-            if not (np.isfinite(v) and v >= 0):
-                raise ValueError(f"{name} must be finite and >= 0, got {v}")
-        if not (0.0 < self.min_conditioning <= 0.5):
-            raise ValueError(f"min_conditioning must lie in (0, 0.5], got "
-                             f"{self.min_conditioning}")
-        if not (0.0 < self.gate_probability < 1.0):
-            raise ValueError(f"gate_probability must lie in (0, 1), got {self.gate_probability}")
-        if int(self.iterations) != self.iterations or self.iterations < 1:
-            raise ValueError(f"iterations must be a positive integer, got {self.iterations}")
-        if int(self.n_scan) != self.n_scan or self.n_scan < 8:
-            raise ValueError(f"n_scan must be an integer >= 8, got {self.n_scan}")
-
-    def gate(self, dof: int) -> float:
-        """Chi-square gate for ``dof`` degrees of freedom (inf when ``dof <= 0``)."""
-        return float(scipy.stats.chi2.ppf(self.gate_probability, dof)) if dof > 0 else np.inf
-
-
-@dataclass(frozen=True)
 class EKFSLAMConfig:
     """Parameters of :class:`EKFSLAM`.
 
@@ -222,7 +144,8 @@ class EKFSLAMConfig:
         Put ``info.anchor_positions`` (when given) into the state at start with
         covariance ``anchor_std**2 I``; default False: every landmark unknown.
     anchor_std : float
-        Standard deviation of the a-priori anchor positions (length unit), > 0.
+        Standard deviation of the a-priori anchor positions (length unit), > 0; default
+        :data:`hybrid.ranging.ANCHOR_STD`, shared by every method.
     initial_capacity : int
         Landmarks the state is preallocated for; the capacity doubles beyond.
     chunk_rows : int
@@ -234,17 +157,17 @@ class EKFSLAMConfig:
         tuning for data whose stated covariance is overconfident; on the whole
         of Victoria Park 1 / 10 / 30 give a landmark RMSE against batch LM of
         19 / 13 / 10 m). Default 1: the data's own covariance.
-    range_only : RangeOnlyInitConfig
-        Delayed-initialisation settings for range-only data.
+    range_only : RangingConfig
+        The shared range-only initialisation rule (:mod:`hybrid.ranging`).
     """
 
     use_anchor_positions: bool = False
-    anchor_std: float = 1e-3
+    anchor_std: float = ANCHOR_STD
     initial_capacity: int = 16
     chunk_rows: int = 64
     symmetrize_every: int = 50
     odometry_cov_scale: float = 1.0
-    range_only: RangeOnlyInitConfig = field(default_factory=RangeOnlyInitConfig)
+    range_only: RangingConfig = field(default_factory=RangingConfig)
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.anchor_std) and self.anchor_std > 0):
@@ -256,8 +179,8 @@ class EKFSLAMConfig:
             v = getattr(self, name)
             if int(v) != v or v < 1:
                 raise ValueError(f"{name} must be a positive integer, got {v}")
-        if not isinstance(self.range_only, RangeOnlyInitConfig):
-            raise ValueError(f"range_only must be a RangeOnlyInitConfig, got "
+        if not isinstance(self.range_only, RangingConfig):
+            raise ValueError(f"range_only must be a RangingConfig, got "
                              f"{type(self.range_only).__name__}")
 
 
@@ -323,91 +246,6 @@ def fuse_duplicates(ids: NDArray[np.int64], z: Array, R: Array,
     return uniq[order], zf[order], Rf[order]
 
 
-def linear_trilateration(positions: Array, ranges: Array) -> Array:
-    """Closed-form least-squares position from ranges (differences of squared ranges).
-
-    Parameters
-    ----------
-    positions : ndarray, shape (..., m, 2)
-        Sensor positions, m >= 3.
-    ranges : ndarray, shape (..., m) or (m,)
-
-    Returns
-    -------
-    ndarray, shape (..., 2)
-        Solution of ``2 (p_i - p_0)^T l = |p_i|^2 - |p_0|^2 - r_i^2 + r_0^2``
-        (NaN where the positions are collinear).
-    """
-    p = np.asarray(positions, dtype=float)
-    r = np.broadcast_to(np.asarray(ranges, dtype=float), p.shape[:-1])
-    A = 2.0 * (p[..., 1:, :] - p[..., :1, :])
-    sq = np.einsum("...i,...i->...", p, p)
-    b = sq[..., 1:] - sq[..., :1] - r[..., 1:] ** 2 + r[..., :1] ** 2
-    AtA = np.einsum("...mi,...mj->...ij", A, A)
-    Atb = np.einsum("...mi,...m->...i", A, b)
-    det = AtA[..., 0, 0] * AtA[..., 1, 1] - AtA[..., 0, 1] * AtA[..., 1, 0]
-    scale = np.maximum(AtA[..., 0, 0] + AtA[..., 1, 1], 1e-300) ** 2
-    ok = det > 1e-12 * scale
-    safe = np.where(ok, det, 1.0)
-    out = np.empty(p.shape[:-2] + (2,))
-    out[..., 0] = (AtA[..., 1, 1] * Atb[..., 0] - AtA[..., 0, 1] * Atb[..., 1]) / safe
-    out[..., 1] = (AtA[..., 0, 0] * Atb[..., 1] - AtA[..., 1, 0] * Atb[..., 0]) / safe
-    out[~ok] = np.nan
-    return out
-
-
-def gauss_newton_trilateration(positions: Array, ranges: Array, var: Array, l0: Array,
-                               iterations: int = 30,
-                               tol: float = 1e-12) -> tuple[Array, Array, Array, Array]:
-    """Weighted least-squares landmark position from ranges, batched.
-
-    Minimises ``sum_i (|l - p_i| - r_i)^2 / var_i`` by Gauss-Newton.
-
-    Parameters
-    ----------
-    positions : ndarray, shape (..., m, 2)
-    ranges, var : ndarray, shape (m,) or (..., m)
-    l0 : ndarray, shape (..., 2)
-        Starting point.
-    iterations : int
-    tol : float
-        Stop when every step is below ``tol * (1 + |l|)``.
-
-    Returns
-    -------
-    l : ndarray, shape (..., 2)
-    u : ndarray, shape (..., m, 2)
-        Unit vectors from the positions to ``l`` (rows of the Jacobian).
-    e : ndarray, shape (..., m)
-        Residuals ``|l - p_i| - r_i``.
-    info : ndarray, shape (..., 2, 2)
-        ``J^T W J``, the Fisher information of ``l``.
-    """
-    p = np.asarray(positions, dtype=float)
-    r = np.asarray(ranges, dtype=float)
-    w = 1.0 / np.asarray(var, dtype=float)
-    l = np.array(l0, dtype=float)
-
-    def lin(l):
-        d = l[..., None, :] - p
-        rho = np.maximum(np.sqrt(np.einsum("...i,...i->...", d, d)), 1e-300)
-        u = d / rho[..., None]
-        e = rho - r
-        info = np.einsum("...mi,...m,...mj->...ij", u, np.broadcast_to(w, e.shape), u)
-        return u, e, info
-
-    for _ in range(int(iterations)):
-        u, e, info = lin(l)
-        g = np.einsum("...mi,...m->...i", u, w * e)
-        reg = 1e-12 * (info[..., 0, 0] + info[..., 1, 1])[..., None, None] * np.eye(2)
-        dl = np.linalg.solve(info + reg, g[..., None])[..., 0]
-        l = l - dl
-        if np.all(np.abs(dl) <= tol * (1.0 + np.abs(l))):
-            break
-    u, e, info = lin(l)
-    return l, u, e, info
-
-
 def symmetric_rank_downdate(P: Array, n: int, Wt: Array, buf: Array) -> None:
     """In place ``P[:n, :n] -= Wt^T Wt`` in row blocks, without an n x n temporary.
 
@@ -436,93 +274,6 @@ def symmetrize_inplace(P: Array, n: int, chunk: int = 64) -> None:
         avg = 0.5 * (P[r0:r1, r0:n] + P[r0:n, r0:r1].T)
         P[r0:r1, r0:n] = avg
         P[r0:n, r0:r1] = avg.T
-
-
-def locate_from_ranges(pos: Array, r: Array, var: Array, pos_cov: Array,
-                       cfg: RangeOnlyInitConfig) -> tuple[Array, Array, Array] | None:
-    """Trilaterate a range-only landmark when the solution is unambiguous, else None.
-
-    Every local minimum of ``sum_i (|l - p_i| - r_i)^2 / s_i^2`` lies near the
-    circle of radius ``r_k`` about the position ``p_k`` with the shortest
-    range, so that circle is scanned at ``n_scan`` points, every local minimum
-    of the scan (and the closed-form solution) is refined by Gauss-Newton, and
-    the distinct solutions are ranked by their normalised squared residual
-    ``chi = sum e_i^2 / s_i^2`` with ``s_i^2 = var_i + u_i^T C_i u_i`` (range
-    noise plus the position's uncertainty along the line of sight). Accepted
-    when the runner-up is worse by at least ``cfg.mirror_margin`` (this rules
-    out the mirror image of nearly collinear positions and the two sides of a
-    path passing close to the landmark), the best passes the chi-square gate
-    with ``m - 2`` degrees of freedom and ``lambda_min(mean u u^T) >=
-    cfg.min_conditioning``.
-
-    Parameters
-    ----------
-    pos : ndarray, shape (m, 2)
-        Sensor positions.
-    r, var : ndarray, shape (m,)
-        Ranges and their variances.
-    pos_cov : ndarray, shape (m, 2, 2)
-        Covariance of each position (enters the residual normalisation only).
-    cfg : RangeOnlyInitConfig
-
-    Returns
-    -------
-    (l, u, info) or None
-        Position (2,), unit vectors from the positions (m, 2), ``J^T W J`` (2, 2)
-        with ``W = diag(1 / var)``.
-    """
-    m = pos.shape[0]
-    if m < cfg.min_poses:
-        return None
-    k = int(np.argmin(r))
-    th = np.arange(cfg.n_scan) * (2.0 * np.pi / cfg.n_scan)
-    ring = pos[k] + r[k] * np.column_stack([np.cos(th), np.sin(th)])
-    d = ring[:, None, :] - pos[None]
-    chi_ring = np.sum((np.hypot(d[..., 0], d[..., 1]) - r) ** 2 / var, axis=1)
-    local = (chi_ring <= np.roll(chi_ring, 1)) & (chi_ring <= np.roll(chi_ring, -1))
-    starts = ring[local]
-    l0 = linear_trilateration(pos, r)
-    if np.all(np.isfinite(l0)):
-        starts = np.vstack([l0, starts])
-    L, U, E, INFO = gauss_newton_trilateration(pos, r, var, starts, cfg.iterations)
-    ok = np.all(np.isfinite(L), axis=1)
-    if not ok.any():
-        return None
-    L, U, E, INFO = L[ok], U[ok], E[ok], INFO[ok]
-    s2 = var + np.einsum("kmi,mij,kmj->km", U, pos_cov, U)
-    chi = np.sum(E ** 2 / s2, axis=1)
-    order = np.argsort(chi, kind="stable")
-    best = int(order[0])
-    tol = 1e-6 * (1.0 + np.hypot(*L[best])) + 1e-3 * np.sqrt(np.min(var))
-    other = [j for j in order[1:] if np.hypot(*(L[j] - L[best])) > tol]
-    if other and chi[other[0]] - chi[best] < cfg.mirror_margin:
-        return None
-    if chi[best] > cfg.gate(m - 2):
-        return None
-    u = U[best]
-    if np.linalg.eigvalsh(u.T @ u / m)[0] < cfg.min_conditioning:
-        return None
-    return L[best], u, INFO[best]
-
-
-def _range_init_jacobians(u: Array, var: Array, info: Array) -> tuple[Array, Array]:
-    """``G_c`` (2, 3m) on the clones' (x, y, phi) and ``G_r R G_r^T`` (2, 2).
-
-    Linearisation of the weighted least-squares solution: ``dl = M J^T W
-    (J_c dc + dr)`` with ``M = (J^T W J)^-1``, rows of ``J`` the unit vectors.
-    """
-    m = u.shape[0]
-    Gr = np.linalg.inv(info) @ (u / var[:, None]).T                  # (2, m)
-    Gc = np.zeros((2, 3 * m))
-    Gc.reshape(2, m, 3)[:, :, :2] = Gr[:, :, None] * u[None, :, :]   # outer(Gr_k, u_k)
-    return Gc, symmetric_part((Gr * var) @ Gr.T)
-
-
-def _most_redundant(pos: Array) -> int:
-    """Index of the position closest to another one (the older of the closest pair)."""
-    D = np.hypot(pos[:, None, 0] - pos[None, :, 0], pos[:, None, 1] - pos[None, :, 1])
-    np.fill_diagonal(D, np.inf)
-    return int(np.argmin(D.min(axis=1)))
 
 
 class _NewBlock:
@@ -846,30 +597,32 @@ class EKFSLAM(Mapper):
             cdims = [self._clone_dims[c[0]] for c in clones]
             cpos = np.array([post_mean(cd[:2]) for cd in cdims]).reshape(-1, 2)
             here = xpost[:2]
-            if cpos.shape[0] and np.min(np.hypot(*(cpos - here).T)) < cfg.min_spacing:
+            if not admit(cpos, here, cfg):
                 pending_ops.append(("discard", key, None))
                 continue
             pos = np.vstack([cpos, here])
-            rng_ = np.array([c[1] for c in clones] + [r])
+            ranges = np.array([c[1] for c in clones] + [r])
             var = np.array([c[2] for c in clones] + [v])
             sources = np.concatenate(cdims + [_POSE]) if cdims else _POSE.copy()
             m = pos.shape[0]
-            if m >= cfg.min_poses:
+            if m >= cfg.min_ranges:
                 rows = post_rows(sources)
                 Pcc = symmetric_part(rows[:, sources])
                 k3 = 3 * np.arange(m)
                 pos_cov = Pcc[k3[:, None, None] + np.arange(2)[:, None],
                               k3[:, None, None] + np.arange(2)[None, :]]
-                found = locate_from_ranges(pos, rng_, var, pos_cov, cfg)
-                if found is not None:
-                    lm, u, info = found
-                    Gc, noise = _range_init_jacobians(u, var, info)
-                    blocks.append(_NewBlock("landmark", key, sources, Gc, lm, noise))
+                fix = fix_from_ranges(pos, ranges, var, cfg, position_cov=pos_cov)
+                if fix.accepted:
+                    # l = g(c, r) linearised: P_ll = G_c P_cc G_c^T + G_r R G_r^T
+                    G_r = fix.d_ranges
+                    noise = symmetric_part((G_r * var) @ G_r.T)
+                    blocks.append(_NewBlock("landmark", key, sources, fix.d_poses(),
+                                            fix.position, noise))
                     remove.extend(cdims)
                     pending_ops.append(("initialised", key, None))
                     continue
-            if m > cfg.max_poses:
-                j = _most_redundant(pos)
+            if m > cfg.max_ranges:
+                j = most_redundant(pos)
                 if j == m - 1:
                     pending_ops.append(("discard", key, None))
                     continue

@@ -32,11 +32,11 @@ Per step
 
 Range-only data: delayed initialisation per particle
 ---------------------------------------------------
-As in :mod:`baselines.ekf_slam`, a pending landmark collects ranges taken at
+Under the shared rule of :mod:`hybrid.ranging`, a pending landmark collects ranges taken at
 least ``min_spacing`` apart (judged on the weighted mean position), keeping for
 each range every particle's position at that time (an ``(N, m, 2)`` array that
 follows the particles through resampling). When
-:func:`baselines.ekf_slam.locate_from_ranges` accepts the geometry on the
+:func:`hybrid.ranging.fix_from_ranges` accepts the geometry on the
 weighted-mean positions (no mirror ambiguity, chi-square gate, direction
 conditioning), each particle's landmark is trilaterated from *its own*
 positions by Gauss-Newton, started at the mean solution: ``mu_i`` and
@@ -67,13 +67,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.special import logsumexp
 
-from baselines.ekf_slam import (
-    RangeOnlyInitConfig,
-    _most_redundant,
-    fuse_duplicates,
-    gauss_newton_trilateration,
-    locate_from_ranges,
-)
+from baselines.ekf_slam import fuse_duplicates
 from hybrid.contract import LandmarkEstimates, Mapper, PoseEstimate
 from hybrid.data import DatasetInfo, SensorKind, Step, symmetric_part
 from hybrid.errors import EstimationError
@@ -83,6 +77,14 @@ from hybrid.models import (
     range_bearing_jacobians,
     range_only_jacobians,
     wrap_angle,
+)
+from hybrid.ranging import (
+    ANCHOR_STD,
+    RangingConfig,
+    admit,
+    fix_from_ranges,
+    gauss_newton,
+    most_redundant,
 )
 
 __all__ = ["FastSLAMConfig", "FastSLAM", "systematic_resample", "psd_factor"]
@@ -106,7 +108,8 @@ class FastSLAMConfig:
         Start every particle with ``info.anchor_positions`` (when given) and
         covariance ``anchor_std**2 I``; default False: every landmark unknown.
     anchor_std : float
-        Standard deviation of the a-priori anchor positions (> 0).
+        Standard deviation of the a-priori anchor positions (> 0); default
+        :data:`hybrid.ranging.ANCHOR_STD`, shared by every method.
     initial_capacity : int
         Landmark slots preallocated; doubles when exceeded.
     odometry_cov_scale : float
@@ -117,17 +120,17 @@ class FastSLAMConfig:
         (0.06 rad over 1000 steps) while dead reckoning drifts 1.4 rad from the
         batch solution; there 10 brings the 1000-step landmark RMSE against
         batch LM from 26 m to 3 m. Default 1: the data's own covariance.
-    range_only : RangeOnlyInitConfig
-        Delayed-initialisation settings for range-only data.
+    range_only : RangingConfig
+        The shared range-only initialisation rule (:mod:`hybrid.ranging`).
     """
 
     n_particles: int = 100
     resample_threshold: float = 0.5
     odometry_cov_scale: float = 1.0
     use_anchor_positions: bool = False
-    anchor_std: float = 1e-3
+    anchor_std: float = ANCHOR_STD
     initial_capacity: int = 16
-    range_only: RangeOnlyInitConfig = field(default_factory=RangeOnlyInitConfig)
+    range_only: RangingConfig = field(default_factory=RangingConfig)
 
     def __post_init__(self) -> None:
         for name in ("n_particles", "initial_capacity"):
@@ -142,8 +145,8 @@ class FastSLAMConfig:
         if not (np.isfinite(self.odometry_cov_scale) and self.odometry_cov_scale > 0):
             raise ValueError(f"odometry_cov_scale must be finite and > 0, got "
                              f"{self.odometry_cov_scale}")
-        if not isinstance(self.range_only, RangeOnlyInitConfig):
-            raise ValueError(f"range_only must be a RangeOnlyInitConfig, got "
+        if not isinstance(self.range_only, RangingConfig):
+            raise ValueError(f"range_only must be a RangingConfig, got "
                              f"{type(self.range_only).__name__}")
 
 
@@ -446,7 +449,7 @@ class FastSLAM(Mapper):
             key = int(keys[i])
             r, v = float(z[i, 0]), float(R[i, 0, 0])
             old = self._pending.get(key)
-            if old is not None and np.min(np.hypot(*(old["mpos"] - here).T)) < cfg.min_spacing:
+            if old is not None and not admit(old["mpos"], here, cfg):
                 pending_new.setdefault(key, old)
                 self._counts_delta(pending_new, "ranges_discarded")
                 continue
@@ -458,13 +461,13 @@ class FastSLAM(Mapper):
                 mpos = np.vstack([old["mpos"], here])
                 rr, vv = np.append(old["r"], r), np.append(old["v"], v)
             m = rr.size
-            if m >= cfg.min_poses:
+            if m >= cfg.min_ranges:
                 dp = pos - mpos
                 pos_cov = np.einsum("n,nmi,nmj->mij", w, dp, dp)
-                found = locate_from_ranges(mpos, rr, vv, pos_cov, cfg)
-                if found is not None:
-                    l0 = np.broadcast_to(found[0], (N, 2))
-                    L, _, E, INFO = gauss_newton_trilateration(pos, rr, vv, l0, cfg.iterations)
+                fix = fix_from_ranges(mpos, rr, vv, cfg, position_cov=pos_cov)
+                if fix.accepted:
+                    l0 = np.broadcast_to(fix.position, (N, 2))
+                    L, _, E, INFO = gauss_newton(pos, rr, vv, l0, cfg.iterations)
                     _, logdet = np.linalg.slogdet(INFO)
                     Sg = symmetric_part(np.linalg.inv(INFO))
                     if np.all(np.isfinite(L)) and np.all(np.isfinite(Sg)):
@@ -474,8 +477,8 @@ class FastSLAM(Mapper):
                         extra += -0.5 * np.sum(E ** 2 / vv, axis=1) - 0.5 * logdet
                         pending_new[key] = None
                         continue
-            if m > cfg.max_poses:
-                j = _most_redundant(mpos)
+            if m > cfg.max_ranges:
+                j = most_redundant(mpos)
                 self._counts_delta(pending_new, "ranges_dropped")
                 keep = np.arange(m) != j
                 pos, mpos, rr, vv = pos[:, keep], mpos[keep], rr[keep], vv[keep]

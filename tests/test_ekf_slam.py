@@ -14,12 +14,7 @@ from hypothesis import strategies as st
 from baselines.ekf_slam import (
     EKFSLAM,
     EKFSLAMConfig,
-    RangeOnlyInitConfig,
-    _range_init_jacobians,
     fuse_duplicates,
-    gauss_newton_trilateration,
-    linear_trilateration,
-    locate_from_ranges,
     symmetric_rank_downdate,
     symmetrize_inplace,
 )
@@ -36,6 +31,7 @@ from hybrid.models import (
     range_only_jacobians,
     wrap_angle,
 )
+from hybrid.ranging import RangingConfig
 from tests._simdata import circle_dataset
 
 RB, RO = SensorKind.RANGE_BEARING, SensorKind.RANGE_ONLY
@@ -81,18 +77,10 @@ class TestConfig:
         with pytest.raises(ValueError):
             EKFSLAMConfig(**kw)
 
-    @pytest.mark.parametrize("kw", [dict(min_poses=2), dict(max_poses=2),
-                                    dict(min_spacing=-1.0), dict(mirror_margin=np.inf),
-                                    dict(min_conditioning=0.0), dict(gate_probability=1.0),
-                                    dict(iterations=0)])
-    def test_range_only_rejects(self, kw):
-        with pytest.raises(ValueError):
-            RangeOnlyInitConfig(**kw)
-
     def test_wrong_config_type(self):
         ds = circle_dataset(rng=np.random.default_rng(0), n_steps=2)
         with pytest.raises(TypeError):
-            EKFSLAM(ds.info, RangeOnlyInitConfig())
+            EKFSLAM(ds.info, RangingConfig())
 
 
 # --------------------------------------------------------------------- helpers
@@ -203,40 +191,6 @@ class TestMonteCarlo:
         se = np.sqrt((scale ** 2 + C ** 2) / N)
         tol = 6 * se + 0.02 * scale
         assert np.all(np.abs(Pa - C) <= tol), np.max(np.abs(Pa - C) / tol)
-
-    def test_range_only_initialisation_matches_monte_carlo(self):
-        """The linearised trilateration (G_c, G_r) against sampled clones and ranges."""
-        rng = np.random.default_rng(5)
-        m = 5
-        lm = np.array([3.0, 4.0])
-        ang = np.linspace(0.2, 2.0, m)
-        clones = np.column_stack([lm[0] + 6 * np.cos(ang), lm[1] + 6 * np.sin(ang),
-                                  rng.uniform(-1, 1, m)])
-        state = np.concatenate([clones.ravel(), [0.7]])  # plus one correlated extra state
-        Pst = _random_spd(rng, 3 * m + 1, 0.01)
-        var = np.full(m, 0.05 ** 2)
-        r = np.hypot(*(lm - clones[:, :2]).T)
-        cfg = RangeOnlyInitConfig()
-        pos_cov = np.stack([Pst[3 * k:3 * k + 2, 3 * k:3 * k + 2] for k in range(m)])
-        found = locate_from_ranges(clones[:, :2], r, var, pos_cov, cfg)
-        assert found is not None
-        l_hat, u, info = found
-        np.testing.assert_allclose(l_hat, lm, atol=1e-9)
-        Gc, noise = _range_init_jacobians(u, var, info)
-        P_ll = Gc @ Pst[:3 * m, :3 * m] @ Gc.T + noise
-        P_ls = Gc @ Pst[:3 * m, :]
-        N = 40_000
-        S = rng.multivariate_normal(state, Pst, size=N, method="eigh")
-        Rn = r + rng.standard_normal((N, m)) * 0.05
-        pos = S[:, :3 * m].reshape(N, m, 3)[:, :, :2]
-        L, *_ = gauss_newton_trilateration(pos, Rn, var, np.broadcast_to(lm, (N, 2)), 10)
-        dl = L - lm
-        ds = S - state
-        C_ll = dl.T @ dl / N
-        C_ls = dl.T @ ds / N
-        np.testing.assert_allclose(C_ll, P_ll, rtol=0.06, atol=0.03 * np.abs(P_ll).max())
-        sc = np.sqrt(np.outer(np.diag(P_ll), np.diag(Pst)))
-        assert np.all(np.abs(C_ls - P_ls) <= 6 * sc / np.sqrt(N) + 0.03 * sc)
 
 
 # --------------------------------------------------------------------- dense reference
@@ -430,7 +384,7 @@ class TestInvariants:
                            anchor_ids=np.zeros(0, dtype=np.int64), anchor_positions=None,
                            domain=Grid(-10, -10, 10, 10, 4, 4))
         f = EKFSLAM(info, EKFSLAMConfig(symmetrize_every=7, chunk_rows=2,
-                                        range_only=RangeOnlyInitConfig(min_spacing=0.1)))
+                                        range_only=RangingConfig(min_spacing=0.1)))
         x = info.initial_pose.copy()
         for t in range(40):
             u = rng.normal([0.3, 0.0, 0.3], [0.2, 0.1, 0.3])
@@ -567,38 +521,6 @@ class TestBadInput:
 
 # --------------------------------------------------------------------- range-only
 class TestRangeOnly:
-    def test_trilateration_helpers(self):
-        rng = np.random.default_rng(2)
-        lm = np.array([1.5, -2.0])
-        pos = rng.uniform(-5, 5, (6, 2))
-        r = np.hypot(*(lm - pos).T)
-        np.testing.assert_allclose(linear_trilateration(pos, r), lm, atol=1e-9)
-        l, u, e, info = gauss_newton_trilateration(pos, r, np.ones(6), lm + 0.5)
-        np.testing.assert_allclose(l, lm, atol=1e-10)
-        np.testing.assert_allclose(e, 0, atol=1e-10)
-        np.testing.assert_allclose(info, u.T @ u)
-        # batched over leading dims
-        pb = np.stack([pos, pos + 1])
-        np.testing.assert_allclose(linear_trilateration(pb, np.stack([r, r])), [lm, lm + 1],
-                                   atol=1e-9)
-
-    def test_mirror_ambiguity_rejected(self):
-        cfg = RangeOnlyInitConfig()
-        lm = np.array([2.0, 3.0])
-        pos = np.column_stack([np.linspace(-4, 4, 6), np.zeros(6)])  # collinear
-        r = np.hypot(*(lm - pos).T)
-        cov = np.zeros((6, 2, 2))
-        assert locate_from_ranges(pos, r, np.full(6, 0.01), cov, cfg) is None
-        pos2 = pos.copy()
-        pos2[::2, 1] = 3.0                                              # two-dimensional spread
-        r2 = np.hypot(*(lm - pos2).T)
-        found = locate_from_ranges(pos2, r2, np.full(6, 0.01), cov, cfg)
-        assert found is not None
-        np.testing.assert_allclose(found[0], lm, atol=1e-8)
-        # inconsistent ranges fail the chi-square gate
-        assert locate_from_ranges(pos2, r2 + [0, 1, 0, -1, 0, 1], np.full(6, 0.01), cov,
-                                  cfg) is None
-
     def test_simulated_range_only_run(self):
         ds = circle_dataset(rng=np.random.default_rng(21), n_steps=300, n_landmarks=8,
                             sensor=RO, sigma_r=0.05, extra_ids=1)

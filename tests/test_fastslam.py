@@ -12,11 +12,12 @@ import scipy.stats
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from baselines.ekf_slam import EKFSLAM, EKFSLAMConfig, RangeOnlyInitConfig
+from baselines.ekf_slam import EKFSLAM, EKFSLAMConfig
 from baselines.fastslam import FastSLAM, FastSLAMConfig, psd_factor, systematic_resample
 from hybrid.data import DatasetInfo, Grid, SensorKind, Step
 from hybrid.errors import DataError, EstimationError
 from hybrid.models import compose, range_bearing, wrap_angle
+from hybrid.ranging import RangingConfig
 from tests._simdata import circle_dataset
 
 RB, RO = SensorKind.RANGE_BEARING, SensorKind.RANGE_ONLY
@@ -177,7 +178,7 @@ class TestAgreesWithEKFWhenPoseIsKnown:
     def test_exact_agreement(self, sensor):
         ds = circle_dataset(rng=np.random.default_rng(3), n_steps=150, n_landmarks=6,
                             sensor=sensor, odo_sigma=(0, 0, 0), initial_sigma=0.0)
-        ro = RangeOnlyInitConfig(min_spacing=0.3)
+        ro = RangingConfig(min_spacing=0.3)
         f = _run(ds, config=FastSLAMConfig(n_particles=5, range_only=ro))
         e = EKFSLAM(ds.info, EKFSLAMConfig(range_only=ro))
         for step in ds.steps():
