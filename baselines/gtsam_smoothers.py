@@ -9,7 +9,8 @@ Both mappers build the same factor graph from the same :class:`~hybrid.data.Step
 * per measurement a ``BearingRangeFactor2D`` (range-bearing data) or a ``RangeFactor2D``
   (range-only data);
 * when the anchors' positions are known a priori (``info.anchor_positions``), a tight
-  ``PriorFactorPoint2`` (isotropic, ``anchor_sigma``) on each anchor at its first sighting;
+  ``PriorFactorPoint2`` (isotropic, ``anchor_std``, default :data:`hybrid.ranging.ANCHOR_STD`,
+  the prior every method shares) on each anchor at its first sighting;
   known anchors are not reported by :meth:`landmarks` (they are not estimated).
 
 Frames of the covariances (gtsam's error conventions, checked by the tests)
@@ -39,12 +40,13 @@ directions the model says are exact). The raise only ever inflates the covarianc
 Range-only landmarks (delayed initialisation)
 ---------------------------------------------
 One range does not fix a point, so with ``range_only_init="delayed"`` (default) a landmark's
-ranges are buffered until it has at least ``range_only_min_count`` ranges whose observing
-positions spread at least ``range_only_min_spread`` (square root of the smallest eigenvalue
-of their scatter matrix; this rules out the mirror ambiguity of collinear positions); then
-the landmark is initialised by least-squares trilateration (linear solve, then Gauss-Newton
-on the weighted ranges from the current pose estimates) and all of its buffered factors are
-added in that step's update. Until then it has no estimate (:meth:`landmarks` omits it and
+ranges are buffered and it is placed under the rule every method shares (:mod:`hybrid.ranging`,
+``config.range_only``): the ranges taken at least ``min_spacing`` from the kept observing
+positions (at most ``max_ranges``, the most redundant dropped beyond) are trilaterated by
+:func:`~hybrid.ranging.fix_from_ranges` from the current pose estimates, with each pose's
+position covariance at its sighting in the chi-square gate; once the fix is accepted, the
+landmark gets it as initial value and *every* buffered range (kept or not) becomes a factor
+in that step's update. Until then it has no estimate (:meth:`landmarks` omits it and
 ``stats()["pending_landmarks"]`` counts it). ``range_only_init="immediate"`` initialises at
 the first range straight ahead of the vehicle and adds the factor at once; a landmark seen
 only once is then under-determined and gtsam raises (an :class:`EstimationError`).
@@ -77,6 +79,7 @@ from hybrid.contract import LandmarkEstimates, Mapper, PoseEstimate
 from hybrid.data import Dataset, DatasetInfo, SensorKind, Step
 from hybrid.errors import DataError, EstimationError
 from hybrid.models import compose_jacobians, inverse_range_bearing, wrap_angle
+from hybrid.ranging import ANCHOR_STD, RangingConfig, admit, fix_from_ranges, most_redundant
 
 __all__ = [
     "ConvergenceWarning",
@@ -128,14 +131,13 @@ class GraphConfig:
         the largest eigenvalue (see the module notes), in ``[0, 1)``.
     cov_floor_abs : float
         ... and to at least this absolute variance (squared world units / rad^2), > 0.
-    anchor_sigma : float
-        Standard deviation (world units) of the prior put on a priori known anchors, > 0.
+    anchor_std : float
+        Standard deviation (world units) of the prior put on a priori known anchors, > 0;
+        default :data:`hybrid.ranging.ANCHOR_STD`, shared by every method.
     range_only_init : {"delayed", "immediate"}
         Range-only landmark initialisation strategy (module notes).
-    range_only_min_count : int
-        Delayed init: minimum number of ranges, >= 3.
-    range_only_min_spread : float
-        Delayed init: minimum spread (world units) of the observing positions, > 0.
+    range_only : RangingConfig
+        Delayed init: the shared range-only initialisation rule (:mod:`hybrid.ranging`).
     pose_covariance : bool
         Whether :meth:`pose` computes the marginal covariance of the current pose.
     landmark_covariance : bool
@@ -145,10 +147,9 @@ class GraphConfig:
 
     cov_floor_rel: float = 1e-6
     cov_floor_abs: float = 1e-10
-    anchor_sigma: float = 1e-4
+    anchor_std: float = ANCHOR_STD
     range_only_init: Literal["delayed", "immediate"] = "delayed"
-    range_only_min_count: int = 3
-    range_only_min_spread: float = 0.5
+    range_only: RangingConfig = field(default_factory=RangingConfig)
     pose_covariance: bool = True
     landmark_covariance: bool = True
 
@@ -157,18 +158,14 @@ class GraphConfig:
             raise ValueError(f"cov_floor_rel must be in [0, 1), got {self.cov_floor_rel}")
         if not (self.cov_floor_abs > 0 and np.isfinite(self.cov_floor_abs)):
             raise ValueError(f"cov_floor_abs must be positive, got {self.cov_floor_abs}")
-        if not (self.anchor_sigma > 0 and np.isfinite(self.anchor_sigma)):
-            raise ValueError(f"anchor_sigma must be positive, got {self.anchor_sigma}")
+        if not (self.anchor_std > 0 and np.isfinite(self.anchor_std)):
+            raise ValueError(f"anchor_std must be positive, got {self.anchor_std}")
         if self.range_only_init not in ("delayed", "immediate"):
             raise ValueError(f"range_only_init must be 'delayed' or 'immediate', got "
                              f"{self.range_only_init!r}")
-        if int(self.range_only_min_count) != self.range_only_min_count or \
-                self.range_only_min_count < 3:
-            raise ValueError(f"range_only_min_count must be an integer >= 3, got "
-                             f"{self.range_only_min_count}")
-        if not (self.range_only_min_spread > 0 and np.isfinite(self.range_only_min_spread)):
-            raise ValueError(f"range_only_min_spread must be positive, got "
-                             f"{self.range_only_min_spread}")
+        if not isinstance(self.range_only, RangingConfig):
+            raise ValueError(f"range_only must be a RangingConfig, got "
+                             f"{type(self.range_only).__name__}")
 
 
 @dataclass(frozen=True)
@@ -324,56 +321,15 @@ def _gtsam_failure(err: Exception, step: int | None, what: str) -> EstimationErr
     return EstimationError(f"gtsam failed in {what}: {first}", step=step, key=key)
 
 
-def trilaterate(positions: Array, ranges: Array, sigmas: Array,
-                iterations: int = 10) -> tuple[Array, float]:
-    """Least-squares position from ranges to known points.
+@dataclass(frozen=True, eq=False)
+class _Ranged:
+    """A buffered range of a pending landmark."""
 
-    Linear solve of the differenced squared ranges, refined by Gauss-Newton on the
-    weighted ranges.
-
-    Parameters
-    ----------
-    positions : ndarray, shape (n, 2)
-        Observer positions, n >= 3.
-    ranges : ndarray, shape (n,)
-    sigmas : ndarray, shape (n,)
-        Range standard deviations.
-
-    Returns
-    -------
-    point : ndarray, shape (2,)
-    min_eig : float
-        Smallest eigenvalue of the Gauss-Newton normal matrix ``H^T W H`` at the solution
-        (information in the weakest direction, 1 / units^2); 0 when degenerate.
-    """
-    p = np.asarray(positions, dtype=float)
-    r = np.asarray(ranges, dtype=float)
-    w = 1.0 / np.asarray(sigmas, dtype=float) ** 2
-    # |x - p_i|^2 = r_i^2; subtracting the mean equation removes |x|^2
-    c = p.mean(axis=0)
-    q = p - c
-    rhs = 0.5 * ((q * q).sum(axis=1) - r * r)
-    rhs = rhs - rhs.mean()
-    x0, *_ = np.linalg.lstsq(q, rhs, rcond=None)
-    x = x0 + c
-    min_eig = 0.0
-    for _ in range(iterations):
-        d = x - p
-        rho = np.sqrt((d * d).sum(axis=1))
-        if np.any(rho <= 0):
-            return x, 0.0
-        H = d / rho[:, None]
-        A = (H * w[:, None]).T @ H
-        b = (H * w[:, None]).T @ (r - rho)
-        eig = np.linalg.eigvalsh(A)
-        min_eig = float(eig[0])
-        if min_eig <= 1e-12 * max(float(eig[-1]), 1e-300):
-            return x, 0.0
-        dx = np.linalg.solve(A, b)
-        x = x + dx
-        if np.abs(dx).max() < 1e-12 * (1.0 + np.abs(x).max()):
-            break
-    return x, min_eig
+    pose: int            # pose index it was taken from
+    r: float             # range
+    sigma: float         # its standard deviation
+    pos_cov: Array       # (2, 2) position covariance of the pose at the sighting
+    kept: bool           # one of the ranges the fix uses (hybrid.ranging.admit)
 
 
 @dataclass
@@ -384,7 +340,7 @@ class _StepBuild:
     values: gtsam.Values
     new_landmarks: list[int] = field(default_factory=list)
     new_values: dict[int, Array] = field(default_factory=dict)
-    pending: dict[int, list[tuple[int, float, float]]] = field(default_factory=dict)
+    pending: dict[int, list[_Ranged]] = field(default_factory=dict)
 
 
 class _GraphBuilder:
@@ -407,8 +363,8 @@ class _GraphBuilder:
             for i, a in enumerate(np.asarray(info.anchor_ids, dtype=np.int64)):
                 self.anchor_pos[int(a)] = np.asarray(info.anchor_positions[i], dtype=float)
         self.known: set[int] = set()  # landmarks with a variable in the graph
-        # range-only, delayed: id -> [(pose index, range, sigma)]
-        self.pending: dict[int, list[tuple[int, float, float]]] = {}
+        # range-only, delayed: id -> buffered ranges
+        self.pending: dict[int, list[_Ranged]] = {}
         self._noise_cache: dict[bytes, gtsam.noiseModel.Base] = {}
 
     # ------------------------------------------------------------------ noise models
@@ -438,7 +394,8 @@ class _GraphBuilder:
 
     # ------------------------------------------------------------------ one step
     def build(self, step: Step, predicted: gtsam.Pose2,
-              poses_of: Callable[[list[int]], Array]) -> _StepBuild:
+              poses_of: Callable[[list[int]], Array],
+              predicted_cov: Callable[[], Array]) -> _StepBuild:
         """Factors and new values of one (already validated) step.
 
         Parameters
@@ -449,6 +406,9 @@ class _GraphBuilder:
         poses_of : callable
             Current estimates ``(n, 3)`` of the listed earlier pose indices (range-only
             trilateration only).
+        predicted_cov : callable
+            World-frame ``(3, 3)`` covariance of the new pose (range-only buffering only;
+            called at most once).
         """
         t = int(step.index)
         b = _StepBuild(gtsam.NonlinearFactorGraph(), gtsam.Values())
@@ -466,7 +426,7 @@ class _GraphBuilder:
         xk = pose_key(t + 1)
         pred = np.array([predicted.x(), predicted.y(), predicted.theta()])
         if self.range_only:
-            self._build_range_only(b, t, ids, z, zc, xk, pred, poses_of)
+            self._build_range_only(b, t, ids, z, zc, xk, pred, poses_of, predicted_cov)
             return b
         for i in range(ids.size):
             lid = int(ids[i])
@@ -482,7 +442,7 @@ class _GraphBuilder:
         if lid in self.anchor_pos:
             guess = self.anchor_pos[lid]
             b.graph.add(gtsam.PriorFactorPoint2(
-                lk, guess, gtsam.noiseModel.Isotropic.Sigma(2, self.cfg.anchor_sigma)))
+                lk, guess, gtsam.noiseModel.Isotropic.Sigma(2, self.cfg.anchor_std)))
         guess = np.array(guess, dtype=float)
         b.values.insert(lk, guess)
         b.new_values[lid] = guess
@@ -490,14 +450,16 @@ class _GraphBuilder:
 
     def _build_range_only(self, b: _StepBuild, t: int, ids: NDArray[np.int64], z: Array,
                           zc: Array, xk: int, pred: Array,
-                          poses_of: Callable[[list[int]], Array]) -> None:
-        cfg = self.cfg
+                          poses_of: Callable[[list[int]], Array],
+                          predicted_cov: Callable[[], Array]) -> None:
+        cfg = self.cfg.range_only
         sig = np.sqrt(zc[:, 0, 0])
+        pred_cov: Array | None = None
         for i in range(ids.size):
             lid = int(ids[i])
             r = float(z[i, 0])
             in_graph = lid in self.known or lid in b.new_values
-            if in_graph or cfg.range_only_init == "immediate" or lid in self.anchor_pos:
+            if in_graph or self.cfg.range_only_init == "immediate" or lid in self.anchor_pos:
                 if not in_graph:
                     self._new_landmark(b, lid, pred[:2] + r * np.array(
                         [np.cos(pred[2]), np.sin(pred[2])]))
@@ -508,27 +470,35 @@ class _GraphBuilder:
             if buf is None:
                 buf = list(self.pending.get(lid, []))
                 b.pending[lid] = buf
-            buf.append((t + 1, r, float(sig[i])))
-            if len(buf) < cfg.range_only_min_count:
-                continue
-            idx = [k for k, _, _ in buf]
-            earlier = sorted({k for k in idx if k != t + 1})
+            kept = [e for e in buf if e.kept]
+            earlier = sorted({e.pose for e in kept if e.pose != t + 1})
             est = dict(zip(earlier, poses_of(earlier), strict=True)) if earlier else {}
             est[t + 1] = pred
-            pos = np.array([est[k][:2] for k in idx])
-            scatter = np.cov(pos.T, bias=True)
-            if np.sqrt(max(np.linalg.eigvalsh(scatter)[0], 0.0)) < cfg.range_only_min_spread:
+            pos = np.array([est[e.pose][:2] for e in kept]).reshape(-1, 2)
+            admitted = admit(pos, pred[:2], cfg)
+            if pred_cov is None:
+                pred_cov = np.asarray(predicted_cov(), dtype=float)[:2, :2]
+            entry = _Ranged(t + 1, r, float(sig[i]), pred_cov, admitted)
+            buf.append(entry)
+            if not admitted:
                 continue
-            rr = np.array([x for _, x, _ in buf])
-            ss = np.array([s for _, _, s in buf])
-            guess, info_min = trilaterate(pos, rr, ss)
-            if not (info_min > 0 and np.all(np.isfinite(guess))):
-                continue
-            self._new_landmark(b, lid, guess)
-            for k, rk, sk in buf:
-                b.graph.add(gtsam.RangeFactor2D(pose_key(k), landmark_key(lid), rk,
-                                                gtsam.noiseModel.Isotropic.Sigma(1, sk)))
-            b.pending[lid] = []
+            kept.append(entry)
+            pos = np.vstack([pos, pred[:2]])
+            if len(kept) >= cfg.min_ranges:
+                fix = fix_from_ranges(pos, np.array([e.r for e in kept]),
+                                      np.array([e.sigma for e in kept]) ** 2, cfg,
+                                      position_cov=np.array([e.pos_cov for e in kept]))
+                if fix.accepted:
+                    self._new_landmark(b, lid, fix.position)
+                    for e in buf:
+                        b.graph.add(gtsam.RangeFactor2D(pose_key(e.pose), landmark_key(lid), e.r,
+                                                        gtsam.noiseModel.Isotropic.Sigma(1,
+                                                                                         e.sigma)))
+                    b.pending[lid] = []
+                    continue
+            if len(kept) > cfg.max_ranges:  # the most redundant kept range becomes factor-only
+                drop = kept[most_redundant(pos)]
+                buf[next(j for j, e in enumerate(buf) if e is drop)] = replace(drop, kept=False)
 
     def commit(self, b: _StepBuild) -> None:
         """Apply a build's bookkeeping (after the solver accepted its factors)."""
@@ -655,6 +625,21 @@ class ISAM2Mapper(Mapper):
             out[j] = (p.x(), p.y(), p.theta())
         return out
 
+    def _predicted_cov(self, u: Array, Q: Array) -> Array:
+        """World-frame covariance (3, 3) of ``X(t + 1)``: ``X(t)``'s marginal composed with u."""
+        if self._t == 0:
+            P = np.asarray(self.info.initial_cov, dtype=float)
+        else:
+            try:
+                body = self._isam.marginalCovariance(pose_key(self._t))
+            except RuntimeError as err:
+                raise _gtsam_failure(err, self._t, "marginalCovariance") from err
+            P = pose_cov_to_world(np.asarray(body), self._current.theta())
+        x = np.array([self._current.x(), self._current.y(), self._current.theta()])
+        _, Jx, Ju = compose_jacobians(x, u)
+        out = Jx @ P @ Jx.T + Ju @ np.asarray(Q, dtype=float) @ Ju.T
+        return 0.5 * (out + out.T)
+
     def _update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
                 step: int | None, what: str,
                 params: gtsam.ISAM2UpdateParams | None = None) -> gtsam.ISAM2Result:
@@ -682,7 +667,8 @@ class ISAM2Mapper(Mapper):
         t = self._t
         u = np.asarray(step.odometry, dtype=float)
         predicted = self._current.compose(gtsam.Pose2(u[0], u[1], u[2]))
-        b = self._builder.build(step, predicted, self._estimates_of)
+        b = self._builder.build(step, predicted, self._estimates_of,
+                                lambda: self._predicted_cov(u, step.odometry_cov))
         if t == 0:
             g0, v0 = self._builder.prior()
             g0.push_back(b.graph)
@@ -902,8 +888,9 @@ class BatchMapper(Mapper):
             new, Jx, Ju = compose_jacobians(last, u)
             predicted = gtsam.Pose2(new[0], new[1], new[2])
             dr = self._dr
-            b = self._builder.build(step, predicted, lambda idx: np.array([dr[k] for k in idx]))
             cov = Jx @ self._dr_cov @ Jx.T + Ju @ np.asarray(step.odometry_cov) @ Ju.T
+            b = self._builder.build(step, predicted, lambda idx: np.array([dr[k] for k in idx]),
+                                    lambda: cov)
             self._graph.push_back(b.graph)
             self._initial.insert(b.values)
             self._builder.commit(b)

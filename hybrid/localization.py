@@ -7,21 +7,27 @@ the state is then the pose alone) or estimated jointly from their first
 sighting (the state grows by two per anchor, eq. 3's joint form).
 
 Range-only anchors with unknown positions cannot be initialised from one
-range; they use delayed initialisation: ranges are buffered with the pose
-estimate they were taken from until ``range_only_min_sightings`` of them span
-a baseline of at least ``range_only_min_baseline``, then the anchor is placed
-by Gauss-Newton trilateration (accepted only if the directions to it span
-the plane and the range residuals pass a chi-square test); its covariance is
-the fit's (from the range noise) plus the buffered poses' mean position
-covariance, which is mostly common drift and so moves the fix as a whole.
+range; they use delayed initialisation under the rule every method shares
+(:mod:`hybrid.ranging`, ``config.range_only``): ranges are buffered with the
+pose estimate they were taken from (a range joins only if taken
+``min_spacing`` from the buffered positions; beyond ``max_ranges`` the most
+redundant is dropped) until :func:`~hybrid.ranging.fix_from_ranges` accepts
+the fix; its covariance is the fit's (from the range noise) plus the buffered
+poses' mean position covariance, which is mostly common drift and so moves the
+fix as a whole (the fix's Jacobians on the positions sum to the identity).
 The buffered ranges are used for initialisation only (their poses are no
 longer in the state), a documented approximation.
+
+Anchors known a priori are exact here (eq. 3 with known anchors: the state is
+the pose alone), the limit ``anchor_std -> 0`` of the prior the baselines put on
+them (:data:`hybrid.ranging.ANCHOR_STD`, 1e-3 world units: below a thousandth of
+the range variance of the datasets in this project).
 """
 
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -30,12 +36,9 @@ from scipy.special import chdtri
 from hybrid import models
 from hybrid.data import DatasetInfo, SensorKind, check_covariance, symmetric_part
 from hybrid.errors import EstimationError
+from hybrid.ranging import RangingConfig, admit, fix_from_ranges, most_redundant
 
 __all__ = ["LocalizationConfig", "AnchorEKF", "ObservabilityWarning", "ConsistencyWarning"]
-
-
-_MAX_PENDING = 50  # buffered ranges per range-only anchor awaiting initialisation
-_MIN_DIRECTION_SPREAD = 0.05  # smallest eigenvalue of the mean u u^T of unit directions
 
 
 class ObservabilityWarning(UserWarning):
@@ -59,10 +62,8 @@ class LocalizationConfig:
     observability_window : int
         Steps over which the distinct anchors seen are counted for the
         observability diagnostic.
-    range_only_min_sightings : int
-        Buffered ranges needed before a range-only anchor is initialised.
-    range_only_min_baseline : float
-        Minimum spread (world units) of the buffered poses for that.
+    range_only : RangingConfig
+        The shared range-only initialisation rule (:mod:`hybrid.ranging`).
     max_iterations : int
         Gauss-Newton iterations of the iterated measurement update (1: the plain
         EKF update, linearised once at the prior mean). See :meth:`AnchorEKF.update`.
@@ -78,8 +79,7 @@ class LocalizationConfig:
 
     joint_anchors: bool | None = None
     observability_window: int = 50
-    range_only_min_sightings: int = 5
-    range_only_min_baseline: float = 1.0
+    range_only: RangingConfig = field(default_factory=RangingConfig)
     max_iterations: int = 20
     odometry_cov_scale: float = 1.0
     consistency_prob: float = 1e-3
@@ -88,11 +88,9 @@ class LocalizationConfig:
         if self.observability_window < 1:
             raise ValueError(f"observability_window must be >= 1, got "
                              f"{self.observability_window}")
-        if self.range_only_min_sightings < 3:
-            raise ValueError("range-only trilateration needs at least 3 sightings, got "
-                             f"{self.range_only_min_sightings}")
-        if not self.range_only_min_baseline > 0:
-            raise ValueError("range_only_min_baseline must be positive")
+        if not isinstance(self.range_only, RangingConfig):
+            raise ValueError(f"range_only must be a RangingConfig, got "
+                             f"{type(self.range_only).__name__}")
         if int(self.max_iterations) != self.max_iterations or self.max_iterations < 1:
             raise ValueError(f"max_iterations must be a positive integer, got "
                              f"{self.max_iterations}")
@@ -480,69 +478,23 @@ class AnchorEKF:
             P_ll = G_x @ self.P[:3, :3] @ G_x.T + G_z @ R @ G_z.T
             self._grow(lm, P_ll, P_lx, a)
             return False
+        cfg = self.config.range_only
         buf = self._pending.setdefault(a, [])
+        if not admit(np.array([b[0] for b in buf]), self.x[:2], cfg):
+            return False
         buf.append((self.x[:2].copy(), self.P[:2, :2].copy(), float(z[0]), float(R[0, 0])))
-        if len(buf) > _MAX_PENDING:  # keep the most recent sightings only
-            del buf[0]
-        pts = np.array([b[0] for b in buf])
-        spread = float(np.max(np.linalg.norm(pts - pts.mean(axis=0), axis=1))) * 2
-        if len(buf) < self.config.range_only_min_sightings or \
-                spread < self.config.range_only_min_baseline:
+        fix = None
+        if len(buf) >= cfg.min_ranges:
+            pts, pos_cov, ranges, var = (np.array(col) for col in zip(*buf, strict=True))
+            fix = fix_from_ranges(pts, ranges, var, cfg, position_cov=pos_cov)
+        if fix is None or not fix.accepted:
+            if len(buf) > cfg.max_ranges:
+                del buf[most_redundant(np.array([b[0] for b in buf]))]
             return False
-        lm, cov = _trilaterate(buf)
-        if lm is None:
-            return False
+        # range noise through the fit, plus the buffered poses' position error, which is
+        # mostly common to all of them (drift) and so moves the fix as a whole
+        cov = fix.covariance + pos_cov.mean(axis=0)
         # independent of the current pose to first order (the buffered poses are gone)
-        self._grow(lm, cov, np.zeros((2, self.x.shape[0])), a)
+        self._grow(fix.position, cov, np.zeros((2, self.x.shape[0])), a)
         del self._pending[a]
         return False
-
-
-def _trilaterate(buf: list[tuple[NDArray, NDArray, float, float]]
-                 ) -> tuple[NDArray[np.float64] | None, NDArray[np.float64]]:
-    """Gauss-Newton range intersection from buffered (pose_xy, pose_cov, range, var).
-
-    Returns the position and its covariance, or (None, nan) when the geometry
-    is degenerate (collinear poses leave a mirror ambiguity: a warning-free
-    refusal, the caller keeps buffering).
-    """
-    pts = np.array([b[0] for b in buf])
-    ranges = np.array([b[2] for b in buf])
-    var = np.array([b[3] for b in buf])
-    # linear initial guess: subtract the first circle equation from the others
-    A = 2 * (pts[1:] - pts[0])
-    rhs = (ranges[0] ** 2 - ranges[1:] ** 2 + np.sum(pts[1:] ** 2, axis=1)
-           - np.sum(pts[0] ** 2))
-    sv = np.linalg.svd(A, compute_uv=False)
-    if sv[-1] < 1e-6 * max(sv[0], 1e-300):
-        return None, np.full((2, 2), np.nan)
-    p = np.linalg.lstsq(A, rhs, rcond=None)[0]
-    W = 1.0 / var
-    for it in range(21):
-        d = p - pts
-        r = np.linalg.norm(d, axis=1)
-        if np.any(r < 1e-9):
-            return None, np.full((2, 2), np.nan)
-        J = d / r[:, None]
-        H = J.T @ (W[:, None] * J)
-        if np.linalg.cond(H) > 1e10:  # poses (nearly) collinear with the anchor: ambiguous
-            return None, np.full((2, 2), np.nan)
-        if it == 20:
-            break
-        dp = np.linalg.solve(H, J.T @ (W * (ranges - r)))
-        p = p + dp
-        if np.linalg.norm(dp) < 1e-10:
-            break
-    # geometry: the directions to the anchor must span the plane (smallest eigenvalue of
-    # their scatter), otherwise the fix is ill-conditioned along one axis
-    if np.linalg.eigvalsh(J.T @ J / len(J))[0] < _MIN_DIRECTION_SPREAD:
-        return None, np.full((2, 2), np.nan)
-    # consistency: the fit's residuals must pass a chi-square test (rejects the mirror
-    # solution and wrong local minima)
-    chi2 = float(np.sum(W * (ranges - r) ** 2))
-    if chi2 > float(chdtri(len(ranges) - 2, 1e-3)):
-        return None, np.full((2, 2), np.nan)
-    # range noise through the fit, plus the buffered poses' position error, which is
-    # mostly common to all of them (drift) and so moves the fix as a whole
-    common = np.mean([b[1] for b in buf], axis=0)
-    return p, np.linalg.inv(H) + common

@@ -21,7 +21,6 @@ from baselines.gtsam_smoothers import (
     landmark_key,
     pose_key,
     pose_noise_cov,
-    trilaterate,
 )
 from hybrid import models
 from hybrid.data import Dataset, Grid, SensorKind, Step
@@ -201,23 +200,6 @@ def test_covariance_floor_only_inflates_and_handles_rank_one():
                                np.eye(3) * cfg.cov_floor_abs)
 
 
-def test_trilaterate_recovers_point():
-    rng = np.random.default_rng(0)
-    p = rng.uniform(0, 10, (6, 2))
-    x = np.array([3.0, 7.0])
-    r = np.linalg.norm(p - x, axis=1)
-    est, info_min = trilaterate(p, r, np.full(6, 0.1))
-    np.testing.assert_allclose(est, x, atol=1e-9)
-    assert info_min > 0
-    collinear = np.column_stack([np.arange(4.0), np.zeros(4)])
-    r = np.linalg.norm(collinear - x, axis=1)
-    _, info_min = trilaterate(collinear, r, np.full(4, 0.1))
-    # mirror ambiguity: the linear solve lands on the line, where the normal matrix is
-    # singular; this is reported (0) and the mapper keeps buffering
-    assert info_min == 0.0
-
-
-# --------------------------------------------------------------------------- iSAM2 vs batch
 def _agreement(dataset: Dataset):
     isam = run(ISAM2Mapper(dataset.info), dataset)
     batch = run(BatchMapper(dataset.info, BatchConfig(pose_covariance=False,
@@ -412,8 +394,10 @@ def test_config_validation():
         ISAM2Config(factorization="LU")
     with pytest.raises(ValueError, match="init"):
         BatchConfig(init="zero")
-    with pytest.raises(ValueError, match="range_only_min_count"):
-        BatchConfig(range_only_min_count=2)
+    with pytest.raises(ValueError, match="range_only"):
+        BatchConfig(range_only=3)
+    with pytest.raises(ValueError, match="anchor_std"):
+        BatchConfig(anchor_std=0.0)
     with pytest.raises(ValueError, match="ISAM2Config"):
         ISAM2Mapper(simulate(np.random.default_rng(0), n_steps=1).info, BatchConfig())
 

@@ -125,8 +125,8 @@ def test_failed_update_leaves_state_unchanged():
 
 
 def test_config_validation():
-    with pytest.raises(ValueError):
-        LocalizationConfig(range_only_min_sightings=2)
+    with pytest.raises(ValueError, match="range_only"):
+        LocalizationConfig(range_only=3)
     with pytest.raises(ValueError, match="a priori"):
         AnchorEKF(_info(known=False), LocalizationConfig(joint_anchors=False))
 
