@@ -9,13 +9,19 @@ dead-reckoned poses:
   projections of its sightings, ``g(x_i, z_i)``. Its covariance is the exact
   linearised covariance of that average, including the correlation between
   sightings that the shared dead-reckoning drift induces (see below).
-* range-only: a landmark is trilaterated (weighted Gauss-Newton least squares
-  on the ranges from the dead-reckoned positions) once it has
-  ``min_sightings`` sightings taken from positions that span an area
-  (``min_spread_ratio``); before that it is not reported, because a range
-  from a point fixes only a circle. The covariance is again the exact
-  linearised covariance of the estimator including the pose correlations.
-  ``range_only="none"`` switches landmark estimation off for range-only data.
+* range-only: a landmark is placed under the rule every method shares
+  (:mod:`hybrid.ranging`, ``config.range_only``): its ranges taken at least
+  ``min_spacing`` from the kept dead-reckoned positions (at most ``max_ranges``)
+  are tested by :func:`~hybrid.ranging.fix_from_ranges` at each new kept range,
+  with the positions' covariances in the chi-square gate; before acceptance it
+  is not reported, because a range from a point fixes only a circle. Once
+  placed, its estimate is the weighted least-squares fit to *all* its ranges
+  (:func:`~hybrid.ranging.gauss_newton` from the accepted fix, weights
+  ``1 / (var_i + u_i^T P_i u_i)`` with the directions at the fix), and the
+  covariance is again the exact linearised covariance of that estimator
+  including the pose correlations (``dl/dr_i`` from
+  :func:`~hybrid.ranging.fix_jacobians`). ``range_only_init="none"`` switches
+  landmark estimation off for range-only data.
 
 Known anchors (``info.anchor_positions`` given) are not estimated and not
 reported; without a priori positions anchors are placed like any landmark.
@@ -38,8 +44,8 @@ for). Measurement noise is independent of the dead-reckoned poses and adds
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import ClassVar
+from dataclasses import dataclass, field
+from typing import ClassVar, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -47,6 +53,14 @@ from numpy.typing import NDArray
 from hybrid.contract import LandmarkEstimates, Mapper, PoseEstimate
 from hybrid.data import DatasetInfo, SensorKind, Step, check_covariance, symmetric_part
 from hybrid.models import compose_jacobians, inverse_range_bearing_jacobians, wrap_angle
+from hybrid.ranging import (
+    RangingConfig,
+    admit,
+    fix_from_ranges,
+    fix_jacobians,
+    gauss_newton,
+    most_redundant,
+)
 
 __all__ = ["DeadReckoningConfig", "DeadReckoning"]
 
@@ -57,42 +71,24 @@ class DeadReckoningConfig:
 
     Attributes
     ----------
-    range_only : {"trilaterate", "none"}
+    range_only_init : {"trilaterate", "none"}
         What to do with range-only measurements: trilaterate landmarks from the
         dead-reckoned positions, or report no landmarks.
-    min_sightings : int
-        Range-only: fewest sightings (>= 3) before a landmark is trilaterated.
-    min_spread_ratio : float
-        Range-only: the sighting positions' scatter must have
-        ``sqrt(lambda_min / lambda_max) >= min_spread_ratio`` (in ``(0, 1]``),
-        i.e. not lie on (nearly) a line, where the two mirror solutions of the
-        trilateration cannot be told apart.
-    gn_iterations : int
-        Range-only: Gauss-Newton iterations at most.
-    gn_tol : float
-        Range-only: stop when every step is below ``gn_tol * (1 + |l|)``.
+    range_only : RangingConfig
+        The shared range-only initialisation rule (:mod:`hybrid.ranging`); its
+        ``iterations`` also bound the fit to all ranges.
     """
 
-    range_only: str = "trilaterate"
-    min_sightings: int = 3
-    min_spread_ratio: float = 0.05
-    gn_iterations: int = 25
-    gn_tol: float = 1e-10
+    range_only_init: Literal["trilaterate", "none"] = "trilaterate"
+    range_only: RangingConfig = field(default_factory=RangingConfig)
 
     def __post_init__(self) -> None:
-        if self.range_only not in ("trilaterate", "none"):
-            raise ValueError(f"range_only must be 'trilaterate' or 'none', got "
-                             f"{self.range_only!r}")
-        if int(self.min_sightings) != self.min_sightings or self.min_sightings < 3:
-            raise ValueError(f"min_sightings must be an integer >= 3 (a range fixes a "
-                             f"circle), got {self.min_sightings}")
-        if not (0.0 < self.min_spread_ratio <= 1.0):
-            raise ValueError(f"min_spread_ratio must be in (0, 1], got {self.min_spread_ratio}")
-        if int(self.gn_iterations) != self.gn_iterations or self.gn_iterations < 1:
-            raise ValueError(f"gn_iterations must be a positive integer, got "
-                             f"{self.gn_iterations}")
-        if not (self.gn_tol > 0):
-            raise ValueError(f"gn_tol must be positive, got {self.gn_tol}")
+        if self.range_only_init not in ("trilaterate", "none"):
+            raise ValueError(f"range_only_init must be 'trilaterate' or 'none', got "
+                             f"{self.range_only_init!r}")
+        if not isinstance(self.range_only, RangingConfig):
+            raise ValueError(f"range_only must be a RangingConfig, got "
+                             f"{type(self.range_only).__name__}")
 
 
 def _phi_t(c: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -145,6 +141,8 @@ class DeadReckoning(Mapper):
         else:
             self._ro: list[tuple[NDArray, ...]] = []  # per step: (idx, xy, P, c, r, var)
             self._ro_cache: tuple[int, LandmarkEstimates] | None = None
+            self._kept: dict[int, list[tuple[NDArray, NDArray, float, float]]] = {}
+            self._fix = np.full((L, 2), np.nan)  # accepted fix (placed where finite)
 
     # ---------------------------------------------------------------- contract
     def step(self, step: Step) -> None:
@@ -178,6 +176,28 @@ class DeadReckoning(Mapper):
                              np.broadcast_to(P, (len(ids), 3, 3)).copy(),
                              np.broadcast_to(c, (len(ids), 2)).copy(),
                              z[:, 0].copy(), R[:, 0, 0].copy()))
+            if self.config.range_only_init == "trilaterate":
+                self._place(idx, new[:2], P[:2, :2], z[:, 0], R[:, 0, 0])
+
+    def _place(self, idx, xy, Pxy, r, var) -> None:
+        """Keep the step's ranges of unplaced landmarks; place those the rule accepts."""
+        cfg = self.config.range_only
+        for j, i in enumerate(idx):
+            if self._known_anchor[i] or np.isfinite(self._fix[i, 0]):
+                continue
+            kept = self._kept.setdefault(int(i), [])
+            if not admit(np.array([k[0] for k in kept]), xy, cfg):
+                continue
+            kept.append((xy.copy(), Pxy.copy(), float(r[j]), float(var[j])))
+            if len(kept) >= cfg.min_ranges:
+                p, C, rr, vv = (np.array(col) for col in zip(*kept, strict=True))
+                fix = fix_from_ranges(p, rr, vv, cfg, position_cov=C)
+                if fix.accepted:
+                    self._fix[i] = fix.position
+                    del self._kept[int(i)]
+                    continue
+            if len(kept) > cfg.max_ranges:
+                del kept[most_redundant(np.array([k[0] for k in kept]))]
 
     def _rb_update(self, pose, P, c, idx, z, R):
         """Per-landmark increments of the running sums for one step's sightings."""
@@ -226,35 +246,22 @@ class DeadReckoning(Mapper):
     def _range_only_landmarks(self) -> LandmarkEstimates:
         empty = LandmarkEstimates(ids=np.zeros(0, dtype=np.int64), mean=np.zeros((0, 2)),
                                   cov=np.zeros((0, 2, 2)))
-        if self.config.range_only == "none" or not self._ro:
+        if self.config.range_only_init == "none" or not self._ro:
             return empty
         if self._ro_cache is not None and self._ro_cache[0] == len(self._ro):
             return self._ro_cache[1]
-        est = _trilaterate(*(np.concatenate(col) for col in zip(*self._ro, strict=True)),
-                           n_landmarks=len(self._ids), config=self.config)
-        ok, mean, cov = est
-        ok &= ~self._known_anchor
+        ok, mean, cov = _refine(*(np.concatenate(col) for col in zip(*self._ro, strict=True)),
+                                fix=self._fix, iterations=self.config.range_only.iterations)
         out = LandmarkEstimates(ids=self._ids[ok].copy(), mean=mean[ok], cov=cov[ok])
         self._ro_cache = (len(self._ro), out)
         return out
 
 
-def _range_information(l: NDArray[np.float64], k: NDArray[np.int64], q: NDArray[np.float64],
-                       var: NDArray[np.float64], Pxy: NDArray[np.float64]
-                       ) -> tuple[NDArray[np.float64], ...]:
-    """Predicted ranges, unit directions, weights and per-landmark information (GN normal
-    matrix) of the range sightings ``k`` from positions ``q`` to landmark estimates ``l``."""
-    d = l[k] - q
-    rho = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)
-    u = d / rho[:, None]
-    w = 1.0 / (var + np.einsum("ni,nij,nj->n", u, Pxy, u))
-    info = np.zeros((len(l), 2, 2))
-    np.add.at(info, k, w[:, None, None] * u[:, :, None] * u[:, None, :])
-    return rho, u, w, info
-
-
-def _trilaterate(k, p, P, c, r, var, *, n_landmarks: int, config: DeadReckoningConfig):
-    """Weighted Gauss-Newton trilateration of every landmark at once.
+def _refine(k: NDArray[np.int64], p: NDArray[np.float64], P: NDArray[np.float64],
+            c: NDArray[np.float64], r: NDArray[np.float64], var: NDArray[np.float64], *,
+            fix: NDArray[np.float64], iterations: int
+            ) -> tuple[NDArray[np.bool_], NDArray[np.float64], NDArray[np.float64]]:
+    """Least-squares fit of every placed landmark to all its ranges, with its covariance.
 
     Parameters
     ----------
@@ -268,78 +275,62 @@ def _trilaterate(k, p, P, c, r, var, *, n_landmarks: int, config: DeadReckoningC
         Transition parameters ``Phi = [[I, c], [0, 1]]`` at each sighting.
     r, var : ndarray, shape (n,)
         Measured ranges and their noise variances.
+    fix : ndarray, shape (L, 2)
+        Accepted fixes (NaN: not placed), the starting points.
+    iterations : int
+        Gauss-Newton iterations at most.
 
     Returns
     -------
     ok : ndarray of bool, shape (L,)
-        Which landmarks were placed.
+        Which landmarks are placed.
     mean : ndarray, shape (L, 2)
     cov : ndarray, shape (L, 2, 2)
     """
-    L = n_landmarks
-    cnt = np.bincount(k, minlength=L).astype(float)
-    safe = np.maximum(cnt, 1.0)
-    centre = np.stack([np.bincount(k, p[:, 0], L), np.bincount(k, p[:, 1], L)], 1) / safe[:, None]
-    q = p - centre[k]
-    sxx = np.bincount(k, q[:, 0] ** 2, L) / safe
-    syy = np.bincount(k, q[:, 1] ** 2, L) / safe
-    sxy = np.bincount(k, q[:, 0] * q[:, 1], L) / safe
-    tr, det = sxx + syy, sxx * syy - sxy ** 2
-    disc = np.sqrt(np.maximum(0.25 * tr * tr - det, 0.0))
-    lam_hi, lam_lo = 0.5 * tr + disc, 0.5 * tr - disc
-    ok = (cnt >= config.min_sightings) & (lam_hi > 0)
-    ok &= lam_lo >= (config.min_spread_ratio ** 2) * np.where(lam_hi > 0, lam_hi, np.inf)
+    L = fix.shape[0]
+    ok = np.isfinite(fix).all(axis=1)
     mean = np.full((L, 2), np.nan)
     cov = np.full((L, 2, 2), np.nan)
-    if not ok.any():
-        return ok, mean, cov
     keep = ok[k]
-    k, q, P, c, r, var = k[keep], q[keep], P[keep], c[keep], r[keep], var[keep]
-    # Linear initialisation in centred coordinates: |l|^2 - 2 q.l + |q|^2 = r^2, unknowns
-    # (l_x, l_y, |l|^2) with rows a = (-2 q_x, -2 q_y, 1), b = r^2 - |q|^2.
-    a = np.stack([-2 * q[:, 0], -2 * q[:, 1], np.ones(len(k))], axis=1)
-    b = r * r - (q * q).sum(1)
-    AtA = np.zeros((L, 3, 3))
-    np.add.at(AtA, k, a[:, :, None] * a[:, None, :])
-    Atb = np.zeros((L, 3))
-    np.add.at(Atb, k, a * b[:, None])
+    if not keep.any():
+        return ok, mean, cov
+    order = np.argsort(k[keep], kind="stable")
+    k, p, P, c, r, var = (a[keep][order] for a in (k, p, P, c, r, var))
     sel = np.flatnonzero(ok)
-    l = np.zeros((L, 2))
-    l[sel] = np.linalg.solve(AtA[sel], Atb[sel][..., None])[..., 0][:, :2]
-    Pxy = P[:, :2, :2]
-    for _ in range(config.gn_iterations):
-        rho, u, w, info = _range_information(l, k, q, var, Pxy)
-        g = np.zeros((L, 2))
-        np.add.at(g, k, (w * (r - rho))[:, None] * u)
-        delta = np.zeros((L, 2))
-        delta[sel] = np.linalg.solve(info[sel], g[sel][..., None])[..., 0]
-        l += delta
-        if np.all(np.abs(delta[sel]) <= config.gn_tol * (1.0 + np.abs(l[sel]))):
-            break
-    # linearised covariance at the solution
-    rho, u, w, info = _range_information(l, k, q, var, Pxy)
-    inv_info = np.full((L, 2, 2), np.nan)
-    good = np.linalg.det(info[sel]) > 0
-    inv_info[sel[good]] = np.linalg.inv(info[sel[good]])
-    K = inv_info[k] @ (w[:, None] * u)[:, :, None]            # (n, 2, 1)
-    Hx = np.concatenate([u, np.zeros((len(k), 1))], axis=1)[:, None, :]  # d range / d pose
-    A = K @ Hx                                                   # (n, 2, 3)
-    order = np.argsort(k, kind="stable")
-    k, A, P, c, K, var = k[order], A[order], P[order], c[order], K[order], var[order]
-    start = np.searchsorted(k, np.arange(L))
-    c = c - c[np.minimum(start, len(k) - 1)][k]   # Phi_i^{-T} Phi_j^T depends on c_j - c_i only
+    row = np.searchsorted(sel, k)                                # sightings -> placed row
+    start = np.searchsorted(k, sel)
+    col = np.arange(len(k)) - start[row]                         # position within its row
+    m = int(col.max()) + 1
+    pos = np.zeros((len(sel), m, 2))
+    pad = np.zeros((len(sel), m))
+    valid = np.zeros((len(sel), m), dtype=bool)
+    pos[row, col], valid[row, col] = p, True
+    # weights: range noise plus each position's variance along the line of sight at the fix
+    d = fix[k] - p
+    u0 = d / np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)[:, None]
+    veff = var + np.einsum("ni,nij,nj->n", u0, P[:, :2, :2], u0)
+    rr, vv = pad.copy(), np.ones_like(pad)
+    rr[row, col], vv[row, col] = r, veff
+    l, u, _, info = gauss_newton(pos, rr, vv, fix[sel], iterations, valid=valid)
+    d_r, _ = fix_jacobians(u, np.where(valid, 1.0 / vv, 0.0), info)   # (S, 2, m)
+    K = d_r[row, :, col][:, :, None]                             # (n, 2, 1): dl/dr_i
+    Hx = np.concatenate([u[row, col], np.zeros((len(k), 1))], axis=1)[:, None, :]
+    A = K @ Hx                                                   # (n, 2, 3): dl/dpose_i
+    # pose part: sum_i A_i P_i A_i^T + sum_{i<j} (B_i Phi_j^T A_j^T + transpose) with
+    # B_i = A_i P_i Phi_i^-T (module notes), by a segmented cumulative sum
+    c = c - c[start[row]]                 # Phi_i^{-T} Phi_j^T depends on c_j - c_i only
     AT = np.swapaxes(A, 1, 2)
     B = A @ P @ _phi_t(-c)
     csum = np.cumsum(B, axis=0)
     before = np.where((start > 0)[:, None, None], csum[np.maximum(start - 1, 0)], 0.0)
-    excl = csum - B - before[k]                                  # sum_{i<j, same landmark} B_i
+    excl = csum - B - before[row]                                # sum_{i<j, same landmark} B_i
     cross = excl @ _phi_t(c) @ AT
     noise = var[:, None, None] * (K @ np.swapaxes(K, 1, 2))
     per = A @ P @ AT + cross + np.swapaxes(cross, 1, 2) + noise
-    C = np.zeros((L, 2, 2))
-    np.add.at(C, k, per)
-    ok = ok & np.isfinite(l).all(1) & np.isfinite(C).all((1, 2))
+    C = np.zeros((len(sel), 2, 2))
+    np.add.at(C, row, per)
+    good = np.isfinite(l).all(1) & np.isfinite(C).all((1, 2))
     ok[sel[~good]] = False
-    mean[ok] = l[ok] + centre[ok]
-    cov[ok] = symmetric_part(C[ok])
+    mean[sel[good]] = l[good]
+    cov[sel[good]] = symmetric_part(C[good])
     return ok, mean, cov

@@ -56,7 +56,7 @@ import scipy.stats
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = ["ANCHOR_STD", "RangingConfig", "Rejection", "RangeFix", "linear_start",
-           "gauss_newton", "fix_from_ranges", "admit", "most_redundant"]
+           "gauss_newton", "fix_from_ranges", "fix_jacobians", "admit", "most_redundant"]
 
 Array = NDArray[np.float64]
 
@@ -404,11 +404,37 @@ def fix_from_ranges(positions: ArrayLike, ranges: ArrayLike, var: ArrayLike,
     status[chi_2 - chi_b < cfg.mirror_margin] = Rejection.AMBIGUOUS
     status[~np.isfinite(chi_b)] = Rejection.DEGENERATE
     status[n < cfg.min_ranges] = Rejection.TOO_FEW
-    M, _ = _inv2(info)
-    d_r = np.einsum("...ij,...mj->...im", M, u * w[..., None])         # B + (2, m)
-    d_p = np.einsum("...im,...mj->...mij", d_r, u)                    # B + (m, 2, 2)
+    d_r, d_p = fix_jacobians(u, w, info)
     return RangeFix(status=status, position=l, information=0.5 * (info + np.swapaxes(info, -1, -2)),
                     directions=u, residuals=e, chi2=chi_b, d_ranges=d_r, d_positions=d_p)
+
+
+def fix_jacobians(directions: ArrayLike, weights: ArrayLike, information: ArrayLike
+                  ) -> tuple[Array, Array]:
+    """Jacobians of a least-squares fix on its ranges and positions (module notes).
+
+    Parameters
+    ----------
+    directions : array_like, shape (..., m, 2)
+        Unit vectors ``u_i`` from the positions to the fix.
+    weights : array_like, shape (..., m)
+        ``w_i`` of the fit (1 / variance; 0 for unused ranges).
+    information : array_like, shape (..., 2, 2)
+        ``sum_i w_i u_i u_i^T``.
+
+    Returns
+    -------
+    d_ranges : ndarray, shape (..., 2, m)
+        ``dl/dr_i = M w_i u_i``, ``M = information^-1``.
+    d_positions : ndarray, shape (..., m, 2, 2)
+        ``dl/dp_i = M w_i u_i u_i^T``.
+    """
+    u = np.asarray(directions, dtype=float)
+    w = np.asarray(weights, dtype=float)
+    M, _ = _inv2(np.asarray(information, dtype=float))
+    d_r = np.einsum("...ij,...mj->...im", M, u * w[..., None])
+    d_p = np.einsum("...im,...mj->...mij", d_r, u)
+    return d_r, d_p
 
 
 # ---------------------------------------------------------------------- buffering

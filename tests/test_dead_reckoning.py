@@ -137,7 +137,7 @@ def test_range_only_needs_three_spread_sightings():
     est = m.landmarks()
     np.testing.assert_array_equal(est.ids, [1])
     np.testing.assert_allclose(est.mean, [lm], atol=1e-9)
-    off = DeadReckoning(info, DeadReckoningConfig(range_only="none"))
+    off = DeadReckoning(info, DeadReckoningConfig(range_only_init="none"))
     assert len(off.landmarks()) == 0
 
 
@@ -164,9 +164,9 @@ def test_bad_input_leaves_state_unchanged():
     np.testing.assert_array_equal(m.landmarks().mean, before_lm.mean)
     np.testing.assert_array_equal(m.landmarks().cov, before_lm.cov)
     with pytest.raises(ValueError, match="range_only"):
-        DeadReckoningConfig(range_only="guess")
-    with pytest.raises(ValueError, match="min_sightings"):
-        DeadReckoningConfig(min_sightings=2)
+        DeadReckoningConfig(range_only_init="guess")
+    with pytest.raises(ValueError, match="range_only must be a RangingConfig"):
+        DeadReckoningConfig(range_only=3)
 
 
 def test_deterministic_and_only_seen_landmarks():
