@@ -221,10 +221,12 @@ def _check(positions: ArrayLike, ranges: ArrayLike, var: ArrayLike | None,
         if bad.any():
             where = tuple(int(i) for i in np.argwhere(bad)[0])
             val = arr[where]
-            raise ValueError(f"{name} {where[-1]} (index {where}) must be finite"
-                             f"{' and >= 0' if name == 'range' else ''}"
-                             f"{' and > 0' if name == 'range variance' else ''}, got {val}")
-    return p, r, v, mask
+            cond = {"position": "finite", "range": "finite and >= 0",
+                    "range variance": "finite and > 0"}[name]
+            raise ValueError(f"{name} {where[-1]} (index {where}) must be {cond}, got {val}")
+    # entries outside the mask may hold anything: neutral values keep them out of the sums
+    p = np.where(mask[..., None], p, 0.0)
+    return p, np.where(mask, r, 0.0), np.where(mask, v, 1.0), mask
 
 
 def linear_start(positions: ArrayLike, ranges: ArrayLike,
@@ -351,6 +353,13 @@ def fix_from_ranges(positions: ArrayLike, ranges: ArrayLike, var: ArrayLike,
     if not isinstance(cfg, RangingConfig):
         raise TypeError(f"config must be a RangingConfig, got {type(cfg).__name__}")
     p, r, v, mask = _check(positions, ranges, var, valid)
+    # degenerate batch members (NaN fixes, no runner-up) are flagged by the rule, not warned
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        return _fix(p, r, v, mask, cfg, position_cov)
+
+
+def _fix(p: Array, r: Array, v: Array, mask: NDArray[np.bool_], cfg: RangingConfig,
+         position_cov: ArrayLike | None) -> RangeFix:
     B, m = p.shape[:-2], p.shape[-2]
     C = np.zeros(B + (m, 2, 2)) if position_cov is None else \
         np.broadcast_to(np.asarray(position_cov, dtype=float), B + (m, 2, 2))
