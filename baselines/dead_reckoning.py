@@ -60,6 +60,7 @@ from hybrid.ranging import (
     fix_jacobians,
     gauss_newton,
     most_redundant,
+    require_config,
 )
 
 __all__ = ["DeadReckoningConfig", "DeadReckoning"]
@@ -86,9 +87,7 @@ class DeadReckoningConfig:
         if self.range_only_init not in ("trilaterate", "none"):
             raise ValueError(f"range_only_init must be 'trilaterate' or 'none', got "
                              f"{self.range_only_init!r}")
-        if not isinstance(self.range_only, RangingConfig):
-            raise ValueError(f"range_only must be a RangingConfig, got "
-                             f"{type(self.range_only).__name__}")
+        require_config(self.range_only)
 
 
 def _phi_t(c: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -119,7 +119,14 @@ from hybrid.models import (
     range_only_jacobians,
     wrap_angle,
 )
-from hybrid.ranging import ANCHOR_STD, RangingConfig, admit, fix_from_ranges, most_redundant
+from hybrid.ranging import (
+    ANCHOR_STD,
+    RangingConfig,
+    admit,
+    fix_from_ranges,
+    most_redundant,
+    require_config,
+)
 
 __all__ = [
     "EKFSLAMConfig",
@@ -179,9 +186,7 @@ class EKFSLAMConfig:
             v = getattr(self, name)
             if int(v) != v or v < 1:
                 raise ValueError(f"{name} must be a positive integer, got {v}")
-        if not isinstance(self.range_only, RangingConfig):
-            raise ValueError(f"range_only must be a RangingConfig, got "
-                             f"{type(self.range_only).__name__}")
+        require_config(self.range_only)
 
 
 # ---------------------------------------------------------------------- helpers

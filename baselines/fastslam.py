@@ -85,6 +85,7 @@ from hybrid.ranging import (
     fix_from_ranges,
     gauss_newton,
     most_redundant,
+    require_config,
 )
 
 __all__ = ["FastSLAMConfig", "FastSLAM", "systematic_resample", "psd_factor"]
@@ -145,9 +146,7 @@ class FastSLAMConfig:
         if not (np.isfinite(self.odometry_cov_scale) and self.odometry_cov_scale > 0):
             raise ValueError(f"odometry_cov_scale must be finite and > 0, got "
                              f"{self.odometry_cov_scale}")
-        if not isinstance(self.range_only, RangingConfig):
-            raise ValueError(f"range_only must be a RangingConfig, got "
-                             f"{type(self.range_only).__name__}")
+        require_config(self.range_only)
 
 
 def psd_factor(cov: Array) -> Array:

@@ -79,7 +79,14 @@ from hybrid.contract import LandmarkEstimates, Mapper, PoseEstimate
 from hybrid.data import Dataset, DatasetInfo, SensorKind, Step
 from hybrid.errors import DataError, EstimationError
 from hybrid.models import compose_jacobians, inverse_range_bearing, wrap_angle
-from hybrid.ranging import ANCHOR_STD, RangingConfig, admit, fix_from_ranges, most_redundant
+from hybrid.ranging import (
+    ANCHOR_STD,
+    RangingConfig,
+    admit,
+    fix_from_ranges,
+    most_redundant,
+    require_config,
+)
 
 __all__ = [
     "ConvergenceWarning",
@@ -163,9 +170,7 @@ class GraphConfig:
         if self.range_only_init not in ("delayed", "immediate"):
             raise ValueError(f"range_only_init must be 'delayed' or 'immediate', got "
                              f"{self.range_only_init!r}")
-        if not isinstance(self.range_only, RangingConfig):
-            raise ValueError(f"range_only must be a RangingConfig, got "
-                             f"{type(self.range_only).__name__}")
+        require_config(self.range_only)
 
 
 @dataclass(frozen=True)

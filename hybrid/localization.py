@@ -36,7 +36,7 @@ from scipy.special import chdtri
 from hybrid import models
 from hybrid.data import DatasetInfo, SensorKind, check_covariance, symmetric_part
 from hybrid.errors import EstimationError
-from hybrid.ranging import RangingConfig, admit, fix_from_ranges, most_redundant
+from hybrid.ranging import RangingConfig, admit, fix_from_ranges, most_redundant, require_config
 
 __all__ = ["LocalizationConfig", "AnchorEKF", "ObservabilityWarning", "ConsistencyWarning"]
 
@@ -88,9 +88,7 @@ class LocalizationConfig:
         if self.observability_window < 1:
             raise ValueError(f"observability_window must be >= 1, got "
                              f"{self.observability_window}")
-        if not isinstance(self.range_only, RangingConfig):
-            raise ValueError(f"range_only must be a RangingConfig, got "
-                             f"{type(self.range_only).__name__}")
+        require_config(self.range_only)
         if int(self.max_iterations) != self.max_iterations or self.max_iterations < 1:
             raise ValueError(f"max_iterations must be a positive integer, got "
                              f"{self.max_iterations}")

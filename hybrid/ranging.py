@@ -55,7 +55,8 @@ import numpy as np
 import scipy.stats
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["ANCHOR_STD", "RangingConfig", "Rejection", "RangeFix", "linear_start",
+__all__ = ["ANCHOR_STD", "RangingConfig", "require_config", "Rejection", "RangeFix",
+           "linear_start",
            "gauss_newton", "fix_from_ranges", "fix_jacobians", "admit", "most_redundant"]
 
 Array = NDArray[np.float64]
@@ -138,6 +139,12 @@ class RangingConfig:
         with np.errstate(invalid="ignore"):
             q = scipy.stats.chi2.ppf(self.gate_probability, np.maximum(dof, 1.0))
         return np.where(dof > 0, q, np.inf)
+
+
+def require_config(value: object, name: str = "range_only") -> None:
+    """Raise ``ValueError`` naming the field ``name`` unless ``value`` is a RangingConfig."""
+    if not isinstance(value, RangingConfig):
+        raise ValueError(f"{name} must be a RangingConfig, got {type(value).__name__}")
 
 
 @dataclass(frozen=True)
