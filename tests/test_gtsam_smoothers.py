@@ -333,7 +333,8 @@ def test_contract_determinism_psd_and_seen_landmarks(cls):
     outs = []
     for _ in range(2):
         m = run(cls(ds.info, rng=np.random.default_rng(0)), ds)
-        outs.append((m.pose(), m.landmarks(), m.trajectory()))
+        assert not np.isin(m.landmarks().ids, ds.anchor_ids).any()
+        outs.append((m.pose(), m.landmarks().merged(m.anchors()), m.trajectory()))
     (p1, l1, t1), (p2, l2, t2) = outs
     np.testing.assert_array_equal(p1.mean, p2.mean)
     np.testing.assert_array_equal(p1.cov, p2.cov)
@@ -398,7 +399,7 @@ def test_config_validation():
         BatchConfig(range_only=3)
     with pytest.raises(ValueError, match="anchor_std"):
         BatchConfig(anchor_std=0.0)
-    with pytest.raises(ValueError, match="ISAM2Config"):
+    with pytest.raises(TypeError, match="ISAM2Config"):
         ISAM2Mapper(simulate(np.random.default_rng(0), n_steps=1).info, BatchConfig())
 
 
@@ -439,7 +440,7 @@ def test_range_only_delayed_initialisation():
     isam = run(ISAM2Mapper(ds.info), ds)
     batch = run(BatchMapper(ds.info), ds)
     for m in (isam, batch):
-        est = m.landmarks()
+        est = m.landmarks().merged(m.anchors())
         assert len(est) >= 10
         err = np.linalg.norm(est.mean - ds.true_landmark(est.ids), axis=1)
         assert err.max() < 0.2, err
@@ -466,7 +467,8 @@ def test_real_data_prefixes_isam2_equals_batch():
     for ds in (victoria_park().truncated(300), plaza(1, calibrate_ranges=True).truncated(600)):
         isam = run(ISAM2Mapper(ds.info), ds)
         batch = run(BatchMapper(ds.info, BatchConfig(landmark_covariance=False)), ds)
-        li, lb = isam.landmarks(), batch.landmarks()
+        # Plaza's beacons are all anchors: compare the map and the anchors
+        li, lb = isam.landmarks().merged(isam.anchors()), batch.landmarks().merged(batch.anchors())
         assert len(li) > 0
         np.testing.assert_array_equal(li.ids, lb.ids)
         assert np.abs(isam.trajectory()[:, :2] - batch.trajectory()[:, :2]).max() < 1e-4
@@ -486,7 +488,8 @@ def test_victoria_park_batch_full_and_isam2_prefix():
                                              landmark_covariance=False)), ds)
     seconds = time.perf_counter() - start
     st = m.stats()
-    traj, ids = m.trajectory(), m.landmarks().ids
+    est = m.landmarks().merged(m.anchors())  # every tree: the map and the 4 anchors
+    traj, ids = m.trajectory(), est.ids
     assert traj.shape == (ds.n_steps + 1, 3)
     np.testing.assert_array_equal(ids, np.unique(ds.meas_ids))
     assert st["lm_converged"] == 1.0 and st["lm_final_error"] <= st["lm_initial_error"]
@@ -498,7 +501,6 @@ def test_victoria_park_batch_full_and_isam2_prefix():
     v = gtsam.Values()
     for t, pid in enumerate(ds.pose_ids):
         v.insert(int(pid), gtsam.Pose2(*traj[t]))
-    est = m.landmarks()
     for lid, p in zip(est.ids, est.mean, strict=True):
         v.insert(landmark_key(int(lid)), p)
     prior_free = st["lm_final_error"] - m.graph.at(0).error(m._result)
@@ -508,7 +510,7 @@ def test_victoria_park_batch_full_and_isam2_prefix():
     isam = run(ISAM2Mapper(pre.info, ISAM2Config(landmark_covariance=False)), pre)
     tb, ib, pb = batch_reference(pre, BatchConfig(init="dead_reckoning", pose_covariance=False,
                                                   landmark_covariance=False))
-    li = isam.landmarks()
+    li = isam.landmarks().merged(isam.anchors())
     np.testing.assert_array_equal(li.ids, ib)
     assert np.abs(isam.trajectory()[:, :2] - tb[:, :2]).max() < 1e-3
     assert np.abs(li.mean - pb).max() < 1e-3
@@ -535,7 +537,7 @@ def test_plaza1_range_only_against_ground_truth():
         ds = plaza(1, calibrate_ranges=cal)
         assert ds.sensor is SensorKind.RANGE_ONLY
         batch = run(BatchMapper(ds.info, BatchConfig(landmark_covariance=False)), ds)
-        est = batch.landmarks()
+        est = batch.landmarks().merged(batch.anchors())  # Plaza's beacons are anchors
         assert len(est) == 4
         out[cal] = (ate(batch.trajectory(), ds.true_poses),
                     np.linalg.norm(est.mean - ds.true_landmark(est.ids), axis=1),
