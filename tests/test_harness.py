@@ -357,8 +357,8 @@ def test_resolve_method_and_build_config():
         resolve_method("no_such_method")
     with pytest.raises(TypeError, match="not a Mapper"):
         resolve_method("tests.harness_fixtures:tiny_dataset")
-    cfg = build_config(DeadReckoning, {"min_sightings": 5})
-    assert cfg == DeadReckoningConfig(min_sightings=5)
+    cfg = build_config(DeadReckoning, {"range_only_init": "none"})
+    assert cfg == DeadReckoningConfig(range_only_init="none")
     with pytest.raises(ValueError, match="unknown DeadReckoningConfig fields"):
         build_config(DeadReckoning, {"nope": 1})
 
