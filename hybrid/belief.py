@@ -8,15 +8,10 @@ normal distribution over the required domain").
 Method
 ------
 The standardised bivariate normal CDF ``Phi2(h, k; rho) = P(X < h, Y < k)`` is
-evaluated through Owen's T function (``scipy.special.owens_t``, deterministic)::
-
-    Phi2 = (Phi(h) + Phi(k)) / 2 - T(h, a_h) - T(k, a_k) - beta,
-    a_h = (k - rho h) / (h sqrt(1 - rho^2)),  a_k = (h - rho k) / (k sqrt(1 - rho^2)),
-    beta = 1/2 if h k < 0 or (h k = 0 and h + k < 0), else 0,
-
-with the limits ``h = 0`` / ``k = 0`` handled exactly and the singular cases
-``rho = +-1`` (a line distribution) and a zero variance (a distribution on a
-vertical or horizontal line, or a point) evaluated by their exact 1-D limits.
+evaluated through Owen's T function (:func:`hybrid.bivariate.bvn_cdf`,
+deterministic), with the singular cases ``rho = +-1`` (a line distribution) and
+a zero variance (a distribution on a vertical or horizontal line, or a point)
+evaluated by their exact 1-D limits.
 Cell masses are second differences of the CDF at the grid nodes (inclusion-
 exclusion), so they sum exactly (telescoping) to the window's probability.
 
@@ -36,13 +31,14 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.special import ndtr, owens_t
+from scipy.special import ndtr
 
+from hybrid.bivariate import bvn_cdf, lattice_cdf
+from hybrid.bivariate import npdf as _npdf
 from hybrid.data import Grid, check_covariance
 from hybrid.errors import DataError
 
 __all__ = [
-    "bvn_cdf",
     "gaussian_rect_prob",
     "PoseBelief",
     "pose_belief",
@@ -52,81 +48,6 @@ __all__ = [
 Array = NDArray[np.float64]
 
 _SINGULAR_RTOL = 1e-14
-_INV_SQRT_2PI = 1.0 / np.sqrt(2.0 * np.pi)
-
-
-def _npdf(x: Array) -> Array:
-    """Standard normal density (0 at +-inf, no warnings)."""
-    with np.errstate(over="ignore", under="ignore", invalid="ignore"):
-        return np.where(np.isfinite(x), _INV_SQRT_2PI * np.exp(-0.5 * np.square(x)), 0.0)
-
-
-def _bvn_cdf_regular(h: Array, k: Array, rho: Array, s: Array) -> Array:
-    """``Phi2(h, k; rho)`` for finite ``h, k`` and ``|rho| < 1``, ``s = sqrt(1 - rho^2) > 0``.
-
-    All arguments broadcast to a common shape. Owen's T formula (module docstring).
-    """
-    h, k, rho, s = np.broadcast_arrays(h, k, rho, s)
-    hz = h == 0.0
-    kz = k == 0.0
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        a_h = np.where(hz, 0.0, (k - rho * h) / np.where(hz, 1.0, h * s))
-        a_k = np.where(kz, 0.0, (h - rho * k) / np.where(kz, 1.0, k * s))
-    # T(0, +-inf) = +-1/4 with the sign of the other argument (limit h -> 0+, which is the
-    # side the beta rule below assumes).
-    t_h = np.where(hz, 0.25 * np.sign(k), owens_t(h, a_h))
-    t_k = np.where(kz, 0.25 * np.sign(h), owens_t(k, a_k))
-    # Signs, not the product h * k (which underflows to 0 for tiny h, k).
-    sgn = np.sign(h) * np.sign(k)
-    beta = np.where((sgn < 0.0) | ((sgn == 0.0) & (h + k < 0.0)), 0.5, 0.0)
-    ph, pk = ndtr(h), ndtr(k)
-    out = 0.5 * (ph + pk) - t_h - t_k - beta
-    both0 = hz & kz
-    if np.any(both0):
-        out = np.where(both0, 0.25 + np.arcsin(np.clip(rho, -1.0, 1.0)) / (2.0 * np.pi), out)
-    # Frechet bounds remove the last ulps of round-off (and nothing else).
-    return np.clip(out, np.maximum(ph + pk - 1.0, 0.0), np.minimum(ph, pk))
-
-
-def bvn_cdf(h: ArrayLike, k: ArrayLike, rho: ArrayLike) -> Array:
-    """Standard bivariate normal CDF ``P(X < h, Y < k)`` with correlation ``rho``.
-
-    Deterministic and exact to double precision (Owen's T formula); handles
-    infinite limits and the singular correlations ``rho = +-1`` exactly.
-
-    Parameters
-    ----------
-    h, k : array_like
-        Upper limits in standard units (may be ``+-inf``); broadcast together.
-    rho : array_like
-        Correlation in ``[-1, 1]`` (values outside are clipped).
-
-    Returns
-    -------
-    ndarray
-        Probabilities in ``[0, 1]``, the broadcast shape.
-    """
-    h, k, rho = np.broadcast_arrays(np.asarray(h, dtype=float), np.asarray(k, dtype=float),
-                                    np.clip(np.asarray(rho, dtype=float), -1.0, 1.0))
-    if np.any(np.isnan(h) | np.isnan(k) | np.isnan(rho)):
-        raise ValueError("bvn_cdf: NaN argument")
-    out = np.zeros(h.shape)
-    fin = np.isfinite(h) & np.isfinite(k)
-    # Infinite limits: -inf anywhere -> 0; +inf in one -> marginal of the other.
-    hi_h = (h == np.inf) & (k > -np.inf)
-    hi_k = (k == np.inf) & (h > -np.inf) & ~hi_h
-    out[hi_h] = ndtr(k[hi_h])
-    out[hi_k] = ndtr(h[hi_k])
-    plus = fin & (rho >= 1.0)
-    minus = fin & (rho <= -1.0)
-    out[plus] = ndtr(np.minimum(h[plus], k[plus]))
-    out[minus] = np.maximum(ndtr(h[minus]) - ndtr(-k[minus]), 0.0)
-    reg = fin & ~plus & ~minus
-    if np.any(reg):
-        r = rho[reg]
-        s = np.sqrt((1.0 - r) * (1.0 + r))
-        out[reg] = _bvn_cdf_regular(h[reg], k[reg], r, s)
-    return out
 
 
 @dataclass(frozen=True)
@@ -182,7 +103,7 @@ def _check_gaussian(mean_xy: ArrayLike, cov_xy: ArrayLike, step: int | None
 def _lattice_cdf(std: _Std, xs: Array, ys: Array) -> Array:
     """CDF at the nodes ``(xs[a], ys[b])``, shape ``(len(ys), len(xs))``."""
     h, k = std.hk(xs, ys)
-    return bvn_cdf(h[None, :], k[:, None], std.rho)
+    return lattice_cdf(h, k, std.rho)
 
 
 def gaussian_rect_prob(mean_xy: ArrayLike, cov_xy: ArrayLike, lo: ArrayLike, hi: ArrayLike

@@ -25,6 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hybrid.belief import gaussian_rect_prob, pose_belief
+from hybrid.bivariate import TAIL as BVN_TAIL
 from hybrid.cells import candidate_blocks, cell_coords
 from hybrid.data import DatasetInfo, Grid, SensorKind, Step
 from hybrid.errors import DataError
@@ -396,10 +397,18 @@ class DiscreteFrontEnd:
             # design 2.2: the belief's mass outside the domain is reported, never dropped.
             # A pose estimate outside the domain is valid data: the models below do not
             # need the vehicle inside it (the faithful one extends the pose lattice).
+            # Computed only when the +-TAIL sd box meets the boundary: inside it the mass
+            # outside is below 4 Phi(-TAIL) = 4.5e-19, under the resolution of 1 - p_dom.
             d = self.info.domain
-            p_dom = float(gaussian_rect_prob(mu[:2], P[:2, :2], np.array([d.x_min, d.y_min]),
-                                             np.array([d.x_max, d.y_max])))
-            outside_mass = min(max(1.0 - p_dom, 0.0), 1.0)
+            sd = np.sqrt(np.maximum(np.diag(P)[:2], 0.0)) * BVN_TAIL
+            if (mu[0] - sd[0] > d.x_min and mu[0] + sd[0] < d.x_max
+                    and mu[1] - sd[1] > d.y_min and mu[1] + sd[1] < d.y_max):
+                outside_mass = 0.0
+            else:
+                p_dom = float(gaussian_rect_prob(mu[:2], P[:2, :2],
+                                                 np.array([d.x_min, d.y_min]),
+                                                 np.array([d.x_max, d.y_max])))
+                outside_mass = min(max(1.0 - p_dom, 0.0), 1.0)
         if len(sel):
             if self.config.model == "faithful":
                 lattice = pose_lattice(self.info.domain, mu[:2], P[:2, :2],

@@ -113,14 +113,15 @@ component without any valid candidate gets an all-zero ``A``.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.special import ndtr
 
-from hybrid.belief import PoseBelief, _bvn_cdf_regular, _npdf, cell_moments
+from hybrid.belief import PoseBelief, cell_moments
+from hybrid.bivariate import cell_probs
 from hybrid.cells import cell_coords
 from hybrid.data import Grid, check_covariance
 from hybrid.errors import DataError
@@ -251,8 +252,9 @@ def _check_inputs(map_grid: Grid, pose_mean: ArrayLike, pose_cov: ArrayLike,
 
 
 # ----------------------------------------------------------------------------- heading slabs
+@functools.lru_cache(maxsize=64)
 def _kernel_nodes(n_kernels: int, n_quad: int) -> tuple[Array, Array, Array]:
-    """Heading-kernel layout and Gauss-Hermite quadrature (standard normal).
+    """Heading-kernel layout and Gauss-Hermite quadrature (standard normal), cached.
 
     Returns
     -------
@@ -260,9 +262,24 @@ def _kernel_nodes(n_kernels: int, n_quad: int) -> tuple[Array, Array, Array]:
         Kernel indices centred on zero, ``m - (M - 1) / 2``.
     z, w : ndarray, shape (Q,)
         Probabilists' Gauss-Hermite nodes and weights (``sum w = 1``).
+        All three arrays are read-only (shared between calls).
     """
     z, w = np.polynomial.hermite_e.hermegauss(n_quad)
-    return np.arange(n_kernels) - 0.5 * (n_kernels - 1), z, w / w.sum()
+    return _frozen(np.arange(n_kernels) - 0.5 * (n_kernels - 1)), _frozen(z), \
+        _frozen(w / w.sum())
+
+
+def _frozen(a: Array) -> Array:
+    a.flags.writeable = False
+    return a
+
+
+#: 3 x 3 Gauss-Legendre rule on the unit square [-1/2, 1/2]^2 of :func:`_direction_moments`:
+#: node offsets (9, 2) in half-cells times ``(wx, wy)`` and weights (9,), read-only.
+_LEG3_X, _LEG3_W = (_frozen(a) for a in np.polynomial.legendre.leggauss(3))
+_LEG3_GX, _LEG3_GY = (_frozen(a.ravel()) for a in np.meshgrid(0.5 * _LEG3_X, 0.5 * _LEG3_X,
+                                                               indexing="ij"))
+_LEG3_WW = _frozen((np.outer(_LEG3_W, _LEG3_W) / 4.0).ravel())
 
 
 def _kernel_grid(sd: Array, n_kernels: int) -> tuple[Array, Array]:
@@ -294,10 +311,8 @@ def _direction_moments(r: Array, wx: float, wy: float) -> tuple[Array, Array]:
     The range noise acts along this direction; near the vehicle it varies
     across the landmark's cell and its second moment is no longer rank one.
     """
-    x, w = np.polynomial.legendre.leggauss(3)
-    gx, gy = np.meshgrid(0.5 * wx * x, 0.5 * wy * x, indexing="ij")
-    ww = (np.outer(w, w) / 4.0).ravel()
-    pts = r[..., None, :] + np.stack([gx.ravel(), gy.ravel()], -1)       # (..., 9, 2)
+    ww = _LEG3_WW
+    pts = r[..., None, :] + np.stack([wx * _LEG3_GX, wy * _LEG3_GY], -1)  # (..., 9, 2)
     u = _unit(pts)
     eu = np.einsum("q,...qi->...i", ww, u)
     euu = np.einsum("q,...qi,...qj->...ij", ww, u, u)
@@ -401,44 +416,6 @@ def _error_moments(v: Array, nhat: Array, d: Array, V: Array, m_phi: Array, v_ph
 
 
 # ----------------------------------------------------------------------------- lattice
-_TAIL = 9.0   # |standardised limit| beyond which Phi2 is a marginal or 0 (error < 1e-19)
-
-
-def _bvn_tail_cut(h: Array, k: Array, r: Array, q: Array) -> Array:
-    """``Phi2(h, k; r)`` with the far tails short-cut (absolute error ``< Phi(-9) = 1e-19``).
-
-    ``h < -9`` or ``k < -9`` gives 0; ``h > 9`` gives ``Phi(k)``, ``k > 9`` gives
-    ``Phi(h)``; only the remaining nodes go through Owen's T. On lattices
-    around narrow Gaussians most nodes are in these tails.
-    """
-    h, k, r, q = np.broadcast_arrays(h, k, r, q)
-    out = np.zeros(h.shape)
-    zero = (h < -_TAIL) | (k < -_TAIL)
-    hh = ~zero & (h > _TAIL)
-    kk = ~zero & ~hh & (k > _TAIL)
-    out[hh] = ndtr(k[hh])
-    out[kk] = ndtr(h[kk])
-    rest = ~(zero | hh | kk)
-    out[rest] = _bvn_cdf_regular(h[rest], k[rest], r[rest], q[rest])
-    return out
-
-
-def _psi(X: Array, Y: Array, mx: Array, my: Array, sx: Array, sy: Array, r: Array,
-         q: Array) -> Array:
-    """``E[(X - e_x)^+ (Y - e_y)^+]`` for ``e ~ N((mx, my), [[sx^2, r sx sy], ...])``.
-
-    ``X, Y`` broadcast to (U, NY, NX); ``mx, my, sx, sy, r, q`` have shape (U, 1, 1).
-    """
-    dx, dy = X - mx, Y - my
-    h, k = dx / sx, dy / sy
-    h, k = np.broadcast_arrays(h, k)
-    F = _bvn_tail_cut(h, k, r, q)
-    ph, pk = _npdf(h), _npdf(k)
-    ub = (k - r * h) / q
-    return ((dx * dy + r * sx * sy) * F + dx * sy * pk * ndtr((h - r * k) / q)
-            + dy * sx * ph * ndtr(ub) + sx * sy * q * ph * _npdf(ub))
-
-
 def _std_params(C: Array, jitter2: float) -> tuple[Array, Array, Array, Array]:
     cxx = C[..., 0, 0] + jitter2
     cyy = C[..., 1, 1] + jitter2
@@ -449,13 +426,6 @@ def _std_params(C: Array, jitter2: float) -> tuple[Array, Array, Array, Array]:
     return sx, sy, r, q
 
 
-def _stencil(Psi: Array, wx: float, wy: float) -> Array:
-    """Second differences along the last two axes (y, x), divided by the cell area."""
-    a = Psi[..., :, :-2] - 2.0 * Psi[..., :, 1:-1] + Psi[..., :, 2:]
-    b = a[..., :-2, :] - 2.0 * a[..., 1:-1, :] + a[..., 2:, :]
-    return np.clip(b / (wx * wy), 0.0, 1.0)
-
-
 def _probs_block(mean: Array, cov: Array, ex: int, ey: int, wx: float, wy: float,
                  jitter2: float) -> Array:
     """Offset probabilities of a shared-geometry unit, shape (..., 2ey-1, 2ex-1).
@@ -464,11 +434,10 @@ def _probs_block(mean: Array, cov: Array, ex: int, ey: int, wx: float, wy: float
     """
     lead = mean.shape[:-1]
     mean, cov = mean.reshape(-1, 2), cov.reshape(-1, 2, 2)
-    sx, sy, r, q = (a[:, None, None] for a in _std_params(cov, jitter2))
-    X = (np.arange(-ex, ex + 1) * wx)[None, None, :]
-    Y = (np.arange(-ey, ey + 1) * wy)[None, :, None]
-    Psi = _psi(X, Y, mean[:, 0, None, None], mean[:, 1, None, None], sx, sy, r, q)
-    P = _stencil(Psi, wx, wy)
+    sx, sy, r, q = _std_params(cov, jitter2)
+    X = (np.arange(-ex, ex + 1) * wx)[None, :]
+    Y = (np.arange(-ey, ey + 1) * wy)[None, :]
+    P = cell_probs(X, Y, mean[:, 0], mean[:, 1], sx, sy, r, q, wx, wy)
     return P.reshape(lead + P.shape[1:])
 
 
@@ -485,11 +454,10 @@ def _probs_column(mean: Array, cov: Array, rx: NDArray[np.int64], ry: NDArray[np
     rx = np.broadcast_to(rx, lead).reshape(-1)
     ry = np.broadcast_to(ry, lead).reshape(-1)
     mean, cov = mean.reshape(-1, 2), cov.reshape(-1, 2, 2)
-    sx, sy, r, q = (a[:, None, None] for a in _std_params(cov, jitter2))
-    X = ((np.arange(ex + 2) - 1)[None, None, :] - rx[:, None, None]) * wx    # (U, 1, ex+2)
-    Y = ((np.arange(ey + 2) - 1)[None, :, None] - ry[:, None, None]) * wy    # (U, ey+2, 1)
-    Psi = _psi(X, Y, mean[:, 0, None, None], mean[:, 1, None, None], sx, sy, r, q)
-    P = _stencil(Psi, wx, wy)
+    sx, sy, r, q = _std_params(cov, jitter2)
+    X = ((np.arange(ex + 2) - 1)[None, :] - rx[:, None]) * wx               # (U, ex+2)
+    Y = ((np.arange(ey + 2) - 1)[None, :] - ry[:, None]) * wy               # (U, ey+2)
+    P = cell_probs(X, Y, mean[:, 0], mean[:, 1], sx, sy, r, q, wx, wy)
     return P.reshape(lead + P.shape[1:])
 
 
