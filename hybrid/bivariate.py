@@ -202,15 +202,25 @@ def lattice_cdf(h: ArrayLike, k: ArrayLike, rho: float) -> Array:
     return bvn_cdf(h[None, :], k[:, None], rho)
 
 
-def bvn_cdf_tail_cut(h: Array, k: Array, r: Array, q: Array) -> Array:
+def bvn_cdf_tail_cut(h: ArrayLike, k: ArrayLike, r: ArrayLike, q: ArrayLike, *,
+                     kernel: str = "numpy") -> Array:
     """``Phi2(h, k; r)`` with the far tails short-cut (absolute error ``< Phi(-9) = 1e-19``).
 
     ``h < -9`` or ``k < -9`` gives 0; ``h > 9`` gives ``Phi(k)``, ``k > 9`` gives
     ``Phi(h)``; only the remaining nodes go through Owen's T. On lattices
     around narrow Gaussians most nodes are in these tails. Arguments finite,
     ``|r| < 1``, ``q = sqrt(1 - r^2)``; all broadcast together.
+
+    ``kernel="numba"`` evaluates the compiled lattice kernel's rule: Plackett's
+    integral on 6 / 12 / 20 Gauss-Legendre nodes for ``|r| < 0.3 / 0.75 / 0.925``
+    (Genz 2004), Owen's T beyond (absolute difference from ``"numpy"`` below 1e-15).
     """
-    h, k, r, q = np.broadcast_arrays(h, k, r, q)
+    h, k, r, q = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (h, k, r, q)))
+    if _resolve(kernel) == "numba":
+        out = np.empty(h.size)
+        _phi2_tail_nb(*(np.ascontiguousarray(a).ravel() for a in (h, k, r, q)), _GX, _GW,
+                      _PX, _PW, out)
+        return out.reshape(h.shape)
     out = np.zeros(h.shape)
     zero = (h < -TAIL) | (k < -TAIL)
     hh = ~zero & (h > TAIL)
@@ -291,15 +301,9 @@ def _owens_t_gl(h: float, a: float, gx: Array, gw: Array) -> float:
     return acc * a * (0.5 / math.pi)
 
 
-def _phi2_s(h: float, k: float, r: float, q: float, ph: float, pk: float,
-            gx: Array, gw: Array) -> float:
-    """Tail-cut ``Phi2(h, k; r)`` (as :func:`bvn_cdf_tail_cut`); ``ph, pk = Phi(h), Phi(k)``."""
-    if h < -TAIL or k < -TAIL:
-        return 0.0
-    if h > TAIL:
-        return pk
-    if k > TAIL:
-        return ph
+def _phi2_owen(h: float, k: float, r: float, q: float, ph: float, pk: float,
+               gx: Array, gw: Array) -> float:
+    """``Phi2(h, k; r)`` by Owen's T (scalar :func:`bvn_cdf_regular`), ``ph, pk = Phi(h, k)``."""
     if h == 0.0 and k == 0.0:
         out = 0.25 + math.asin(r) / (2.0 * math.pi)
     else:
@@ -316,15 +320,32 @@ def _phi2_s(h: float, k: float, r: float, q: float, ph: float, pk: float,
         sgn = sh * sk
         beta = 0.5 if (sgn < 0.0 or (sgn == 0.0 and h + k < 0.0)) else 0.0
         out = 0.5 * (ph + pk) - t_h - t_k - beta
-    lo = max(ph + pk - 1.0, 0.0)
-    hi = min(ph, pk)
-    return min(max(out, lo), hi)
+    return min(max(out, max(ph + pk - 1.0, 0.0)), min(ph, pk))
+
+
+def _phi2_plackett(h: float, k: float, ph: float, pk: float, sn: Array, ic: Array,
+                   wt: Array) -> float:
+    """``Phi2(h, k; r) = Phi(h) Phi(k) + 1/(2 pi) int_0^asin(r) exp(-(h^2 + k^2 - 2 h k sin t)
+    / (2 cos^2 t)) dt`` (Plackett's identity) on Gauss-Legendre nodes ``sin t_j = sn[j]``,
+    ``ic[j] = 1 / (2 cos^2 t_j)``, ``wt[j]`` = weight times ``asin(r) / (4 pi)``."""
+    s2 = h * h + k * k
+    hk2 = 2.0 * h * k
+    acc = 0.0
+    for j in range(sn.size):
+        acc += wt[j] * math.exp(-(s2 - hk2 * sn[j]) * ic[j])
+    out = ph * pk + acc
+    return min(max(out, max(ph + pk - 1.0, 0.0)), min(ph, pk))
 
 
 def _cell_probs_loop(X: Array, Y: Array, mx: Array, my: Array, sx: Array, sy: Array,
                      r: Array, q: Array, wx: float, wy: float, gx: Array, gw: Array,
-                     out: Array) -> None:
-    """Fused Psi lattice + stencil for each unit (see :func:`cell_probs`), into ``out``."""
+                     px: Array, pw: Array, out: Array) -> None:
+    """Fused Psi lattice + stencil for each unit (see :func:`cell_probs`), into ``out``.
+
+    ``gx, gw``: Owen's T rule on [0, 1]; ``px[m], pw[m]`` (m = 0, 1, 2): Gauss-Legendre
+    rules on [-1, 1] of 6, 12 and 20 nodes (zero-padded to 20) for Plackett's integral
+    at ``|r| < 0.3, 0.75, 0.925``; beyond, Owen's T.
+    """
     U = mx.shape[0]
     nx = X.shape[1]
     ny = Y.shape[1]
@@ -335,8 +356,23 @@ def _cell_probs_loop(X: Array, Y: Array, mx: Array, my: Array, sx: Array, sy: Ar
     dxa = np.empty(nx)
     Fh = np.empty(nx)
     fh = np.empty(nx)
+    sn = np.empty(20)
+    ic = np.empty(20)
+    wt = np.empty(20)
     for u in range(U):
         mxu, myu, sxu, syu, ru, qu = mx[u], my[u], sx[u], sy[u], r[u], q[u]
+        ar = abs(ru)
+        m = 0 if ar < 0.3 else (1 if ar < 0.75 else (2 if ar < 0.925 else -1))
+        ng = 0
+        if m >= 0:
+            ng = 6 if m == 0 else (12 if m == 1 else 20)
+            asr = math.asin(ru)
+            for j in range(ng):
+                sj = math.sin(0.5 * asr * (px[m, j] + 1.0))
+                sn[j] = sj
+                ic[j] = 0.5 / ((1.0 - sj) * (1.0 + sj))
+                wt[j] = pw[m, j] * asr / (4.0 * math.pi)
+        rsxy = ru * sxu * syu
         for i in range(nx):
             dx = X[u, i] - mxu
             h = dx / sxu
@@ -352,12 +388,27 @@ def _cell_probs_loop(X: Array, Y: Array, mx: Array, my: Array, sx: Array, sy: Ar
             for i in range(nx):
                 h = hx[i]
                 dx = dxa[i]
-                F = _phi2_s(h, k, ru, qu, Fh[i], Fk, gx, gw)
-                ub = (k - ru * h) / qu
-                P[j, i] = ((dx * dy + ru * sxu * syu) * F
-                           + dx * syu * fk * _ndtr_s((h - ru * k) / qu)
-                           + dy * sxu * fh[i] * _ndtr_s(ub)
-                           + sxu * syu * qu * fh[i] * (_INV_SQRT_2PI * math.exp(-0.5 * ub * ub)))
+                # Tails (|error| < Phi(-TAIL) relative to sx sy): module docstring of TAIL.
+                if h < -TAIL or k < -TAIL:
+                    P[j, i] = 0.0
+                elif h > TAIL:
+                    if k > TAIL:
+                        P[j, i] = dx * dy + rsxy
+                    else:
+                        P[j, i] = (dx * dy + rsxy) * Fk + dx * syu * fk
+                elif k > TAIL:
+                    P[j, i] = (dx * dy + rsxy) * Fh[i] + dy * sxu * fh[i]
+                else:
+                    if m >= 0:
+                        F = _phi2_plackett(h, k, Fh[i], Fk, sn[:ng], ic[:ng], wt[:ng])
+                    else:
+                        F = _phi2_owen(h, k, ru, qu, Fh[i], Fk, gx, gw)
+                    ub = (k - ru * h) / qu
+                    P[j, i] = ((dx * dy + rsxy) * F
+                               + dx * syu * fk * _ndtr_s((h - ru * k) / qu)
+                               + dy * sxu * fh[i] * _ndtr_s(ub)
+                               + sxu * syu * qu * fh[i]
+                               * (_INV_SQRT_2PI * math.exp(-0.5 * ub * ub)))
         for j in range(ny):
             for i in range(nx - 2):
                 A[j, i] = P[j, i] - 2.0 * P[j, i + 1] + P[j, i + 2]
@@ -365,6 +416,40 @@ def _cell_probs_loop(X: Array, Y: Array, mx: Array, my: Array, sx: Array, sy: Ar
             for i in range(nx - 2):
                 b = (A[j, i] - 2.0 * A[j + 1, i] + A[j + 2, i]) / area
                 out[u, j, i] = min(max(b, 0.0), 1.0)
+
+
+def _phi2_tail_vec(h: Array, k: Array, r: Array, q: Array, gx: Array, gw: Array,
+                   px: Array, pw: Array, out: Array) -> None:
+    """Elementwise tail-cut ``Phi2`` with the kernel's rule choice (:func:`_cell_probs_loop`)."""
+    sn = np.empty(20)
+    ic = np.empty(20)
+    wt = np.empty(20)
+    for e in range(h.size):
+        he, ke, re = h[e], k[e], r[e]
+        if he < -TAIL or ke < -TAIL:
+            out[e] = 0.0
+            continue
+        ph = _ndtr_s(he)
+        pk = _ndtr_s(ke)
+        if he > TAIL:
+            out[e] = pk
+            continue
+        if ke > TAIL:
+            out[e] = ph
+            continue
+        ar = abs(re)
+        if ar < 0.925:
+            m = 0 if ar < 0.3 else (1 if ar < 0.75 else 2)
+            ng = 6 if m == 0 else (12 if m == 1 else 20)
+            asr = math.asin(re)
+            for j in range(ng):
+                sj = math.sin(0.5 * asr * (px[m, j] + 1.0))
+                sn[j] = sj
+                ic[j] = 0.5 / ((1.0 - sj) * (1.0 + sj))
+                wt[j] = pw[m, j] * asr / (4.0 * math.pi)
+            out[e] = _phi2_plackett(he, ke, ph, pk, sn[:ng], ic[:ng], wt[:ng])
+        else:
+            out[e] = _phi2_owen(he, ke, re, q[e], ph, pk, gx, gw)
 
 
 def _owens_t_vec(h: Array, a: Array, gx: Array, gw: Array, out: Array) -> None:
@@ -377,15 +462,24 @@ _GX = 0.5 * (_GL[0] + 1.0)          # nodes on [0, 1]
 _GW = 0.5 * _GL[1]
 _GX.flags.writeable = False
 _GW.flags.writeable = False
+#: Plackett-integral rules (Genz 2004): 6, 12, 20 Gauss-Legendre nodes on [-1, 1], zero-padded
+_PX = np.zeros((3, 20))
+_PW = np.zeros((3, 20))
+for _m, _n in enumerate((6, 12, 20)):
+    _PX[_m, :_n], _PW[_m, :_n] = np.polynomial.legendre.leggauss(_n)
+_PX.flags.writeable = False
+_PW.flags.writeable = False
 
 if _nb is not None:
     _jit = _nb.njit(cache=True, nogil=True, error_model="numpy")
     _ndtr_s = _jit(_ndtr_s)
     _owens_t_gl = _jit(_owens_t_gl)
     _owens_t_s = _jit(_owens_t_s)
-    _phi2_s = _jit(_phi2_s)
+    _phi2_owen = _jit(_phi2_owen)
+    _phi2_plackett = _jit(_phi2_plackett)
     _cell_probs_nb = _jit(_cell_probs_loop)
     _owens_t_nb = _jit(_owens_t_vec)
+    _phi2_tail_nb = _jit(_phi2_tail_vec)
 
 
 def owens_t(h: ArrayLike, a: ArrayLike, *, kernel: str | None = None) -> Array:
@@ -446,5 +540,6 @@ def cell_probs(X: ArrayLike, Y: ArrayLike, mx: ArrayLike, my: ArrayLike, sx: Arr
     out = np.empty((U, Y.shape[1] - 2, X.shape[1] - 2))
     X, Y, mx, my, sx, sy, r, q = (np.ascontiguousarray(a, dtype=float)
                                   for a in (X, Y, mx, my, sx, sy, r, q))
-    _cell_probs_nb(X, Y, mx, my, sx, sy, r, q, float(wx), float(wy), _GX, _GW, out)
+    _cell_probs_nb(X, Y, mx, my, sx, sy, r, q, float(wx), float(wy), _GX, _GW, _PX, _PW,
+                   out)
     return out

@@ -16,7 +16,8 @@ from scipy import integrate
 from scipy.special import ndtr
 from scipy.stats import multivariate_normal as mvn
 
-from hybrid.belief import bvn_cdf, cell_moments, gaussian_rect_prob, pose_belief
+from hybrid.belief import cell_moments, gaussian_rect_prob, pose_belief
+from hybrid.bivariate import bvn_cdf
 from hybrid.data import Grid
 from hybrid.errors import DataError
 
