@@ -56,6 +56,8 @@ from scipy.special import owens_t as _owens_t_scipy
 __all__ = [
     "KERNEL",
     "KERNELS",
+    "numba_available",
+    "jit",
     "TAIL",
     "npdf",
     "owens_t",
@@ -94,6 +96,16 @@ def _default_kernel() -> str:
 
 #: Default lattice kernel, ``"numba"`` or ``"numpy"`` (env ``SPLAM_KERNEL``; may be reassigned).
 KERNEL: str = _default_kernel()
+
+
+def numba_available() -> bool:
+    """Whether numba imported (the ``"numba"`` kernel can run)."""
+    return _nb is not None
+
+
+def jit(fn):
+    """``numba.njit(cache=True, nogil=True, error_model="numpy")`` of ``fn`` (numba required)."""
+    return _nb.njit(cache=True, nogil=True, error_model="numpy")(fn)
 
 
 def _resolve(kernel: str | None) -> str:
@@ -471,7 +483,7 @@ _PX.flags.writeable = False
 _PW.flags.writeable = False
 
 if _nb is not None:
-    _jit = _nb.njit(cache=True, nogil=True, error_model="numpy")
+    _jit = jit
     _ndtr_s = _jit(_ndtr_s)
     _owens_t_gl = _jit(_owens_t_gl)
     _owens_t_s = _jit(_owens_t_s)

@@ -114,12 +114,14 @@ component without any valid candidate gets an all-zero ``A``.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from hybrid import bivariate
 from hybrid.belief import PoseBelief, cell_moments
 from hybrid.bivariate import cell_probs
 from hybrid.cells import cell_coords
@@ -311,12 +313,45 @@ def _direction_moments(r: Array, wx: float, wy: float) -> tuple[Array, Array]:
     The range noise acts along this direction; near the vehicle it varies
     across the landmark's cell and its second moment is no longer rank one.
     """
+    if bivariate.KERNEL == "numba":
+        lead = r.shape[:-1]
+        rf = np.ascontiguousarray(r, dtype=float).reshape(-1, 2)
+        eu = np.empty(rf.shape)
+        euu = np.empty(rf.shape + (2,))
+        _direction_moments_nb(rf, wx * _LEG3_GX, wy * _LEG3_GY, _LEG3_WW, eu, euu)
+        return eu.reshape(lead + (2,)), euu.reshape(lead + (2, 2))
     ww = _LEG3_WW
     pts = r[..., None, :] + np.stack([wx * _LEG3_GX, wy * _LEG3_GY], -1)  # (..., 9, 2)
     u = _unit(pts)
     eu = np.einsum("q,...qi->...i", ww, u)
     euu = np.einsum("q,...qi,...qj->...ij", ww, u, u)
     return eu, euu
+
+
+def _direction_moments_loop(r, gx, gy, ww, eu, euu):  # pragma: no cover - compiled
+    """Per-unit loop of :func:`_direction_moments` (``r`` flattened to (U, 2))."""
+    for u in range(r.shape[0]):
+        e0 = e1 = s00 = s01 = s11 = 0.0
+        for j in range(ww.size):
+            p0 = r[u, 0] + gx[j]
+            p1 = r[u, 1] + gy[j]
+            nrm = math.hypot(p0, p1)
+            if nrm > 0:
+                p0 /= nrm
+                p1 /= nrm
+            else:
+                p0, p1 = 1.0, 0.0
+            w = ww[j]
+            e0 += w * p0
+            e1 += w * p1
+            s00 += w * p0 * p0
+            s01 += w * p0 * p1
+            s11 += w * p1 * p1
+        eu[u, 0] = e0
+        eu[u, 1] = e1
+        euu[u, 0, 0] = s00
+        euu[u, 0, 1] = euu[u, 1, 0] = s01
+        euu[u, 1, 1] = s11
 
 
 def _error_moments(v: Array, nhat: Array, d: Array, V: Array, m_phi: Array, v_phi: Array,
@@ -356,6 +391,9 @@ def _error_moments(v: Array, nhat: Array, d: Array, V: Array, m_phi: Array, v_ph
     v_phi = np.broadcast_to(v_phi, lead)
     c_dphi = np.broadcast_to(c_dphi, lead + (2,))
     zc = np.broadcast_to(zc, lead + (2, 2))
+    if bivariate.KERNEL == "numba":
+        return _error_moments_compiled(lead, v, nhat, d, V, m_phi, v_phi, c_dphi, zc, box,
+                                       kernels, nn)
     mu_e = -m_phi                                             # eps = n_beta - dphi
     var_e = zc[..., 1, 1] + v_phi
     sd_e = np.sqrt(var_e)
@@ -413,6 +451,133 @@ def _error_moments(v: Array, nhat: Array, d: Array, V: Array, m_phi: Array, v_ph
     mean = np.stack([Ex - v[..., 0, None], Ey - v[..., 1, None]], axis=-1)
     cov = np.stack([np.stack([Mxx, Mxy], -1), np.stack([Mxy, Myy], -1)], -2)
     return mean, cov, kw
+
+
+def _error_moments_compiled(lead: tuple[int, ...], v: Array, nhat: Array, d: Array, V: Array,
+                            m_phi: Array, v_phi: Array, c_dphi: Array, zc: Array, box: Array,
+                            kernels: tuple[Array, Array, Array], nn: Array | None
+                            ) -> tuple[Array, Array, Array]:
+    """:func:`_error_moments` through the compiled loop (same formulas, per unit)."""
+    idx, zq, wq = kernels
+    M = idx.size
+    U = int(np.prod(lead, dtype=np.int64))
+
+    def flat(a: Array, tail: tuple[int, ...]) -> Array:
+        return np.ascontiguousarray(a, dtype=float).reshape((U,) + tail)
+
+    nn_f = flat(nn if nn is not None else np.zeros(lead + (2, 2)), (2, 2))
+    mean = np.empty((U, M, 2))
+    cov = np.empty((U, M, 2, 2))
+    kw = np.empty((U, M))
+    _error_moments_nb(flat(v, (2,)), flat(nhat, (2,)), flat(d, (2,)), flat(V, (2, 2)),
+                      flat(m_phi, ()), flat(v_phi, ()), flat(c_dphi, (2,)), flat(zc, (2, 2)),
+                      np.asarray(box, dtype=float), np.asarray(idx, dtype=float),
+                      np.asarray(zq, dtype=float), np.asarray(wq, dtype=float), nn_f,
+                      nn is not None, mean, cov, kw)
+    return (mean.reshape(lead + (M, 2)), cov.reshape(lead + (M, 2, 2)),
+            kw.reshape(lead + (M,)))
+
+
+def _error_moments_loop(v, nhat, d, V, m_phi, v_phi, c_dphi, zc, box, idx, zq, wq, nn,
+                        use_nn, mean, cov, kw):  # pragma: no cover - compiled
+    """Per-unit loop of :func:`_error_moments` (arrays flattened to a unit axis)."""
+    U = v.shape[0]
+    M = idx.size
+    Q = zq.size
+    rxs = np.empty(Q)
+    rys = np.empty(Q)
+    for u in range(U):
+        mu_e = -m_phi[u]
+        var_e = zc[u, 1, 1] + v_phi[u]
+        sd_e = math.sqrt(var_e)
+        s0, s1, s2 = -c_dphi[u, 0], -c_dphi[u, 1], zc[u, 0, 1]
+        # S_cond = S_ww - s_we s_we^T / var_e (3 x 3, symmetric)
+        c00 = V[u, 0, 0] - s0 * s0 / var_e
+        c01 = V[u, 0, 1] - s0 * s1 / var_e
+        c11 = V[u, 1, 1] - s1 * s1 / var_e
+        c02 = 0.0 - s0 * s2 / var_e
+        c12 = 0.0 - s1 * s2 / var_e
+        c20 = 0.0 - s2 * s0 / var_e
+        c21 = 0.0 - s2 * s1 / var_e
+        c22 = zc[u, 0, 0] - s2 * s2 / var_e
+        g0, g1, g2 = s0 / var_e, s1 / var_e, s2 / var_e
+        n0, n1 = nhat[u, 0], nhat[u, 1]
+        # L = [[-1, 0, n0], [0, -1, n1]]; S_y = L S_cond L^T, b_y = L gain
+        m0 = v[u, 0] - d[u, 0]
+        m1 = v[u, 1] - d[u, 1]
+        b0 = -g0 + n0 * g2
+        b1 = -g1 + n1 * g2
+        t00 = -c00 + n0 * c20
+        t01 = -c01 + n0 * c21
+        t02 = -c02 + n0 * c22
+        t11 = -c11 + n1 * c21
+        t12 = -c12 + n1 * c22
+        sxx = -t00 + t02 * n0
+        sxy = -t01 + t02 * n1
+        syy = -t11 + t12 * n1
+        if use_nn:
+            sxx += c22 * (nn[u, 0, 0] - n0 * n0)
+            sxy += c22 * (nn[u, 0, 1] - n0 * n1)
+            syy += c22 * (nn[u, 1, 1] - n1 * n1)
+        # heading kernels (_kernel_grid)
+        if M == 1:
+            tau = sd_e
+            spacing = 0.0
+        else:
+            tau = min(sd_e, 16.0 * sd_e / (3.0 * (M - 1)))
+            spacing = 8.0 * math.sqrt(max(sd_e * sd_e - tau * tau, 0.0)) / (M - 1)
+        var_a = max(var_e - tau * tau, 0.0)
+        ksum = 0.0
+        for m in range(M):
+            off = spacing * idx[m]
+            wm = math.exp(-0.5 * off * off / var_a) if var_a > 0 else 1.0
+            kw[u, m] = wm
+            ksum += wm
+            # Two passes: the rotated means, then central second moments (no E[x^2] - E[x]^2
+            # cancellation when the error is tiny against the range).
+            Ex = 0.0
+            Ey = 0.0
+            Sxx = 0.0
+            Syy = 0.0
+            Sxy = 0.0
+            for j in range(Q):
+                t = off + tau * zq[j]
+                eps = mu_e + t
+                c = math.cos(eps)
+                s = math.sin(eps)
+                my0 = m0 + b0 * t
+                my1 = m1 + b1 * t
+                rx = c * my0 - s * my1
+                ry = s * my0 + c * my1
+                rxs[j] = rx
+                rys[j] = ry
+                cc, ss, cs = c * c, s * s, c * s
+                cm = c - 1.0
+                w = wq[j]
+                Ex += rx * w
+                Ey += ry * w
+                Sxx += (cc * sxx - 2 * cs * sxy + ss * syy + cm * cm * box[0] + ss * box[1]) * w
+                Syy += (ss * sxx + 2 * cs * sxy + cc * syy + ss * box[0] + cm * cm * box[1]) * w
+                Sxy += (cs * (sxx - syy) + (cc - ss) * sxy + cm * s * (box[0] - box[1])) * w
+            for j in range(Q):
+                w = wq[j]
+                ex = rxs[j] - Ex
+                ey = rys[j] - Ey
+                Sxx += ex * ex * w
+                Syy += ey * ey * w
+                Sxy += ex * ey * w
+            mean[u, m, 0] = Ex - v[u, 0]
+            mean[u, m, 1] = Ey - v[u, 1]
+            cov[u, m, 0, 0] = Sxx
+            cov[u, m, 1, 1] = Syy
+            cov[u, m, 0, 1] = cov[u, m, 1, 0] = Sxy
+        for m in range(M):
+            kw[u, m] /= ksum
+
+
+if bivariate.numba_available():
+    _error_moments_nb = bivariate.jit(_error_moments_loop)
+    _direction_moments_nb = bivariate.jit(_direction_moments_loop)
 
 
 # ----------------------------------------------------------------------------- lattice

@@ -156,3 +156,32 @@ def test_kernel_selection_errors():
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          env={**env, "SPLAM_KERNEL": "numpy"}, cwd=root)
     assert res.returncode == 0 and res.stdout.strip() == "numpy"
+
+
+# ----------------------------------------------------------------------------- end to end
+@needs_numba
+@pytest.mark.parametrize("geometry", ["column", "block"])
+@pytest.mark.parametrize("heading_kernels", [1, 9])
+def test_observation_models_kernel_matches_numpy_path(monkeypatch, geometry, heading_kernels):
+    # The compiled lattice, error moments and direction moments against the numpy path,
+    # for both versions of eq. 8, correlated pose-heading covariance.
+    from hybrid.belief import pose_belief
+    from hybrid.cells import candidate_blocks
+    from hybrid.data import Grid
+    from hybrid.obsmodel import observation_models_faithful, observation_models_fast
+
+    grid = Grid(0.0, 0.0, 10.0, 10.0, 20, 20)
+    rng = np.random.default_rng(7)
+    cand, _ = candidate_blocks(grid, rng.uniform(0.5, 9.5, (12, 2)), 2)
+    R = np.broadcast_to(np.diag([0.05 ** 2, np.deg2rad(1.0) ** 2]), (12, 2, 2))
+    mu = np.array([5.0, 5.0, 0.3])
+    P = np.array([[0.04, 0.01, 0.0012], [0.01, 0.04, -0.0006], [0.0012, -0.0006, 0.1 ** 2]])
+    b = pose_belief(mu[:2], P[:2, :2], grid, min_mass=1e-3)
+    out = {}
+    for kern in ("numba", "numpy"):
+        monkeypatch.setattr(bv, "KERNEL", kern)
+        kw = dict(geometry=geometry, heading_kernels=heading_kernels)
+        out[kern] = (observation_models_fast(grid, mu, P, cand, R, **kw).A,
+                     observation_models_faithful(grid, mu, P, b, cand, R, **kw).A)
+    for a, c in zip(out["numba"], out["numpy"], strict=True):
+        assert np.abs(a - c).max() <= 1e-12
