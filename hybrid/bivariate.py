@@ -342,6 +342,12 @@ def _phi2_plackett(h: float, k: float, ph: float, pk: float, sn: Array, ic: Arra
     ``ic[j] = 1 / (2 cos^2 t_j)``, ``wt[j]`` = weight times ``asin(r) / (4 pi)``."""
     s2 = h * h + k * k
     hk2 = 2.0 * h * k
+    # Each term is at most wt[j] exp(-(h^2 + k^2 - 2 |h k| |sin t_j|) / 2) (ic >= 1/2) and
+    # sum(wt) = asin(r) / (2 pi) <= 1/4: past an exponent of 40 the sum is below 1.1e-18.
+    smax = max(abs(sn[0]), abs(sn[sn.size - 1]))
+    if s2 - abs(hk2) * smax > 80.0:
+        out = ph * pk
+        return min(max(out, max(ph + pk - 1.0, 0.0)), min(ph, pk))
     acc = 0.0
     for j in range(sn.size):
         acc += wt[j] * math.exp(-(s2 - hk2 * sn[j]) * ic[j])
