@@ -4,13 +4,19 @@ Two implementations of the hot lattice are kept and tested against each other:
 
 * ``"numpy"``: array code over scipy's ``owens_t`` / ``ndtr`` (the reference);
 * ``"numba"``: one compiled loop per lattice (``numba.njit(cache=True)``) that
-  evaluates ``Phi2``, ``Psi`` and the cell stencil node by node, with Owen's T
-  computed inside the kernel by Gauss-Legendre quadrature (:func:`owens_t`).
+  evaluates ``Phi2``, ``Psi`` and the cell stencil node by node. Inside it
+  ``Phi2`` is Plackett's integral (below) on 6 / 12 / 20 Gauss-Legendre nodes for
+  ``|r| < 0.3 / 0.75 / 0.925`` (Genz 2004) and Owen's formula beyond, with Owen's
+  T by Gauss-Legendre quadrature (:func:`owens_t`); nodes more than
+  :data:`TAIL` standard deviations out take the closed-form limits of ``Psi``.
+  The per-column normal CDF and density values are computed once per lattice
+  row / column.
 
 The module flag :data:`KERNEL` selects the default; it is read from the
 environment variable ``SPLAM_KERNEL`` (``numba`` or ``numpy``) at import, and
 falls back to ``"numpy"`` when numba cannot be imported. Both give the same
-values to about 1e-15 (absolute); the tests bound the difference by 1e-12.
+values to rounding (below 1e-13 absolute on the observation models); the tests
+bound the difference by 1e-12.
 
 Formulas
 --------
@@ -31,6 +37,12 @@ the Bernstein ellipse of radius 4.47 and the Gaussian factor is bounded by
 ``T(h, a) = (u + v) / 2 - u v - T(a h, 1/a)``, ``u = Phi(-|h|)``,
 ``v = Phi(-a |h|)``, which has no cancellation.
 
+Plackett's identity (``d Phi2 / d rho`` is the bivariate density), with
+``rho = sin t``::
+
+    Phi2(h, k; rho) = Phi(h) Phi(k)
+                      + 1/(2 pi) int_0^asin(rho) exp(-(h^2 + k^2 - 2 h k sin t) / (2 cos^2 t)) dt.
+
 ``Psi(X, Y) = E[(X - e_x)^+ (Y - e_y)^+]`` for ``e ~ N(m, C)`` (standardised
 ``h = (X - m_x) / s_x``, ``k = (Y - m_y) / s_y``, correlation ``r``,
 ``q = sqrt(1 - r^2)``)::
@@ -40,7 +52,11 @@ the Bernstein ellipse of radius 4.47 and the Gaussian factor is bounded by
 
 and the probability that ``e`` plus a point uniform in a ``w_x x w_y`` cell
 lands in a cell is the second difference of ``Psi`` over the lattice divided by
-``w_x w_y`` (:func:`cell_probs`).
+``w_x w_y`` (:func:`cell_probs`). Past ``|h|`` or ``|k| > TAIL``: ``Psi = 0`` when
+``h`` or ``k < -TAIL``; ``(d_x d_y + r s_x s_y) Phi(k) + d_x s_y phi(k)`` when only
+``h > TAIL`` (symmetrically for ``k``); ``d_x d_y + r s_x s_y`` when both are
+(``d = X - m``; the dropped terms carry a factor ``phi(TAIL)`` or ``Phi(-TAIL)``,
+below 1e-18 relative to ``s_x s_y``).
 """
 
 from __future__ import annotations
@@ -246,7 +262,13 @@ def bvn_cdf_tail_cut(h: ArrayLike, k: ArrayLike, r: ArrayLike, q: ArrayLike, *,
 
 def psi(X: Array, Y: Array, mx: Array, my: Array, sx: Array, sy: Array, r: Array,
         q: Array) -> Array:
-    """``Psi(X, Y) = E[(X - e_x)^+ (Y - e_y)^+]`` for ``e ~ N((mx, my), [[sx^2, r sx sy], ...])``.
+    """Plackett's identity (``d Phi2 / d rho`` is the bivariate density), with
+``rho = sin t``::
+
+    Phi2(h, k; rho) = Phi(h) Phi(k)
+                      + 1/(2 pi) int_0^asin(rho) exp(-(h^2 + k^2 - 2 h k sin t) / (2 cos^2 t)) dt.
+
+``Psi(X, Y) = E[(X - e_x)^+ (Y - e_y)^+]`` for ``e ~ N((mx, my), [[sx^2, r sx sy], ...])``.
 
     ``X, Y`` broadcast to (U, NY, NX); ``mx, my, sx, sy, r, q`` have shape
     (U, 1, 1), ``sx, sy > 0``, ``|r| < 1``, ``q = sqrt(1 - r^2)``. Units: those

@@ -312,6 +312,7 @@ def _direction_moments(r: Array, wx: float, wy: float) -> tuple[Array, Array]:
 
     The range noise acts along this direction; near the vehicle it varies
     across the landmark's cell and its second moment is no longer rank one.
+    Compiled per unit when :data:`hybrid.bivariate.KERNEL` ``== "numba"``.
     """
     if bivariate.KERNEL == "numba":
         lead = r.shape[:-1]
@@ -379,6 +380,10 @@ def _error_moments(v: Array, nhat: Array, d: Array, V: Array, m_phi: Array, v_ph
     mean : (..., M, 2), cov : (..., M, 2, 2), weight : (..., M)
         One Gaussian per heading kernel ``eps ~ N(mu_eps + c_m, tau^2)``
         (:func:`_kernel_grid`); ``(delta, n_r)`` given ``eps`` by exact regression.
+
+    With :data:`hybrid.bivariate.KERNEL` ``== "numba"`` the same formulas run as a
+    compiled loop per unit, the second moments accumulated about the mean (two
+    passes) instead of as ``E[x^2] - E[x]^2``.
     """
     lead = np.broadcast_shapes(v.shape[:-1], nhat.shape[:-1], d.shape[:-1], V.shape[:-2],
                                np.shape(m_phi), np.shape(v_phi), c_dphi.shape[:-1],
