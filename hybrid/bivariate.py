@@ -358,20 +358,20 @@ def _phi2_owen(h: float, k: float, r: float, q: float, ph: float, pk: float,
 
 
 def _phi2_plackett(h: float, k: float, ph: float, pk: float, sn: Array, ic: Array,
-                   wt: Array) -> float:
+                   wt: Array, ng: int) -> float:
     """``Phi2(h, k; r) = Phi(h) Phi(k) + 1/(2 pi) int_0^asin(r) exp(-(h^2 + k^2 - 2 h k sin t)
     / (2 cos^2 t)) dt`` (Plackett's identity) on Gauss-Legendre nodes ``sin t_j = sn[j]``,
-    ``ic[j] = 1 / (2 cos^2 t_j)``, ``wt[j]`` = weight times ``asin(r) / (4 pi)``."""
+    ``ic[j] = 1 / (2 cos^2 t_j)``, ``wt[j]`` = weight times ``asin(r) / (4 pi)``, j < ng."""
     s2 = h * h + k * k
     hk2 = 2.0 * h * k
     # Each term is at most wt[j] exp(-(h^2 + k^2 - 2 |h k| |sin t_j|) / 2) (ic >= 1/2) and
     # sum(wt) = asin(r) / (2 pi) <= 1/4: past an exponent of 40 the sum is below 1.1e-18.
-    smax = max(abs(sn[0]), abs(sn[sn.size - 1]))
+    smax = max(abs(sn[0]), abs(sn[ng - 1]))
     if s2 - abs(hk2) * smax > 80.0:
         out = ph * pk
         return min(max(out, max(ph + pk - 1.0, 0.0)), min(ph, pk))
     acc = 0.0
-    for j in range(sn.size):
+    for j in range(ng):
         acc += wt[j] * math.exp(-(s2 - hk2 * sn[j]) * ic[j])
     out = ph * pk + acc
     return min(max(out, max(ph + pk - 1.0, 0.0)), min(ph, pk))
@@ -440,7 +440,7 @@ def _cell_probs_loop(X: Array, Y: Array, mx: Array, my: Array, sx: Array, sy: Ar
                     P[j, i] = (dx * dy + rsxy) * Fh[i] + dy * sxu * fh[i]
                 else:
                     if m >= 0:
-                        F = _phi2_plackett(h, k, Fh[i], Fk, sn[:ng], ic[:ng], wt[:ng])
+                        F = _phi2_plackett(h, k, Fh[i], Fk, sn, ic, wt, ng)
                     else:
                         F = _phi2_owen(h, k, ru, qu, Fh[i], Fk, gx, gw)
                     ub = (k - ru * h) / qu
@@ -487,7 +487,7 @@ def _phi2_tail_vec(h: Array, k: Array, r: Array, q: Array, gx: Array, gw: Array,
                 sn[j] = sj
                 ic[j] = 0.5 / ((1.0 - sj) * (1.0 + sj))
                 wt[j] = pw[m, j] * asr / (4.0 * math.pi)
-            out[e] = _phi2_plackett(he, ke, ph, pk, sn[:ng], ic[:ng], wt[:ng])
+            out[e] = _phi2_plackett(he, ke, ph, pk, sn, ic, wt, ng)
         else:
             out[e] = _phi2_owen(he, ke, re, q[e], ph, pk, gx, gw)
 
