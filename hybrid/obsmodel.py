@@ -491,6 +491,8 @@ def _error_moments_loop(v, nhat, d, V, m_phi, v_phi, c_dphi, zc, box, idx, zq, w
     Q = zq.size
     rxs = np.empty(Q)
     rys = np.empty(Q)
+    cts = np.empty(Q)
+    sts = np.empty(Q)
     for u in range(U):
         mu_e = -m_phi[u]
         var_e = zc[u, 1, 1] + v_phi[u]
@@ -532,9 +534,14 @@ def _error_moments_loop(v, nhat, d, V, m_phi, v_phi, c_dphi, zc, box, idx, zq, w
             tau = min(sd_e, 16.0 * sd_e / (3.0 * (M - 1)))
             spacing = 8.0 * math.sqrt(max(sd_e * sd_e - tau * tau, 0.0)) / (M - 1)
         var_a = max(var_e - tau * tau, 0.0)
+        for j in range(Q):  # rotation by tau z_j, shared by the kernels (angle addition)
+            cts[j] = math.cos(tau * zq[j])
+            sts[j] = math.sin(tau * zq[j])
         ksum = 0.0
         for m in range(M):
             off = spacing * idx[m]
+            ca = math.cos(mu_e + off)
+            sa = math.sin(mu_e + off)
             wm = math.exp(-0.5 * off * off / var_a) if var_a > 0 else 1.0
             kw[u, m] = wm
             ksum += wm
@@ -547,9 +554,8 @@ def _error_moments_loop(v, nhat, d, V, m_phi, v_phi, c_dphi, zc, box, idx, zq, w
             Sxy = 0.0
             for j in range(Q):
                 t = off + tau * zq[j]
-                eps = mu_e + t
-                c = math.cos(eps)
-                s = math.sin(eps)
+                c = ca * cts[j] - sa * sts[j]        # cos(mu_e + t)
+                s = sa * cts[j] + ca * sts[j]        # sin(mu_e + t)
                 my0 = m0 + b0 * t
                 my1 = m1 + b1 * t
                 rx = c * my0 - s * my1
