@@ -46,6 +46,7 @@ from compare.harness import RunSpec, run_sweep, scaling_specs
 from compare.scenarios import SCENARIOS, check_dataset, coerce_dataset_params, resolve_source
 
 __all__ = ["register", "compare_specs", "paper_specs", "cmd_compare", "cmd_scale",
+           "method_budgets",
            "cmd_paper", "cmd_main", "cmd_anchors", "parse_assignments", "print_summary",
            "exit_status",
            "validate_specs", "method_configs", "prepare_out", "SweepStopped", "EXIT_OK",
@@ -218,6 +219,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="numbers of landmarks (>= 1)")
     s.add_argument("--budget", type=positive_float, default=None, metavar="SECONDS",
                    help="per-run time budget (> 0; projected from smaller sizes)")
+    s.add_argument("--method-budget", action="append", default=None,
+                   metavar="METHOD=SECONDS",
+                   help="per-run time budget of one method in place of --budget "
+                        "(repeatable), e.g. hybrid=1800")
     _sweep_options(s, "scale")
     s.set_defaults(func=cmd_scale, _parser=s)
 
@@ -279,9 +284,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         subparsers, "main",
         help="the README main job: compare on the paper scenario + a small scaling sweep",
         description="splam compare on the paper scenario (K = 1 and K = 3, 2 seeds, every "
-                    "available method) and a small scaling sweep on the coverage family "
-                    "(M = 100, 300, 1000; whole runs; 2 seeds; budget 120 s per run); prints "
-                    "where the reports are (<out>/compare and <out>/scale).")
+                    f"available method) and a scaling sweep on the {MAIN_SCALE['family']} "
+                    f"family (M = {', '.join(map(str, MAIN_SCALE['sizes']))}; whole runs; "
+                    f"{MAIN_SCALE['seeds']} seed(s); {', '.join(MAIN_SCALE['methods'])}, or "
+                    f"the --methods given; budget {MAIN_SCALE['budget']:g} s per run, "
+                    + ", ".join(f"{b:g} s for {m}"
+                                for m, b in MAIN_SCALE["method_budgets"].items())
+                    + "; a method stopped by its budget is skipped at larger sizes); prints "
+                      "where the reports are (<out>/compare and <out>/scale).")
     m.add_argument("--methods", nargs="+", default=None, metavar="METHOD")
     m.add_argument("--quick", action="store_true",
                    help="a much smaller configuration (smoke test)")
@@ -367,6 +377,31 @@ def validate_specs(specs: Sequence[RunSpec]) -> None:
             _build(classes[s.method], s.method, cfg)
     for d in dict.fromkeys(s.dataset for s in specs):
         check_dataset(d.source, d.param_dict, d.steps)
+
+
+def method_budgets(items: Iterable[str] | None, methods: Sequence[str]) -> dict[str, float]:
+    """Parse ``--method-budget METHOD=SECONDS`` items (methods of the sweep, seconds > 0).
+
+    Raises
+    ------
+    ValueError
+        A malformed item, a method not in the sweep, a repeated method or a bad number.
+    """
+    out: dict[str, float] = {}
+    for item in items or ():
+        name, sep, value = item.partition("=")
+        if not sep or not name:
+            raise ValueError(f"--method-budget expects METHOD=SECONDS, got {item!r}")
+        if name not in methods:
+            raise ValueError(f"--method-budget {item!r}: {name!r} is not among the methods of "
+                             f"the sweep ({', '.join(methods)})")
+        if name in out:
+            raise ValueError(f"--method-budget: {name!r} given more than once")
+        try:
+            out[name] = positive_float(value)
+        except argparse.ArgumentTypeError as exc:
+            raise ValueError(f"--method-budget {item!r}: {exc}") from None
+    return out
 
 
 def _params(args: argparse.Namespace, source: str, *, reserved: Mapping[str, str],
@@ -608,7 +643,7 @@ def _stopped(exc: BaseException, specs: Sequence[RunSpec], out: Path,
 
 def _sweep(specs: Sequence[RunSpec], out: Path, args: argparse.Namespace,
            config: Mapping[str, Any], title: str, resume_cmd: str, *, paper: bool = False,
-           budget: float | None = None,
+           budget: float | None = None, method_budgets: Mapping[str, float] | None = None,
            preamble: Callable[[list], Sequence[str]] | None = None,
            figure_kinds: Sequence[str] | None = None, reference: Any = None) -> list:
     from compare.report import FIGURE_KINDS, paper_sections, write_report
@@ -617,7 +652,8 @@ def _sweep(specs: Sequence[RunSpec], out: Path, args: argparse.Namespace,
     try:
         results = run_sweep(specs, out, jobs=args.jobs, scheduler=args.scheduler,
                             resume=args.resume, retry_failed=getattr(args, "retry_failed", False),
-                            quiet=args.quiet, budget=budget, sweep_config=config)
+                            quiet=args.quiet, budget=budget, method_budgets=method_budgets,
+                            sweep_config=config)
     except (interrupted, KeyboardInterrupt) as exc:
         raise _stopped(exc, specs, out, config, title, resume_cmd) from None
     if paper:
@@ -694,9 +730,11 @@ def cmd_scale(args: argparse.Namespace) -> int:
     specs = scaling_specs(methods, args.family, args.sizes, _seeds(args), steps=args.steps,
                           overrides=overrides)
     specs = [dataclasses.replace(s, config=mc.get(s.method, {})) for s in specs]
-    config = _config(args, "scale", methods=methods, method_config=mc, param=overrides)
+    budgets = method_budgets(args.method_budget, methods)
+    config = _config(args, "scale", methods=methods, method_config=mc, param=overrides,
+                     method_budget=budgets or None)
     return _run(specs, args, "scale", config, f"splam scale: family {args.family}",
-                budget=args.budget)
+                budget=args.budget, method_budgets=budgets)
 
 
 def cmd_paper(args: argparse.Namespace) -> int:
@@ -714,7 +752,10 @@ def cmd_main(args: argparse.Namespace) -> int:
     (``<out>/compare`` and ``<out>/scale``)."""
     base = out_dir(args, "main")
     methods = _methods(args.methods)
-    parts = main_parts(methods, quick=args.quick)
+    # without --methods the scaling part runs the methods of MAIN_SCALE that are available
+    scale_methods = None if args.methods else [m for m in MAIN_SCALE["methods"]
+                                               if m in methods]
+    parts = main_parts(methods, quick=args.quick, scale_methods=scale_methods)
     config = _config(args, "main", methods=methods)
     for part in parts:
         validate_specs(part.specs)
@@ -731,7 +772,8 @@ def cmd_main(args: argparse.Namespace) -> int:
     status = EXIT_OK
     for part in parts:
         results = _sweep(part.specs, base / part.name, args, cfgs[part.name], part.title,
-                         resume_cmd, budget=part.budget)
+                         resume_cmd, budget=part.budget,
+                         method_budgets=part.method_budgets)
         status = max(status, exit_status(results))
     print(f"main job done: {base / 'compare' / 'report.md'} and {base / 'scale' / 'report.md'}")
     return status

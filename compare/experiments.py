@@ -150,12 +150,20 @@ def paper_specs(seeds: Sequence[int], *, anchors: Sequence[int] = (1, 3),
 #: The main job's comparison (a few minutes on 2 cores with every method).
 MAIN_COMPARE: dict[str, Any] = {"anchors": [1, 3], "seeds": 2}
 #: The main job's scaling sweep: the coverage family (constant density in a growing square,
-#: anchors known a priori, a lawnmower that sees every landmark), whole runs.
-MAIN_SCALE: dict[str, Any] = {"family": "coverage", "sizes": [100, 300, 1000], "seeds": 2,
-                              "steps": None, "budget": 120.0}
+#: anchors known a priori, a lawnmower that sees every landmark), whole runs, M = 100 to
+#: 10,000, one seed. Its methods (when ``splam main`` is not given ``--methods``) are the
+#: hybrid and the three full-Bayesian mappers that run online at these sizes; each run of
+#: a baseline gets ``budget`` seconds, the hybrid ``method_budgets["hybrid"]`` (its whole
+#: 10,000 run must fit), and a method stopped by its budget at a size (or projected past
+#: it from two smaller sizes) is skipped at the larger ones (:func:`compare.sweep.run_sweep`).
+MAIN_SCALE: dict[str, Any] = {"family": "coverage", "sizes": [100, 300, 1000, 3000, 10000],
+                              "seeds": 1, "steps": None, "budget": 90.0,
+                              "method_budgets": {"hybrid": 600.0},
+                              "methods": ["hybrid", "ekf_slam", "isam2", "fastslam"]}
 #: ``splam main --quick``: a much smaller configuration (smoke test).
 MAIN_QUICK: dict[str, Any] = {"compare_steps": 150, "anchors": [3], "seeds": 1,
-                              "sizes": [50, 100], "scale_steps": 60, "budget": 20.0}
+                              "sizes": [50, 100], "scale_steps": 60, "budget": 20.0,
+                              "method_budgets": {}}
 
 
 @dataclass(frozen=True)
@@ -173,6 +181,8 @@ class MainPart:
         What defines the part (recorded in ``results.json``).
     budget : float or None
         Per-run time budget of the sweep.
+    method_budgets : dict of str to float
+        Per-run budgets of some methods in place of ``budget``.
     """
 
     name: str
@@ -180,17 +190,22 @@ class MainPart:
     specs: list[RunSpec] = field(default_factory=list)
     settings: dict[str, Any] = field(default_factory=dict)
     budget: float | None = None
+    method_budgets: dict[str, float] = field(default_factory=dict)
 
 
-def main_parts(methods: Sequence[str], *, quick: bool = False) -> list[MainPart]:
-    """The main job: the paper-scenario comparison and a small density scaling sweep.
+def main_parts(methods: Sequence[str], *, quick: bool = False,
+               scale_methods: Sequence[str] | None = None) -> list[MainPart]:
+    """The main job: the paper-scenario comparison and a coverage-family scaling sweep.
 
     Parameters
     ----------
     methods : sequence of str
-        Methods of both parts.
+        Methods of the comparison (and of the scaling sweep without ``scale_methods``).
     quick : bool
         :data:`MAIN_QUICK` instead of :data:`MAIN_COMPARE` / :data:`MAIN_SCALE`.
+    scale_methods : sequence of str, optional
+        Methods of the scaling sweep (``splam main`` without ``--methods``: those of
+        ``MAIN_SCALE["methods"]`` that are available).
 
     Returns
     -------
@@ -206,13 +221,18 @@ def main_parts(methods: Sequence[str], *, quick: bool = False) -> list[MainPart]
     parts = [MainPart("compare", "splam main: paper scenario", specs,
                       {"part": "compare", "methods": methods, **cmp_settings})]
     sc = dict(MAIN_SCALE)
+    sc["methods"] = list(methods if scale_methods is None else scale_methods)
     if q:
-        sc.update(sizes=q["sizes"], seeds=q["seeds"], steps=q["scale_steps"], budget=q["budget"])
-    specs = scaling_specs(methods, sc["family"], sc["sizes"], list(range(sc["seeds"])),
+        sc.update(sizes=q["sizes"], seeds=q["seeds"], steps=q["scale_steps"], budget=q["budget"],
+                  method_budgets=q["method_budgets"])
+    budgets = {m: float(b) for m, b in sc["method_budgets"].items() if m in sc["methods"]}
+    sc["method_budgets"] = budgets
+    specs = scaling_specs(sc["methods"], sc["family"], sc["sizes"], list(range(sc["seeds"])),
                           steps=sc["steps"],
                           overrides={k: sc[k] for k in ("side",) if k in sc})
     parts.append(MainPart("scale", f"splam main: scaling family {sc['family']}", specs,
-                          {"part": "scale", "methods": methods, **sc}, budget=sc["budget"]))
+                          {"part": "scale", **sc}, budget=sc["budget"],
+                          method_budgets=budgets))
     return parts
 
 

@@ -723,7 +723,8 @@ def plot_scaling(ax: Axes, data: Mapping[str, tuple[ArrayLike, ArrayLike]], *,
                  xlabel: str = "map size M (landmarks)",
                  colours: Mapping[str, tuple] | None = None,
                  fit: bool = True, styles: Mapping[str, Style] | None = None,
-                 note_identical: bool = True) -> dict[str, float]:
+                 note_identical: bool = True,
+                 stopped: Mapping[str, float] | None = None) -> dict[str, float]:
     """Log-log scaling plot: per-seed points, the median per size with the min-max
     spread over seeds, and the least-squares line through all points in log-log.
 
@@ -739,12 +740,18 @@ def plot_scaling(ax: Axes, data: Mapping[str, tuple[ArrayLike, ArrayLike]], *,
         Draw the fitted power law (dotted).
     note_identical : bool
         Label a method whose medians equal an earlier one's "(identical to X)".
+    stopped : mapping of name to float, optional
+        The smallest size at which a method was stopped by the sweep's time budget
+        (timed out there, larger sizes skipped): a dashed vertical line in the method's
+        colour, named in its legend entry. A name may be absent from ``data``.
 
     Returns
     -------
     dict of str to float
         Fitted slope per method (NaN when fewer than two sizes).
     """
+    stopped = dict(stopped or {})
+    data = {**data, **{n: ([], []) for n in stopped if n not in data}}
     st = _styles_for(list(data), colours, styles)
     slopes, drawn = {}, []
     for name, (x, y) in data.items():
@@ -755,6 +762,10 @@ def plot_scaling(ax: Axes, data: Mapping[str, tuple[ArrayLike, ArrayLike]], *,
         c = st[name]["color"]
         slope, b, _ = fit_loglog(x, y)
         slopes[name] = slope
+        where = stopped.get(name)
+        if where is not None and np.isfinite(where) and where > 0:
+            ax.axvline(where, color=c, ls="--", lw=0.9, alpha=0.8,
+                       label=f"{name}: stopped by the budget at M={_compact(where)}")
         if not len(x):
             continue
         us = np.unique(x)

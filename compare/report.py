@@ -42,7 +42,7 @@ from compare.record import (
 from compare.runner import environment
 
 __all__ = ["flat_row", "write_aggregates", "write_report", "paper_sections", "md_table",
-           "fmt_value",
+           "fmt_value", "budget_stops",
            "anchor_sweep_section", "LEAD_COLUMNS",
            "SCHEMA_VERSION", "FIGURE_KINDS", "PAPER_LABELS"]
 
@@ -374,6 +374,62 @@ def _dataset_figures(out: Path, dkey: str, by_m: Mapping[str, list[RunRecord]], 
     return figs
 
 
+def budget_stops(results: Sequence[RunRecord], family: str) -> dict[str, dict[str, Any]]:
+    """Where the sweep's time budget stopped each method on one scaling family.
+
+    Returns
+    -------
+    dict
+        ``{method: {"size": smallest size timed out or skipped, "timeout": sorted sizes
+        timed out, "skipped": sorted sizes skipped}}``, only methods the budget stopped.
+    """
+    out: dict[str, dict[str, Any]] = {}
+    for r in results:
+        if r.spec.dataset.family != family or r.spec.dataset.size is None or \
+                r.status not in (STATUS_TIMEOUT, STATUS_SKIPPED):
+            continue
+        e = out.setdefault(r.spec.display, {"timeout": set(), "skipped": set()})
+        e["timeout" if r.status == STATUS_TIMEOUT else "skipped"].add(int(r.spec.dataset.size))
+    return {m: {"size": min(e["timeout"] | e["skipped"]), "timeout": sorted(e["timeout"]),
+                "skipped": sorted(e["skipped"])} for m, e in out.items()}
+
+
+def _first_line(text: str | None) -> str:
+    return ((text or "").splitlines() or [""])[0].replace("|", "/")
+
+
+def _budget_section(results: Sequence[RunRecord]) -> list[str]:
+    """Runs the per-run time budget stopped (``timeout``) or kept from starting
+    (``skipped``): the budget doing its job, reported apart from failures."""
+    stopped = [r for r in results if r.status in (STATUS_TIMEOUT, STATUS_SKIPPED)]
+    if not stopped:
+        return []
+    lines = ["## Stopped by the time budget", "",
+             "Not failures: a run past the sweep's per-run wall-time budget stops after its "
+             "current step (`timeout`, its partial timings kept), and a scaling sweep then "
+             "skips the method's larger sizes, as it does a size whose run time projected "
+             "from two smaller sizes exceeds the budget (`skipped`).", ""]
+    for fam in sorted({r.spec.dataset.family for r in stopped
+                       if r.spec.dataset.size is not None}):
+        for m, e in budget_stops(results, fam).items():
+            parts = [f"timed out at M = {', '.join(map(str, e['timeout']))}"
+                     if e["timeout"] else "",
+                     f"skipped at M = {', '.join(map(str, e['skipped']))}"
+                     if e["skipped"] else ""]
+            lines.append(f"- {m} on family `{fam}`: stopped by the budget from M = "
+                         f"{e['size']} ({'; '.join(p for p in parts if p)}).")
+    lines.append("")
+    lines.append(md_table(
+        ["method", "dataset", "seed", "status", "steps done", "step median, steps done (us)",
+         "why"],
+        [[r.spec.display, r.spec.dataset.label(), str(r.spec.seed), r.status,
+          (f"{r.diagnostics.steps_done}/{r.dataset.n_steps}"
+           if r.status == STATUS_TIMEOUT and r.dataset is not None else "-"),
+          _fmt(r.metrics.get("step_median_us"), ".4g") if r.status == STATUS_TIMEOUT else "-",
+          _first_line(r.reason or r.error)] for r in stopped]))
+    return lines
+
+
 def _scaling_figures(out: Path, results: Sequence[RunRecord], colours) -> list[tuple[str, str]]:
     from compare import plots
 
@@ -381,7 +437,8 @@ def _scaling_figures(out: Path, results: Sequence[RunRecord], colours) -> list[t
     fams = sorted({r.spec.dataset.family for r in results if r.spec.dataset.size is not None})
     for fam in fams:
         rs = [r for r in _ok(results) if r.spec.dataset.family == fam]
-        if not rs:
+        stopped = budget_stops(results, fam)
+        if not rs and not stopped:
             continue
         meths = list(dict.fromkeys(r.spec.display for r in rs))
         fig, axes = plots.new_figure(1, 3, width=5.2, height=4.2)
@@ -394,14 +451,18 @@ def _scaling_figures(out: Path, results: Sequence[RunRecord], colours) -> list[t
                         [r.metrics.get(key, np.nan) for r in rs if r.spec.display == m])
                     for m in meths}
             plots.plot_scaling(ax, data, ylabel=lab, xlabel="landmarks in the map",
-                               colours=colours)
+                               colours=colours,
+                               stopped={m: v["size"] for m, v in stopped.items()})
         plots.set_title(axes[0, 0], f"Per-step time, family '{fam}'")
         plots.set_title(axes[0, 1], "Accuracy")
         plots.set_title(axes[0, 2], "Memory")
         plots.save_figure(fig, out / "figures" / f"scaling__{fam}")
         figs.append((f"Scaling, family '{fam}' (log-log against the landmarks in the map at "
-                     f"the end, fitted slopes, min-max over seeds)",
+                     f"the end, fitted slopes, min-max over seeds; a dashed vertical line marks "
+                     f"the size at which a method was stopped by the per-run time budget)",
                      f"figures/scaling__{fam}.png"))
+        if not rs:
+            continue
         fig, axes = plots.new_figure(1, 1, width=6.5, height=4.8)
         data = {m: (np.array([r.metrics.get("step_median_full_us", np.nan) for r in rs
                               if r.spec.display == m]),
@@ -414,7 +475,8 @@ def _scaling_figures(out: Path, results: Sequence[RunRecord], colours) -> list[t
         plots.save_figure(fig, out / "figures" / f"accuracy_vs_cost__{fam}")
         figs.append((f"Accuracy against cost, family '{fam}': landmark RMSE against the median "
                      f"per-step time once the map is full, one point per method and size M "
-                     f"(down and to the left is better)",
+                     f"(down and to the left is better; sizes a method was stopped at by the "
+                     f"time budget have no point, see 'Stopped by the time budget')",
                      f"figures/accuracy_vs_cost__{fam}.png"))
     return figs
 
@@ -565,8 +627,8 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
                  ", ".join(map(str, e["failed_sizes"])) or "-"] for m, e in by_m.items()]
         lines.append(md_table(["method", "sizes run", "seeds", "slope: time/step vs M",
                                 "vs map size", "vs seen per step", "R^2", "slope: run wall",
-                                "slope: lm RMSE", "slope: memory", "timed-out sizes",
-                                "skipped sizes", "failed sizes"], body))
+                                "slope: lm RMSE", "slope: memory", "budget: timed out at",
+                                "budget: skipped at", "failed sizes"], body))
         rows = E.per_size_table(results, fam)
         body = [[r["method"], str(r["size"]), f"{r['ok']}/{r['runs']}",
                  _fmt(r["n_in_map_final"], ".0f"), _fmt(r["n_seen_mean"], ".3g"),
@@ -588,14 +650,14 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
     if figures:
         for cap, path in _scaling_figures(out, results, colours):
             lines += [f"**{cap}**", "", f"![{cap}]({path})", ""]
-    bad = [r for r in results if not r.ok]
-    if bad:
-        lines += ["## Failed, timed-out and skipped runs", ""]
+    lines += _budget_section(results)
+    failed = [r for r in results if r.status == STATUS_FAILED]
+    if failed:
+        lines += ["## Failed runs", ""]
         lines.append(md_table(
             ["method", "dataset", "seed", "status", "why"],
             [[r.spec.display, r.spec.dataset.label(), str(r.spec.seed), r.status,
-              ((r.error or r.reason or "").splitlines() or [""])[0].replace("|", "/")]
-             for r in bad]))
+              _first_line(r.error or r.reason)] for r in failed]))
         lines.append("Tracebacks are in `results.json` and the run records under `runs/`.")
         lines.append("")
     if tum:

@@ -9,14 +9,14 @@ as ``failed`` with the error and its traceback; a worker process that dies
 is retried once in a pool of its own so that only the culprit is recorded as
 failed.
 
-Budget. With ``budget`` every run gets that many seconds of wall time; a run
-past it stops after its current step and is recorded as ``timeout`` with its
-partial timings (:func:`compare.runner.run_method`). Scaling sweeps run each
-method's sizes in increasing order; a size is skipped (status ``skipped``, with
-the reason) when a smaller size of the same method and family timed out or
-was skipped, or when the run time projected from at least two measured sizes
-(log-log slope of the last two) exceeds the budget. Nothing is skipped on an
-assumed slope.
+Budget. With ``budget`` every run gets that many seconds of wall time
+(``method_budgets`` gives some methods their own); a run past it stops after its
+current step and is recorded as ``timeout`` with its partial timings
+(:func:`compare.runner.run_method`). Scaling sweeps run each method's sizes in
+increasing order; a size is skipped (status ``skipped``, with the reason) when a
+smaller size of the same method and family timed out or was skipped, or when the run
+time projected from at least two measured sizes (log-log slope of the last two)
+exceeds the budget. Nothing is skipped on an assumed slope.
 
 Interrupts. Ctrl-C terminates the workers, writes the aggregates of the
 finished runs and raises :class:`SweepInterrupted` (a ``KeyboardInterrupt``)
@@ -306,6 +306,7 @@ class _DaskBackend:
 def run_sweep(specs: Sequence[RunSpec], out_dir: str | Path, *, jobs: int = 1,
               scheduler: str | None = None, resume: bool = False, retry_failed: bool = False,
               quiet: bool = False, budget: float | None = None,
+              method_budgets: Mapping[str, float] | None = None,
               sweep_config: Mapping[str, Any] | None = None,
               on_result: Callable[[RunRecord], None] | None = None) -> list[RunRecord]:
     """Execute runs in worker processes, writing each result as it finishes.
@@ -330,6 +331,9 @@ def run_sweep(specs: Sequence[RunSpec], out_dir: str | Path, *, jobs: int = 1,
         No progress bar.
     budget : float, optional
         Seconds of wall time per run (module notes).
+    method_budgets : mapping of method name to float, optional
+        Per-run budgets of some methods (by :attr:`RunSpec.method`), in place of
+        ``budget`` for their runs.
     sweep_config : dict, optional
         Recorded in ``results.json``.
     on_result : callable, optional
@@ -351,8 +355,14 @@ def run_sweep(specs: Sequence[RunSpec], out_dir: str | Path, *, jobs: int = 1,
     """
     from compare import report
 
-    if budget is not None and not (budget > 0 and math.isfinite(budget)):
-        raise ValueError(f"budget must be a positive number of seconds, got {budget}")
+    budgets = {str(k): v for k, v in (method_budgets or {}).items()}
+    for what, b in [("budget", budget), *((f"budget of {k}", v) for k, v in budgets.items())]:
+        if b is not None and not (b > 0 and math.isfinite(b)):
+            raise ValueError(f"{what} must be a positive number of seconds, got {b}")
+
+    def budget_of(s: RunSpec) -> float | None:
+        return budgets.get(s.method, budget)
+
     out = Path(out_dir)
     ids = [s.run_id for s in specs]
     if len(set(ids)) != len(ids):
@@ -371,7 +381,8 @@ def run_sweep(specs: Sequence[RunSpec], out_dir: str | Path, *, jobs: int = 1,
         raise SweepWriteError(exc.errno, f"cannot create the results folder {out}: "
                                          f"{exc.strerror or exc}") from exc
     cfg = dict(sweep_config or {})
-    cfg.update(jobs=jobs, scheduler=scheduler, budget=budget, resume=resume,
+    cfg.update(jobs=jobs, scheduler=scheduler, budget=budget, method_budgets=budgets or None,
+               resume=resume,
                retry_failed=retry_failed)
 
     from tqdm.auto import tqdm
@@ -406,12 +417,13 @@ def run_sweep(specs: Sequence[RunSpec], out_dir: str | Path, *, jobs: int = 1,
 
     def ready(s: RunSpec) -> bool:
         k = _chain_key(s)
-        if k is None or budget is None:
+        if k is None or budget_of(s) is None:
             return True
         return all(o.run_id in done for o in chains[k] if o.dataset.size < s.dataset.size)
 
     def skip_reason(s: RunSpec) -> str | None:
         k = _chain_key(s)
+        budget = budget_of(s)
         if k is None or budget is None:
             return None
         smaller = [done[o.run_id] for o in chains[k] if o.dataset.size < s.dataset.size]
@@ -466,7 +478,7 @@ def run_sweep(specs: Sequence[RunSpec], out_dir: str | Path, *, jobs: int = 1,
                     finish(RunRecord(spec=s, status=STATUS_SKIPPED,
                                      diagnostics=Diagnostics(reason=reason)))
                     continue
-                running[backend.submit(s, budget, progress_path(s))] = (s, False)
+                running[backend.submit(s, budget_of(s), progress_path(s))] = (s, False)
             show_progress()
             if not running:
                 if any(ready(s) for s in pending):
@@ -478,7 +490,7 @@ def run_sweep(specs: Sequence[RunSpec], out_dir: str | Path, *, jobs: int = 1,
                 s, isolated = running.pop(fut)
                 data, exc = backend.outcome(fut)
                 if exc is not None and backend.is_broken(exc) and not isolated:
-                    running[backend.isolate(s, budget, progress_path(s))] = (s, True)
+                    running[backend.isolate(s, budget_of(s), progress_path(s))] = (s, True)
                     continue  # retry alone to find the culprit
                 if exc is not None:
                     msg = (f"worker process died ({type(exc).__name__}: {exc})"

@@ -696,3 +696,72 @@ def test_anchors_sweep_report(tmp_path, capsys):
     rows = [ln for ln in text.splitlines() if re.match(r"\| [23] \| \d+ \|", ln)]
     assert len(rows) == 4 and all("| ok |" in ln for ln in rows)
     assert "Reference: `reference (batch LM from iSAM2)`" in text
+
+
+# ============================================================================ budgets and main
+def test_method_budget_stops_one_method_and_the_report_says_so(tmp_path, capsys):
+    # a budget only the hybrid is held to: dead reckoning finishes every size, the hybrid
+    # stops after its first step at the smallest size and is skipped at the larger one
+    out = tmp_path / "s"
+    rc, _, err = _run(["scale", "--family", "density", "--sizes", 20, 30, "--steps", 5,
+                       "--methods", "dead_reckoning", "hybrid", "--budget", "1e-9",
+                       "--method-budget", "dead_reckoning=1000", "--jobs", 0, "--quiet",
+                       "--out", out], capsys)
+    assert rc == 1, err
+    res = json.loads((out / "results.json").read_text())
+    status = {(r["method"], r["dataset"]): r["status"] for r in res["runs"]}
+    by = {(m, "30" in d): s for (m, d), s in status.items()}
+    assert by == {("dead_reckoning", False): "ok", ("dead_reckoning", True): "ok",
+                  ("hybrid", False): "timeout", ("hybrid", True): "skipped"}, status
+    assert res["config"]["method_budget"] == {"dead_reckoning": 1000.0}
+    report = (out / "report.md").read_text()
+    assert "## Stopped by the time budget" in report
+    assert "- hybrid on family `density`: stopped by the budget from M = 20 (timed out at " \
+           "M = 20; skipped at M = 30)." in report
+    assert "| hybrid | scaling(density, 20, n_steps=5) | 0 | timeout | 1/5 |" in report
+    assert "## Failed runs" not in report  # the budget stopping a run is not a failure
+    assert (out / "figures" / "scaling__density.png").is_file()
+
+
+@pytest.mark.parametrize("item, match", [
+    ("hybrid", "expects METHOD=SECONDS"), ("=5", "expects METHOD=SECONDS"),
+    ("isam2=5", "'isam2' is not among the methods"), ("hybrid=0", "a finite number > 0"),
+    ("hybrid=inf", "a finite number > 0")])
+def test_method_budget_validation(item, match):
+    with pytest.raises(ValueError, match=match):
+        cli_harness.method_budgets([item], ["hybrid", "dead_reckoning"])
+    with pytest.raises(ValueError, match="more than once"):
+        cli_harness.method_budgets(["hybrid=1", "hybrid=2"], ["hybrid"])
+
+
+def test_main_scale_part_spans_100_to_10000_with_the_four_methods(monkeypatch, tmp_path,
+                                                                  capsys):
+    from compare.experiments import MAIN_SCALE
+
+    calls: list = []
+
+    def fake(specs, out, **kw):
+        calls.append((list(specs), kw))
+        return [harness.RunResult(spec=s, status="ok") for s in specs]
+
+    monkeypatch.setattr(cli_harness, "run_sweep", fake)
+    monkeypatch.setattr("compare.report.write_report", lambda *a, **k: None)
+    rc, _, err = _run(["main", "--out", tmp_path / "m", "--quiet"], capsys)
+    assert rc == 0, err
+    (cmp_specs, _), (scale_specs, kw) = calls
+    sizes = sorted({s.dataset.size for s in scale_specs})
+    assert sizes[0] == 100 and sizes[-1] >= 10_000
+    assert {s.dataset.family for s in scale_specs} == {"coverage"}
+    assert {s.method for s in scale_specs} == {"hybrid", "ekf_slam", "isam2", "fastslam"}
+    assert {s.method for s in scale_specs} <= {s.method for s in cmp_specs}
+    assert kw["budget"] == MAIN_SCALE["budget"]
+    assert kw["method_budgets"] == {"hybrid": MAIN_SCALE["method_budgets"]["hybrid"]}
+    # every baseline gets the common budget, the hybrid a larger one
+    assert kw["method_budgets"]["hybrid"] > kw["budget"]
+    # with --methods the scaling part runs exactly those
+    calls.clear()
+    rc, _, err = _run(["main", "--quick", "--methods", "dead_reckoning", "--out",
+                       tmp_path / "q", "--quiet"], capsys)
+    assert rc == 0, err
+    assert {s.method for s in calls[1][0]} == {"dead_reckoning"}
+    assert calls[1][1]["method_budgets"] == {}

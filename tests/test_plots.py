@@ -323,3 +323,22 @@ def test_save_figure_writes_png_and_svg(tmp_path):
     assert png.name == "fig.v1.png" and svg.name == "fig.v1.svg"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "<svg" in svg.read_text()[:2000]
+
+
+def test_scaling_marks_where_the_budget_stopped_a_method(strict):
+    fig, axes = plots.new_figure(1, 1)
+    ax = axes[0, 0]
+    slopes = plots.plot_scaling(
+        ax, {"hybrid": ([100, 1000, 10000], [10.0, 11.0, 12.0]),
+             "ekf": ([100, 1000], [5.0, 500.0])},
+        stopped={"ekf": 10000, "isam2": 100})
+    _draw(fig)
+    labels = ax.get_legend_handles_labels()[1]
+    assert "ekf: stopped by the budget at M=10k" in labels
+    # a method the budget stopped at its smallest size has no points but still its line
+    assert "isam2: stopped by the budget at M=100" in labels
+    vlines = [ln for ln in ax.get_lines() if "stopped by the budget" in ln.get_label()]
+    assert sorted(float(ln.get_xdata()[0]) for ln in vlines) == [100.0, 10000.0]
+    assert all(ln.get_linestyle() == "--" for ln in vlines)
+    assert slopes["ekf"] == pytest.approx(2.0) and np.isnan(slopes["isam2"])
+    fig.clf()
