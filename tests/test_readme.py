@@ -21,6 +21,11 @@ The tiny form of a ``splam`` command (:func:`tiny_argv`):
                     :data:`ANCHOR_COUNTS`, ``--min-sightings 2`` (anchors need sightings)
 ==================  ============================================================
 
+The README's benchmark-comparison commands (``python -m pytest ... --benchmark-save``
+and ``pytest-benchmark compare``) are run in order by
+:func:`test_readme_benchmark_comparison_runs` on the smallest hybrid benchmark, with
+their storage in a temporary folder.
+
 A command with a placeholder (``...``, ``DIR``, ``FILE``, ``HOST`` outside a
 scheduler address) or an unknown sub-command has no tiny form and fails its
 test: write the README example as a complete command.
@@ -29,8 +34,11 @@ test: write the README example as a complete command.
 from __future__ import annotations
 
 import json
+import os
 import re
 import shlex
+import subprocess
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -254,3 +262,60 @@ def test_readme_command_runs(cmd, tmp_path, monkeypatch, capsys, request):
         before = _run_files(out)
         assert main(argv) == 0, where
         assert _run_files(out) == before, where
+
+
+# ============================================================================ benchmarks
+#: The benchmark the README's comparison commands are run on in the test (the smallest).
+TINY_BENCH = "coverage_step_map_full_100 and hybrid"
+
+
+def readme_benchmark_commands(text: str) -> list[Command]:
+    """Lines of fenced code blocks that save (``pytest ... --benchmark-save``) or compare
+    (``pytest-benchmark compare``) benchmark runs."""
+    out, in_block = [], False
+    for n, line in enumerate(text.splitlines(), 1):
+        if line.lstrip().startswith("```"):
+            in_block = not in_block
+            continue
+        if not in_block:
+            continue
+        tokens = shlex.split(line, comments=True)
+        if tokens and ((tokens[0].endswith("pytest-benchmark") and "compare" in tokens) or
+                       ("pytest" in tokens and any(t.startswith("--benchmark-save")
+                                                   for t in tokens))):
+            out.append(Command(n, tuple(tokens)))
+    return out
+
+
+def _tiny_bench_argv(tokens: tuple[str, ...], storage: Path) -> list[str]:
+    """The README benchmark command on :data:`TINY_BENCH`, storing in ``storage``."""
+    exe, args = tokens[0], list(tokens[1:])
+    bindir = Path(sys.executable).parent
+    store = f"file://{storage}"
+    if exe.endswith("pytest-benchmark"):
+        return [str(bindir / "pytest-benchmark"), "--storage", store, *args]
+    assert exe.endswith("python"), exe
+    return [sys.executable, *args, "-k", TINY_BENCH, f"--benchmark-storage={store}",
+            "-p", "no:cacheprovider", "-q"]
+
+
+BENCH_COMMANDS = readme_benchmark_commands(README.read_text())
+
+
+def test_readme_benchmark_comparison_runs(tmp_path):
+    assert [("compare" in c.tokens) for c in BENCH_COMMANDS] == [False, False, True], \
+        [c.text for c in BENCH_COMMANDS]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+    outputs = []
+    for cmd in BENCH_COMMANDS:
+        argv = _tiny_bench_argv(cmd.tokens, tmp_path / "bench")
+        proc = subprocess.run(argv, cwd=ROOT, env=env, capture_output=True, text=True,
+                              timeout=600)
+        assert proc.returncode == 0, (f"README line {cmd.line}: `{cmd.text}` as "
+                                      f"`{shlex.join(argv)}`:\n{proc.stdout}\n{proc.stderr}")
+        outputs.append(proc.stdout)
+    saved = sorted(p.name for p in (tmp_path / "bench").rglob("*.json"))
+    assert saved == ["0001_before.json", "0002_after.json"], saved
+    assert "(0001_before)" in outputs[1] and "(NOW)" in outputs[1]  # compared as it ran
+    assert "(0001_before)" in outputs[2] and "(0002_after)" in outputs[2]
+    assert "hybrid" in outputs[2] and "Median" in outputs[2]
