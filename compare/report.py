@@ -394,6 +394,22 @@ def budget_stops(results: Sequence[RunRecord], family: str) -> dict[str, dict[st
                 "skipped": sorted(e["skipped"])} for m, e in out.items()}
 
 
+def _full_windows(results: Sequence[RunRecord], family: str) -> dict[tuple[str, int], str]:
+    """The "map full" window of each (method, size) of a scaling family, as the steps the
+    per-step time is taken over: ``"first-last of T"`` (the median over seeds)."""
+    groups: dict[tuple[str, int], list[RunRecord]] = {}
+    for r in _ok(results):
+        if r.spec.dataset.family == family and r.spec.dataset.size is not None:
+            groups.setdefault((r.spec.display, int(r.spec.dataset.size)), []).append(r)
+    out = {}
+    for key, rs in groups.items():
+        start = np.median([r.metrics.get("full_from_step", np.nan) for r in rs])
+        T = np.median([r.metrics.get("n_steps", np.nan) for r in rs])
+        if np.isfinite(start) and np.isfinite(T) and T > 0:
+            out[key] = f"{start + 1:.0f}-{T:.0f} of {T:.0f} ({1 - start / T:.0%})"
+    return out
+
+
 def _first_line(text: str | None) -> str:
     return ((text or "").splitlines() or [""])[0].replace("|", "/")
 
@@ -614,7 +630,10 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
                   "median over the steps after the last landmark entered the map (or the last "
                   f"{E.TAIL_FRACTION:.0%} of the steps when that window is shorter than 5 % of "
                   "the run), against the size parameter M, the landmarks actually in the map at "
-                  "the end, and the landmarks seen per step.", ""]
+                  "the end, and the landmarks seen per step. The per-size table gives that "
+                  "window (steps counted from 1): on `coverage` it is the last fifth of the "
+                  "run, the second pass over the first lanes, with every one of the M "
+                  "landmarks in the map.", ""]
         body = [[m, ", ".join(map(str, e["sizes"])) or "-", str(e["n_seeds"]),
                  _fmt(e["slope_step_median_full_us"], ".2f"),
                  _fmt(e["slope_step_median_full_us_vs_map"], ".2f"),
@@ -630,8 +649,10 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
                                 "slope: lm RMSE", "slope: memory", "budget: timed out at",
                                 "budget: skipped at", "failed sizes"], body))
         rows = E.per_size_table(results, fam)
+        window = _full_windows(results, fam)
         body = [[r["method"], str(r["size"]), f"{r['ok']}/{r['runs']}",
                  _fmt(r["n_in_map_final"], ".0f"), _fmt(r["n_seen_mean"], ".3g"),
+                 window.get((r["method"], r["size"]), "-"),
                  _fmt(r["step_median_full_us"], ".4g", r["step_median_full_us_std"]),
                  _fmt(r["lm_rmse"], ".3g", r["lm_rmse_std"]),
                  _fmt(r["p_true_cell_mean"], ".2f"), _fmt(r["ate_rmse"], ".3g"),
@@ -639,8 +660,9 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
                  _fmt(r["harness_frac"], ".2f"),
                  ", ".join(s for s in r["statuses"] if s != STATUS_OK) or "-"] for r in rows]
         lines.append(md_table(["method", "M", "ok/runs", "in map (end)", "seen per step",
-                                "step median, map full (us)", "lm RMSE (m)", "P(true cell)",
-                                "ATE (m)", "peak RSS (MB)", "run wall (s)",
+                                "map-full window (steps)", "step median, map full (us)",
+                                "lm RMSE (m)", "P(true cell)", "ATE (m)", "peak RSS (MB)",
+                                "run wall (s)",
                                 "harness / method time", "other statuses"], body))
         lines += ["(`run wall` includes building the dataset, construction, `finish()`, the "
                   "harness's queries and the evaluation; for the batch smoother the "

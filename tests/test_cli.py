@@ -720,6 +720,10 @@ def test_method_budget_stops_one_method_and_the_report_says_so(tmp_path, capsys)
            "M = 20; skipped at M = 30)." in report
     assert "| hybrid | scaling(density, 20, n_steps=5) | 0 | timeout | 1/5 |" in report
     assert "## Failed runs" not in report  # the budget stopping a run is not a failure
+    # the per-size table names the steps the per-step time is taken over
+    assert "map-full window (steps)" in report
+    assert re.search(r"\| dead_reckoning \| 20 \| 1/1 \| [^|]+ \| [^|]+ \| \d+-5 of 5 "
+                     r"\(\d+%\) \|", report), report
     assert (out / "figures" / "scaling__density.png").is_file()
 
 
