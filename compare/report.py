@@ -414,10 +414,17 @@ def _first_line(text: str | None) -> str:
     return ((text or "").splitlines() or [""])[0].replace("|", "/")
 
 
+#: How the scaling table names the statuses the time budget gives.
+_BUDGET_NOTE = {STATUS_TIMEOUT: "timeout (stopped by the budget)",
+                STATUS_SKIPPED: "skipped (budget)"}
+
+
 def _budget_section(results: Sequence[RunRecord]) -> list[str]:
     """Runs the per-run time budget stopped (``timeout``) or kept from starting
     (``skipped``): the budget doing its job, reported apart from failures."""
-    stopped = [r for r in results if r.status in (STATUS_TIMEOUT, STATUS_SKIPPED)]
+    stopped = sorted((r for r in results if r.status in (STATUS_TIMEOUT, STATUS_SKIPPED)),
+                     key=lambda r: (r.spec.display, r.spec.dataset.family or "",
+                                    r.spec.dataset.size or 0, r.spec.seed))
     if not stopped:
         return []
     lines = ["## Stopped by the time budget", "",
@@ -658,7 +665,8 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
                  _fmt(r["p_true_cell_mean"], ".2f"), _fmt(r["ate_rmse"], ".3g"),
                  _fmt(r["peak_rss_mb"], ".4g"), _fmt(r["wall_s"], ".3g"),
                  _fmt(r["harness_frac"], ".2f"),
-                 ", ".join(s for s in r["statuses"] if s != STATUS_OK) or "-"] for r in rows]
+                 ", ".join(_BUDGET_NOTE.get(s, s) for s in r["statuses"] if s != STATUS_OK)
+                 or "-"] for r in rows]
         lines.append(md_table(["method", "M", "ok/runs", "in map (end)", "seen per step",
                                 "map-full window (steps)", "step median, map full (us)",
                                 "lm RMSE (m)", "P(true cell)", "ATE (m)", "peak RSS (MB)",
