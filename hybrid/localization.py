@@ -234,10 +234,13 @@ class AnchorEKF:
         x0))``, ``K_n = P0 H_n^T (H_n P0 H_n^T + R)^-1`` (Gauss-Newton on the cost above),
         with step halving whenever the cost does not decrease, for at most
         ``max_iterations`` linearisations (1 reproduces the plain EKF). The covariance is
-        the Joseph form at the last linearisation point. For range-bearing sensing the
-        iterations start both from ``x0`` and from the pose that the first measured
-        anchor implies at the prior heading (``xy = l - r (cos(b + phi0), sin(b + phi0))``)
-        and keep the lower cost.
+        the Joseph form at the last linearisation point. The iterations stop when the
+        step falls below ``1e-12 (1 + |x|_inf)``; a step is accepted when the cost does not
+        rise beyond round-off (``1e-10`` relative). For range-bearing sensing, when the
+        iterations from ``x0`` end inconsistent (cost above the ``consistency_prob``
+        chi-square quantile), they are repeated from the pose that the first measured anchor
+        implies at the prior heading (``xy = l - r (cos(b + phi0), sin(b + phi0))``) and the
+        lower cost is kept.
 
         Why iterate. A single linearisation at the prior mean fails when the prior
         position uncertainty is comparable to the range to the anchor (a re-sighting
@@ -381,6 +384,11 @@ class AnchorEKF:
                 x_new = x0 + K @ (res + H @ dev(x))
                 x_new[2] = models.wrap_angle(x_new[2])
                 step_ = dev(x_new) - dev(x)
+                tol = 1e-12 * (1.0 + float(np.abs(x).max()))
+                if float(np.abs(step_).max()) <= tol:
+                    # converged: a step this small changes the cost by round-off only, so
+                    # the decrease test below would halve it for nothing
+                    break
                 accepted = False
                 for _ in range(30):  # halve the step until the cost decreases
                     cand = x + step_
@@ -391,13 +399,13 @@ class AnchorEKF:
                         step_ = 0.5 * step_
                         continue
                     J_c = cost(cand, res_c)
-                    if J_c <= J:
+                    if J_c <= J + 1e-10 * J:  # no increase beyond round-off
                         accepted = True
                         break
                     step_ = 0.5 * step_
                 if not accepted:
                     break
-                small = float(np.abs(step_).max()) <= 1e-12 * (1.0 + float(np.abs(x).max()))
+                small = float(np.abs(step_).max()) <= tol
                 x, res, H, J = cand, res_c, H_c, J_c
                 if small:
                     break
@@ -413,8 +421,11 @@ class AnchorEKF:
             x1 = x0.copy()
             x1[:2] = lm - z[0, 0] * np.array([np.cos(a), np.sin(a)])
             starts.append(x1)
+        q = float(chdtri(m * d, self.config.consistency_prob))
         best = None
         for x_start in starts:
+            if best is not None and best[3] <= q:
+                break  # the prior-mean start ended consistent: the fallback start is not needed
             try:
                 out = gauss_newton(x_start)
             except ValueError:  # a start on top of an anchor
@@ -436,7 +447,6 @@ class AnchorEKF:
         self.P = symmetric_part(IKH @ P0 @ IKH.T + K @ Rb @ K.T)  # Joseph form
         # consistency: the posterior cost is ~ chi-square(m d) when the prior and the
         # sensor model are right (a linear-Gaussian identity)
-        q = float(chdtri(m * d, self.config.consistency_prob))
         self.n_checked += 1
         if J > q:
             self.n_inconsistent += 1
