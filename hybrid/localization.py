@@ -364,7 +364,11 @@ class AnchorEKF:
         for i in range(m):
             Rb[i * d:(i + 1) * d, i * d:(i + 1) * d] = R[i]
         Rinv = np.linalg.inv(Rb)
-        Pinv = np.linalg.pinv(P0, hermitian=True)
+        try:  # positive definite (the usual case): an LU inverse; else the pseudo-inverse
+            np.linalg.cholesky(P0)
+            Pinv = np.linalg.inv(P0)
+        except np.linalg.LinAlgError:
+            Pinv = np.linalg.pinv(P0, hermitian=True)
 
         def dev(x):
             e = x - x0
@@ -411,27 +415,34 @@ class AnchorEKF:
                     break
             return x, res, H, J
 
-        starts = [x0.copy()]
-        ev = np.linalg.eigvalsh(P0)
-        if self.sensor is SensorKind.RANGE_BEARING and self.config.max_iterations > 1 \
-                and ev[0] > 1e-12 * max(ev[-1], 1e-300):
+        def fallback_start() -> NDArray[np.float64] | None:
             # the pose the first measured anchor implies at the prior heading
+            if self.sensor is not SensorKind.RANGE_BEARING or self.config.max_iterations == 1:
+                return None
+            ev = np.linalg.eigvalsh(P0)
+            if not ev[0] > 1e-12 * max(ev[-1], 1e-300):
+                return None
             lm = lm_known[0] if slots[0] < 0 else x0[slots[0]:slots[0] + 2]
             a = z[0, 1] + x0[2]
             x1 = x0.copy()
             x1[:2] = lm - z[0, 0] * np.array([np.cos(a), np.sin(a)])
-            starts.append(x1)
+            return x1
+
         q = float(chdtri(m * d, self.config.consistency_prob))
         best = None
-        for x_start in starts:
-            if best is not None and best[3] <= q:
-                break  # the prior-mean start ended consistent: the fallback start is not needed
-            try:
-                out = gauss_newton(x_start)
-            except ValueError:  # a start on top of an anchor
-                continue
-            if best is None or out[3] < best[3]:
-                best = out
+        try:
+            best = gauss_newton(x0.copy())
+        except ValueError:  # the prior mean on top of an anchor
+            pass
+        if best is None or best[3] > q:  # inconsistent: try the fallback start as well
+            x1 = fallback_start()
+            if x1 is not None:
+                try:
+                    out = gauss_newton(x1)
+                    if best is None or out[3] < best[3]:
+                        best = out
+                except ValueError:  # a start on top of an anchor
+                    pass
         if best is None:
             raise EstimationError("no valid linearisation point (pose on an anchor)",
                                   step=step)
