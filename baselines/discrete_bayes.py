@@ -66,6 +66,7 @@ class DiscreteBayesMapper(Mapper):
 
     def step(self, step: Step) -> None:
         """Consume one step: EKF on the anchors, Bayes update of the observed landmarks."""
+        self.info.check_step(step)  # the front end trusts validated steps
         obs = self.front.process(step)
         if len(obs.new):
             m = self.front.n_components

@@ -60,7 +60,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from hybrid.errors import DataError
-from hybrid.simplex import LstsqInfo, _project, simplex_lstsq
+from hybrid.simplex import LstsqInfo, project_simplex_trusted, simplex_lstsq
 
 __all__ = [
     "ESTIMATORS", "STEP_SIZES", "EstimatorConfig", "UpdateStatus", "ComponentCounters",
@@ -375,10 +375,35 @@ class DiscreteComponentEstimator:
     def _state_mask(self, idx: NDArray[np.intp]) -> NDArray[np.bool_]:
         return np.arange(self.max_states) < self._n_states[idx][:, None]
 
+    def _check_update(self, indices: ArrayLike, models: ArrayLike, symbols: ArrayLike,
+                      step: int | None, gate_margin: ArrayLike | None
+                      ) -> tuple[NDArray[np.intp], NDArray[np.float64], NDArray[np.integer]]:
+        """:meth:`update`'s input checks; returns the indices, models and symbols as arrays."""
+        idx = self._indices(indices, step, unique=True)
+        n, d, s = idx.size, self.max_states, self.max_symbols
+        try:
+            A = np.asarray(models, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise DataError(f"observation models are not numeric: {exc}", step=step) from None
+        if A.shape != (n, s, d):
+            raise DataError(f"observation models must have shape {(n, s, d)} for {n} components, "
+                            f"got {A.shape}", step=step)
+        sym = np.asarray(symbols)
+        if sym.shape != (n,):
+            raise DataError(f"symbols must have shape {(n,)}, got {sym.shape}", step=step)
+        if n and not np.issubdtype(sym.dtype, np.integer):
+            raise DataError(f"symbols must be integers, got dtype {sym.dtype}", step=step)
+        if gate_margin is not None:
+            gm = np.asarray(gate_margin, dtype=float)
+            if gm.shape != (n,) or not np.all(np.isfinite(gm)) or np.any(gm < 0):
+                raise DataError(f"gate_margin must be finite, non-negative, shape {(n,)}",
+                                step=step)
+        return idx, A, sym
+
     # ------------------------------------------------------------------ update
     def update(self, indices: ArrayLike, models: ArrayLike, symbols: ArrayLike, *,
-               step: int | None = None, gate_margin: ArrayLike | None = None
-               ) -> NDArray[np.int8]:
+               step: int | None = None, gate_margin: ArrayLike | None = None,
+               check_input: bool = True) -> NDArray[np.int8]:
         """Apply one step's observations (eqs. 11-12 for E1, eq. 13 / its SA form for E2).
 
         Parameters
@@ -395,6 +420,11 @@ class DiscreteComponentEstimator:
             Extra per-observation margin of the gate (a stated bound on the model's own
             error, :func:`hybrid.obsmodel.near_field_excess`): accept only if every
             valid diagonal entry exceeds ``0.5 + gate_epsilon + gate_margin``.
+        check_input : bool
+            Validate indices, shapes, dtypes and ``gate_margin`` (default). ``False`` is
+            the trusted path of a caller that guarantees them
+            (:class:`hybrid.mapper.HybridMapper`). Degenerate models are detected and
+            skipped either way: that is part of the update, not input validation.
 
         Returns
         -------
@@ -407,20 +437,12 @@ class DiscreteComponentEstimator:
             Inactive or repeated indices, or arrays of the wrong shape or dtype; the
             estimator is left unchanged. Degenerate models do not raise (they are skipped).
         """
-        idx = self._indices(indices, step, unique=True)
+        if check_input:
+            idx, A, sym = self._check_update(indices, models, symbols, step, gate_margin)
+        else:
+            idx = np.asarray(indices, dtype=np.intp)
+            A, sym = np.asarray(models, dtype=float), np.asarray(symbols)
         n, d, s = idx.size, self.max_states, self.max_symbols
-        try:
-            A = np.asarray(models, dtype=float)
-        except (TypeError, ValueError) as exc:
-            raise DataError(f"observation models are not numeric: {exc}", step=step) from None
-        if A.shape != (n, s, d):
-            raise DataError(f"observation models must have shape {(n, s, d)} for {n} components, "
-                            f"got {A.shape}", step=step)
-        sym = np.asarray(symbols)
-        if sym.shape != (n,):
-            raise DataError(f"symbols must have shape {(n,)}, got {sym.shape}", step=step)
-        if n and not np.issubdtype(sym.dtype, np.integer):
-            raise DataError(f"symbols must be integers, got dtype {sym.dtype}", step=step)
         if n == 0:
             return np.zeros(0, dtype=np.int8)
         cfg = self.config
@@ -444,11 +466,7 @@ class DiscreteComponentEstimator:
         if cfg.gate:
             thr = 0.5 + cfg.gate_epsilon
             if gate_margin is not None:
-                gm = np.asarray(gate_margin, dtype=float)
-                if gm.shape != (n,) or not np.all(np.isfinite(gm)) or np.any(gm < 0):
-                    raise DataError(f"gate_margin must be finite, non-negative, shape {(n,)}",
-                                    step=step)
-                thr = thr + gm[:, None]
+                thr = thr + np.asarray(gate_margin, dtype=float)[:, None]
             gate_ok = np.all((diag > thr) | ~smask, axis=1)
         else:
             gate_ok = np.ones(n, dtype=bool)
@@ -495,7 +513,7 @@ class DiscreteComponentEstimator:
                 Pn = P + gg * r
             else:  # "E2_printed", eq. 13 as printed
                 Pn = (1.0 - gg) * P + gg * r
-        self._P[ia] = _project(Pn, ma, ma.sum(axis=1))
+        self._P[ia] = project_simplex_trusted(Pn, ma, ma.sum(axis=1))
         return status
 
     # ------------------------------------------------------------------ queries

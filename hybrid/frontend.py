@@ -9,10 +9,18 @@ done with them is the back end's business: stochastic approximation E1/E2
 (:class:`hybrid.mapper.HybridMapper`) or a discrete Bayes posterior
 (:class:`baselines.discrete_bayes.DiscreteBayesMapper`).
 
-Components are stored with their valid candidate cells first (padding ``-1``
-last), so that component ``k`` has states ``0..D_k-1`` and symbols
-``0..D_k`` where symbol ``D_k`` is "other": the layout
-:class:`hybrid.estimators.DiscreteComponentEstimator` expects.
+Layout. Components are stored with their valid candidate cells first (padding
+``-1`` last), so that component ``k`` has states ``0..D_k-1``. Its models are
+:mod:`hybrid.obsmodel`'s ``(D + 1, D)`` matrices as they come: symbol ``j < D`` is
+candidate position ``j``, symbol ``D`` is "other" for every component, and the rows
+``D_k..D-1`` of a component with ``D_k < D`` valid candidates are zero (symbols that
+never occur). In :class:`hybrid.estimators.DiscreteComponentEstimator`'s terms every
+component has ``D_k`` states and ``D + 1`` symbols, ``D_k..D`` being the extra ones;
+no copy or reordering happens between the two.
+
+Indices. The front end owns the component index space: component ``k`` is the
+``k``-th landmark registered (:attr:`DiscreteFrontEnd.component_ids`), and a back end
+activates its components in the order of :attr:`StepObservations.new`.
 """
 
 from __future__ import annotations
@@ -29,13 +37,14 @@ from hybrid.cells import candidate_blocks, cell_coords
 from hybrid.data import DatasetInfo, Grid, SensorKind, Step
 from hybrid.errors import DataError
 from hybrid.localization import AnchorEKF, LocalizationConfig
+from hybrid.models import inverse_range_bearing
 from hybrid.obsmodel import (
+    ObsModelOptions,
     a1_cell_size,
     near_field_excess,
     observation_models_faithful,
     observation_models_fast,
     observed_symbols,
-    project_measurements,
 )
 
 __all__ = ["DiscretisationConfig", "StepObservations", "DiscreteFrontEnd", "DomainWarning",
@@ -114,23 +123,15 @@ class DiscretisationConfig:
         ``w``: a landmark's candidate set is the ``(2w+1) x (2w+1)`` block of map
         cells around the cell its first observation points to (design 2.3).
     model : {"fast", "faithful"}
-        ``"faithful"``: eq. 8 summed over the pose cells of the belief.
-        ``"fast"`` (default): the pose belief folded into one Gaussian (no sum
-        over cells). Both agree with Monte Carlo to 0.008 per entry in the far field and
-        to :func:`hybrid.obsmodel.model_error_bound` near the vehicle (up to 0.10 inside
-        the block with range noise 0.6 cell); on the paper
-        scenario their final cell distributions differ by at most 0.026 (K = 1)
-        and 0 (K = 3), and fast is 1.8x (K = 3) to 10x (K = 1) cheaper per step
-        (tests/benchmarks/test_bench_hybrid.py).
-    heading_kernels : int or "auto"
-        Gaussian-sum kernels for the heading error in the observation model;
-        ``"auto"`` picks enough for the current range and heading uncertainty.
-    geometry : {"column", "block"}
-        ``"column"``: each candidate column with its own geometry (validated
-        against Monte Carlo to 0.008 per entry up to heading sd 0.2 rad, far field).
-        ``"block"``: one geometry per landmark, Toeplitz structure, ~10x cheaper,
-        accurate only for small heading uncertainty (error up to 0.03 at heading
-        sd 0.01-0.05 rad); meant for very large scaling runs.
+        ``"faithful"``: eq. 8 summed over the pose cells of the belief
+        (:func:`hybrid.obsmodel.observation_models_faithful`). ``"fast"`` (default):
+        the pose belief folded into one Gaussian, no sum over cells
+        (:func:`hybrid.obsmodel.observation_models_fast`). Both are held to the same
+        stated error, :func:`hybrid.obsmodel.model_error_bound`; their cost is
+        measured by ``tests/benchmarks/test_bench_hybrid.py``.
+    obs_model : ObsModelOptions
+        Geometry (``"column"`` / ``"block"``) and heading kernels of the observation
+        model (:class:`hybrid.obsmodel.ObsModelOptions`; nested key ``obs_model``).
     belief_n_sigma : float
         Window of the pose belief, in standard deviations (neglected mass is
         bounded by ``4 Phi(-n_sigma)``).
@@ -169,8 +170,7 @@ class DiscretisationConfig:
     map_refine: int = 1
     candidate_halfwidth: int = 1
     model: str = "fast"
-    heading_kernels: int | str = "auto"
-    geometry: str = "column"
+    obs_model: ObsModelOptions = field(default_factory=ObsModelOptions)
     belief_n_sigma: float = 4.0
     belief_min_mass: float = 1e-9
     localization: LocalizationConfig = field(default_factory=LocalizationConfig)
@@ -207,13 +207,9 @@ class DiscretisationConfig:
                              f"{self.candidate_halfwidth}")
         if self.model not in MODELS:
             raise ValueError(f"model must be one of {MODELS}, got {self.model!r}")
-        if self.heading_kernels != "auto" and (
-                isinstance(self.heading_kernels, str) or int(self.heading_kernels) !=
-                self.heading_kernels or self.heading_kernels < 1):
-            raise ValueError(f"heading_kernels must be a positive integer or 'auto', got "
-                             f"{self.heading_kernels!r}")
-        if self.geometry not in ("column", "block"):
-            raise ValueError(f"geometry must be 'column' or 'block', got {self.geometry!r}")
+        if not isinstance(self.obs_model, ObsModelOptions):
+            raise ValueError(f"obs_model must be an ObsModelOptions, got "
+                             f"{type(self.obs_model).__name__}")
         if not self.belief_n_sigma > 0:
             raise ValueError(f"belief_n_sigma must be positive, got {self.belief_n_sigma}")
         if not 0 <= self.belief_min_mass < 1e-3:
@@ -233,10 +229,10 @@ class StepObservations:
         Components registered at this step (their first sighting defines the
         candidate set and is not among ``components``).
     A : ndarray, shape (n, D + 1, D)
-        ``A^(k)`` in the estimator layout: states ``0..D_k-1``, symbol ``D_k`` is
-        "other"; zero padding beyond.
+        ``A^(k)`` (eq. 8): states ``0..D_k-1`` (valid candidates first), symbol ``D``
+        is "other"; rows ``D_k..D-1`` and columns ``D_k..D-1`` are zero.
     symbols : ndarray of int64, shape (n,)
-        Observed symbols in ``0..D_k``.
+        Observed symbols in ``0..D_k-1`` or ``D`` ("other").
     model_error : ndarray, shape (n,)
         Stated bound on ``A``'s near-field excess error per observation
         (:func:`hybrid.obsmodel.near_field_excess`; zeros when ``near_field_margin``
@@ -315,7 +311,10 @@ class DiscreteFrontEnd:
     def process(self, step: Step) -> StepObservations:
         """Consume one step; return the observations for the back end.
 
-        The front end's state is changed only if the whole step succeeds.
+        The step must have passed :meth:`hybrid.data.DatasetInfo.check_step` for this
+        front end's ``info`` (the mapper's entry point does that); nothing here
+        re-validates it. The front end's state is changed only if the whole step
+        succeeds.
 
         Never raises on valid data: a pose estimate outside the domain, a first
         sighting projecting outside it and a long stretch without anchors are
@@ -325,13 +324,10 @@ class DiscreteFrontEnd:
         Raises
         ------
         DataError
-            Bad input, naming step and landmark (:meth:`DatasetInfo.check_step`, a
-            mapped landmark measured twice in one step).
+            A mapped landmark measured twice in one step (naming step and landmark).
         hybrid.errors.EstimationError
             A singular anchor update (impossible with positive definite noise).
         """
-        info = self.info
-        info.check_step(step)
         t = step.index
         ids = np.asarray(step.landmark_ids, dtype=np.int64)
         pos = np.searchsorted(self._lids, ids)
@@ -369,7 +365,7 @@ class DiscreteFrontEnd:
         new_n = np.zeros(0, dtype=np.int64)
         n_out = 0
         if fresh.any():
-            xy = project_measurements(mu, z[fresh])
+            xy = inverse_range_bearing(mu, z[fresh])  # world_t_landmark, design 2.4
             inside = self.map_grid.contains(xy)
             n_out = int((~inside).sum())
             keep = np.flatnonzero(fresh)[inside]
@@ -391,7 +387,7 @@ class DiscreteFrontEnd:
         sel = sel[~fresh[sel]]
         comps = comp[sel]
         cand = self._cand[comps]
-        zs, Rs, lids = z[sel], R[sel], ids[sel]
+        zs, Rs = z[sel], R[sel]
         if len(ids):
             # design 2.2: the belief's mass outside the domain is reported, never dropped.
             # A pose estimate outside the domain is valid data: the models below do not
@@ -407,15 +403,13 @@ class DiscreteFrontEnd:
                 belief = pose_belief(mu[:2], P[:2, :2], lattice,
                                      n_sigma=self.config.belief_n_sigma,
                                      min_mass=self.config.belief_min_mass, step=t)
-                models = observation_models_faithful(
-                    self.map_grid, mu, P, belief, cand, Rs, geometry=self.config.geometry,
-                    heading_kernels=self.config.heading_kernels, step=t, landmark_ids=lids)
+                models = observation_models_faithful(self.map_grid, mu, P, belief, cand, Rs,
+                                                     self.config.obs_model, check_input=False)
             else:
-                models = observation_models_fast(
-                    self.map_grid, mu, P, cand, Rs, geometry=self.config.geometry,
-                    heading_kernels=self.config.heading_kernels, step=t, landmark_ids=lids)
+                models = observation_models_fast(self.map_grid, mu, P, cand, Rs,
+                                                 self.config.obs_model, check_input=False)
+            A = models.A
             sym = observed_symbols(self.map_grid, mu, zs, cand)
-            A, sym = _to_estimator_layout(models.A, sym, (cand >= 0).sum(axis=1))
             dmin = np.where(models.valid, models.diagonal(), np.inf).min(axis=1)   # (n,)
             if self.config.near_field_margin:
                 err = near_field_excess(self._block_distance(mu, cand),
@@ -481,13 +475,14 @@ class DiscreteFrontEnd:
     def _resolve_auto_grid(self, z: NDArray[np.float64], R: NDArray[np.float64],
                            P: NDArray[np.float64]) -> None:
         """Fix the ``map_cell="auto"`` grid from this step's sensor noise and pose covariance."""
-        rng = self.config.auto_range
-        if rng is None:
-            rng = 0.75 * self.info.max_range if np.isfinite(self.info.max_range) else \
-                float(np.median(z[:, 0]))
+        typical_range = self.config.auto_range
+        if typical_range is None:
+            typical_range = (0.75 * self.info.max_range if np.isfinite(self.info.max_range)
+                             else float(np.median(z[:, 0])))
         zc = np.median(R, axis=0)
         zc = 0.5 * (zc + zc.T)
-        w = a1_cell_size(max(float(rng), 1e-9), zc, P, target=self.config.auto_diagonal)
+        w = a1_cell_size(max(float(typical_range), 1e-9), zc, P,
+                         target=self.config.auto_diagonal)
         self.auto_cell = w
         self.map_grid = grid_with_cell(self.info.domain, w)
         self._grid_pending = False
@@ -565,22 +560,3 @@ class DiscreteFrontEnd:
             arr[:cap] = old
             setattr(self, name, arr)
 
-
-def _to_estimator_layout(A: NDArray[np.float64], sym: NDArray[np.int64],
-                         n_valid: NDArray[np.int64]) -> tuple[NDArray[np.float64],
-                                                              NDArray[np.int64]]:
-    """Move the "other" row from index D to index D_k for components with D_k < D.
-
-    ``A`` has valid states first (columns ``0..D_k-1``); symbols ``D`` become ``D_k``.
-    """
-    n, S, D = A.shape
-    ragged = n_valid < D
-    if not ragged.any():
-        return A, sym
-    out = A.copy()
-    k = np.flatnonzero(ragged)
-    other = A[k, D, :].copy()
-    out[k, D, :] = 0.0
-    out[k, n_valid[k], :] = other
-    sym = np.where(sym == D, n_valid, sym)
-    return out, sym

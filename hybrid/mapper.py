@@ -111,20 +111,29 @@ class HybridMapper(Mapper):
         super().__init__(info, config, rng=rng)
         self.front = DiscreteFrontEnd(info, config.discretisation)
         D = self.front.D
+        # states 0..D_k-1, symbols 0..D with D "other" (hybrid.frontend, "Layout")
         self.estimator = DiscreteComponentEstimator(D, D + 1, config.estimator)
         self._last_step = -1
 
     # ------------------------------------------------------------------ contract
     def step(self, step: Step) -> None:
-        """Consume one step (EKF on the anchors, then E1/E2 on the other landmarks)."""
+        """Consume one step (EKF on the anchors, then E1/E2 on the other landmarks).
+
+        The step is validated once here (:meth:`hybrid.data.DatasetInfo.check_step`);
+        the front end, the observation models and the estimator trust it.
+
+        Raises
+        ------
+        DataError
+            Bad input, naming step and landmark; the mapper is left unchanged.
+        """
+        self.info.check_step(step)
         obs = self.front.process(step)
-        if len(obs.new):
-            n = self.front.n_states[obs.new]
-            idx = self.estimator.add_components(n, n + 1)
-            if not np.array_equal(idx, obs.new):
-                raise AssertionError("front-end and estimator component indices diverged")
+        if len(obs.new):  # the front end's new components, in its index order
+            self.estimator.add_components(self.front.n_states[obs.new],
+                                          np.full(len(obs.new), self.front.D + 1))
         self.estimator.update(obs.components, obs.A, obs.symbols, step=step.index,
-                              gate_margin=obs.model_error)
+                              gate_margin=obs.model_error, check_input=False)
         self._last_step = step.index
 
     def pose(self) -> PoseEstimate:

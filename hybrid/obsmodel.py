@@ -124,10 +124,11 @@ from hybrid.belief import PoseBelief, _bvn_cdf_regular, _npdf, cell_moments
 from hybrid.cells import cell_coords
 from hybrid.data import Grid, check_covariance
 from hybrid.errors import DataError
+from hybrid.models import inverse_range_bearing
 
 __all__ = [
+    "ObsModelOptions",
     "ObservationModels",
-    "project_measurements",
     "observed_symbols",
     "observation_models_fast",
     "observation_models_faithful",
@@ -142,6 +143,63 @@ Geometry = Literal["block", "column"]
 _JITTER = 1e-7          # covariance regulariser: (1e-7 cell)^2 on the diagonal
 _Z_MAX = 8.0            # heading quadrature range, standard units (tail mass 1e-15)
 _CHUNK_NODES = 1 << 18  # lattice nodes evaluated per chunk (bounds memory to ~50 MB)
+GEOMETRIES = ("column", "block")
+
+
+@dataclass(frozen=True)
+class ObsModelOptions:
+    """How :func:`observation_models_fast` / :func:`observation_models_faithful` compute ``A``.
+
+    Attributes
+    ----------
+    geometry : {"column", "block"}
+        ``"column"`` (default): each candidate column uses its own cell centre
+        (``D (E+2)^2`` ``Psi`` evaluations per component and heading kernel; the whole
+        block rotates about the vehicle with the heading error). ``"block"``: one
+        geometry per component (the candidates' centroid) and the Toeplitz lattice,
+        ``(2E+1)^2`` evaluations; accurate only while the heading spread across the
+        block (``sd(eps) * w`` cells) and the range variation across it are small
+        (see the module docstring for the stated errors).
+    heading_kernels : int or "auto"
+        Number of Gaussian kernels the heading error is split into (one error Gaussian
+        each, :func:`_n_kernels`); ``"auto"`` picks enough for the range and heading
+        uncertainty. Counts 2-6 give the same model as 1 (the kernel grid needs at
+        least 7 points, :func:`_kernel_grid`).
+    max_spread, max_bend : float
+        ``"auto"`` keeps each kernel's tangential spread below ``max_spread`` map cells
+        and its arc's bend (``2 spread^2 / range``) below ``max_bend`` cells.
+    max_kernels : int
+        Cap for ``"auto"``.
+    quad_nodes : int
+        Gauss-Hermite nodes per kernel for the heading moments, ``>= 2``.
+    """
+
+    geometry: Geometry = "column"
+    heading_kernels: int | Literal["auto"] = "auto"
+    max_spread: float = 1.0
+    max_bend: float = 0.05
+    max_kernels: int = 31
+    quad_nodes: int = 16
+
+    def __post_init__(self) -> None:
+        if self.geometry not in GEOMETRIES:
+            raise ValueError(f"geometry must be one of {GEOMETRIES}, got {self.geometry!r}")
+        if self.heading_kernels != "auto" and not _is_int_at_least(self.heading_kernels, 1):
+            raise ValueError(f"heading_kernels must be a positive integer or 'auto', got "
+                             f"{self.heading_kernels!r}")
+        for name in ("max_spread", "max_bend"):
+            v = getattr(self, name)
+            if isinstance(v, bool | str) or not (np.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be finite and > 0, got {v!r}")
+        if not _is_int_at_least(self.max_kernels, 1):
+            raise ValueError(f"max_kernels must be a positive integer, got {self.max_kernels!r}")
+        if not _is_int_at_least(self.quad_nodes, 2):
+            raise ValueError(f"quad_nodes must be an integer >= 2, got {self.quad_nodes!r}")
+
+
+def _is_int_at_least(v: object, lo: int) -> bool:
+    return (not isinstance(v, bool | str) and isinstance(v, int | float | np.integer | np.floating)
+            and int(v) == v and v >= lo)
 
 
 @dataclass(frozen=True, eq=False)
@@ -172,36 +230,20 @@ class ObservationModels:
 
 
 # ----------------------------------------------------------------------------- symbols
-def project_measurements(pose_mean: ArrayLike, z: ArrayLike) -> Array:
-    """Project range-bearing measurements from the pose estimate (design 2.4).
-
-    Parameters
-    ----------
-    pose_mean : array_like, shape (3,)
-        ``(x, y, phi)``.
-    z : array_like, shape (n, 2)
-        ``(range, bearing)``, bearing in the body frame.
-
-    Returns
-    -------
-    ndarray, shape (n, 2)
-        ``mu_xy + range * (cos(bearing + mu_phi), sin(bearing + mu_phi))``.
-    """
-    mu = np.asarray(pose_mean, dtype=float)
-    z = np.asarray(z, dtype=float)
-    a = z[:, 1] + mu[2]
-    return np.stack([mu[0] + z[:, 0] * np.cos(a), mu[1] + z[:, 0] * np.sin(a)], axis=-1)
-
-
-def observed_symbols(map_grid: Grid, pose_mean: ArrayLike, z: ArrayLike,
+def observed_symbols(map_grid: Grid, world_T_body: ArrayLike, z: ArrayLike,
                      candidates: ArrayLike) -> NDArray[np.int64]:
     """Observed symbol of each component: candidate position of the projected cell, or D.
+
+    The measurement is projected from the pose estimate with
+    :func:`hybrid.models.inverse_range_bearing` (design 2.4).
 
     Parameters
     ----------
     map_grid : Grid
-    pose_mean : array_like, shape (3,)
+    world_T_body : array_like, shape (3,)
+        The pose estimate ``mu = (x, y, phi)``.
     z : array_like, shape (n, 2)
+        ``(range, bearing)``, bearing in the body frame.
     candidates : array_like of int64, shape (n, D)
         Flat map cells, ``-1`` padding.
 
@@ -211,7 +253,7 @@ def observed_symbols(map_grid: Grid, pose_mean: ArrayLike, z: ArrayLike,
         In ``0..D``; ``D`` is "other" (off the candidate set or off the grid).
     """
     cand = np.asarray(candidates, dtype=np.int64)
-    cell = map_grid.cell_index(project_measurements(pose_mean, z))
+    cell = map_grid.cell_index(inverse_range_bearing(world_T_body, z))
     hit = (cand == cell[:, None]) & (cand >= 0)
     return np.where(hit.any(axis=1), np.argmax(hit, axis=1), cand.shape[1]).astype(np.int64)
 
@@ -599,14 +641,21 @@ def _kernel_ratio(reach: Array, var_eps: Array, max_spread: float, max_bend: flo
     return float(np.max(np.sqrt(var_eps) * reach / allowed, initial=0.0))
 
 
-def _common(map_grid, pose_mean, pose_cov, candidates, z_cov, geometry, heading_kernels,
-            quad_nodes, step, landmark_ids):
-    mu, P, cand, zc = _check_inputs(map_grid, pose_mean, pose_cov, candidates, z_cov, step,
-                                    landmark_ids)
-    _check_options(geometry, heading_kernels, quad_nodes)
+def _common(map_grid: Grid, pose_mean: ArrayLike, pose_cov: ArrayLike, candidates: ArrayLike,
+            z_cov: ArrayLike, options: ObsModelOptions | None, check_input: bool,
+            step: int | None, landmark_ids: ArrayLike | None):
+    if options is None:
+        options = ObsModelOptions()
+    if check_input:
+        if not isinstance(options, ObsModelOptions):
+            raise TypeError(f"options must be an ObsModelOptions, got {type(options).__name__}")
+        mu, P, cand, zc = _check_inputs(map_grid, pose_mean, pose_cov, candidates, z_cov, step,
+                                        landmark_ids)
+    else:
+        mu, P, cand, zc = pose_mean, pose_cov, candidates, z_cov
     lay = _layout(map_grid, cand)
     wx, wy = map_grid.cell_size
-    return mu, P, cand, zc, lay, wx, wy
+    return options, mu, P, cand, zc, lay, wx, wy
 
 
 def _reach_cells(lay: _Layout, mu: Array, wx: float, wy: float) -> Array:
@@ -616,12 +665,9 @@ def _reach_cells(lay: _Layout, mu: Array, wx: float, wy: float) -> Array:
 
 
 def observation_models_fast(map_grid: Grid, pose_mean: ArrayLike, pose_cov: ArrayLike,
-                            candidates: ArrayLike, z_cov: ArrayLike, *,
-                            geometry: Geometry = "column",
-                            heading_kernels: int | Literal["auto"] = "auto",
-                            max_spread: float = 1.0, max_bend: float = 0.05,
-                            max_kernels: int = 31,
-                            quad_nodes: int = 16, step: int | None = None,
+                            candidates: ArrayLike, z_cov: ArrayLike,
+                            options: ObsModelOptions | None = None, *, check_input: bool = True,
+                            step: int | None = None,
                             landmark_ids: ArrayLike | None = None) -> ObservationModels:
     """``A^(k)`` with the pose belief folded into one Gaussian (fast version).
 
@@ -638,25 +684,13 @@ def observation_models_fast(map_grid: Grid, pose_mean: ArrayLike, pose_cov: Arra
         Candidate cells per component, ``-1`` padding.
     z_cov : array_like, shape (n, 2, 2)
         Range-bearing noise covariance per component (positive definite).
-    geometry : {"column", "block"}
-        ``"column"``: each column uses its own cell centre (``D (E+2)^2``
-        ``Psi`` evaluations per component and heading kernel). ``"block"``: one geometry
-        per component (the candidates' centroid) and the Toeplitz lattice,
-        ``(2E+1)^2`` evaluations; accurate only while the heading spread
-        across the block (``sd(eps) * w`` cells) and the range variation
-        across it are small.
-    heading_kernels : int or "auto"
-        Number of Gaussian kernels the heading error is split into (one error
-        Gaussian each; :func:`_n_kernels`). Counts 2-6 give the same model as 1
-        (the kernel grid needs at least 7 points, :func:`_kernel_grid`).
-    max_spread, max_bend : float
-        ``"auto"`` keeps each kernel's tangential spread below ``max_spread``
-        cells and its arc's bend (``2 spread^2 / range``) below ``max_bend``
-        cells.
-    max_kernels : int
-        Cap for ``"auto"``.
-    quad_nodes : int
-        Gauss-Hermite nodes per kernel for the heading moments.
+    options : ObsModelOptions, optional
+        Geometry and heading-kernel settings (default ``ObsModelOptions()``).
+    check_input : bool
+        Validate the inputs (default). ``False`` is the trusted path of a caller that
+        has validated them already (:class:`hybrid.frontend.DiscreteFrontEnd`): float
+        arrays of the shapes above, ``pose_cov`` symmetric PSD, ``candidates`` in
+        ``-1..n_cells-1``, ``z_cov`` symmetric positive definite.
     step : int, optional
         Step index for error messages.
     landmark_ids : array_like, shape (n,), optional
@@ -667,18 +701,19 @@ def observation_models_fast(map_grid: Grid, pose_mean: ArrayLike, pose_cov: Arra
     ObservationModels
         ``A`` of shape (n, D + 1, D); see the module docstring for padding.
     """
-    mu, P, cand, zc, lay, wx, wy = _common(map_grid, pose_mean, pose_cov, candidates, z_cov,
-                                           geometry, heading_kernels, quad_nodes, step,
-                                           landmark_ids)
+    opt, mu, P, cand, zc, lay, wx, wy = _common(map_grid, pose_mean, pose_cov, candidates,
+                                                z_cov, options, check_input, step,
+                                                landmark_ids)
+    geometry, quad_nodes = opt.geometry, opt.quad_nodes
     n, D = cand.shape
     if n == 0:
         return ObservationModels(np.zeros((0, D + 1, D)), lay.valid)
     box = np.array([wx * wx, wy * wy]) / 12.0
     jit2 = (_JITTER * min(wx, wy)) ** 2
     V, c_dphi, v_phi = P[:2, :2], P[:2, 2], P[2, 2]
-    G = _n_kernels(heading_kernels, _kernel_ratio(_reach_cells(lay, mu, wx, wy),
-                                                  zc[:, 1, 1] + v_phi, max_spread, max_bend),
-                   max_kernels)
+    G = _n_kernels(opt.heading_kernels,
+                   _kernel_ratio(_reach_cells(lay, mu, wx, wy), zc[:, 1, 1] + v_phi,
+                                 opt.max_spread, opt.max_bend), opt.max_kernels)
     kern = _kernel_nodes(G, quad_nodes)
     if geometry == "block":
         v = lay.centroid - mu[:2]                                  # (n, 2)
@@ -705,19 +740,16 @@ def observation_models_fast(map_grid: Grid, pose_mean: ArrayLike, pose_cov: Arra
 
 def observation_models_faithful(map_grid: Grid, pose_mean: ArrayLike, pose_cov: ArrayLike,
                                 belief: PoseBelief, candidates: ArrayLike, z_cov: ArrayLike,
-                                *, geometry: Geometry = "column",
-                                heading_kernels: int | Literal["auto"] = "auto",
-                                max_spread: float = 1.0, max_bend: float = 0.05,
-                                max_kernels: int = 31,
-                                quad_nodes: int = 16, step: int | None = None,
+                                options: ObsModelOptions | None = None, *,
+                                check_input: bool = True, step: int | None = None,
                                 landmark_ids: ArrayLike | None = None) -> ObservationModels:
     """``A^(k) = sum_s b_t(s) p(i | j, s)`` over the pruned pose cells (eq. 8, faithful).
 
     Parameters
     ----------
-    map_grid, pose_mean, pose_cov, candidates, z_cov, geometry, heading_kernels,
-    max_spread, max_bend, max_kernels, quad_nodes, step, landmark_ids
-        As in :func:`observation_models_fast`.
+    map_grid, pose_mean, pose_cov, candidates, z_cov, options, check_input, step, landmark_ids
+        As in :func:`observation_models_fast` (with ``check_input``, also that the
+        belief has retained mass).
     belief : PoseBelief
         The pose belief of ``N(pose_mean[:2], pose_cov[:2, :2])`` on its pose
         grid (:func:`hybrid.belief.pose_belief`); its masses, renormalised
@@ -728,11 +760,12 @@ def observation_models_faithful(map_grid: Grid, pose_mean: ArrayLike, pose_cov: 
     -------
     ObservationModels
     """
-    mu, P, cand, zc, lay, wx, wy = _common(map_grid, pose_mean, pose_cov, candidates, z_cov,
-                                           geometry, heading_kernels, quad_nodes, step,
-                                           landmark_ids)
-    if belief.mass.size == 0 or not belief.total > 0:
+    opt, mu, P, cand, zc, lay, wx, wy = _common(map_grid, pose_mean, pose_cov, candidates,
+                                                z_cov, options, check_input, step,
+                                                landmark_ids)
+    if check_input and (belief.mass.size == 0 or not belief.total > 0):
         raise DataError("pose belief has no retained mass", step=step)
+    geometry, quad_nodes = opt.geometry, opt.quad_nodes
     n, D = cand.shape
     if n == 0:
         return ObservationModels(np.zeros((0, D + 1, D)), lay.valid)
@@ -752,8 +785,9 @@ def observation_models_faithful(map_grid: Grid, pose_mean: ArrayLike, pose_cov: 
     v_phi = v_cond + np.einsum("i,sij,j->s", K, Vs, K)                # (S,)
     S = b.size
     var_eps = zc[:, 1, 1] + float(np.max(v_phi + m_phi ** 2))
-    G = _n_kernels(heading_kernels, _kernel_ratio(_reach_cells(lay, mu, wx, wy), var_eps,
-                                                  max_spread, max_bend), max_kernels)
+    G = _n_kernels(opt.heading_kernels, _kernel_ratio(_reach_cells(lay, mu, wx, wy), var_eps,
+                                                      opt.max_spread, opt.max_bend),
+                   opt.max_kernels)
     kern = _kernel_nodes(G, quad_nodes)
     if geometry == "block":
         v = lay.centroid - mu[:2]                                     # (n, 2)
@@ -780,18 +814,6 @@ def observation_models_faithful(map_grid: Grid, pose_mean: ArrayLike, pose_cov: 
                            lay.ex, lay.ey, wx, wy, jit2)             # (c, S, D, G, ey, ex)
         Pc[sl] = np.einsum("s,csdg,csdgyx->cdyx", b, kw, pr)
     return _finish(_gather_column(Pc, lay), lay)
-
-
-def _check_options(geometry: str, heading_kernels, quad_nodes: int) -> None:
-    if geometry not in ("block", "column"):
-        raise ValueError(f"geometry must be 'block' or 'column', got {geometry!r}")
-    if heading_kernels != "auto" and (isinstance(heading_kernels, str)
-                                    or int(heading_kernels) != heading_kernels
-                                    or heading_kernels < 1):
-        raise ValueError(f"heading_kernels must be a positive integer or 'auto', "
-                         f"got {heading_kernels!r}")
-    if int(quad_nodes) != quad_nodes or quad_nodes < 2:
-        raise ValueError(f"quad_nodes must be an integer >= 2, got {quad_nodes}")
 
 
 # ----------------------------------------------------------------------------- A1 and cell size

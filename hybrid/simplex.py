@@ -23,7 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["LstsqInfo", "project_simplex", "simplex_lstsq", "frank_wolfe_gap"]
+__all__ = ["LstsqInfo", "project_simplex", "project_simplex_trusted", "simplex_lstsq",
+           "frank_wolfe_gap"]
 
 
 def _check_mask(mask: ArrayLike | None, shape: tuple[int, ...]) -> NDArray[np.bool_]:
@@ -39,9 +40,24 @@ def _check_mask(mask: ArrayLike | None, shape: tuple[int, ...]) -> NDArray[np.bo
     return m
 
 
-def _project(v: NDArray[np.float64], mask: NDArray[np.bool_],
-             counts: NDArray[np.intp]) -> NDArray[np.float64]:
-    """Projection without input checks; ``counts = mask.sum(-1) >= 1``, ``v`` finite on mask."""
+def project_simplex_trusted(v: NDArray[np.float64], mask: NDArray[np.bool_],
+                            counts: NDArray[np.intp]) -> NDArray[np.float64]:
+    """:func:`project_simplex` without input checks, for callers that guarantee them.
+
+    Parameters
+    ----------
+    v : ndarray, shape (..., d)
+        Finite on ``mask``.
+    mask : ndarray of bool, shape (..., d)
+        Entries that belong to each row's simplex.
+    counts : ndarray of intp, shape (...)
+        ``mask.sum(-1)``, each ``>= 1``.
+
+    Returns
+    -------
+    ndarray, shape (..., d)
+        The Euclidean projection of each row onto ``{p >= 0, sum p = 1, p = 0 off mask}``.
+    """
     d = v.shape[-1]
     key = np.where(mask, v, -np.inf)
     u = np.sort(key, axis=-1)[..., ::-1]  # descending; masked entries (-inf) last
@@ -84,7 +100,7 @@ def project_simplex(v: ArrayLike, mask: ArrayLike | None = None) -> NDArray[np.f
         raise ValueError("every row needs at least one valid (masked-in) entry")
     if not np.all(np.isfinite(v) | ~m):
         raise ValueError("v must be finite on the valid entries")
-    return _project(v, m, counts)
+    return project_simplex_trusted(v, m, counts)
 
 
 def frank_wolfe_gap(grad: NDArray[np.float64], p: NDArray[np.float64],
@@ -328,7 +344,7 @@ def simplex_lstsq(A: ArrayLike, b: ArrayLike, mask: ArrayLike | None = None, *,
         Qa, ca, La, ma, ka = Q[active], c[active], L[active][:, None], mask[active], counts[active]
         pa, ya, ta = p[active], y[active], t[active]
         for _ in range(chunk):
-            pn = _project(ya - (_matvec(Qa, ya) - ca) / La, ma, ka)
+            pn = project_simplex_trusted(ya - (_matvec(Qa, ya) - ca) / La, ma, ka)
             restart = np.sum((ya - pn) * (pn - pa), axis=-1) > 0.0
             tn = 0.5 * (1.0 + np.sqrt(1.0 + 4.0 * ta * ta))
             beta = np.where(restart, 0.0, (ta - 1.0) / tn)
@@ -355,7 +371,8 @@ def simplex_lstsq(A: ArrayLike, b: ArrayLike, mask: ArrayLike | None = None, *,
         active = active[ga > tol]
 
     grad = _matvec(Q, p) - c
-    kkt = L * np.linalg.norm(p - _project(p - grad / L[:, None], mask, counts), axis=-1)
+    kkt = L * np.linalg.norm(p - project_simplex_trusted(p - grad / L[:, None], mask, counts),
+                             axis=-1)
     r = _matvec(A, p) - b
     obj = 0.5 * np.sum(r * r, axis=-1)
     info = LstsqInfo(iterations=iters, gap=gap, kkt_residual=kkt, objective=obj,

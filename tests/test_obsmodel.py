@@ -19,12 +19,12 @@ from hybrid.belief import gaussian_rect_prob, pose_belief
 from hybrid.cells import candidate_blocks
 from hybrid.data import Grid
 from hybrid.errors import DataError
-from hybrid.models import range_bearing
+from hybrid.models import inverse_range_bearing, range_bearing
 from hybrid.obsmodel import (
+    ObsModelOptions,
     observation_models_faithful,
     observation_models_fast,
     observed_symbols,
-    project_measurements,
 )
 
 POSE_GRID = Grid(0.0, 0.0, 10.0, 10.0, 20, 20)       # the paper's grid, 0.5 cells
@@ -46,7 +46,7 @@ def mc_observation_model(map_grid, mu, P, cand_row, R, n_per_col, rng):
                   map_grid.y_min + (iy[:, None] + rng.random(shape)) * wy], -1)
     x = mu + rng.standard_normal(shape + (3,)) @ Lp.T
     z = range_bearing(x, l) + rng.standard_normal(shape + (2,)) @ Lr.T
-    p = project_measurements(mu, z.reshape(-1, 2)).reshape(shape + (2,))
+    p = inverse_range_bearing(mu, z.reshape(-1, 2)).reshape(shape + (2,))
     cell = map_grid.cell_index(p)
     lut = np.full(map_grid.n_cells + 1, D)
     lut[cand_row[valid]] = valid
@@ -75,9 +75,11 @@ def make_case(r_cells, sig_phi, pos_std=0.05, pos_corr=0.0, phi_corr=0.3, refine
 
 def model(version, geometry, mg, mu, P, cand, R, **kw):
     if version == "fast":
-        return observation_models_fast(mg, mu, P, cand, R, geometry=geometry, **kw)
+        return observation_models_fast(mg, mu, P, cand, R,
+                                       ObsModelOptions(geometry=geometry, **kw))
     b = pose_belief(mu[:2], P[:2, :2], POSE_GRID, min_mass=1e-7)
-    return observation_models_faithful(mg, mu, P, b, cand, R, geometry=geometry, **kw)
+    return observation_models_faithful(mg, mu, P, b, cand, R,
+                                       ObsModelOptions(geometry=geometry, **kw))
 
 
 def excess_error(A_model, A_mc, n):
@@ -168,7 +170,7 @@ def test_columns_sum_to_one_and_padding_is_inert(version, geometry):
 
 def test_block_geometry_is_toeplitz():
     mg, mu, P, cand, R = make_case(r_cells=6, sig_phi=0.03)
-    A = observation_models_fast(mg, mu, P, cand, R, geometry="block").A[0]
+    A = observation_models_fast(mg, mu, P, cand, R, ObsModelOptions(geometry="block")).A[0]
     ix, iy = np.divmod(cand[0], mg.nx)[1], np.divmod(cand[0], mg.nx)[0]
     off = {}
     for i in range(25):
@@ -183,7 +185,7 @@ def test_noise_free_model_is_identity():
     P = np.zeros((3, 3))
     R = np.diag([1e-20, 1e-20])[None]
     for geometry in ("block", "column"):
-        A = observation_models_fast(mg, mu, P, cand, R, geometry=geometry).A[0]
+        A = observation_models_fast(mg, mu, P, cand, R, ObsModelOptions(geometry=geometry)).A[0]
         np.testing.assert_allclose(A[:25], np.eye(25), atol=1e-5)
 
 
@@ -198,7 +200,7 @@ def test_box_convolution_matches_numerical_integration():
     P[:2, :2] = Pxy
     R = np.diag([1e-16, 1e-16])[None]
     cand, _ = candidate_blocks(mg, np.array([[6.1, 5.2]]), 1)
-    A = observation_models_fast(mg, mu, P, cand, R, geometry="column").A[0]
+    A = observation_models_fast(mg, mu, P, cand, R, ObsModelOptions(geometry="column")).A[0]
     c = mg.centres(cand[0])
     for i, j in [(4, 4), (5, 4), (1, 3), (8, 0)]:
         lo_i, hi_i = c[i] - 0.25, c[i] + 0.25
@@ -222,9 +224,9 @@ def test_heading_kernels_converge():
     # More kernels than "auto" chooses changes little; a single Gaussian is worse.
     mg, mu, P, cand, R = make_case(r_cells=16, sig_phi=0.2)
     A_auto = observation_models_fast(mg, mu, P, cand, R).A
-    A_many = observation_models_fast(mg, mu, P, cand, R, heading_kernels=61,
-                                     max_kernels=61).A
-    A_one = observation_models_fast(mg, mu, P, cand, R, heading_kernels=1).A
+    A_many = observation_models_fast(mg, mu, P, cand, R,
+                                     ObsModelOptions(heading_kernels=61, max_kernels=61)).A
+    A_one = observation_models_fast(mg, mu, P, cand, R, ObsModelOptions(heading_kernels=1)).A
     assert np.max(np.abs(A_auto - A_many)) < 0.004
     assert np.max(np.abs(A_one - A_many)) > 0.03
 
@@ -252,7 +254,7 @@ def test_observed_symbols():
     targets = np.array([[4.1, 4.2], [3.7, 4.6], [7.0, 7.0], [-0.3, 0.2]])
     d = targets - mu[:2]
     z = np.stack([np.hypot(d[:, 0], d[:, 1]), np.arctan2(d[:, 1], d[:, 0]) - mu[2]], -1)
-    np.testing.assert_allclose(project_measurements(mu, z), targets, atol=1e-12)
+    np.testing.assert_allclose(inverse_range_bearing(mu, z), targets, atol=1e-12)
     sym = observed_symbols(mg, mu, z, cand)
     assert sym.tolist() == [4, 6, 9, 9]     # centre; dx=-1, dy=+1; other; off-grid -> other
 
@@ -274,7 +276,7 @@ def test_bad_input_raises_naming_step_and_landmark():
     with pytest.raises(DataError, match="landmark 7: candidate cell index"):
         observation_models_fast(mg, mu, P, bad, R, step=1, landmark_ids=[7])
     with pytest.raises(ValueError):
-        observation_models_fast(mg, mu, P, cand, R, geometry="diagonal")
+        observation_models_fast(mg, mu, P, cand, R, ObsModelOptions(geometry="diagonal"))
 
 
 # ----------------------------------------------------------------------------- properties
@@ -298,11 +300,11 @@ def test_property_models_are_column_stochastic(x, y, phi, lx, ly, pos, corr, sph
     cand, mask = candidate_blocks(POSE_GRID, np.array([[lx, ly]]), w)
     if faithful:
         b = pose_belief(mu[:2], P[:2, :2], POSE_GRID, min_mass=1e-6)
-        om = observation_models_faithful(POSE_GRID, mu, P, b, cand, R, geometry=geometry,
-                                         max_kernels=9)
+        om = observation_models_faithful(POSE_GRID, mu, P, b, cand, R,
+                                         ObsModelOptions(geometry=geometry, max_kernels=9))
     else:
-        om = observation_models_fast(POSE_GRID, mu, P, cand, R, geometry=geometry,
-                                     max_kernels=9)
+        om = observation_models_fast(POSE_GRID, mu, P, cand, R,
+                                     ObsModelOptions(geometry=geometry, max_kernels=9))
     A = om.A[0]
     assert np.all(np.isfinite(A)) and np.all(A >= 0) and np.all(A <= 1)
     np.testing.assert_allclose(A.sum(axis=0)[mask[0]], 1.0, rtol=0, atol=1e-12)

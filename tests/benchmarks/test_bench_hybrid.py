@@ -17,6 +17,7 @@ import pytest
 from compare.simulate import PaperScenarioConfig, ScalingConfig, paper_scenario, scaling_scenario
 from hybrid.frontend import DiscretisationConfig
 from hybrid.mapper import HybridConfig, HybridMapper
+from hybrid.obsmodel import ObsModelOptions
 
 pytestmark = pytest.mark.benchmark
 
@@ -42,7 +43,8 @@ def test_bench_step_n_seen(benchmark, n_seen, variant):
     if model == "faithful" and n_seen > 1000:
         pytest.skip("faithful model benchmarked up to 1,000 per step (cost x pose cells)")
     ds = _dense_dataset(n_seen)
-    cfg = HybridConfig(discretisation=DiscretisationConfig(model=model, geometry=geometry))
+    cfg = HybridConfig(discretisation=DiscretisationConfig(
+        model=model, obs_model=ObsModelOptions(geometry=geometry)))
 
     def setup():
         with warnings.catch_warnings():

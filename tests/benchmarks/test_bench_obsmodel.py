@@ -13,7 +13,7 @@ import pytest
 from hybrid.belief import pose_belief
 from hybrid.cells import candidate_blocks
 from hybrid.data import Grid
-from hybrid.obsmodel import observation_models_faithful, observation_models_fast
+from hybrid.obsmodel import ObsModelOptions, observation_models_faithful, observation_models_fast
 
 GRID = Grid(0.0, 0.0, 10.0, 10.0, 20, 20)
 MU = np.array([5.0, 5.0, 0.3])
@@ -37,8 +37,9 @@ def _record(benchmark, n):
                                         ("column", 100), ("column", 1000)])
 def test_bench_fast(benchmark, geometry, n):
     cand, Rn = _problem(n)
-    om = benchmark.pedantic(observation_models_fast, args=(GRID, MU, P, cand, Rn),
-                            kwargs=dict(geometry=geometry), rounds=3, iterations=1)
+    om = benchmark.pedantic(observation_models_fast,
+                            args=(GRID, MU, P, cand, Rn, ObsModelOptions(geometry=geometry)),
+                            rounds=3, iterations=1)
     assert om.A.shape == (n, 26, 25)
     _record(benchmark, n)
 
@@ -49,8 +50,9 @@ def test_bench_fast(benchmark, geometry, n):
 def test_bench_faithful(benchmark, geometry, n):
     cand, Rn = _problem(n)
     b = pose_belief(MU[:2], P[:2, :2], GRID, min_mass=1e-4)
-    om = benchmark.pedantic(observation_models_faithful, args=(GRID, MU, P, b, cand, Rn),
-                            kwargs=dict(geometry=geometry), rounds=3, iterations=1)
+    om = benchmark.pedantic(observation_models_faithful,
+                            args=(GRID, MU, P, b, cand, Rn, ObsModelOptions(geometry=geometry)),
+                            rounds=3, iterations=1)
     assert om.A.shape == (n, 26, 25)
     benchmark.extra_info["pose_cells"] = int(b.cells.size)
     _record(benchmark, n)
