@@ -76,7 +76,7 @@ from numpy.typing import NDArray
 from hybrid.contract import LandmarkEstimates, Mapper, PoseEstimate
 from hybrid.data import Dataset, DatasetInfo, SensorKind, Step
 from hybrid.errors import DataError, EstimationError
-from hybrid.models import compose_jacobians, inverse_range_bearing, wrap_angle
+from hybrid.models import compose_with_covariance, inverse_range_bearing, wrap_angle
 
 __all__ = [
     "ConvergenceWarning",
@@ -899,17 +899,16 @@ class BatchMapper(Mapper):
         else:
             u = np.asarray(step.odometry, dtype=float)
             last = self._dr[-1]
-            new, Jx, Ju = compose_jacobians(last, u)
+            new, cov = compose_with_covariance(last, self._dr_cov, u, step.odometry_cov)
             predicted = gtsam.Pose2(new[0], new[1], new[2])
             dr = self._dr
             b = self._builder.build(step, predicted, lambda idx: np.array([dr[k] for k in idx]))
-            cov = Jx @ self._dr_cov @ Jx.T + Ju @ np.asarray(step.odometry_cov) @ Ju.T
             self._graph.push_back(b.graph)
             self._initial.insert(b.values)
             self._builder.commit(b)
             self._lm_init.update(b.new_values)
             self._dr.append(new)
-            self._dr_cov = 0.5 * (cov + cov.T)
+            self._dr_cov = cov
         if self._result is not None:  # warm start: keep the optimum for the old variables
             self._warm = self._result
             self._result = None

@@ -29,7 +29,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from hybrid.data import Dataset, Grid, SensorKind
 from hybrid.errors import DataError, FileFormatError
-from hybrid.models import wrap_angle
+from hybrid.models import compose_chain, wrap_angle
 
 __all__ = [
     "VICTORIA_FILE",
@@ -43,7 +43,6 @@ __all__ = [
     "plaza",
     "load_named",
     "describe",
-    "dead_reckoning",
     "bounding_grid",
 ]
 
@@ -70,36 +69,6 @@ def example_data_file(name: str) -> Path:
 
 
 # ============================================================================ helpers
-def dead_reckoning(initial_pose: ArrayLike, odometry: ArrayLike) -> NDArray[np.float64]:
-    """Compose body-frame increments from an initial pose (vectorised, no loop).
-
-    ``pose_{t+1} = pose_t (+) u_t`` as in :func:`hybrid.models.compose`: the heading is the
-    cumulative sum of ``dphi`` and each position step is ``(dx, dy)`` rotated by the heading
-    of the pose it starts from.
-
-    Parameters
-    ----------
-    initial_pose : array_like, shape (3,)
-    odometry : array_like, shape (T, 3)
-
-    Returns
-    -------
-    ndarray, shape (T + 1, 3)
-        Poses, headings wrapped to ``(-pi, pi]``.
-    """
-    p0 = np.asarray(initial_pose, dtype=float)
-    u = np.asarray(odometry, dtype=float).reshape(-1, 3)
-    th = p0[2] + np.concatenate([[0.0], np.cumsum(u[:, 2])])
-    c, s = np.cos(th[:-1]), np.sin(th[:-1])
-    step_x = c * u[:, 0] - s * u[:, 1]
-    step_y = s * u[:, 0] + c * u[:, 1]
-    out = np.empty((u.shape[0] + 1, 3))
-    out[:, 0] = p0[0] + np.concatenate([[0.0], np.cumsum(step_x)])
-    out[:, 1] = p0[1] + np.concatenate([[0.0], np.cumsum(step_y)])
-    out[:, 2] = wrap_angle(th)
-    return out
-
-
 def bounding_grid(points: ArrayLike, *, cell_size: float, padding: float) -> Grid:
     """Grid of square cells covering the bounding box of ``points`` plus ``padding``.
 
@@ -680,7 +649,7 @@ def victoria_park(path: str | Path | None = None, *, n_anchors: int | None = Non
     landmark_ids, counts = np.unique(meas_ids, return_counts=True)
 
     initial_pose = np.zeros(3)
-    dr = dead_reckoning(initial_pose, odometry)
+    dr = compose_chain(initial_pose, odometry)
     obs_pose = dr[step_of[order] + 1]
     proj = obs_pose[:, :2] + meas_z[:, :1] * np.stack(
         [np.cos(obs_pose[:, 2] + meas_z[:, 1]), np.sin(obs_pose[:, 2] + meas_z[:, 1])], axis=1)
@@ -834,7 +803,7 @@ def _drift_rates(times: NDArray[np.float64], true_poses: NDArray[np.float64],
     for a, b in zip(edges[:-1], edges[1:], strict=True):
         if b - a < 2:
             continue
-        end = dead_reckoning(true_poses[a], odometry[a:b])[-1]
+        end = compose_chain(true_poses[a], odometry[a:b])[-1]
         e_xy.append(np.sum((end[:2] - true_poses[b, :2]) ** 2))
         e_th.append(float(wrap_angle(end[2] - true_poses[b, 2])) ** 2)
         dd.append(dist[a:b].sum())

@@ -104,7 +104,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from hybrid.data import Dataset, Grid, SensorKind
-from hybrid.models import range_bearing, range_only, wrap_angle
+from hybrid.models import compose_chain, range_bearing, range_only, wrap_angle
 
 __all__ = [
     "measure",
@@ -253,28 +253,6 @@ def arc_increment_jacobian(speed: float, radius: float, dt: float) -> NDArray[np
     """
     a = speed * dt / radius
     return dt * np.array([math.cos(a), math.sin(a), 1.0 / radius])
-
-
-def _compose_chain(start: NDArray[np.float64], inc: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Poses ``x_0 = start, x_{t+1} = x_t (+) inc_t`` (vectorised), shape (T + 1, 3).
-
-    Uses ``phi_t = phi_0 + sum_{s<t} dphi_s`` and
-    ``p_{t+1} = p_t + R(phi_t) (dx_t, dy_t)``, identical to repeated composition.
-    """
-    T = inc.shape[0]
-    phi = np.empty(T + 1)
-    phi[0] = start[2]
-    np.cumsum(inc[:, 2], out=phi[1:])
-    phi[1:] += start[2]
-    c, s = np.cos(phi[:-1]), np.sin(phi[:-1])
-    out = np.empty((T + 1, 3))
-    out[0, :2] = start[:2]
-    out[1:, 0] = c * inc[:, 0] - s * inc[:, 1]
-    out[1:, 1] = s * inc[:, 0] + c * inc[:, 1]
-    out[:, 0] = np.cumsum(out[:, 0])
-    out[:, 1] = np.cumsum(out[:, 1])
-    out[:, 2] = wrap_angle(phi)
-    return out
 
 
 def measure(poses: NDArray[np.float64], landmarks: NDArray[np.float64],
@@ -518,7 +496,7 @@ def paper_scenario(config: PaperScenarioConfig | None = None, *,
     # eq. 17 with V_t = u + w_v,t held over each step: an exact arc of the circle
     V = cfg.u + cfg.sigma_v * rng_v.standard_normal(T)
     true_inc = arc_increment(V, V / r, cfg.dt)
-    true_poses = _compose_chain(start, true_inc)
+    true_poses = compose_chain(start, true_inc)
 
     odo = np.tile(cfg.odometry_increment(), (T, 1))
     odo_cov = np.tile(cfg.odometry_covariance(), (T, 1, 1))

@@ -21,6 +21,8 @@ __all__ = [
     "wrap_angle",
     "compose",
     "compose_jacobians",
+    "compose_chain",
+    "compose_with_covariance",
     "between",
     "range_bearing",
     "range_bearing_jacobians",
@@ -107,6 +109,70 @@ def compose_jacobians(pose: ArrayLike, u: ArrayLike) -> tuple[Array, Array, Arra
     J_u[..., 1, 1] = c
     J_u[..., 2, 2] = 1.0
     return new, J_x, J_u
+
+
+def compose_chain(world_T_start: ArrayLike, body_t_next: ArrayLike) -> Array:
+    """Dead reckoning: ``x_0 = start``, ``x_{t+1} = x_t (+) u_t`` (eq. 17's chain), vectorised.
+
+    ``phi_t = phi_0 + sum_{s<t} dphi_s`` and ``p_{t+1} = p_t + R(phi_t) (dx_t, dy_t)``,
+    the positions accumulated in order, so each position is the one
+    :func:`compose` applied step by step gives (up to the heading wrap inside the
+    rotation, which the trigonometric functions ignore).
+
+    Parameters
+    ----------
+    world_T_start : array_like, shape (3,)
+        The first pose ``(x, y, phi)``.
+    body_t_next : array_like, shape (T, 3)
+        Increments ``(dx, dy, dphi)``, each in the body frame of the pose it starts from.
+
+    Returns
+    -------
+    ndarray, shape (T + 1, 3)
+        ``world_T_body`` of poses ``0..T``, headings wrapped to ``(-pi, pi]``.
+    """
+    start = np.asarray(world_T_start, dtype=float)
+    inc = np.asarray(body_t_next, dtype=float).reshape(-1, 3)
+    T = inc.shape[0]
+    phi = np.empty(T + 1)
+    phi[0] = start[2]
+    np.cumsum(inc[:, 2], out=phi[1:])
+    phi[1:] += start[2]
+    c, s = np.cos(phi[:-1]), np.sin(phi[:-1])
+    out = np.empty((T + 1, 3))
+    out[0, :2] = start[:2]
+    out[1:, 0] = c * inc[:, 0] - s * inc[:, 1]
+    out[1:, 1] = s * inc[:, 0] + c * inc[:, 1]
+    out[:, 0] = np.cumsum(out[:, 0])
+    out[:, 1] = np.cumsum(out[:, 1])
+    out[:, 2] = wrap_angle(phi)
+    return out
+
+
+def compose_with_covariance(world_T_body: ArrayLike, cov: ArrayLike, body_t_next: ArrayLike,
+                            odometry_cov: ArrayLike) -> tuple[Array, Array]:
+    """One dead-reckoning step with first-order covariance propagation.
+
+    ``x' = x (+) u`` and ``P' = J_x P J_x^T + J_u Q J_u^T`` (:func:`compose_jacobians`),
+    symmetrised.
+
+    Parameters
+    ----------
+    world_T_body : array_like, shape (3,)
+    cov : array_like, shape (3, 3)
+        Covariance of ``world_T_body``.
+    body_t_next : array_like, shape (3,)
+    odometry_cov : array_like, shape (3, 3)
+        Covariance ``Q`` of ``body_t_next``.
+
+    Returns
+    -------
+    world_T_next : ndarray, shape (3,)
+    cov_next : ndarray, shape (3, 3)
+    """
+    new, J_x, J_u = compose_jacobians(world_T_body, body_t_next)
+    P = J_x @ np.asarray(cov, dtype=float) @ J_x.T + J_u @ np.asarray(odometry_cov) @ J_u.T
+    return new, 0.5 * (P + P.T)
 
 
 def between(pose_a: ArrayLike, pose_b: ArrayLike) -> Array:

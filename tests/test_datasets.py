@@ -13,7 +13,6 @@ from compare.datasets import (
     VICTORIA_DEFAULT_ANCHORS,
     bounding_grid,
     choose_anchors,
-    dead_reckoning,
     describe,
     example_data_file,
     load_named,
@@ -24,6 +23,7 @@ from compare.datasets import (
 from hybrid.data import Dataset, Grid, SensorKind
 from hybrid.errors import FileFormatError
 from hybrid.models import compose, compose_jacobians, wrap_angle
+from hybrid.models import compose_chain as dead_reckoning
 
 VICTORIA = example_data_file("victoria_park.txt")
 #: distinct trees sighted in victoria_park.txt (computed from the raw file below, asserted)

@@ -541,7 +541,8 @@ def test_plaza1_range_only_against_ground_truth():
     agree with batch LM on that prefix."""
     if not HAVE_DATASETS:
         pytest.skip("compare.datasets not available yet")
-    from compare.datasets import dead_reckoning, plaza
+    from compare.datasets import plaza
+    from hybrid.models import compose_chain as dead_reckoning
 
     def ate(traj, truth):
         return float(np.sqrt(np.mean(np.sum((traj[:, :2] - truth[:, :2]) ** 2, axis=1))))

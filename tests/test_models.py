@@ -72,6 +72,39 @@ class TestCompose:
             np.testing.assert_array_equal(Ju[i], ju1)
 
 
+class TestChain:
+    @settings(max_examples=30, deadline=None)
+    @given(seed=st.integers(0, 2 ** 32 - 1), n=st.integers(0, 40))
+    def test_chain_equals_repeated_compose(self, seed, n):
+        rng = np.random.default_rng(seed)
+        start = _random_poses(rng, 1)[0]
+        u = np.column_stack([rng.normal(0, 2, n), rng.normal(0, 2, n), rng.normal(0, 1.5, n)])
+        chain = m.compose_chain(start, u)
+        ref = [start]
+        for k in range(n):  # the definition, step by step (test code only)
+            ref.append(m.compose(ref[-1], u[k]))
+        assert chain.shape == (n + 1, 3)
+        np.testing.assert_array_equal(chain[0, :2], start[:2])
+        np.testing.assert_allclose(chain[:, :2], np.array(ref)[:, :2], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(m.wrap_angle(chain[:, 2] - np.array(ref)[:, 2]), 0.0,
+                                   atol=1e-9)
+
+    def test_covariance_propagation_matches_numerical_jacobians(self):
+        rng = np.random.default_rng(4)
+        x, u = _random_poses(rng, 1)[0], np.array([0.7, -0.3, 0.4])
+        L = rng.normal(size=(3, 3))
+        P, Q = L @ L.T, np.diag([0.01, 0.02, 0.003])
+        new, cov = m.compose_with_covariance(x, P, u, Q)
+        h = 1e-6
+        Jx = np.column_stack([(m.compose(x + h * e, u) - m.compose(x - h * e, u)) / (2 * h)
+                              for e in np.eye(3)])
+        Ju = np.column_stack([(m.compose(x, u + h * e) - m.compose(x, u - h * e)) / (2 * h)
+                              for e in np.eye(3)])
+        np.testing.assert_allclose(new, m.compose(x, u), atol=1e-15)
+        np.testing.assert_allclose(cov, Jx @ P @ Jx.T + Ju @ Q @ Ju.T, rtol=1e-7, atol=1e-9)
+        np.testing.assert_array_equal(cov, cov.T)
+
+
 class TestRangeBearing:
     def test_known_values(self):
         z = m.range_bearing([1.0, 5.0, -np.pi / 2], [5.0, 5.0])
