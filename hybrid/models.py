@@ -52,14 +52,14 @@ def wrap_angle(a: ArrayLike) -> Array:
     return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
 
 
-def compose(pose: ArrayLike, u: ArrayLike) -> Array:
+def compose(world_T_body: ArrayLike, body_t_next: ArrayLike) -> Array:
     """Apply a body-frame odometry increment to a pose.
 
     Parameters
     ----------
-    pose : array_like, shape (..., 3)
+    world_T_body : array_like, shape (..., 3)
         ``world_T_body`` as ``(x, y, phi)``.
-    u : array_like, shape (..., 3)
+    body_t_next : array_like, shape (..., 3)
         ``body_t_next`` as ``(dx, dy, dphi)``.
 
     Returns
@@ -67,8 +67,8 @@ def compose(pose: ArrayLike, u: ArrayLike) -> Array:
     ndarray, shape (..., 3)
         ``world_T_next``, heading wrapped to ``(-pi, pi]``.
     """
-    pose = np.asarray(pose, dtype=float)
-    u = np.asarray(u, dtype=float)
+    pose = np.asarray(world_T_body, dtype=float)
+    u = np.asarray(body_t_next, dtype=float)
     c, s = np.cos(pose[..., 2]), np.sin(pose[..., 2])
     out = np.empty(np.broadcast_shapes(pose.shape, u.shape))
     out[..., 0] = pose[..., 0] + c * u[..., 0] - s * u[..., 1]
@@ -77,7 +77,8 @@ def compose(pose: ArrayLike, u: ArrayLike) -> Array:
     return out
 
 
-def compose_jacobians(pose: ArrayLike, u: ArrayLike) -> tuple[Array, Array, Array]:
+def compose_jacobians(world_T_body: ArrayLike,
+                      body_t_next: ArrayLike) -> tuple[Array, Array, Array]:
     """Compose and return the Jacobians with respect to the pose and the increment.
 
     Returns
@@ -88,8 +89,8 @@ def compose_jacobians(pose: ArrayLike, u: ArrayLike) -> tuple[Array, Array, Arra
     J_u : ndarray, shape (..., 3, 3)
         ``d new_pose / d u``.
     """
-    pose = np.asarray(pose, dtype=float)
-    u = np.asarray(u, dtype=float)
+    pose = np.asarray(world_T_body, dtype=float)
+    u = np.asarray(body_t_next, dtype=float)
     new = compose(pose, u)
     shape = np.broadcast_shapes(pose.shape, u.shape)[:-1]
     c = np.broadcast_to(np.cos(pose[..., 2]), shape)
@@ -175,20 +176,20 @@ def compose_with_covariance(world_T_body: ArrayLike, cov: ArrayLike, body_t_next
     return new, 0.5 * (P + P.T)
 
 
-def between(pose_a: ArrayLike, pose_b: ArrayLike) -> Array:
-    """Body-frame increment ``u`` with ``compose(pose_a, u) == pose_b``.
+def between(world_T_a: ArrayLike, world_T_b: ArrayLike) -> Array:
+    """Body-frame increment ``u`` with ``compose(world_T_a, u) == world_T_b``.
 
     Parameters
     ----------
-    pose_a, pose_b : array_like, shape (..., 3)
+    world_T_a, world_T_b : array_like, shape (..., 3)
 
     Returns
     -------
     ndarray, shape (..., 3)
-        ``(dx, dy, dphi)`` in the frame of ``pose_a``, ``dphi`` wrapped.
+        ``(dx, dy, dphi)`` in the frame of ``world_T_a``, ``dphi`` wrapped.
     """
-    a = np.asarray(pose_a, dtype=float)
-    b = np.asarray(pose_b, dtype=float)
+    a = np.asarray(world_T_a, dtype=float)
+    b = np.asarray(world_T_b, dtype=float)
     c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
     ddx = b[..., 0] - a[..., 0]
     ddy = b[..., 1] - a[..., 1]
@@ -209,13 +210,13 @@ def _offset(pose: Array, landmark: Array) -> tuple[Array, Array, Array]:
     return dx, dy, q
 
 
-def range_bearing(pose: ArrayLike, landmark: ArrayLike) -> Array:
+def range_bearing(world_T_body: ArrayLike, world_t_landmark: ArrayLike) -> Array:
     """Range and bearing of a landmark seen from a pose (paper eq. 18, noise-free).
 
     Parameters
     ----------
-    pose : array_like, shape (..., 3)
-    landmark : array_like, shape (..., 2)
+    world_T_body : array_like, shape (..., 3)
+    world_t_landmark : array_like, shape (..., 2)
         World position of the landmark.
 
     Returns
@@ -223,8 +224,8 @@ def range_bearing(pose: ArrayLike, landmark: ArrayLike) -> Array:
     ndarray, shape (..., 2)
         ``(range, bearing)``; bearing in the body frame, in ``(-pi, pi]``.
     """
-    pose = np.asarray(pose, dtype=float)
-    landmark = np.asarray(landmark, dtype=float)
+    pose = np.asarray(world_T_body, dtype=float)
+    landmark = np.asarray(world_t_landmark, dtype=float)
     dx, dy, q = _offset(pose, landmark)
     out = np.empty(np.broadcast_shapes(pose.shape[:-1], landmark.shape[:-1]) + (2,))
     out[..., 0] = np.sqrt(q)
@@ -232,7 +233,8 @@ def range_bearing(pose: ArrayLike, landmark: ArrayLike) -> Array:
     return out
 
 
-def range_bearing_jacobians(pose: ArrayLike, landmark: ArrayLike) -> tuple[Array, Array, Array]:
+def range_bearing_jacobians(world_T_body: ArrayLike,
+                            world_t_landmark: ArrayLike) -> tuple[Array, Array, Array]:
     """Range-bearing measurement with Jacobians.
 
     Returns
@@ -243,8 +245,8 @@ def range_bearing_jacobians(pose: ArrayLike, landmark: ArrayLike) -> tuple[Array
     H_landmark : ndarray, shape (..., 2, 2)
         ``dz / d landmark``.
     """
-    pose = np.asarray(pose, dtype=float)
-    landmark = np.asarray(landmark, dtype=float)
+    pose = np.asarray(world_T_body, dtype=float)
+    landmark = np.asarray(world_t_landmark, dtype=float)
     dx, dy, q = _offset(pose, landmark)
     r = np.sqrt(q)
     shape = r.shape
@@ -262,12 +264,12 @@ def range_bearing_jacobians(pose: ArrayLike, landmark: ArrayLike) -> tuple[Array
     return z, H_x, H_l
 
 
-def inverse_range_bearing(pose: ArrayLike, z: ArrayLike) -> Array:
+def inverse_range_bearing(world_T_body: ArrayLike, z: ArrayLike) -> Array:
     """Landmark position from a pose and a range-bearing measurement.
 
     Parameters
     ----------
-    pose : array_like, shape (..., 3)
+    world_T_body : array_like, shape (..., 3)
     z : array_like, shape (..., 2)
         ``(range, bearing)``.
 
@@ -276,7 +278,7 @@ def inverse_range_bearing(pose: ArrayLike, z: ArrayLike) -> Array:
     ndarray, shape (..., 2)
         ``world_t_landmark = (x, y) + range * (cos(bearing + phi), sin(bearing + phi))``.
     """
-    pose = np.asarray(pose, dtype=float)
+    pose = np.asarray(world_T_body, dtype=float)
     z = np.asarray(z, dtype=float)
     a = z[..., 1] + pose[..., 2]
     out = np.empty(np.broadcast_shapes(pose.shape[:-1], z.shape[:-1]) + (2,))
@@ -285,7 +287,8 @@ def inverse_range_bearing(pose: ArrayLike, z: ArrayLike) -> Array:
     return out
 
 
-def inverse_range_bearing_jacobians(pose: ArrayLike, z: ArrayLike) -> tuple[Array, Array, Array]:
+def inverse_range_bearing_jacobians(world_T_body: ArrayLike,
+                                    z: ArrayLike) -> tuple[Array, Array, Array]:
     """Inverse observation with Jacobians.
 
     Returns
@@ -296,7 +299,7 @@ def inverse_range_bearing_jacobians(pose: ArrayLike, z: ArrayLike) -> tuple[Arra
     G_z : ndarray, shape (..., 2, 2)
         ``d landmark / d z``.
     """
-    pose = np.asarray(pose, dtype=float)
+    pose = np.asarray(world_T_body, dtype=float)
     z = np.asarray(z, dtype=float)
     lm = inverse_range_bearing(pose, z)
     shape = lm.shape[:-1]
@@ -316,20 +319,21 @@ def inverse_range_bearing_jacobians(pose: ArrayLike, z: ArrayLike) -> tuple[Arra
     return lm, G_x, G_z
 
 
-def range_only(pose: ArrayLike, landmark: ArrayLike) -> Array:
+def range_only(world_T_body: ArrayLike, world_t_landmark: ArrayLike) -> Array:
     """Range from the pose's position to a landmark.
 
     Returns
     -------
     ndarray, shape (..., 1)
     """
-    pose = np.asarray(pose, dtype=float)
-    landmark = np.asarray(landmark, dtype=float)
+    pose = np.asarray(world_T_body, dtype=float)
+    landmark = np.asarray(world_t_landmark, dtype=float)
     _, _, q = _offset(pose, landmark)
     return np.sqrt(q)[..., None]
 
 
-def range_only_jacobians(pose: ArrayLike, landmark: ArrayLike) -> tuple[Array, Array, Array]:
+def range_only_jacobians(world_T_body: ArrayLike,
+                         world_t_landmark: ArrayLike) -> tuple[Array, Array, Array]:
     """Range measurement with Jacobians.
 
     Returns
@@ -338,8 +342,8 @@ def range_only_jacobians(pose: ArrayLike, landmark: ArrayLike) -> tuple[Array, A
     H_pose : ndarray, shape (..., 1, 3)
     H_landmark : ndarray, shape (..., 1, 2)
     """
-    pose = np.asarray(pose, dtype=float)
-    landmark = np.asarray(landmark, dtype=float)
+    pose = np.asarray(world_T_body, dtype=float)
+    landmark = np.asarray(world_t_landmark, dtype=float)
     dx, dy, q = _offset(pose, landmark)
     r = np.sqrt(q)
     H_l = np.empty(r.shape + (1, 2))

@@ -259,10 +259,10 @@ def observed_symbols(map_grid: Grid, world_T_body: ArrayLike, z: ArrayLike,
 
 
 # ----------------------------------------------------------------------------- validation
-def _check_inputs(map_grid: Grid, pose_mean: ArrayLike, pose_cov: ArrayLike,
+def _check_inputs(map_grid: Grid, world_T_body: ArrayLike, pose_cov: ArrayLike,
                   candidates: ArrayLike, z_cov: ArrayLike, step: int | None,
                   landmark_ids: ArrayLike | None):
-    mu = np.asarray(pose_mean, dtype=float)
+    mu = np.asarray(world_T_body, dtype=float)
     if mu.shape != (3,) or not np.all(np.isfinite(mu)):
         raise DataError(f"pose mean must be finite with shape (3,), got {mu}", step=step)
     P = check_covariance(np.asarray(pose_cov, dtype=float), "pose covariance", step=step)
@@ -641,7 +641,7 @@ def _kernel_ratio(reach: Array, var_eps: Array, max_spread: float, max_bend: flo
     return float(np.max(np.sqrt(var_eps) * reach / allowed, initial=0.0))
 
 
-def _common(map_grid: Grid, pose_mean: ArrayLike, pose_cov: ArrayLike, candidates: ArrayLike,
+def _common(map_grid: Grid, world_T_body: ArrayLike, pose_cov: ArrayLike, candidates: ArrayLike,
             z_cov: ArrayLike, options: ObsModelOptions | None, check_input: bool,
             step: int | None, landmark_ids: ArrayLike | None):
     if options is None:
@@ -649,10 +649,10 @@ def _common(map_grid: Grid, pose_mean: ArrayLike, pose_cov: ArrayLike, candidate
     if check_input:
         if not isinstance(options, ObsModelOptions):
             raise TypeError(f"options must be an ObsModelOptions, got {type(options).__name__}")
-        mu, P, cand, zc = _check_inputs(map_grid, pose_mean, pose_cov, candidates, z_cov, step,
+        mu, P, cand, zc = _check_inputs(map_grid, world_T_body, pose_cov, candidates, z_cov, step,
                                         landmark_ids)
     else:
-        mu, P, cand, zc = pose_mean, pose_cov, candidates, z_cov
+        mu, P, cand, zc = world_T_body, pose_cov, candidates, z_cov
     lay = _layout(map_grid, cand)
     wx, wy = map_grid.cell_size
     return options, mu, P, cand, zc, lay, wx, wy
@@ -664,7 +664,7 @@ def _reach_cells(lay: _Layout, mu: Array, wx: float, wy: float) -> Array:
     return np.where(lay.valid, d, 0.0).max(axis=1) / min(wx, wy)
 
 
-def observation_models_fast(map_grid: Grid, pose_mean: ArrayLike, pose_cov: ArrayLike,
+def observation_models_fast(map_grid: Grid, world_T_body: ArrayLike, pose_cov: ArrayLike,
                             candidates: ArrayLike, z_cov: ArrayLike,
                             options: ObsModelOptions | None = None, *, check_input: bool = True,
                             step: int | None = None,
@@ -675,7 +675,7 @@ def observation_models_fast(map_grid: Grid, pose_mean: ArrayLike, pose_cov: Arra
     ----------
     map_grid : Grid
         The map grid the candidates index.
-    pose_mean : array_like, shape (3,)
+    world_T_body : array_like, shape (3,)
         EKF pose mean ``(x, y, phi)``.
     pose_cov : array_like, shape (3, 3)
         EKF pose covariance (symmetric PSD); its position block, heading
@@ -701,7 +701,7 @@ def observation_models_fast(map_grid: Grid, pose_mean: ArrayLike, pose_cov: Arra
     ObservationModels
         ``A`` of shape (n, D + 1, D); see the module docstring for padding.
     """
-    opt, mu, P, cand, zc, lay, wx, wy = _common(map_grid, pose_mean, pose_cov, candidates,
+    opt, mu, P, cand, zc, lay, wx, wy = _common(map_grid, world_T_body, pose_cov, candidates,
                                                 z_cov, options, check_input, step,
                                                 landmark_ids)
     geometry, quad_nodes = opt.geometry, opt.quad_nodes
@@ -738,7 +738,7 @@ def observation_models_fast(map_grid: Grid, pose_mean: ArrayLike, pose_cov: Arra
     return _finish(_gather_column(Pc, lay), lay)
 
 
-def observation_models_faithful(map_grid: Grid, pose_mean: ArrayLike, pose_cov: ArrayLike,
+def observation_models_faithful(map_grid: Grid, world_T_body: ArrayLike, pose_cov: ArrayLike,
                                 belief: PoseBelief, candidates: ArrayLike, z_cov: ArrayLike,
                                 options: ObsModelOptions | None = None, *,
                                 check_input: bool = True, step: int | None = None,
@@ -747,11 +747,11 @@ def observation_models_faithful(map_grid: Grid, pose_mean: ArrayLike, pose_cov: 
 
     Parameters
     ----------
-    map_grid, pose_mean, pose_cov, candidates, z_cov, options, check_input, step, landmark_ids
+    map_grid, world_T_body, pose_cov, candidates, z_cov, options, check_input, step, landmark_ids
         As in :func:`observation_models_fast` (with ``check_input``, also that the
         belief has retained mass).
     belief : PoseBelief
-        The pose belief of ``N(pose_mean[:2], pose_cov[:2, :2])`` on its pose
+        The pose belief of ``N(world_T_body[:2], pose_cov[:2, :2])`` on its pose
         grid (:func:`hybrid.belief.pose_belief`); its masses, renormalised
         over the retained cells, are the weights ``b_t(s)``. Cost is linear in
         the number of retained cells: prune with ``min_mass``.
@@ -760,7 +760,7 @@ def observation_models_faithful(map_grid: Grid, pose_mean: ArrayLike, pose_cov: 
     -------
     ObservationModels
     """
-    opt, mu, P, cand, zc, lay, wx, wy = _common(map_grid, pose_mean, pose_cov, candidates,
+    opt, mu, P, cand, zc, lay, wx, wy = _common(map_grid, world_T_body, pose_cov, candidates,
                                                 z_cov, options, check_input, step,
                                                 landmark_ids)
     if check_input and (belief.mass.size == 0 or not belief.total > 0):

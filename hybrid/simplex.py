@@ -327,7 +327,7 @@ def simplex_lstsq(A: ArrayLike, b: ArrayLike, mask: ArrayLike | None = None, *,
     c = _matvec(At, b)  # (n, D)
     # Lipschitz constant of the gradient: an upper bound of ||A^T A||_2 = lambda_max(Q), the
     # smaller of Gershgorin's row-sum bound and the trace (within a factor 1.4 of
-    # lambda_max for column-stochastic models, and 10x cheaper than an eigensolve).
+    # lambda_max for column-stochastic models, and cheaper than an eigensolve).
     L = np.minimum(np.abs(Q).sum(axis=-1).max(axis=-1, initial=0.0),
                    np.trace(Q, axis1=1, axis2=2))
     L = np.maximum(L, 1e-300)

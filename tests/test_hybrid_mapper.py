@@ -153,6 +153,41 @@ def test_bad_steps_leave_state_unchanged(paper_k3):
     assert m.stats() == before[2]
 
 
+@pytest.mark.parametrize("what,match", [
+    ("nan", "step 30, landmark {lid}: measurement is not finite"),
+    ("negative", "step 30, landmark {lid}: negative range"),
+    ("unknown", "step 30, landmark 999: unknown landmark id"),
+    ("cov", "step 30, landmark {lid}: measurement covariance"),
+])
+def test_bad_measurement_rejected_once_at_the_entry(paper_k3, what, match):
+    """The mapper's entry (DatasetInfo.check_step) is the only check; it names step and
+    landmark and leaves the mapper unchanged."""
+    ds = paper_k3.truncated(40)
+    m = HybridMapper(ds.info)
+    for step in ds.steps(0, 30):
+        m.step(step)
+    before = (m.pose().mean.copy(), m.landmarks().mean.copy(), m.stats())
+    good = ds.step(30)
+    k = int(np.flatnonzero(~np.isin(good.landmark_ids, ds.anchor_ids))[0])  # a mapped one
+    ids, z, zc = good.landmark_ids.copy(), good.z.copy(), good.z_cov.copy()
+    if what == "nan":
+        z[k, 1] = np.nan
+    elif what == "negative":
+        z[k, 0] = -0.5
+    elif what == "unknown":
+        ids[k] = 999
+    else:
+        zc[k] = [[1.0, 2.0], [2.0, 1.0]]
+    bad = Step(index=30, odometry=good.odometry, odometry_cov=good.odometry_cov,
+               landmark_ids=ids, z=z, z_cov=zc)
+    with pytest.raises(DataError, match=match.format(lid=int(good.landmark_ids[k]))):
+        m.step(bad)
+    np.testing.assert_array_equal(m.pose().mean, before[0])
+    np.testing.assert_array_equal(m.landmarks().mean, before[1])
+    assert m.stats() == before[2]
+    m.step(good)  # and the run goes on
+
+
 @pytest.mark.parametrize("model", ["fast", "faithful"])
 def test_pose_outside_domain_is_counted_not_raised(paper_k3, model):
     """Issue 6/9 section 1: a pose estimate leaving the domain is valid data.
