@@ -655,7 +655,9 @@ def _common(map_grid: Grid, world_T_body: ArrayLike, pose_cov: ArrayLike, candid
         mu, P, cand, zc = world_T_body, pose_cov, candidates, z_cov
     lay = _layout(map_grid, cand)
     wx, wy = map_grid.cell_size
-    return options, mu, P, cand, zc, lay, wx, wy
+    box = np.array([wx * wx, wy * wy]) / 12.0          # the uniform cell's covariance
+    jit2 = (_JITTER * min(wx, wy)) ** 2
+    return options, mu, P, cand, zc, lay, wx, wy, box, jit2
 
 
 def _reach_cells(lay: _Layout, mu: Array, wx: float, wy: float) -> Array:
@@ -701,15 +703,13 @@ def observation_models_fast(map_grid: Grid, world_T_body: ArrayLike, pose_cov: A
     ObservationModels
         ``A`` of shape (n, D + 1, D); see the module docstring for padding.
     """
-    opt, mu, P, cand, zc, lay, wx, wy = _common(map_grid, world_T_body, pose_cov, candidates,
-                                                z_cov, options, check_input, step,
-                                                landmark_ids)
+    opt, mu, P, cand, zc, lay, wx, wy, box, jit2 = _common(
+        map_grid, world_T_body, pose_cov, candidates, z_cov, options, check_input, step,
+        landmark_ids)
     geometry, quad_nodes = opt.geometry, opt.quad_nodes
     n, D = cand.shape
     if n == 0:
         return ObservationModels(np.zeros((0, D + 1, D)), lay.valid)
-    box = np.array([wx * wx, wy * wy]) / 12.0
-    jit2 = (_JITTER * min(wx, wy)) ** 2
     V, c_dphi, v_phi = P[:2, :2], P[:2, 2], P[2, 2]
     G = _n_kernels(opt.heading_kernels,
                    _kernel_ratio(_reach_cells(lay, mu, wx, wy), zc[:, 1, 1] + v_phi,
@@ -760,17 +760,15 @@ def observation_models_faithful(map_grid: Grid, world_T_body: ArrayLike, pose_co
     -------
     ObservationModels
     """
-    opt, mu, P, cand, zc, lay, wx, wy = _common(map_grid, world_T_body, pose_cov, candidates,
-                                                z_cov, options, check_input, step,
-                                                landmark_ids)
+    opt, mu, P, cand, zc, lay, wx, wy, box, jit2 = _common(
+        map_grid, world_T_body, pose_cov, candidates, z_cov, options, check_input, step,
+        landmark_ids)
     if check_input and (belief.mass.size == 0 or not belief.total > 0):
         raise DataError("pose belief has no retained mass", step=step)
     geometry, quad_nodes = opt.geometry, opt.quad_nodes
     n, D = cand.shape
     if n == 0:
         return ObservationModels(np.zeros((0, D + 1, D)), lay.valid)
-    box = np.array([wx * wx, wy * wy]) / 12.0
-    jit2 = (_JITTER * min(wx, wy)) ** 2
     # Vehicle inside pose cell s: exact truncated moments of the belief (PD: tiny jitter).
     pg = belief.grid
     Pxy = P[:2, :2] + (_JITTER * min(pg.cell_size)) ** 2 * np.eye(2)

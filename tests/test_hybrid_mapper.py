@@ -134,7 +134,20 @@ def test_gate_on_and_off_converge(paper_k3, gate):
         assert st["updates_rejected_gate"] == 0
 
 
-def test_bad_steps_leave_state_unchanged(paper_k3):
+def test_observation_model_options_nested_config_key():
+    from compare import harness
+    from compare.configs import coerce_config, parse_method_configs
+    from hybrid.obsmodel import ObsModelOptions
+    raw = parse_method_configs(["hybrid:discretisation.obs_model.geometry=block",
+                                "hybrid:discretisation.obs_model.heading_kernels=7"])
+    cfg = harness.build_config(HybridMapper, coerce_config(HybridMapper, raw["hybrid"]))
+    assert cfg.discretisation.obs_model == ObsModelOptions(geometry="block", heading_kernels=7)
+    with pytest.raises(ValueError, match="discretisation.obs_model.geometry"):
+        coerce_config(HybridMapper, {"discretisation.geometry": "block"})
+
+
+def _mapper_before_step_30(paper_k3):
+    """A mapper after 30 steps, its state, step 30 and the row of a mapped landmark in it."""
     ds = paper_k3.truncated(40)
     m = HybridMapper(ds.info)
     for step in ds.steps(0, 30):
@@ -142,6 +155,11 @@ def test_bad_steps_leave_state_unchanged(paper_k3):
     before = (m.pose().mean.copy(), m.landmarks().mean.copy(), m.stats())
     good = ds.step(30)
     k = int(np.flatnonzero(~np.isin(good.landmark_ids, ds.anchor_ids))[0])  # a mapped one
+    return m, before, good, k
+
+
+def test_bad_steps_leave_state_unchanged(paper_k3):
+    m, before, good, k = _mapper_before_step_30(paper_k3)
     dup_ids = np.concatenate([good.landmark_ids, good.landmark_ids[k:k + 1]])
     bad = Step(index=30, odometry=good.odometry, odometry_cov=good.odometry_cov,
                landmark_ids=dup_ids, z=np.vstack([good.z, good.z[k:k + 1]]),
@@ -162,13 +180,7 @@ def test_bad_steps_leave_state_unchanged(paper_k3):
 def test_bad_measurement_rejected_once_at_the_entry(paper_k3, what, match):
     """The mapper's entry (DatasetInfo.check_step) is the only check; it names step and
     landmark and leaves the mapper unchanged."""
-    ds = paper_k3.truncated(40)
-    m = HybridMapper(ds.info)
-    for step in ds.steps(0, 30):
-        m.step(step)
-    before = (m.pose().mean.copy(), m.landmarks().mean.copy(), m.stats())
-    good = ds.step(30)
-    k = int(np.flatnonzero(~np.isin(good.landmark_ids, ds.anchor_ids))[0])  # a mapped one
+    m, before, good, k = _mapper_before_step_30(paper_k3)
     ids, z, zc = good.landmark_ids.copy(), good.z.copy(), good.z_cov.copy()
     if what == "nan":
         z[k, 1] = np.nan

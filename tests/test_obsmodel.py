@@ -279,6 +279,26 @@ def test_bad_input_raises_naming_step_and_landmark():
         observation_models_fast(mg, mu, P, cand, R, ObsModelOptions(geometry="diagonal"))
 
 
+@pytest.mark.parametrize("field,value", [
+    ("geometry", "diagonal"), ("heading_kernels", 0), ("heading_kernels", 2.5),
+    ("heading_kernels", "many"), ("max_spread", 0.0), ("max_bend", float("nan")),
+    ("max_kernels", 0), ("quad_nodes", 1), ("quad_nodes", True),
+])
+def test_options_validated_once_at_construction(field, value):
+    with pytest.raises(ValueError, match=field):
+        ObsModelOptions(**{field: value})
+
+
+def test_trusted_path_gives_the_same_bits():
+    mg, mu, P, cand, R = make_case(r_cells=4, sig_phi=0.05)
+    opt = ObsModelOptions(geometry="column")
+    a = observation_models_fast(mg, mu, P, cand, R, opt).A
+    b = observation_models_fast(mg, mu, P, cand, R, opt, check_input=False).A
+    assert np.array_equal(a, b)
+    with pytest.raises(TypeError, match="ObsModelOptions"):
+        observation_models_fast(mg, mu, P, cand, R, {"geometry": "block"})
+
+
 # ----------------------------------------------------------------------------- properties
 from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
