@@ -104,11 +104,12 @@ class HybridMapper(Mapper):
     """
 
     name: ClassVar[str] = "hybrid"
+    config_class: ClassVar[type] = HybridConfig
 
     def __init__(self, info: DatasetInfo, config: HybridConfig | None = None, *,
                  rng: np.random.Generator | None = None) -> None:
-        config = config or HybridConfig()
         super().__init__(info, config, rng=rng)
+        config = self.config
         self.front = DiscreteFrontEnd(info, config.discretisation)
         D = self.front.D
         # states 0..D_k-1, symbols 0..D with D "other" (hybrid.frontend, "Layout")
@@ -116,18 +117,13 @@ class HybridMapper(Mapper):
         self._last_step = -1
 
     # ------------------------------------------------------------------ contract
-    def step(self, step: Step) -> None:
+    def _update(self, step: Step) -> None:
         """Consume one step (EKF on the anchors, then E1/E2 on the other landmarks).
 
-        The step is validated once here (:meth:`hybrid.data.DatasetInfo.check_step`);
-        the front end, the observation models and the estimator trust it.
-
-        Raises
-        ------
-        DataError
-            Bad input, naming step and landmark; the mapper is left unchanged.
+        :meth:`Mapper.step` has validated the step (:meth:`hybrid.data.DatasetInfo.check_step`),
+        the only check on this path: the front end, the observation models and the
+        estimator trust it.
         """
-        self.info.check_step(step)
         obs = self.front.process(step)
         if len(obs.new):  # the front end's new components, in its index order
             self.estimator.add_components(self.front.n_states[obs.new],
@@ -143,8 +139,7 @@ class HybridMapper(Mapper):
     def landmarks(self) -> LandmarkEstimates:
         """Every mapped landmark: distribution over its candidate cells and point estimates.
 
-        Anchors estimated jointly by the EKF are not included (known anchors are
-        not estimated at all); see :meth:`anchors`.
+        The anchors are not map components (see :meth:`anchors`).
         """
         f = self.front
         P = self.estimator.estimate() if f.n_components else np.zeros((0, f.D))
@@ -152,15 +147,11 @@ class HybridMapper(Mapper):
                                            f.map_grid)
 
     def anchors(self) -> LandmarkEstimates:
-        """The anchors from the EKF: ids (n,), positions (n, 2) and covariances (n, 2, 2)
-        (zero for anchors known a priori)."""
+        """The anchors placed so far from the EKF (eq. 3): ids (n,), positions (n, 2) and
+        covariances (n, 2, 2); known anchors, once measured, at their a-priori positions
+        with zero covariance."""
         ids, pos, cov = self.front.ekf.anchor_estimates()
-        return LandmarkEstimates(ids, pos, cov)
-
-    @property
-    def map_grid(self) -> Grid:
-        """The map grid of the cell distributions."""
-        return self.front.map_grid
+        return LandmarkEstimates(ids, pos, cov).subset(self.anchors_measured())
 
     def stats(self) -> dict[str, float]:
         """Gate and update counters, A1 and domain diagnostics, the observability diagnostic.
