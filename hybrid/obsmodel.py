@@ -125,6 +125,7 @@ from hybrid.cells import cell_coords
 from hybrid.data import Grid, check_covariance
 from hybrid.errors import DataError
 from hybrid.models import inverse_range_bearing
+from hybrid.validation import Interval, Rule, check_fields, param
 
 __all__ = [
     "ObsModelOptions",
@@ -174,32 +175,21 @@ class ObsModelOptions:
         Gauss-Hermite nodes per kernel for the heading moments, ``>= 2``.
     """
 
-    geometry: Geometry = "column"
+    geometry: Geometry = param("column", one_of=GEOMETRIES)
     heading_kernels: int | Literal["auto"] = "auto"
-    max_spread: float = 1.0
-    max_bend: float = 0.05
-    max_kernels: int = 31
-    quad_nodes: int = 16
+    max_spread: float = param(1.0, interval="(0, inf)")
+    max_bend: float = param(0.05, interval="(0, inf)")
+    max_kernels: int = param(31, integer=True, interval="[1, inf)")
+    quad_nodes: int = param(16, integer=True, interval="[2, inf)")
 
     def __post_init__(self) -> None:
-        if self.geometry not in GEOMETRIES:
-            raise ValueError(f"geometry must be one of {GEOMETRIES}, got {self.geometry!r}")
-        if self.heading_kernels != "auto" and not _is_int_at_least(self.heading_kernels, 1):
-            raise ValueError(f"heading_kernels must be a positive integer or 'auto', got "
-                             f"{self.heading_kernels!r}")
-        for name in ("max_spread", "max_bend"):
-            v = getattr(self, name)
-            if isinstance(v, bool | str) or not (np.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be finite and > 0, got {v!r}")
-        if not _is_int_at_least(self.max_kernels, 1):
-            raise ValueError(f"max_kernels must be a positive integer, got {self.max_kernels!r}")
-        if not _is_int_at_least(self.quad_nodes, 2):
-            raise ValueError(f"quad_nodes must be an integer >= 2, got {self.quad_nodes!r}")
+        check_fields(self)
+        if self.heading_kernels != "auto" and not _POSITIVE_INT.holds(self.heading_kernels):
+            raise ValueError(f"ObsModelOptions.heading_kernels must be a positive integer or "
+                             f"'auto', got {self.heading_kernels!r}")
 
 
-def _is_int_at_least(v: object, lo: int) -> bool:
-    return (not isinstance(v, bool | str) and isinstance(v, int | float | np.integer | np.floating)
-            and int(v) == v and v >= lo)
+_POSITIVE_INT = Rule(integer=True, interval=Interval.parse("[1, inf)"))
 
 
 @dataclass(frozen=True, eq=False)
