@@ -113,14 +113,17 @@ component without any valid candidate gets an all-zero ``A``.
 
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.special import ndtr
 
-from hybrid.belief import PoseBelief, _bvn_cdf_regular, _npdf, cell_moments
+from hybrid import bivariate
+from hybrid.belief import PoseBelief, cell_moments
+from hybrid.bivariate import cell_probs
 from hybrid.cells import cell_coords
 from hybrid.data import Grid, check_covariance
 from hybrid.errors import DataError
@@ -283,8 +286,9 @@ def _check_inputs(map_grid: Grid, world_T_body: ArrayLike, pose_cov: ArrayLike,
 
 
 # ----------------------------------------------------------------------------- heading slabs
+@functools.lru_cache(maxsize=64)
 def _kernel_nodes(n_kernels: int, n_quad: int) -> tuple[Array, Array, Array]:
-    """Heading-kernel layout and Gauss-Hermite quadrature (standard normal).
+    """Heading-kernel layout and Gauss-Hermite quadrature (standard normal), cached.
 
     Returns
     -------
@@ -292,9 +296,24 @@ def _kernel_nodes(n_kernels: int, n_quad: int) -> tuple[Array, Array, Array]:
         Kernel indices centred on zero, ``m - (M - 1) / 2``.
     z, w : ndarray, shape (Q,)
         Probabilists' Gauss-Hermite nodes and weights (``sum w = 1``).
+        All three arrays are read-only (shared between calls).
     """
     z, w = np.polynomial.hermite_e.hermegauss(n_quad)
-    return np.arange(n_kernels) - 0.5 * (n_kernels - 1), z, w / w.sum()
+    return _frozen(np.arange(n_kernels) - 0.5 * (n_kernels - 1)), _frozen(z), \
+        _frozen(w / w.sum())
+
+
+def _frozen(a: Array) -> Array:
+    a.flags.writeable = False
+    return a
+
+
+#: 3 x 3 Gauss-Legendre rule on the unit square [-1/2, 1/2]^2 of :func:`_direction_moments`:
+#: node offsets (9, 2) in half-cells times ``(wx, wy)`` and weights (9,), read-only.
+_LEG3_X, _LEG3_W = (_frozen(a) for a in np.polynomial.legendre.leggauss(3))
+_LEG3_GX, _LEG3_GY = (_frozen(a.ravel()) for a in np.meshgrid(0.5 * _LEG3_X, 0.5 * _LEG3_X,
+                                                               indexing="ij"))
+_LEG3_WW = _frozen((np.outer(_LEG3_W, _LEG3_W) / 4.0).ravel())
 
 
 def _kernel_grid(sd: Array, n_kernels: int) -> tuple[Array, Array]:
@@ -325,15 +344,47 @@ def _direction_moments(r: Array, wx: float, wy: float) -> tuple[Array, Array]:
 
     The range noise acts along this direction; near the vehicle it varies
     across the landmark's cell and its second moment is no longer rank one.
+    Compiled per unit when :data:`hybrid.bivariate.KERNEL` ``== "numba"``.
     """
-    x, w = np.polynomial.legendre.leggauss(3)
-    gx, gy = np.meshgrid(0.5 * wx * x, 0.5 * wy * x, indexing="ij")
-    ww = (np.outer(w, w) / 4.0).ravel()
-    pts = r[..., None, :] + np.stack([gx.ravel(), gy.ravel()], -1)       # (..., 9, 2)
+    if bivariate.KERNEL == "numba":
+        lead = r.shape[:-1]
+        rf = np.ascontiguousarray(r, dtype=float).reshape(-1, 2)
+        eu = np.empty(rf.shape)
+        euu = np.empty(rf.shape + (2,))
+        _direction_moments_nb(rf, wx * _LEG3_GX, wy * _LEG3_GY, _LEG3_WW, eu, euu)
+        return eu.reshape(lead + (2,)), euu.reshape(lead + (2, 2))
+    ww = _LEG3_WW
+    pts = r[..., None, :] + np.stack([wx * _LEG3_GX, wy * _LEG3_GY], -1)  # (..., 9, 2)
     u = _unit(pts)
     eu = np.einsum("q,...qi->...i", ww, u)
     euu = np.einsum("q,...qi,...qj->...ij", ww, u, u)
     return eu, euu
+
+
+def _direction_moments_loop(r, gx, gy, ww, eu, euu):  # pragma: no cover - compiled
+    """Per-unit loop of :func:`_direction_moments` (``r`` flattened to (U, 2))."""
+    for u in range(r.shape[0]):
+        e0 = e1 = s00 = s01 = s11 = 0.0
+        for j in range(ww.size):
+            p0 = r[u, 0] + gx[j]
+            p1 = r[u, 1] + gy[j]
+            nrm = math.hypot(p0, p1)
+            if nrm > 0:
+                p0 /= nrm
+                p1 /= nrm
+            else:
+                p0, p1 = 1.0, 0.0
+            w = ww[j]
+            e0 += w * p0
+            e1 += w * p1
+            s00 += w * p0 * p0
+            s01 += w * p0 * p1
+            s11 += w * p1 * p1
+        eu[u, 0] = e0
+        eu[u, 1] = e1
+        euu[u, 0, 0] = s00
+        euu[u, 0, 1] = euu[u, 1, 0] = s01
+        euu[u, 1, 1] = s11
 
 
 def _error_moments(v: Array, nhat: Array, d: Array, V: Array, m_phi: Array, v_phi: Array,
@@ -361,6 +412,10 @@ def _error_moments(v: Array, nhat: Array, d: Array, V: Array, m_phi: Array, v_ph
     mean : (..., M, 2), cov : (..., M, 2, 2), weight : (..., M)
         One Gaussian per heading kernel ``eps ~ N(mu_eps + c_m, tau^2)``
         (:func:`_kernel_grid`); ``(delta, n_r)`` given ``eps`` by exact regression.
+
+    With :data:`hybrid.bivariate.KERNEL` ``== "numba"`` the same formulas run as a
+    compiled loop per unit, the second moments accumulated about the mean (two
+    passes) instead of as ``E[x^2] - E[x]^2``.
     """
     lead = np.broadcast_shapes(v.shape[:-1], nhat.shape[:-1], d.shape[:-1], V.shape[:-2],
                                np.shape(m_phi), np.shape(v_phi), c_dphi.shape[:-1],
@@ -373,6 +428,9 @@ def _error_moments(v: Array, nhat: Array, d: Array, V: Array, m_phi: Array, v_ph
     v_phi = np.broadcast_to(v_phi, lead)
     c_dphi = np.broadcast_to(c_dphi, lead + (2,))
     zc = np.broadcast_to(zc, lead + (2, 2))
+    if bivariate.KERNEL == "numba":
+        return _error_moments_compiled(lead, v, nhat, d, V, m_phi, v_phi, c_dphi, zc, box,
+                                       kernels, nn)
     mu_e = -m_phi                                             # eps = n_beta - dphi
     var_e = zc[..., 1, 1] + v_phi
     sd_e = np.sqrt(var_e)
@@ -432,45 +490,140 @@ def _error_moments(v: Array, nhat: Array, d: Array, V: Array, m_phi: Array, v_ph
     return mean, cov, kw
 
 
+def _error_moments_compiled(lead: tuple[int, ...], v: Array, nhat: Array, d: Array, V: Array,
+                            m_phi: Array, v_phi: Array, c_dphi: Array, zc: Array, box: Array,
+                            kernels: tuple[Array, Array, Array], nn: Array | None
+                            ) -> tuple[Array, Array, Array]:
+    """:func:`_error_moments` through the compiled loop (same formulas, per unit)."""
+    idx, zq, wq = kernels
+    M = idx.size
+    U = int(np.prod(lead, dtype=np.int64))
+
+    def flat(a: Array, tail: tuple[int, ...]) -> Array:
+        return np.ascontiguousarray(a, dtype=float).reshape((U,) + tail)
+
+    nn_f = flat(nn if nn is not None else np.zeros(lead + (2, 2)), (2, 2))
+    mean = np.empty((U, M, 2))
+    cov = np.empty((U, M, 2, 2))
+    kw = np.empty((U, M))
+    _error_moments_nb(flat(v, (2,)), flat(nhat, (2,)), flat(d, (2,)), flat(V, (2, 2)),
+                      flat(m_phi, ()), flat(v_phi, ()), flat(c_dphi, (2,)), flat(zc, (2, 2)),
+                      np.asarray(box, dtype=float), np.asarray(idx, dtype=float),
+                      np.asarray(zq, dtype=float), np.asarray(wq, dtype=float), nn_f,
+                      nn is not None, mean, cov, kw)
+    return (mean.reshape(lead + (M, 2)), cov.reshape(lead + (M, 2, 2)),
+            kw.reshape(lead + (M,)))
+
+
+def _error_moments_loop(v, nhat, d, V, m_phi, v_phi, c_dphi, zc, box, idx, zq, wq, nn,
+                        use_nn, mean, cov, kw):  # pragma: no cover - compiled
+    """Per-unit loop of :func:`_error_moments` (arrays flattened to a unit axis)."""
+    U = v.shape[0]
+    M = idx.size
+    Q = zq.size
+    rxs = np.empty(Q)
+    rys = np.empty(Q)
+    cts = np.empty(Q)
+    sts = np.empty(Q)
+    for u in range(U):
+        mu_e = -m_phi[u]
+        var_e = zc[u, 1, 1] + v_phi[u]
+        sd_e = math.sqrt(var_e)
+        s0, s1, s2 = -c_dphi[u, 0], -c_dphi[u, 1], zc[u, 0, 1]
+        # S_cond = S_ww - s_we s_we^T / var_e (3 x 3, symmetric)
+        c00 = V[u, 0, 0] - s0 * s0 / var_e
+        c01 = V[u, 0, 1] - s0 * s1 / var_e
+        c11 = V[u, 1, 1] - s1 * s1 / var_e
+        c02 = 0.0 - s0 * s2 / var_e
+        c12 = 0.0 - s1 * s2 / var_e
+        c20 = 0.0 - s2 * s0 / var_e
+        c21 = 0.0 - s2 * s1 / var_e
+        c22 = zc[u, 0, 0] - s2 * s2 / var_e
+        g0, g1, g2 = s0 / var_e, s1 / var_e, s2 / var_e
+        n0, n1 = nhat[u, 0], nhat[u, 1]
+        # L = [[-1, 0, n0], [0, -1, n1]]; S_y = L S_cond L^T, b_y = L gain
+        m0 = v[u, 0] - d[u, 0]
+        m1 = v[u, 1] - d[u, 1]
+        b0 = -g0 + n0 * g2
+        b1 = -g1 + n1 * g2
+        t00 = -c00 + n0 * c20
+        t01 = -c01 + n0 * c21
+        t02 = -c02 + n0 * c22
+        t11 = -c11 + n1 * c21
+        t12 = -c12 + n1 * c22
+        sxx = -t00 + t02 * n0
+        sxy = -t01 + t02 * n1
+        syy = -t11 + t12 * n1
+        if use_nn:
+            sxx += c22 * (nn[u, 0, 0] - n0 * n0)
+            sxy += c22 * (nn[u, 0, 1] - n0 * n1)
+            syy += c22 * (nn[u, 1, 1] - n1 * n1)
+        # heading kernels (_kernel_grid)
+        if M == 1:
+            tau = sd_e
+            spacing = 0.0
+        else:
+            tau = min(sd_e, 16.0 * sd_e / (3.0 * (M - 1)))
+            spacing = 8.0 * math.sqrt(max(sd_e * sd_e - tau * tau, 0.0)) / (M - 1)
+        var_a = max(var_e - tau * tau, 0.0)
+        for j in range(Q):  # rotation by tau z_j, shared by the kernels (angle addition)
+            cts[j] = math.cos(tau * zq[j])
+            sts[j] = math.sin(tau * zq[j])
+        ksum = 0.0
+        for m in range(M):
+            off = spacing * idx[m]
+            ca = math.cos(mu_e + off)
+            sa = math.sin(mu_e + off)
+            wm = math.exp(-0.5 * off * off / var_a) if var_a > 0 else 1.0
+            kw[u, m] = wm
+            ksum += wm
+            # Two passes: the rotated means, then central second moments (no E[x^2] - E[x]^2
+            # cancellation when the error is tiny against the range).
+            Ex = 0.0
+            Ey = 0.0
+            Sxx = 0.0
+            Syy = 0.0
+            Sxy = 0.0
+            for j in range(Q):
+                t = off + tau * zq[j]
+                c = ca * cts[j] - sa * sts[j]        # cos(mu_e + t)
+                s = sa * cts[j] + ca * sts[j]        # sin(mu_e + t)
+                my0 = m0 + b0 * t
+                my1 = m1 + b1 * t
+                rx = c * my0 - s * my1
+                ry = s * my0 + c * my1
+                rxs[j] = rx
+                rys[j] = ry
+                cc, ss, cs = c * c, s * s, c * s
+                cm = c - 1.0
+                w = wq[j]
+                Ex += rx * w
+                Ey += ry * w
+                Sxx += (cc * sxx - 2 * cs * sxy + ss * syy + cm * cm * box[0] + ss * box[1]) * w
+                Syy += (ss * sxx + 2 * cs * sxy + cc * syy + ss * box[0] + cm * cm * box[1]) * w
+                Sxy += (cs * (sxx - syy) + (cc - ss) * sxy + cm * s * (box[0] - box[1])) * w
+            for j in range(Q):
+                w = wq[j]
+                ex = rxs[j] - Ex
+                ey = rys[j] - Ey
+                Sxx += ex * ex * w
+                Syy += ey * ey * w
+                Sxy += ex * ey * w
+            mean[u, m, 0] = Ex - v[u, 0]
+            mean[u, m, 1] = Ey - v[u, 1]
+            cov[u, m, 0, 0] = Sxx
+            cov[u, m, 1, 1] = Syy
+            cov[u, m, 0, 1] = cov[u, m, 1, 0] = Sxy
+        for m in range(M):
+            kw[u, m] /= ksum
+
+
+if bivariate.numba_available():
+    _error_moments_nb = bivariate.jit(_error_moments_loop)
+    _direction_moments_nb = bivariate.jit(_direction_moments_loop)
+
+
 # ----------------------------------------------------------------------------- lattice
-_TAIL = 9.0   # |standardised limit| beyond which Phi2 is a marginal or 0 (error < 1e-19)
-
-
-def _bvn_tail_cut(h: Array, k: Array, r: Array, q: Array) -> Array:
-    """``Phi2(h, k; r)`` with the far tails short-cut (absolute error ``< Phi(-9) = 1e-19``).
-
-    ``h < -9`` or ``k < -9`` gives 0; ``h > 9`` gives ``Phi(k)``, ``k > 9`` gives
-    ``Phi(h)``; only the remaining nodes go through Owen's T. On lattices
-    around narrow Gaussians most nodes are in these tails.
-    """
-    h, k, r, q = np.broadcast_arrays(h, k, r, q)
-    out = np.zeros(h.shape)
-    zero = (h < -_TAIL) | (k < -_TAIL)
-    hh = ~zero & (h > _TAIL)
-    kk = ~zero & ~hh & (k > _TAIL)
-    out[hh] = ndtr(k[hh])
-    out[kk] = ndtr(h[kk])
-    rest = ~(zero | hh | kk)
-    out[rest] = _bvn_cdf_regular(h[rest], k[rest], r[rest], q[rest])
-    return out
-
-
-def _psi(X: Array, Y: Array, mx: Array, my: Array, sx: Array, sy: Array, r: Array,
-         q: Array) -> Array:
-    """``E[(X - e_x)^+ (Y - e_y)^+]`` for ``e ~ N((mx, my), [[sx^2, r sx sy], ...])``.
-
-    ``X, Y`` broadcast to (U, NY, NX); ``mx, my, sx, sy, r, q`` have shape (U, 1, 1).
-    """
-    dx, dy = X - mx, Y - my
-    h, k = dx / sx, dy / sy
-    h, k = np.broadcast_arrays(h, k)
-    F = _bvn_tail_cut(h, k, r, q)
-    ph, pk = _npdf(h), _npdf(k)
-    ub = (k - r * h) / q
-    return ((dx * dy + r * sx * sy) * F + dx * sy * pk * ndtr((h - r * k) / q)
-            + dy * sx * ph * ndtr(ub) + sx * sy * q * ph * _npdf(ub))
-
-
 def _std_params(C: Array, jitter2: float) -> tuple[Array, Array, Array, Array]:
     cxx = C[..., 0, 0] + jitter2
     cyy = C[..., 1, 1] + jitter2
@@ -481,13 +634,6 @@ def _std_params(C: Array, jitter2: float) -> tuple[Array, Array, Array, Array]:
     return sx, sy, r, q
 
 
-def _stencil(Psi: Array, wx: float, wy: float) -> Array:
-    """Second differences along the last two axes (y, x), divided by the cell area."""
-    a = Psi[..., :, :-2] - 2.0 * Psi[..., :, 1:-1] + Psi[..., :, 2:]
-    b = a[..., :-2, :] - 2.0 * a[..., 1:-1, :] + a[..., 2:, :]
-    return np.clip(b / (wx * wy), 0.0, 1.0)
-
-
 def _probs_block(mean: Array, cov: Array, ex: int, ey: int, wx: float, wy: float,
                  jitter2: float) -> Array:
     """Offset probabilities of a shared-geometry unit, shape (..., 2ey-1, 2ex-1).
@@ -496,11 +642,10 @@ def _probs_block(mean: Array, cov: Array, ex: int, ey: int, wx: float, wy: float
     """
     lead = mean.shape[:-1]
     mean, cov = mean.reshape(-1, 2), cov.reshape(-1, 2, 2)
-    sx, sy, r, q = (a[:, None, None] for a in _std_params(cov, jitter2))
-    X = (np.arange(-ex, ex + 1) * wx)[None, None, :]
-    Y = (np.arange(-ey, ey + 1) * wy)[None, :, None]
-    Psi = _psi(X, Y, mean[:, 0, None, None], mean[:, 1, None, None], sx, sy, r, q)
-    P = _stencil(Psi, wx, wy)
+    sx, sy, r, q = _std_params(cov, jitter2)
+    X = (np.arange(-ex, ex + 1) * wx)[None, :]
+    Y = (np.arange(-ey, ey + 1) * wy)[None, :]
+    P = cell_probs(X, Y, mean[:, 0], mean[:, 1], sx, sy, r, q, wx, wy)
     return P.reshape(lead + P.shape[1:])
 
 
@@ -517,11 +662,10 @@ def _probs_column(mean: Array, cov: Array, rx: NDArray[np.int64], ry: NDArray[np
     rx = np.broadcast_to(rx, lead).reshape(-1)
     ry = np.broadcast_to(ry, lead).reshape(-1)
     mean, cov = mean.reshape(-1, 2), cov.reshape(-1, 2, 2)
-    sx, sy, r, q = (a[:, None, None] for a in _std_params(cov, jitter2))
-    X = ((np.arange(ex + 2) - 1)[None, None, :] - rx[:, None, None]) * wx    # (U, 1, ex+2)
-    Y = ((np.arange(ey + 2) - 1)[None, :, None] - ry[:, None, None]) * wy    # (U, ey+2, 1)
-    Psi = _psi(X, Y, mean[:, 0, None, None], mean[:, 1, None, None], sx, sy, r, q)
-    P = _stencil(Psi, wx, wy)
+    sx, sy, r, q = _std_params(cov, jitter2)
+    X = ((np.arange(ex + 2) - 1)[None, :] - rx[:, None]) * wx               # (U, ex+2)
+    Y = ((np.arange(ey + 2) - 1)[None, :] - ry[:, None]) * wy               # (U, ey+2)
+    P = cell_probs(X, Y, mean[:, 0], mean[:, 1], sx, sy, r, q, wx, wy)
     return P.reshape(lead + P.shape[1:])
 
 
