@@ -10,7 +10,9 @@ b_t(s)      the pose belief on the pose cells (design 2.2): :func:`hybrid.belief
 eq. 8       belief-averaged observation model ``A^(k)``:
             :func:`hybrid.obsmodel.observation_models_faithful` (the sum over pose cells),
             :func:`hybrid.obsmodel.observation_models_fast` (belief folded into one
-            Gaussian), options :class:`hybrid.obsmodel.ObsModelOptions`
+            Gaussian), options :class:`hybrid.obsmodel.ObsModelOptions`; the cell
+            probabilities of each error Gaussian (the ``Psi`` lattice):
+            :func:`hybrid.bivariate.cell_probs`
 eq. 9       observed symbol and observation vector: :func:`hybrid.obsmodel.observed_symbols`
             (projection :func:`hybrid.models.inverse_range_bearing`),
             :func:`hybrid.estimators.one_hot`
@@ -38,8 +40,12 @@ models : planar motion and sensor models with Jacobians (shared by every method)
 data : the Dataset / Step / Grid data model; ``DatasetInfo.check_step`` validates a step
 contract : the Mapper contract every method implements
 errors : project exceptions
+validation : declarative rules for configuration fields
+checks : the Mapper contract as runnable checks
+ranging : range-only initialisation of a landmark from ranges (shared by every method)
 localization : the anchor EKF (eq. 3)
-belief : the pose belief on the grid and Gaussian cell probabilities
+belief : the pose belief on the grid
+bivariate : the bivariate normal CDF and the ``Psi`` cell-probability lattice
 cells : candidate blocks of map cells
 obsmodel : observed symbols and the observation models ``A^(k)`` (eq. 8)
 frontend : the discretisation shared by the hybrid mapper and discrete Bayes

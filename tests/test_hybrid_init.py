@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import pkgutil
 import re
 
 import hybrid
@@ -32,3 +33,10 @@ def test_equation_map_references_resolve():
         assert callable(_resolve(ref)), ref
     for eq in ("eq. 3", "eq. 8", "eq. 9", "eqs. 10-12", "eq. 13", "eq. 16", "eq. 17", "eq. 18"):
         assert eq in table, eq
+
+
+def test_every_submodule_is_listed():
+    doc = hybrid.__doc__
+    listed = set(re.findall(r"(?m)^(\w+) : ", doc[doc.index("Submodules"):]))
+    public = {m.name for m in pkgutil.iter_modules(hybrid.__path__) if not m.name.startswith("_")}
+    assert public == listed
