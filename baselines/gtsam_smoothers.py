@@ -79,7 +79,11 @@ from numpy.typing import NDArray
 from hybrid.contract import LandmarkEstimates, Mapper, PoseEstimate
 from hybrid.data import Dataset, DatasetInfo, SensorKind, Step
 from hybrid.errors import DataError, EstimationError
-from hybrid.models import compose_jacobians, inverse_range_bearing, wrap_angle
+from hybrid.models import (
+    compose_with_covariance,
+    inverse_range_bearing,
+    wrap_angle,
+)
 from hybrid.ranging import (
     ANCHOR_STD,
     RangingConfig,
@@ -644,9 +648,7 @@ class ISAM2Mapper(Mapper):
                 raise _gtsam_failure(err, self._t, "marginalCovariance") from err
             P = pose_cov_to_world(np.asarray(body), self._current.theta())
         x = np.array([self._current.x(), self._current.y(), self._current.theta()])
-        _, Jx, Ju = compose_jacobians(x, u)
-        out = Jx @ P @ Jx.T + Ju @ np.asarray(Q, dtype=float) @ Ju.T
-        return 0.5 * (out + out.T)
+        return compose_with_covariance(x, P, u, np.asarray(Q, dtype=float))[1]
 
     def _solve(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
                 step: int | None, what: str,
@@ -895,10 +897,9 @@ class BatchMapper(Mapper):
         else:
             u = np.asarray(step.odometry, dtype=float)
             last = self._dr[-1]
-            new, Jx, Ju = compose_jacobians(last, u)
+            new, cov = compose_with_covariance(last, self._dr_cov, u, step.odometry_cov)
             predicted = gtsam.Pose2(new[0], new[1], new[2])
             dr = self._dr
-            cov = Jx @ self._dr_cov @ Jx.T + Ju @ np.asarray(step.odometry_cov) @ Ju.T
             b = self._builder.build(step, predicted, lambda idx: np.array([dr[k] for k in idx]),
                                     lambda: cov)
             self._graph.push_back(b.graph)
@@ -906,7 +907,7 @@ class BatchMapper(Mapper):
             self._builder.commit(b)
             self._lm_init.update(b.new_values)
             self._dr.append(new)
-            self._dr_cov = 0.5 * (cov + cov.T)
+            self._dr_cov = cov
         if self._result is not None:  # warm start: keep the optimum for the old variables
             self._warm = self._result
             self._result = None

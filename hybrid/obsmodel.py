@@ -127,10 +127,12 @@ from hybrid.bivariate import cell_probs
 from hybrid.cells import cell_coords
 from hybrid.data import Grid, check_covariance
 from hybrid.errors import DataError
+from hybrid.models import inverse_range_bearing
+from hybrid.validation import Interval, Rule, check_fields, param
 
 __all__ = [
+    "ObsModelOptions",
     "ObservationModels",
-    "project_measurements",
     "observed_symbols",
     "observation_models_fast",
     "observation_models_faithful",
@@ -145,6 +147,52 @@ Geometry = Literal["block", "column"]
 _JITTER = 1e-7          # covariance regulariser: (1e-7 cell)^2 on the diagonal
 _Z_MAX = 8.0            # heading quadrature range, standard units (tail mass 1e-15)
 _CHUNK_NODES = 1 << 18  # lattice nodes evaluated per chunk (bounds memory to ~50 MB)
+GEOMETRIES = ("column", "block")
+
+
+@dataclass(frozen=True)
+class ObsModelOptions:
+    """How :func:`observation_models_fast` / :func:`observation_models_faithful` compute ``A``.
+
+    Attributes
+    ----------
+    geometry : {"column", "block"}
+        ``"column"`` (default): each candidate column uses its own cell centre
+        (``D (E+2)^2`` ``Psi`` evaluations per component and heading kernel; the whole
+        block rotates about the vehicle with the heading error). ``"block"``: one
+        geometry per component (the candidates' centroid) and the Toeplitz lattice,
+        ``(2E+1)^2`` evaluations; accurate only while the heading spread across the
+        block (``sd(eps) * w`` cells) and the range variation across it are small
+        (see the module docstring for the stated errors).
+    heading_kernels : int or "auto"
+        Number of Gaussian kernels the heading error is split into (one error Gaussian
+        each, :func:`_n_kernels`); ``"auto"`` picks enough for the range and heading
+        uncertainty. Counts 2-6 give the same model as 1 (the kernel grid needs at
+        least 7 points, :func:`_kernel_grid`).
+    max_spread, max_bend : float
+        ``"auto"`` keeps each kernel's tangential spread below ``max_spread`` map cells
+        and its arc's bend (``2 spread^2 / range``) below ``max_bend`` cells.
+    max_kernels : int
+        Cap for ``"auto"``.
+    quad_nodes : int
+        Gauss-Hermite nodes per kernel for the heading moments, ``>= 2``.
+    """
+
+    geometry: Geometry = param("column", one_of=GEOMETRIES)
+    heading_kernels: int | Literal["auto"] = "auto"
+    max_spread: float = param(1.0, interval="(0, inf)")
+    max_bend: float = param(0.05, interval="(0, inf)")
+    max_kernels: int = param(31, integer=True, interval="[1, inf)")
+    quad_nodes: int = param(16, integer=True, interval="[2, inf)")
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+        if self.heading_kernels != "auto" and not _POSITIVE_INT.holds(self.heading_kernels):
+            raise ValueError(f"ObsModelOptions.heading_kernels must be a positive integer or "
+                             f"'auto', got {self.heading_kernels!r}")
+
+
+_POSITIVE_INT = Rule(integer=True, interval=Interval.parse("[1, inf)"))
 
 
 @dataclass(frozen=True, eq=False)
@@ -175,36 +223,20 @@ class ObservationModels:
 
 
 # ----------------------------------------------------------------------------- symbols
-def project_measurements(pose_mean: ArrayLike, z: ArrayLike) -> Array:
-    """Project range-bearing measurements from the pose estimate (design 2.4).
-
-    Parameters
-    ----------
-    pose_mean : array_like, shape (3,)
-        ``(x, y, phi)``.
-    z : array_like, shape (n, 2)
-        ``(range, bearing)``, bearing in the body frame.
-
-    Returns
-    -------
-    ndarray, shape (n, 2)
-        ``mu_xy + range * (cos(bearing + mu_phi), sin(bearing + mu_phi))``.
-    """
-    mu = np.asarray(pose_mean, dtype=float)
-    z = np.asarray(z, dtype=float)
-    a = z[:, 1] + mu[2]
-    return np.stack([mu[0] + z[:, 0] * np.cos(a), mu[1] + z[:, 0] * np.sin(a)], axis=-1)
-
-
-def observed_symbols(map_grid: Grid, pose_mean: ArrayLike, z: ArrayLike,
+def observed_symbols(map_grid: Grid, world_T_body: ArrayLike, z: ArrayLike,
                      candidates: ArrayLike) -> NDArray[np.int64]:
     """Observed symbol of each component: candidate position of the projected cell, or D.
+
+    The measurement is projected from the pose estimate with
+    :func:`hybrid.models.inverse_range_bearing` (design 2.4).
 
     Parameters
     ----------
     map_grid : Grid
-    pose_mean : array_like, shape (3,)
+    world_T_body : array_like, shape (3,)
+        The pose estimate ``mu = (x, y, phi)``.
     z : array_like, shape (n, 2)
+        ``(range, bearing)``, bearing in the body frame.
     candidates : array_like of int64, shape (n, D)
         Flat map cells, ``-1`` padding.
 
@@ -214,16 +246,16 @@ def observed_symbols(map_grid: Grid, pose_mean: ArrayLike, z: ArrayLike,
         In ``0..D``; ``D`` is "other" (off the candidate set or off the grid).
     """
     cand = np.asarray(candidates, dtype=np.int64)
-    cell = map_grid.cell_index(project_measurements(pose_mean, z))
+    cell = map_grid.cell_index(inverse_range_bearing(world_T_body, z))
     hit = (cand == cell[:, None]) & (cand >= 0)
     return np.where(hit.any(axis=1), np.argmax(hit, axis=1), cand.shape[1]).astype(np.int64)
 
 
 # ----------------------------------------------------------------------------- validation
-def _check_inputs(map_grid: Grid, pose_mean: ArrayLike, pose_cov: ArrayLike,
+def _check_inputs(map_grid: Grid, world_T_body: ArrayLike, pose_cov: ArrayLike,
                   candidates: ArrayLike, z_cov: ArrayLike, step: int | None,
                   landmark_ids: ArrayLike | None):
-    mu = np.asarray(pose_mean, dtype=float)
+    mu = np.asarray(world_T_body, dtype=float)
     if mu.shape != (3,) or not np.all(np.isfinite(mu)):
         raise DataError(f"pose mean must be finite with shape (3,), got {mu}", step=step)
     P = check_covariance(np.asarray(pose_cov, dtype=float), "pose covariance", step=step)
@@ -743,14 +775,23 @@ def _kernel_ratio(reach: Array, var_eps: Array, max_spread: float, max_bend: flo
     return float(np.max(np.sqrt(var_eps) * reach / allowed, initial=0.0))
 
 
-def _common(map_grid, pose_mean, pose_cov, candidates, z_cov, geometry, heading_kernels,
-            quad_nodes, step, landmark_ids):
-    mu, P, cand, zc = _check_inputs(map_grid, pose_mean, pose_cov, candidates, z_cov, step,
-                                    landmark_ids)
-    _check_options(geometry, heading_kernels, quad_nodes)
+def _common(map_grid: Grid, world_T_body: ArrayLike, pose_cov: ArrayLike, candidates: ArrayLike,
+            z_cov: ArrayLike, options: ObsModelOptions | None, check_input: bool,
+            step: int | None, landmark_ids: ArrayLike | None):
+    if options is None:
+        options = ObsModelOptions()
+    if check_input:
+        if not isinstance(options, ObsModelOptions):
+            raise TypeError(f"options must be an ObsModelOptions, got {type(options).__name__}")
+        mu, P, cand, zc = _check_inputs(map_grid, world_T_body, pose_cov, candidates, z_cov, step,
+                                        landmark_ids)
+    else:
+        mu, P, cand, zc = world_T_body, pose_cov, candidates, z_cov
     lay = _layout(map_grid, cand)
     wx, wy = map_grid.cell_size
-    return mu, P, cand, zc, lay, wx, wy
+    box = np.array([wx * wx, wy * wy]) / 12.0          # the uniform cell's covariance
+    jit2 = (_JITTER * min(wx, wy)) ** 2
+    return options, mu, P, cand, zc, lay, wx, wy, box, jit2
 
 
 def _reach_cells(lay: _Layout, mu: Array, wx: float, wy: float) -> Array:
@@ -759,13 +800,10 @@ def _reach_cells(lay: _Layout, mu: Array, wx: float, wy: float) -> Array:
     return np.where(lay.valid, d, 0.0).max(axis=1) / min(wx, wy)
 
 
-def observation_models_fast(map_grid: Grid, pose_mean: ArrayLike, pose_cov: ArrayLike,
-                            candidates: ArrayLike, z_cov: ArrayLike, *,
-                            geometry: Geometry = "column",
-                            heading_kernels: int | Literal["auto"] = "auto",
-                            max_spread: float = 1.0, max_bend: float = 0.05,
-                            max_kernels: int = 31,
-                            quad_nodes: int = 16, step: int | None = None,
+def observation_models_fast(map_grid: Grid, world_T_body: ArrayLike, pose_cov: ArrayLike,
+                            candidates: ArrayLike, z_cov: ArrayLike,
+                            options: ObsModelOptions | None = None, *, check_input: bool = True,
+                            step: int | None = None,
                             landmark_ids: ArrayLike | None = None) -> ObservationModels:
     """``A^(k)`` with the pose belief folded into one Gaussian (fast version).
 
@@ -773,7 +811,7 @@ def observation_models_fast(map_grid: Grid, pose_mean: ArrayLike, pose_cov: Arra
     ----------
     map_grid : Grid
         The map grid the candidates index.
-    pose_mean : array_like, shape (3,)
+    world_T_body : array_like, shape (3,)
         EKF pose mean ``(x, y, phi)``.
     pose_cov : array_like, shape (3, 3)
         EKF pose covariance (symmetric PSD); its position block, heading
@@ -782,25 +820,13 @@ def observation_models_fast(map_grid: Grid, pose_mean: ArrayLike, pose_cov: Arra
         Candidate cells per component, ``-1`` padding.
     z_cov : array_like, shape (n, 2, 2)
         Range-bearing noise covariance per component (positive definite).
-    geometry : {"column", "block"}
-        ``"column"``: each column uses its own cell centre (``D (E+2)^2``
-        ``Psi`` evaluations per component and heading kernel). ``"block"``: one geometry
-        per component (the candidates' centroid) and the Toeplitz lattice,
-        ``(2E+1)^2`` evaluations; accurate only while the heading spread
-        across the block (``sd(eps) * w`` cells) and the range variation
-        across it are small.
-    heading_kernels : int or "auto"
-        Number of Gaussian kernels the heading error is split into (one error
-        Gaussian each; :func:`_n_kernels`). Counts 2-6 give the same model as 1
-        (the kernel grid needs at least 7 points, :func:`_kernel_grid`).
-    max_spread, max_bend : float
-        ``"auto"`` keeps each kernel's tangential spread below ``max_spread``
-        cells and its arc's bend (``2 spread^2 / range``) below ``max_bend``
-        cells.
-    max_kernels : int
-        Cap for ``"auto"``.
-    quad_nodes : int
-        Gauss-Hermite nodes per kernel for the heading moments.
+    options : ObsModelOptions, optional
+        Geometry and heading-kernel settings (default ``ObsModelOptions()``).
+    check_input : bool
+        Validate the inputs (default). ``False`` is the trusted path of a caller that
+        has validated them already (:class:`hybrid.frontend.DiscreteFrontEnd`): float
+        arrays of the shapes above, ``pose_cov`` symmetric PSD, ``candidates`` in
+        ``-1..n_cells-1``, ``z_cov`` symmetric positive definite.
     step : int, optional
         Step index for error messages.
     landmark_ids : array_like, shape (n,), optional
@@ -811,18 +837,17 @@ def observation_models_fast(map_grid: Grid, pose_mean: ArrayLike, pose_cov: Arra
     ObservationModels
         ``A`` of shape (n, D + 1, D); see the module docstring for padding.
     """
-    mu, P, cand, zc, lay, wx, wy = _common(map_grid, pose_mean, pose_cov, candidates, z_cov,
-                                           geometry, heading_kernels, quad_nodes, step,
-                                           landmark_ids)
+    opt, mu, P, cand, zc, lay, wx, wy, box, jit2 = _common(
+        map_grid, world_T_body, pose_cov, candidates, z_cov, options, check_input, step,
+        landmark_ids)
+    geometry, quad_nodes = opt.geometry, opt.quad_nodes
     n, D = cand.shape
     if n == 0:
         return ObservationModels(np.zeros((0, D + 1, D)), lay.valid)
-    box = np.array([wx * wx, wy * wy]) / 12.0
-    jit2 = (_JITTER * min(wx, wy)) ** 2
     V, c_dphi, v_phi = P[:2, :2], P[:2, 2], P[2, 2]
-    G = _n_kernels(heading_kernels, _kernel_ratio(_reach_cells(lay, mu, wx, wy),
-                                                  zc[:, 1, 1] + v_phi, max_spread, max_bend),
-                   max_kernels)
+    G = _n_kernels(opt.heading_kernels,
+                   _kernel_ratio(_reach_cells(lay, mu, wx, wy), zc[:, 1, 1] + v_phi,
+                                 opt.max_spread, opt.max_bend), opt.max_kernels)
     kern = _kernel_nodes(G, quad_nodes)
     if geometry == "block":
         v = lay.centroid - mu[:2]                                  # (n, 2)
@@ -847,23 +872,20 @@ def observation_models_fast(map_grid: Grid, pose_mean: ArrayLike, pose_cov: Arra
     return _finish(_gather_column(Pc, lay), lay)
 
 
-def observation_models_faithful(map_grid: Grid, pose_mean: ArrayLike, pose_cov: ArrayLike,
+def observation_models_faithful(map_grid: Grid, world_T_body: ArrayLike, pose_cov: ArrayLike,
                                 belief: PoseBelief, candidates: ArrayLike, z_cov: ArrayLike,
-                                *, geometry: Geometry = "column",
-                                heading_kernels: int | Literal["auto"] = "auto",
-                                max_spread: float = 1.0, max_bend: float = 0.05,
-                                max_kernels: int = 31,
-                                quad_nodes: int = 16, step: int | None = None,
+                                options: ObsModelOptions | None = None, *,
+                                check_input: bool = True, step: int | None = None,
                                 landmark_ids: ArrayLike | None = None) -> ObservationModels:
     """``A^(k) = sum_s b_t(s) p(i | j, s)`` over the pruned pose cells (eq. 8, faithful).
 
     Parameters
     ----------
-    map_grid, pose_mean, pose_cov, candidates, z_cov, geometry, heading_kernels,
-    max_spread, max_bend, max_kernels, quad_nodes, step, landmark_ids
-        As in :func:`observation_models_fast`.
+    map_grid, world_T_body, pose_cov, candidates, z_cov, options, check_input, step, landmark_ids
+        As in :func:`observation_models_fast` (with ``check_input``, also that the
+        belief has retained mass).
     belief : PoseBelief
-        The pose belief of ``N(pose_mean[:2], pose_cov[:2, :2])`` on its pose
+        The pose belief of ``N(world_T_body[:2], pose_cov[:2, :2])`` on its pose
         grid (:func:`hybrid.belief.pose_belief`); its masses, renormalised
         over the retained cells, are the weights ``b_t(s)``. Cost is linear in
         the number of retained cells: prune with ``min_mass``.
@@ -872,16 +894,15 @@ def observation_models_faithful(map_grid: Grid, pose_mean: ArrayLike, pose_cov: 
     -------
     ObservationModels
     """
-    mu, P, cand, zc, lay, wx, wy = _common(map_grid, pose_mean, pose_cov, candidates, z_cov,
-                                           geometry, heading_kernels, quad_nodes, step,
-                                           landmark_ids)
-    if belief.mass.size == 0 or not belief.total > 0:
+    opt, mu, P, cand, zc, lay, wx, wy, box, jit2 = _common(
+        map_grid, world_T_body, pose_cov, candidates, z_cov, options, check_input, step,
+        landmark_ids)
+    if check_input and (belief.mass.size == 0 or not belief.total > 0):
         raise DataError("pose belief has no retained mass", step=step)
+    geometry, quad_nodes = opt.geometry, opt.quad_nodes
     n, D = cand.shape
     if n == 0:
         return ObservationModels(np.zeros((0, D + 1, D)), lay.valid)
-    box = np.array([wx * wx, wy * wy]) / 12.0
-    jit2 = (_JITTER * min(wx, wy)) ** 2
     # Vehicle inside pose cell s: exact truncated moments of the belief (PD: tiny jitter).
     pg = belief.grid
     Pxy = P[:2, :2] + (_JITTER * min(pg.cell_size)) ** 2 * np.eye(2)
@@ -896,8 +917,9 @@ def observation_models_faithful(map_grid: Grid, pose_mean: ArrayLike, pose_cov: 
     v_phi = v_cond + np.einsum("i,sij,j->s", K, Vs, K)                # (S,)
     S = b.size
     var_eps = zc[:, 1, 1] + float(np.max(v_phi + m_phi ** 2))
-    G = _n_kernels(heading_kernels, _kernel_ratio(_reach_cells(lay, mu, wx, wy), var_eps,
-                                                  max_spread, max_bend), max_kernels)
+    G = _n_kernels(opt.heading_kernels, _kernel_ratio(_reach_cells(lay, mu, wx, wy), var_eps,
+                                                      opt.max_spread, opt.max_bend),
+                   opt.max_kernels)
     kern = _kernel_nodes(G, quad_nodes)
     if geometry == "block":
         v = lay.centroid - mu[:2]                                     # (n, 2)
@@ -924,18 +946,6 @@ def observation_models_faithful(map_grid: Grid, pose_mean: ArrayLike, pose_cov: 
                            lay.ex, lay.ey, wx, wy, jit2)             # (c, S, D, G, ey, ex)
         Pc[sl] = np.einsum("s,csdg,csdgyx->cdyx", b, kw, pr)
     return _finish(_gather_column(Pc, lay), lay)
-
-
-def _check_options(geometry: str, heading_kernels, quad_nodes: int) -> None:
-    if geometry not in ("block", "column"):
-        raise ValueError(f"geometry must be 'block' or 'column', got {geometry!r}")
-    if heading_kernels != "auto" and (isinstance(heading_kernels, str)
-                                    or int(heading_kernels) != heading_kernels
-                                    or heading_kernels < 1):
-        raise ValueError(f"heading_kernels must be a positive integer or 'auto', "
-                         f"got {heading_kernels!r}")
-    if int(quad_nodes) != quad_nodes or quad_nodes < 2:
-        raise ValueError(f"quad_nodes must be an integer >= 2, got {quad_nodes}")
 
 
 # ----------------------------------------------------------------------------- A1 and cell size
