@@ -21,6 +21,7 @@ main: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check hybrid baselines compare tests
+	$(BIN)/mypy
 
 # pytest exit code 5 means "no tests collected": that is a failure here, never a silent pass.
 test: $(STAMP) lint

@@ -97,7 +97,7 @@ OWENS_T_NODES = 12
 try:  # numba is a dependency; the numpy path stays usable without it
     import numba as _nb
 except ImportError:  # pragma: no cover - exercised only where numba is missing
-    _nb = None
+    _nb = None  # type: ignore[assignment]
 
 #: Implementations of the lattice kernel.
 KERNELS: tuple[str, ...] = ("numba", "numpy")

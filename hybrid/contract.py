@@ -89,7 +89,8 @@ class CellDistribution:
         counts = np.diff(self.offsets)
         owner = np.repeat(np.arange(len(counts)), counts)
         hit = self.cells == cell[owner]
-        return np.bincount(owner[hit], weights=self.probs[hit], minlength=len(counts))
+        return np.bincount(owner[hit], weights=self.probs[hit],
+                           minlength=len(counts)).astype(np.float64, copy=False)
 
 
 @dataclass(frozen=True, eq=False)

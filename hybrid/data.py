@@ -342,7 +342,7 @@ class DatasetInfo:
                             f"{zc[i].tolist()}", step=t, landmark=int(ids[i]))
 
 
-def _first_bad(mask: NDArray[np.bool_]) -> int:
+def _first_bad(mask: ArrayLike) -> int:
     return int(np.flatnonzero(mask)[0])
 
 

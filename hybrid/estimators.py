@@ -464,7 +464,7 @@ class DiscreteComponentEstimator:
         valid = finite & nonneg & cols & sym_ok
         diag = A[:, np.arange(d), np.arange(d)]  # (n, D); S_max >= D_max
         if cfg.gate:
-            thr = 0.5 + cfg.gate_epsilon
+            thr: float | NDArray[np.float64] = 0.5 + cfg.gate_epsilon
             if gate_margin is not None:
                 thr = thr + np.asarray(gate_margin, dtype=float)[:, None]
             gate_ok = np.all((diag > thr) | ~smask, axis=1)

@@ -535,7 +535,7 @@ class DiscreteFrontEnd:
                  "heading uncertainty x range": rho * float(np.sqrt(max(P[2, 2], 0.0))),
                  "position uncertainty": float(np.sqrt(max(np.linalg.eigvalsh(P[:2, :2])[-1],
                                                            0.0)))}
-        main = max(parts, key=parts.get)
+        main = max(parts, key=lambda k: parts[k])
         w = min(self.map_grid.cell_size)
         need = a1_cell_size(max(rho, 1e-9), R, P, target=self.config.auto_diagonal)
         detail = ", ".join(f"{k_} {v:.3g}" for k_, v in parts.items())

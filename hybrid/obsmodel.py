@@ -303,9 +303,10 @@ def _kernel_nodes(n_kernels: int, n_quad: int) -> tuple[Array, Array, Array]:
         _frozen(w / w.sum())
 
 
-def _frozen(a: Array) -> Array:
-    a.flags.writeable = False
-    return a
+def _frozen(a: ArrayLike) -> Array:
+    out = np.asarray(a, dtype=np.float64)  # no copy: the rules are float64 already
+    out.flags.writeable = False
+    return out
 
 
 #: 3 x 3 Gauss-Legendre rule on the unit square [-1/2, 1/2]^2 of :func:`_direction_moments`:
