@@ -168,7 +168,11 @@ def test_observation_models_kernel_matches_numpy_path(monkeypatch, geometry, hea
     from hybrid.belief import pose_belief
     from hybrid.cells import candidate_blocks
     from hybrid.data import Grid
-    from hybrid.obsmodel import observation_models_faithful, observation_models_fast
+    from hybrid.obsmodel import (
+        ObsModelOptions,
+        observation_models_faithful,
+        observation_models_fast,
+    )
 
     grid = Grid(0.0, 0.0, 10.0, 10.0, 20, 20)
     rng = np.random.default_rng(7)
@@ -180,8 +184,8 @@ def test_observation_models_kernel_matches_numpy_path(monkeypatch, geometry, hea
     out = {}
     for kern in ("numba", "numpy"):
         monkeypatch.setattr(bv, "KERNEL", kern)
-        kw = dict(geometry=geometry, heading_kernels=heading_kernels)
-        out[kern] = (observation_models_fast(grid, mu, P, cand, R, **kw).A,
-                     observation_models_faithful(grid, mu, P, b, cand, R, **kw).A)
+        opt = ObsModelOptions(geometry=geometry, heading_kernels=heading_kernels)
+        out[kern] = (observation_models_fast(grid, mu, P, cand, R, opt).A,
+                     observation_models_faithful(grid, mu, P, b, cand, R, opt).A)
     for a, c in zip(out["numba"], out["numpy"], strict=True):
         assert np.abs(a - c).max() <= 1e-12

@@ -19,6 +19,7 @@ from compare.simulate import ScalingConfig, scaling_scenario
 from hybrid import bivariate as bv
 from hybrid.frontend import DiscretisationConfig
 from hybrid.mapper import HybridConfig, HybridMapper
+from hybrid.obsmodel import ObsModelOptions
 
 pytestmark = pytest.mark.benchmark
 
@@ -65,7 +66,8 @@ def _dataset(n_seen: int):
 def test_bench_per_sighting(benchmark, monkeypatch, kernel, heading_kernels):
     monkeypatch.setattr(bv, "KERNEL", kernel)
     ds = _dataset(100)
-    cfg = HybridConfig(discretisation=DiscretisationConfig(heading_kernels=heading_kernels))
+    cfg = HybridConfig(discretisation=DiscretisationConfig(
+        obs_model=ObsModelOptions(heading_kernels=heading_kernels)))
 
     def setup():
         with warnings.catch_warnings():
