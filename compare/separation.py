@@ -92,14 +92,9 @@ def separation_specs(policies: Sequence[str], seeds: Sequence[int], *,
         An unknown or repeated policy, or a parameter set by the arguments above.
     """
     from compare.policies import POLICIES
+    from compare.specs import distinct_choices
 
-    policies = list(policies)
-    bad = [p for p in policies if p not in POLICIES]
-    if bad:
-        raise ValueError(f"unknown policy {bad[0]!r}; known: {', '.join(POLICIES)}")
-    dup = sorted({p for p in policies if policies.count(p) > 1})
-    if dup:
-        raise ValueError(f"policy {', '.join(dup)} given more than once")
+    policies = distinct_choices(policies, POLICIES, "policy")
     params = dict(params or {})
     taken = sorted(set(params) & {"policy", "mapper", "n_steps", "mapper_seed"})
     if taken:

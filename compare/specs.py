@@ -23,7 +23,26 @@ from typing import Any
 from hybrid.contract import Mapper
 from hybrid.data import Dataset
 
-__all__ = ["DatasetSpec", "RunSpec", "resolve_method", "build_config", "config_type", "short_hash"]
+__all__ = ["DatasetSpec", "RunSpec", "resolve_method", "build_config", "config_type", "short_hash",
+           "distinct_choices"]
+
+
+def distinct_choices(values: Iterable[str], known: Iterable[str], what: str) -> list[str]:
+    """``values`` as a list, checked to be known names given once each.
+
+    Raises
+    ------
+    ValueError
+        ``"unknown <what> 'x'; known: a, b"`` or ``"<what> x given more than once"``.
+    """
+    values, known = list(values), list(known)
+    bad = [v for v in values if v not in known]
+    if bad:
+        raise ValueError(f"unknown {what} {bad[0]!r}; known: {', '.join(known)}")
+    dup = sorted({v for v in values if values.count(v) > 1})
+    if dup:
+        raise ValueError(f"{what} {', '.join(dup)} given more than once")
+    return values
 
 def _freeze(params: Mapping[str, Any] | Iterable | None) -> tuple[tuple[str, Any], ...]:
     if params is None:

@@ -665,15 +665,9 @@ def stochastic_specs(seeds: Sequence[int], *, methods: Sequence[str] = METHODS,
     ValueError
         An unknown or repeated method, or a parameter set by the arguments above.
     """
-    from compare.specs import DatasetSpec, RunSpec
+    from compare.specs import DatasetSpec, RunSpec, distinct_choices
 
-    methods = list(methods)
-    bad = [m for m in methods if m not in METHODS]
-    if bad:
-        raise ValueError(f"unknown method {bad[0]!r}; known: {', '.join(METHODS)}")
-    dup = sorted({m for m in methods if methods.count(m) > 1})
-    if dup:
-        raise ValueError(f"method {', '.join(dup)} given more than once")
+    methods = distinct_choices(methods, METHODS, "method")
     params = dict(params or {})
     if "n_steps" in params:
         raise ValueError("dataset parameter n_steps is set by --steps")
