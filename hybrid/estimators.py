@@ -61,6 +61,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from hybrid.errors import DataError
 from hybrid.simplex import LstsqInfo, project_simplex_trusted, simplex_lstsq
+from hybrid.validation import Interval, Rule, check_fields, check_value, param
 
 __all__ = [
     "ESTIMATORS", "STEP_SIZES", "EstimatorConfig", "UpdateStatus", "ComponentCounters",
@@ -70,6 +71,12 @@ __all__ = [
 
 ESTIMATORS = ("E1", "E2", "E2_printed", "E2_lsq")
 STEP_SIZES = ("harmonic", "power")
+
+#: Rules of the power schedule's parameters (checked only for ``step_size="power"``):
+#: ``alpha`` in (0.5, 1] so that ``sum g = inf`` and ``sum g^2 < inf``.
+_POWER_RULES = {"step_alpha": Rule(interval=Interval.parse("(0.5, 1]")),
+                "step_c": Rule(interval=Interval.parse("(0, inf)")),
+                "step_n0": Rule(interval=Interval.parse("[0, inf)"))}
 
 
 class SimplexSolverWarning(UserWarning):
@@ -121,44 +128,27 @@ class EstimatorConfig:
         E1 solve iteration budget per component.
     """
 
-    estimator: str = "E1"
-    step_size: str = "harmonic"
+    estimator: str = param("E1", one_of=ESTIMATORS)
+    step_size: str = param("harmonic", one_of=STEP_SIZES)
     step_c: float = 1.0
     step_n0: float = 0.0
     step_alpha: float = 1.0
-    gate: bool = True
-    gate_epsilon: float = 0.0
-    model_tol: float = 1e-8
-    solver_tol: float = 1e-10
-    solver_max_iter: int = 5000
+    gate: bool = param(True, boolean=True)
+    gate_epsilon: float = param(0.0, interval="[0, 0.5)")
+    model_tol: float = param(1e-8, interval="(0, 0.1)")
+    solver_tol: float = param(1e-10, interval="(0, inf)")
+    solver_max_iter: int = param(5000, integer=True, interval="[1, inf)")
 
     def __post_init__(self) -> None:
-        if self.estimator not in ESTIMATORS:
-            raise ValueError(f"estimator must be one of {ESTIMATORS}, got {self.estimator!r}")
-        if self.step_size not in STEP_SIZES:
-            raise ValueError(f"step_size must be one of {STEP_SIZES}, got {self.step_size!r}")
-        if not isinstance(self.gate, bool | np.bool_):
-            raise ValueError(f"gate must be a bool, got {self.gate!r}")
+        check_fields(self)
         if self.step_size == "power":
-            if not (0.5 < self.step_alpha <= 1.0):
-                raise ValueError(f"step_alpha must be in (0.5, 1], got {self.step_alpha}")
-            if not (self.step_c > 0.0 and np.isfinite(self.step_c)):
-                raise ValueError(f"step_c must be finite and > 0, got {self.step_c}")
-            if not (self.step_n0 >= 0.0 and np.isfinite(self.step_n0)):
-                raise ValueError(f"step_n0 must be finite and >= 0, got {self.step_n0}")
+            # The power schedule's parameters matter (and are checked) only when it is used.
+            for name, rule in _POWER_RULES.items():
+                check_value(type(self).__name__, name, getattr(self, name), rule)
             g1 = self.step_c / (1.0 + self.step_n0) ** self.step_alpha
             if g1 > 1.0:
                 raise ValueError(f"the first step size c / (1 + n0)^alpha must be <= 1, got {g1}"
                                  f" (step_c={self.step_c}, step_n0={self.step_n0})")
-        if not (0.0 <= self.gate_epsilon < 0.5):
-            raise ValueError(f"gate_epsilon must be in [0, 0.5), got {self.gate_epsilon}")
-        if not (0.0 < self.model_tol < 0.1):
-            raise ValueError(f"model_tol must be in (0, 0.1), got {self.model_tol}")
-        if not (self.solver_tol > 0.0 and np.isfinite(self.solver_tol)):
-            raise ValueError(f"solver_tol must be finite and > 0, got {self.solver_tol}")
-        if int(self.solver_max_iter) != self.solver_max_iter or self.solver_max_iter < 1:
-            raise ValueError(f"solver_max_iter must be a positive integer, got "
-                             f"{self.solver_max_iter}")
 
     def step_sizes(self, n: ArrayLike) -> NDArray[np.float64]:
         """Step sizes for accepted-update counts ``n >= 1``.

@@ -47,11 +47,13 @@ from hybrid.obsmodel import (
     observation_models_fast,
     observed_symbols,
 )
+from hybrid.validation import Interval, Rule, check_fields, param
 
 __all__ = ["DiscretisationConfig", "StepObservations", "DiscreteFrontEnd", "DomainWarning",
            "ReliableSensorWarning", "pose_lattice", "grid_with_cell"]
 
 MODELS = ("faithful", "fast")
+_POSITIVE = Rule(interval=Interval.parse("(0, inf)"))
 
 
 class DomainWarning(UserWarning):
@@ -168,54 +170,30 @@ class DiscretisationConfig:
         those in that state at the time of asking.
     """
 
-    map_refine: int = 1
-    candidate_halfwidth: int = 1
-    model: str = "fast"
+    map_refine: int = param(1, integer=True, interval="[1, inf)")
+    candidate_halfwidth: int = param(1, integer=True, interval="[0, inf)")
+    model: str = param("fast", one_of=MODELS)
     obs_model: ObsModelOptions = field(default_factory=ObsModelOptions)
-    belief_n_sigma: float = 4.0
-    belief_min_mass: float = 1e-9
+    belief_n_sigma: float = param(4.0, interval="(0, inf)")
+    belief_min_mass: float = param(1e-9, interval="[0, 0.001)")
     localization: LocalizationConfig = field(default_factory=LocalizationConfig)
     map_cell: float | str | None = None
-    auto_range: float | None = None
-    auto_diagonal: float = 0.6
+    auto_range: float | None = param(None, interval="(0, inf)", optional=True)
+    auto_diagonal: float = param(0.6, interval="(0.5, 1)")
     near_field_margin: bool = True
-    a1_warn_after: int = 10
+    a1_warn_after: int = param(10, integer=True, interval="[1, inf)")
 
     def __post_init__(self) -> None:
+        check_fields(self)
         if self.map_cell is not None:
-            if isinstance(self.map_cell, str):
-                if self.map_cell != "auto":
-                    raise ValueError(f"map_cell must be a positive number, 'auto' or None, "
-                                     f"got {self.map_cell!r}")
-            elif not (np.isfinite(self.map_cell) and self.map_cell > 0):
-                raise ValueError(f"map_cell must be a positive number, 'auto' or None, got "
-                                 f"{self.map_cell!r}")
+            if not (self.map_cell == "auto" or _POSITIVE.holds(self.map_cell)):
+                raise ValueError(f"DiscretisationConfig.map_cell must be in (0, inf), 'auto' "
+                                 f"or None, got {self.map_cell!r}")
             if self.map_refine != 1:
                 raise ValueError("give either map_cell or map_refine, not both")
-        if self.auto_range is not None and not (np.isfinite(self.auto_range)
-                                                and self.auto_range > 0):
-            raise ValueError(f"auto_range must be positive, got {self.auto_range}")
-        if not 0.5 < self.auto_diagonal < 1.0:
-            raise ValueError(f"auto_diagonal must be in (0.5, 1), got {self.auto_diagonal}")
-        if int(self.a1_warn_after) != self.a1_warn_after or self.a1_warn_after < 1:
-            raise ValueError(f"a1_warn_after must be a positive integer, got "
-                             f"{self.a1_warn_after}")
-        if int(self.map_refine) != self.map_refine or self.map_refine < 1:
-            raise ValueError(f"map_refine must be a positive integer, got {self.map_refine}")
-        if int(self.candidate_halfwidth) != self.candidate_halfwidth or \
-                self.candidate_halfwidth < 0:
-            raise ValueError("candidate_halfwidth must be a non-negative integer, got "
-                             f"{self.candidate_halfwidth}")
-        if self.model not in MODELS:
-            raise ValueError(f"model must be one of {MODELS}, got {self.model!r}")
         if not isinstance(self.obs_model, ObsModelOptions):
-            raise ValueError(f"obs_model must be an ObsModelOptions, got "
+            raise ValueError(f"DiscretisationConfig.obs_model must be an ObsModelOptions, got "
                              f"{type(self.obs_model).__name__}")
-        if not self.belief_n_sigma > 0:
-            raise ValueError(f"belief_n_sigma must be positive, got {self.belief_n_sigma}")
-        if not 0 <= self.belief_min_mass < 1e-3:
-            raise ValueError(f"belief_min_mass must be in [0, 1e-3), got "
-                             f"{self.belief_min_mass}")
 
 
 @dataclass(frozen=True, eq=False)

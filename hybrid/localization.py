@@ -37,6 +37,7 @@ from hybrid import models
 from hybrid.data import DatasetInfo, SensorKind, check_covariance, symmetric_part
 from hybrid.errors import EstimationError
 from hybrid.ranging import RangingConfig, admit, fix_from_ranges, most_redundant, require_config
+from hybrid.validation import check_fields, param
 
 __all__ = ["LocalizationConfig", "AnchorEKF", "ObservabilityWarning", "ConsistencyWarning"]
 
@@ -78,25 +79,15 @@ class LocalizationConfig:
     """
 
     joint_anchors: bool | None = None
-    observability_window: int = 50
+    observability_window: int = param(50, integer=True, interval="[1, inf)")
     range_only: RangingConfig = field(default_factory=RangingConfig)
-    max_iterations: int = 20
-    odometry_cov_scale: float = 1.0
-    consistency_prob: float = 1e-3
+    max_iterations: int = param(20, integer=True, interval="[1, inf)")
+    odometry_cov_scale: float = param(1.0, interval="(0, inf)")
+    consistency_prob: float = param(1e-3, interval="(0, 1)")
 
     def __post_init__(self) -> None:
-        if self.observability_window < 1:
-            raise ValueError(f"observability_window must be >= 1, got "
-                             f"{self.observability_window}")
+        check_fields(self)
         require_config(self.range_only)
-        if int(self.max_iterations) != self.max_iterations or self.max_iterations < 1:
-            raise ValueError(f"max_iterations must be a positive integer, got "
-                             f"{self.max_iterations}")
-        if not (np.isfinite(self.odometry_cov_scale) and self.odometry_cov_scale > 0):
-            raise ValueError(f"odometry_cov_scale must be finite and > 0, got "
-                             f"{self.odometry_cov_scale}")
-        if not 0 < self.consistency_prob < 1:
-            raise ValueError(f"consistency_prob must be in (0, 1), got {self.consistency_prob}")
 
 
 class AnchorEKF:

@@ -55,6 +55,8 @@ import numpy as np
 import scipy.stats
 from numpy.typing import ArrayLike, NDArray
 
+from hybrid.validation import check_fields, param
+
 __all__ = ["ANCHOR_STD", "RangingConfig", "require_config", "Rejection", "RangeFix",
            "linear_start",
            "gauss_newton", "fix_from_ranges", "fix_jacobians", "admit", "most_redundant"]
@@ -107,31 +109,20 @@ class RangingConfig:
         Points on the shortest range's circle scanned for local minima (>= 8).
     """
 
-    min_ranges: int = 3
-    max_ranges: int = 12
-    min_spacing: float = 0.5
-    mirror_margin: float = 9.0
-    min_conditioning: float = 0.05
-    gate_probability: float = 0.999
-    iterations: int = 30
-    n_scan: int = 180
+    min_ranges: int = param(3, integer=True, interval="[3, inf)")
+    max_ranges: int = param(12, integer=True, interval="[3, inf)")
+    min_spacing: float = param(0.5, interval="[0, inf)")
+    mirror_margin: float = param(9.0, interval="[0, inf)")
+    min_conditioning: float = param(0.05, interval="(0, 0.5]")
+    gate_probability: float = param(0.999, interval="(0, 1)")
+    iterations: int = param(30, integer=True, interval="[1, inf)")
+    n_scan: int = param(180, integer=True, interval="[8, inf)")
 
     def __post_init__(self) -> None:
-        for name, low in (("min_ranges", 3), ("max_ranges", self.min_ranges),
-                          ("iterations", 1), ("n_scan", 8)):
-            v = getattr(self, name)
-            if isinstance(v, bool) or int(v) != v or v < low:
-                raise ValueError(f"{name} must be an integer >= {low}, got {v!r}")
-        for name in ("min_spacing", "mirror_margin"):
-            v = getattr(self, name)
-            if not (np.isfinite(v) and v >= 0):
-                raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
-        if not 0.0 < self.min_conditioning <= 0.5:
-            raise ValueError(f"min_conditioning must lie in (0, 0.5], got "
-                             f"{self.min_conditioning!r}")
-        if not 0.0 < self.gate_probability < 1.0:
-            raise ValueError(f"gate_probability must lie in (0, 1), got "
-                             f"{self.gate_probability!r}")
+        check_fields(self)
+        if self.max_ranges < self.min_ranges:
+            raise ValueError(f"RangingConfig.max_ranges must be >= min_ranges = "
+                             f"{self.min_ranges}, got {self.max_ranges!r}")
 
     def gate(self, dof: ArrayLike) -> Array:
         """Chi-square quantile at ``gate_probability`` for ``dof`` (inf where ``dof <= 0``)."""

@@ -341,7 +341,7 @@ def test_exit_status_1_when_the_budget_stops_runs(tmp_path, capsys):
     (["--methods", "hybrid", "--method-config", "hybrid:estimator.estimator=E9"],
      "estimator must be one of"),
     (["--methods", "hybrid", "--method-config", "hybrid:discretisation.map_refine=0"],
-     "map_refine must be a positive integer"),
+     r"DiscretisationConfig.map_refine must be an integer in \[1, inf\)"),
     (["--methods", "dead_reckoning", "--method-config", "hybrid:estimator.gate=false"],
      "not among the methods"),
     (["--methods", "dead_reckoning", "--method-config", "hybrid"], "METHOD:KEY=VALUE"),
