@@ -64,6 +64,7 @@ from hybrid.ranging import (
     most_redundant,
     require_config,
 )
+from hybrid.validation import check_fields, param
 
 __all__ = ["DeadReckoningConfig", "DeadReckoning"]
 
@@ -82,13 +83,12 @@ class DeadReckoningConfig:
         ``iterations`` also bound the fit to all ranges.
     """
 
-    range_only_init: Literal["trilaterate", "none"] = "trilaterate"
+    range_only_init: Literal["trilaterate", "none"] = param("trilaterate",
+                                                            one_of=("trilaterate", "none"))
     range_only: RangingConfig = field(default_factory=RangingConfig)
 
     def __post_init__(self) -> None:
-        if self.range_only_init not in ("trilaterate", "none"):
-            raise ValueError(f"range_only_init must be 'trilaterate' or 'none', got "
-                             f"{self.range_only_init!r}")
+        check_fields(self)
         require_config(self.range_only)
 
 

@@ -128,6 +128,7 @@ from hybrid.ranging import (
     most_redundant,
     require_config,
 )
+from hybrid.validation import check_fields, param
 
 __all__ = [
     "EKFSLAMConfig",
@@ -170,23 +171,15 @@ class EKFSLAMConfig:
     """
 
     use_anchor_positions: bool = False
-    anchor_std: float = ANCHOR_STD
-    initial_capacity: int = 16
-    chunk_rows: int = 64
-    symmetrize_every: int = 50
-    odometry_cov_scale: float = 1.0
+    anchor_std: float = param(ANCHOR_STD, interval="(0, inf)")
+    initial_capacity: int = param(16, integer=True, interval="[1, inf)")
+    chunk_rows: int = param(64, integer=True, interval="[1, inf)")
+    symmetrize_every: int = param(50, integer=True, interval="[1, inf)")
+    odometry_cov_scale: float = param(1.0, interval="(0, inf)")
     range_only: RangingConfig = field(default_factory=RangingConfig)
 
     def __post_init__(self) -> None:
-        if not (np.isfinite(self.anchor_std) and self.anchor_std > 0):
-            raise ValueError(f"anchor_std must be finite and > 0, got {self.anchor_std}")
-        if not (np.isfinite(self.odometry_cov_scale) and self.odometry_cov_scale > 0):
-            raise ValueError(f"odometry_cov_scale must be finite and > 0, got "
-                             f"{self.odometry_cov_scale}")
-        for name in ("initial_capacity", "chunk_rows", "symmetrize_every"):
-            v = getattr(self, name)
-            if int(v) != v or v < 1:
-                raise ValueError(f"{name} must be a positive integer, got {v}")
+        check_fields(self)
         require_config(self.range_only)
 
 

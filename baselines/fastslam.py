@@ -87,6 +87,7 @@ from hybrid.ranging import (
     most_redundant,
     require_config,
 )
+from hybrid.validation import check_fields, param
 
 __all__ = ["FastSLAMConfig", "FastSLAM", "systematic_resample", "psd_factor"]
 
@@ -125,27 +126,16 @@ class FastSLAMConfig:
         The shared range-only initialisation rule (:mod:`hybrid.ranging`).
     """
 
-    n_particles: int = 100
-    resample_threshold: float = 0.5
-    odometry_cov_scale: float = 1.0
+    n_particles: int = param(100, integer=True, interval="[1, inf)")
+    resample_threshold: float = param(0.5, interval="(0, 1]")
+    odometry_cov_scale: float = param(1.0, interval="(0, inf)")
     use_anchor_positions: bool = False
-    anchor_std: float = ANCHOR_STD
-    initial_capacity: int = 16
+    anchor_std: float = param(ANCHOR_STD, interval="(0, inf)")
+    initial_capacity: int = param(16, integer=True, interval="[1, inf)")
     range_only: RangingConfig = field(default_factory=RangingConfig)
 
     def __post_init__(self) -> None:
-        for name in ("n_particles", "initial_capacity"):
-            v = getattr(self, name)
-            if int(v) != v or v < 1:
-                raise ValueError(f"{name} must be a positive integer, got {v}")
-        if not (0.0 < self.resample_threshold <= 1.0):
-            raise ValueError(f"resample_threshold must lie in (0, 1], got "
-                             f"{self.resample_threshold}")
-        if not (np.isfinite(self.anchor_std) and self.anchor_std > 0):
-            raise ValueError(f"anchor_std must be finite and > 0, got {self.anchor_std}")
-        if not (np.isfinite(self.odometry_cov_scale) and self.odometry_cov_scale > 0):
-            raise ValueError(f"odometry_cov_scale must be finite and > 0, got "
-                             f"{self.odometry_cov_scale}")
+        check_fields(self)
         require_config(self.range_only)
 
 

@@ -92,6 +92,7 @@ from hybrid.ranging import (
     most_redundant,
     require_config,
 )
+from hybrid.validation import check_fields, param
 
 __all__ = [
     "ConvergenceWarning",
@@ -157,24 +158,18 @@ class GraphConfig:
         marginal per landmark: cost grows with the map; switch off for big maps).
     """
 
-    cov_floor_rel: float = 1e-6
-    cov_floor_abs: float = 1e-10
-    anchor_std: float = ANCHOR_STD
-    range_only_init: Literal["delayed", "immediate"] = "delayed"
+    cov_floor_rel: float = param(1e-6, interval="[0, 1)")
+    cov_floor_abs: float = param(1e-10, interval="(0, inf)")
+    anchor_std: float = param(ANCHOR_STD, interval="(0, inf)")
+    range_only_init: Literal["delayed", "immediate"] = param("delayed",
+                                                             one_of=("delayed", "immediate"))
     range_only: RangingConfig = field(default_factory=RangingConfig)
     pose_covariance: bool = True
     landmark_covariance: bool = True
 
     def __post_init__(self) -> None:
-        if not 0.0 <= self.cov_floor_rel < 1.0:
-            raise ValueError(f"cov_floor_rel must be in [0, 1), got {self.cov_floor_rel}")
-        if not (self.cov_floor_abs > 0 and np.isfinite(self.cov_floor_abs)):
-            raise ValueError(f"cov_floor_abs must be positive, got {self.cov_floor_abs}")
-        if not (self.anchor_std > 0 and np.isfinite(self.anchor_std)):
-            raise ValueError(f"anchor_std must be positive, got {self.anchor_std}")
-        if self.range_only_init not in ("delayed", "immediate"):
-            raise ValueError(f"range_only_init must be 'delayed' or 'immediate', got "
-                             f"{self.range_only_init!r}")
+        # Checks every field declared with a rule, a subclass's too.
+        check_fields(self)
         require_config(self.range_only)
 
 
@@ -205,35 +200,12 @@ class ISAM2Config(GraphConfig):
         variable is relinearised or this many calls were made, >= 0.
     """
 
-    relinearize_threshold: float = 0.1
-    relinearize_skip: int = 10
-    factorization: Literal["CHOLESKY", "QR"] = "CHOLESKY"
-    extra_updates: int = 0
-    finish_relinearize_threshold: float = 1e-6
-    finish_max_updates: int = 20
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        if not (self.relinearize_threshold >= 0 and np.isfinite(self.relinearize_threshold)):
-            raise ValueError(f"relinearize_threshold must be >= 0, got "
-                             f"{self.relinearize_threshold}")
-        if int(self.relinearize_skip) != self.relinearize_skip or self.relinearize_skip < 1:
-            raise ValueError(f"relinearize_skip must be a positive integer, got "
-                             f"{self.relinearize_skip}")
-        if self.factorization not in ("CHOLESKY", "QR"):
-            raise ValueError(f"factorization must be 'CHOLESKY' or 'QR', got "
-                             f"{self.factorization!r}")
-        if int(self.extra_updates) != self.extra_updates or self.extra_updates < 0:
-            raise ValueError(f"extra_updates must be a non-negative integer, got "
-                             f"{self.extra_updates}")
-        if not (self.finish_relinearize_threshold >= 0
-                and np.isfinite(self.finish_relinearize_threshold)):
-            raise ValueError(f"finish_relinearize_threshold must be >= 0, got "
-                             f"{self.finish_relinearize_threshold}")
-        if int(self.finish_max_updates) != self.finish_max_updates or \
-                self.finish_max_updates < 0:
-            raise ValueError(f"finish_max_updates must be a non-negative integer, got "
-                             f"{self.finish_max_updates}")
+    relinearize_threshold: float = param(0.1, interval="[0, inf)")
+    relinearize_skip: int = param(10, integer=True, interval="[1, inf)")
+    factorization: Literal["CHOLESKY", "QR"] = param("CHOLESKY", one_of=("CHOLESKY", "QR"))
+    extra_updates: int = param(0, integer=True, interval="[0, inf)")
+    finish_relinearize_threshold: float = param(1e-6, interval="[0, inf)")
+    finish_max_updates: int = param(20, integer=True, interval="[0, inf)")
 
 
 @dataclass(frozen=True)
@@ -257,25 +229,18 @@ class BatchConfig(GraphConfig):
         LM stops when the error decreases by less than these (relative / absolute), > 0.
     """
 
-    init: Literal["dead_reckoning", "isam2"] = "dead_reckoning"
+    init: Literal["dead_reckoning", "isam2"] = param("dead_reckoning",
+                                                     one_of=("dead_reckoning", "isam2"))
     isam2: ISAM2Config | None = None
-    max_iterations: int = 100
-    relative_error_tol: float = 1e-9
-    absolute_error_tol: float = 1e-9
+    max_iterations: int = param(100, integer=True, interval="[1, inf)")
+    relative_error_tol: float = param(1e-9, interval="(0, inf)")
+    absolute_error_tol: float = param(1e-9, interval="(0, inf)")
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.init not in ("dead_reckoning", "isam2"):
-            raise ValueError(f"init must be 'dead_reckoning' or 'isam2', got {self.init!r}")
         if self.isam2 is not None and not isinstance(self.isam2, ISAM2Config):
-            raise ValueError(f"isam2 must be an ISAM2Config or None, got {type(self.isam2)}")
-        if int(self.max_iterations) != self.max_iterations or self.max_iterations < 1:
-            raise ValueError(f"max_iterations must be a positive integer, got "
-                             f"{self.max_iterations}")
-        for name in ("relative_error_tol", "absolute_error_tol"):
-            v = getattr(self, name)
-            if not (v > 0 and np.isfinite(v)):
-                raise ValueError(f"{name} must be positive, got {v}")
+            raise ValueError(f"BatchConfig.isam2 must be an ISAM2Config or None, got "
+                             f"{type(self.isam2)}")
 
 
 # --------------------------------------------------------------------------- helpers
