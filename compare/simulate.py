@@ -105,6 +105,7 @@ from scipy.spatial import cKDTree
 
 from hybrid.data import Dataset, Grid, SensorKind
 from hybrid.models import compose_chain, range_bearing, range_only, wrap_angle
+from hybrid.validation import check_fields, param
 
 __all__ = [
     "measure",
@@ -154,6 +155,9 @@ PAPER_GRID = Grid(0.0, 0.0, 10.0, 10.0, 20, 20)
 #: Trajectory families of the scalable generator.
 TRAJECTORIES = ("circle", "lawnmower", "random_waypoints")
 
+#: Anchor layouts of the scalable generator.
+ANCHOR_LAYOUTS = ("lattice", "farthest", "lanes")
+
 #: Scaling families accepted by :func:`scaling_family`; ``"coverage"`` is the one for
 #: scaling claims, ``"domain_k9"`` is the legacy constant-density family (K = 9 fixed).
 SCALING_FAMILIES = ("coverage", "density", "domain_k9")
@@ -174,17 +178,15 @@ COVERAGE_PASSES = 1.25
 ANCHOR_SPACING_FACTOR = 0.85
 
 _FULL_FOV = 2.0 * math.pi
+#: Field-of-view rule: in (0, 2 pi], with 1e-12 of slack for a rounded 2 pi.
+_FOV = f"(0, {_FULL_FOV + 1e-12!r}]"
+_POS = "(0, inf)"
 
 
 # --------------------------------------------------------------------------- helpers
 def _positive(name: str, value: float) -> None:
     if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
         raise ValueError(f"{name} must be a positive finite number, got {value!r}")
-
-
-def _non_negative(name: str, value: float) -> None:
-    if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
-        raise ValueError(f"{name} must be a non-negative finite number, got {value!r}")
 
 
 def _meta_from_config(config: object, **extra: object) -> dict:
@@ -385,38 +387,26 @@ class PaperScenarioConfig:
         (m^2, m^2, rad^2) so that it is invertible.
     """
 
-    dt: float = 0.1
-    u: float = 1.0
-    sigma_v: float = 0.1
-    radius: float = 4.0
+    dt: float = param(0.1, interval=_POS)
+    u: float = param(1.0, interval=_POS)
+    sigma_v: float = param(0.1, interval=_POS)
+    radius: float = param(4.0, interval=_POS)
     centre: tuple[float, float] = (5.0, 5.0)
-    n_laps: float = 4.0
-    n_steps: int | None = None
-    sigma_range: float = 0.1
-    sigma_bearing: float = math.radians(1.0)
-    max_range: float = 6.0
-    fov: float = _FULL_FOV
+    n_laps: float = param(4.0, interval=_POS)
+    n_steps: int | None = param(None, integer=True, interval="[0, inf)", optional=True)
+    sigma_range: float = param(0.1, interval=_POS)
+    sigma_bearing: float = param(math.radians(1.0), interval=_POS)
+    max_range: float = param(6.0, interval=_POS)
+    fov: float = param(_FULL_FOV, interval=_FOV)
     landmarks: tuple[tuple[float, float], ...] = PAPER_LANDMARKS
-    n_anchors: int = 1
+    n_anchors: int = param(1, one_of=(1, 3))
     anchors_known: bool = True
-    initial_sigma_xy: float = 1e-3
-    initial_sigma_phi: float = 1e-3
-    odometry_cov_floor: float = 1e-8
+    initial_sigma_xy: float = param(1e-3, interval=_POS)
+    initial_sigma_phi: float = param(1e-3, interval=_POS)
+    odometry_cov_floor: float = param(1e-8, interval=_POS)
 
     def __post_init__(self) -> None:
-        for name in ("dt", "u", "sigma_v", "radius", "n_laps", "sigma_range", "sigma_bearing",
-                     "max_range", "fov", "initial_sigma_xy", "initial_sigma_phi",
-                     "odometry_cov_floor"):
-            _positive(name, getattr(self, name))
-        if self.fov > _FULL_FOV + 1e-12:
-            raise ValueError(f"fov must be at most 2 pi, got {self.fov}")
-        if self.n_steps is not None and (not isinstance(self.n_steps, int | np.integer)
-                                         or isinstance(self.n_steps, bool)
-                                         or self.n_steps < 0):
-            raise ValueError(f"n_steps must be None or a non-negative integer, got "
-                             f"{self.n_steps!r}")
-        if self.n_anchors not in (1, 3):
-            raise ValueError(f"n_anchors must be 1 (the paper) or 3, got {self.n_anchors}")
+        check_fields(self)
         lm = np.asarray(self.landmarks, dtype=float)
         if lm.ndim != 2 or lm.shape[1] != 2 or lm.shape[0] < 1:
             raise ValueError(f"landmarks must be a non-empty sequence of (x, y) pairs, "
@@ -614,53 +604,45 @@ class ScalingConfig:
         Standard deviation of the initial heading (rad) given to the methods.
     """
 
-    n_landmarks: int = 1000
-    side: float = 100.0
-    cell_size: float = 0.5
-    boundary_margin: float = 0.1
-    n_anchors: int = 9
-    anchor_layout: str = "lattice"
+    n_landmarks: int = param(1000, integer=True, interval="[1, inf)")
+    side: float = param(100.0, interval=_POS)
+    cell_size: float = param(0.5, interval=_POS)
+    boundary_margin: float = param(0.1, interval="[0, inf)")
+    n_anchors: int = param(9, integer=True, interval="[1, inf)")
+    anchor_layout: str = param("lattice", one_of=ANCHOR_LAYOUTS)
     anchors_known: bool = True
-    anchor_spacing: float | None = None
+    anchor_spacing: float | None = param(None, interval=_POS, optional=True)
     family: str = ""
-    trajectory: str = "lawnmower"
-    n_steps: int | None = None
-    n_passes: float = 1.0
-    dt: float = 1.0
-    speed: float = 1.0
-    min_turn_radius: float = 2.0
-    heading_gain: float = 1.0
-    waypoint_tolerance: float = 2.0
-    lane_spacing: float | None = None
-    circle_radius: float | None = None
-    n_waypoints: int = 20
+    trajectory: str = param("lawnmower", one_of=TRAJECTORIES)
+    n_steps: int | None = param(None, integer=True, interval="[0, inf)", optional=True)
+    n_passes: float = param(1.0, interval="[1, inf)")
+    dt: float = param(1.0, interval=_POS)
+    speed: float = param(1.0, interval=_POS)
+    min_turn_radius: float = param(2.0, interval=_POS)
+    heading_gain: float = param(1.0, interval=_POS)
+    waypoint_tolerance: float = param(2.0, interval=_POS)
+    lane_spacing: float | None = param(None, interval=_POS, optional=True)
+    circle_radius: float | None = param(None, interval=_POS, optional=True)
+    n_waypoints: int = param(20, integer=True, interval="[2, inf)")
     odometry_sigma: tuple[float, float, float] = (0.02, 0.01, 0.005)
-    sensor: str = "range_bearing"
-    max_range: float = 6.0
-    min_range: float = 0.5
-    fov: float = _FULL_FOV
-    sigma_range: float = 0.1
-    sigma_bearing: float = math.radians(1.0)
-    max_per_step: int | None = None
-    initial_sigma_xy: float = 1e-3
-    initial_sigma_phi: float = 1e-3
+    sensor: str = param("range_bearing", one_of=tuple(k.value for k in SensorKind))
+    max_range: float = param(6.0, interval=_POS)
+    min_range: float = param(0.5, interval="[0, inf)")
+    fov: float = param(_FULL_FOV, interval=_FOV)
+    sigma_range: float = param(0.1, interval=_POS)
+    sigma_bearing: float = param(math.radians(1.0), interval=_POS)
+    max_per_step: int | None = param(None, integer=True, interval="[1, inf)", optional=True)
+    initial_sigma_xy: float = param(1e-3, interval=_POS)
+    initial_sigma_phi: float = param(1e-3, interval=_POS)
 
     def __post_init__(self) -> None:
-        for name in ("side", "cell_size", "dt", "speed", "min_turn_radius", "heading_gain",
-                     "waypoint_tolerance", "max_range", "fov", "sigma_range", "sigma_bearing",
-                     "initial_sigma_xy", "initial_sigma_phi"):
-            _positive(name, getattr(self, name))
-        _non_negative("boundary_margin", self.boundary_margin)
-        _non_negative("min_range", self.min_range)
-        for name in ("n_landmarks", "n_anchors", "n_waypoints"):
-            v = getattr(self, name)
-            if not isinstance(v, int | np.integer) or isinstance(v, bool) or v < 1:
-                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        check_fields(self)
+        if not isinstance(self.family, str):
+            raise ValueError(f"ScalingConfig.family must be a string label, got "
+                             f"{self.family!r}")
         if self.n_anchors > self.n_landmarks:
             raise ValueError(f"n_anchors ({self.n_anchors}) must not exceed n_landmarks "
                              f"({self.n_landmarks})")
-        if self.n_waypoints < 2:
-            raise ValueError(f"n_waypoints must be at least 2, got {self.n_waypoints}")
         n = self.side / self.cell_size
         if abs(n - round(n)) > 1e-9 * max(n, 1.0):
             raise ValueError(f"side ({self.side}) must be a whole multiple of cell_size "
@@ -668,58 +650,25 @@ class ScalingConfig:
         if self.boundary_margin >= 0.5 * self.cell_size:
             raise ValueError(f"boundary_margin must be below cell_size / 2 = "
                              f"{0.5 * self.cell_size}, got {self.boundary_margin}")
-        if self.anchor_layout not in ("lattice", "farthest", "lanes"):
-            raise ValueError(f"anchor_layout must be 'lattice', 'farthest' or 'lanes', got "
-                             f"{self.anchor_layout!r}")
-        if self.anchor_spacing is not None:
-            _positive("anchor_spacing", self.anchor_spacing)
-        if not isinstance(self.family, str):
-            raise ValueError(f"family must be a string label, got {self.family!r}")
         if self.anchor_layout == "lattice" and self.n_anchors > self.grid.n_cells:
             raise ValueError(f"{self.n_anchors} lattice anchors do not fit in "
                              f"{self.grid.n_cells} cells")
-        if self.trajectory not in TRAJECTORIES:
-            raise ValueError(f"trajectory must be one of {TRAJECTORIES}, got "
-                             f"{self.trajectory!r}")
-        if self.n_steps is not None and (not isinstance(self.n_steps, int | np.integer)
-                                         or isinstance(self.n_steps, bool)
-                                         or self.n_steps < 0):
-            raise ValueError(f"n_steps must be None or a non-negative integer, got "
-                             f"{self.n_steps!r}")
-        if not (isinstance(self.n_passes, int | float) and math.isfinite(self.n_passes)
-                and self.n_passes >= 1):
-            raise ValueError(f"n_passes must be a finite number >= 1, got {self.n_passes!r}")
         if not 0 < self.heading_gain * self.dt < 2:
             raise ValueError(f"heading_gain * dt must lie in (0, 2) for a stable heading "
                              f"loop, got {self.heading_gain * self.dt}")
         if self.waypoint_tolerance < self.min_turn_radius:
             raise ValueError(f"waypoint_tolerance ({self.waypoint_tolerance}) must be at least "
                              f"min_turn_radius ({self.min_turn_radius})")
-        if self.lane_spacing is not None:
-            _positive("lane_spacing", self.lane_spacing)
-        if self.circle_radius is not None:
-            _positive("circle_radius", self.circle_radius)
-            if self.circle_radius > 0.5 * self.side:
-                raise ValueError(f"circle_radius ({self.circle_radius}) must not exceed "
-                                 f"side / 2 ({0.5 * self.side})")
+        if self.circle_radius is not None and self.circle_radius > 0.5 * self.side:
+            raise ValueError(f"circle_radius ({self.circle_radius}) must not exceed "
+                             f"side / 2 ({0.5 * self.side})")
         sig = np.asarray(self.odometry_sigma, dtype=float)
         if sig.shape != (3,) or not np.all(np.isfinite(sig)) or np.any(sig <= 0):
-            raise ValueError(f"odometry_sigma must be three positive numbers (full-rank Q), "
-                             f"got {self.odometry_sigma!r}")
-        try:
-            SensorKind(self.sensor)
-        except ValueError:
-            raise ValueError(f"sensor must be one of {[k.value for k in SensorKind]}, got "
-                             f"{self.sensor!r}") from None
+            raise ValueError(f"ScalingConfig.odometry_sigma must be three positive numbers "
+                             f"(full-rank Q), got {self.odometry_sigma!r}")
         if self.min_range >= self.max_range:
             raise ValueError(f"min_range ({self.min_range}) must be below max_range "
                              f"({self.max_range})")
-        if self.fov > _FULL_FOV + 1e-12:
-            raise ValueError(f"fov must be at most 2 pi, got {self.fov}")
-        if self.max_per_step is not None and (not isinstance(self.max_per_step, int | np.integer)
-                                              or self.max_per_step < 1):
-            raise ValueError(f"max_per_step must be None or a positive integer, got "
-                             f"{self.max_per_step!r}")
         if self.anchor_layout == "lanes":
             k = lane_lattice_anchors(self).shape[0]
             if self.n_anchors != k:
