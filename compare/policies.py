@@ -57,6 +57,7 @@ from numpy.typing import NDArray
 from hybrid.contract import CellDistribution, Mapper
 from hybrid.data import DatasetInfo
 from hybrid.models import wrap_angle
+from hybrid.validation import check_fields, param
 
 __all__ = ["VehicleLimits", "MapperView", "Policy", "CirclePolicy", "RandomWaypointPolicy",
            "LawnmowerPolicy", "InformationPolicy", "POLICIES", "make_policy",
@@ -89,16 +90,13 @@ class VehicleLimits:
         Gain of the heading controller (1/s); ``heading_gain * dt`` in (0, 2).
     """
 
-    speed: float = 0.5
-    dt: float = 1.0
-    min_turn_radius: float = 1.0
-    heading_gain: float = 1.0
+    speed: float = param(0.5, interval="(0, inf)")
+    dt: float = param(1.0, interval="(0, inf)")
+    min_turn_radius: float = param(1.0, interval="(0, inf)")
+    heading_gain: float = param(1.0, interval="(0, inf)")
 
     def __post_init__(self) -> None:
-        for name in ("speed", "dt", "min_turn_radius", "heading_gain"):
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a positive finite number, got {v!r}")
+        check_fields(self)
         if not 0 < self.heading_gain * self.dt < 2:
             raise ValueError(f"heading_gain * dt must lie in (0, 2), got "
                              f"{self.heading_gain * self.dt}")

@@ -78,6 +78,7 @@ from hybrid.belief import pose_belief
 from hybrid.contract import LandmarkEstimates, Mapper, PoseEstimate
 from hybrid.data import Dataset, DatasetInfo, Grid, Step
 from hybrid.errors import DataError
+from hybrid.validation import check_fields, param
 
 __all__ = ["FREE", "OCCUPIED", "NOT_OBSERVED", "N_STATES", "N_SYMBOLS", "METHODS",
            "METHOD_LABELS", "FACTORY", "MAPPER", "DEFAULT_STEPS", "DEFAULT_SEEDS",
@@ -127,14 +128,13 @@ class OccupancySensor:
         ``0.5 <= p_far <= p_near <= 1``.
     """
 
-    radius: float = 3.0
-    p_near: float = 0.95
-    p_far: float = 0.65
+    radius: float = param(3.0, interval="(0, inf)")
+    p_near: float = param(0.95, interval="[0.5, 1]")
+    p_far: float = param(0.65, interval="[0.5, 1]")
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.radius) and self.radius > 0.0):
-            raise ValueError(f"sensor radius must be finite and > 0, got {self.radius}")
-        if not (0.5 <= self.p_far <= self.p_near <= 1.0):
+        check_fields(self)
+        if not self.p_far <= self.p_near:
             raise ValueError(f"need 0.5 <= p_far <= p_near <= 1, got p_near={self.p_near}, "
                              f"p_far={self.p_far}")
 
@@ -460,25 +460,17 @@ class OccupancyMapperConfig:
         Steps between the map estimates kept for the error curves.
     """
 
-    method: str = "E1"
+    method: str = param("E1", one_of=METHODS)
     gate: bool = True
     gate_epsilon: float = 0.0
     n_bins: int = 101
     l_max: float = float("inf")
-    pose_cell: float = 0.05
-    n_sigma: float = 5.0
-    history_every: int = 10
+    pose_cell: float = param(0.05, interval="(0, inf)")
+    n_sigma: float = param(5.0, interval="(0, inf)")
+    history_every: int = param(10, integer=True, interval="[1, inf)")
 
     def __post_init__(self) -> None:
-        if self.method not in METHODS:
-            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
-        if not (self.pose_cell > 0.0 and math.isfinite(self.pose_cell)):
-            raise ValueError(f"pose_cell must be finite and > 0, got {self.pose_cell}")
-        if not (self.n_sigma > 0.0 and math.isfinite(self.n_sigma)):
-            raise ValueError(f"n_sigma must be finite and > 0, got {self.n_sigma}")
-        if int(self.history_every) != self.history_every or self.history_every < 1:
-            raise ValueError(f"history_every must be a positive integer, got "
-                             f"{self.history_every}")
+        check_fields(self)
 
 
 class OccupancyMapper(Mapper):
