@@ -1,4 +1,4 @@
-"""EKF-SLAM over the pose and every landmark (design section 3, issue 4 item 1).
+"""EKF-SLAM over the pose and every landmark (design section 3).
 
 The full-Bayesian baseline: one extended Kalman filter whose state is the
 vehicle pose followed by every landmark seen so far (anchors included), with
@@ -43,11 +43,8 @@ inside, rows and columns of ``I - K H_full`` restricted to ``idx`` only touch
 ``idx``, so the block is computed by the Joseph form itself.
 ``tests/test_ekf_slam.py`` checks the result against a dense Joseph update to
 1e-10. Per-update cost is O(n (md)) for ``W`` plus O(n^2 md) for the rank
-update (memory bound: one read and one write of ``P``). Measured medians of one
-step with one range-bearing update (``tests/benchmarks/test_bench_ekf_fastslam.py``,
-2 shared cores): 0.6 ms with 100 landmarks in the state, about 5-11 ms with
-1,000 and 30-34 ms with 2,000 (n = 4003, the 128 MB covariance read and
-written once).
+update (memory bound: one read and one write of ``P``, ``8 n^2`` bytes each);
+``tests/benchmarks/test_bench_ekf_fastslam.py`` measures it.
 
 Symmetry: the pose/landmark blocks written here are symmetrised explicitly;
 the BLAS rank update may leave rounding-level (~1e-18 relative) asymmetry,
@@ -163,9 +160,8 @@ class EKFSLAMConfig:
         Steps between in-place symmetrisations of the whole covariance (>= 1).
     odometry_cov_scale : float
         Factor (> 0) applied to every step's odometry covariance (process-noise
-        tuning for data whose stated covariance is overconfident; on the whole
-        of Victoria Park 1 / 10 / 30 give a landmark RMSE against batch LM of
-        19 / 13 / 10 m). Default 1: the data's own covariance.
+        tuning for data whose stated covariance is overconfident, such as
+        Victoria Park's). Default 1: the data's own covariance.
     range_only : RangingConfig
         The shared range-only initialisation rule (:mod:`hybrid.ranging`).
     """

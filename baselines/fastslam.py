@@ -1,4 +1,4 @@
-"""FastSLAM 1.0: a Rao-Blackwellised particle filter (design section 3, issue 4 item 4).
+"""FastSLAM 1.0: a Rao-Blackwellised particle filter (design section 3).
 
 Each of ``N`` particles carries a pose hypothesis and, per landmark, a 2-D
 Gaussian (a 2 x 2 EKF) conditioned on that particle's path. Storage is
@@ -118,10 +118,10 @@ class FastSLAMConfig:
         Factor (> 0) applied to the odometry covariance in the proposal. FastSLAM
         1.0 samples from the motion model only, so a dataset whose stated
         odometry covariance is overconfident starves it of hypotheses near the
-        truth: Victoria Park's file states a heading std of 0.002 rad per step
-        (0.06 rad over 1000 steps) while dead reckoning drifts 1.4 rad from the
-        batch solution; there 10 brings the 1000-step landmark RMSE against
-        batch LM from 26 m to 3 m. Default 1: the data's own covariance.
+        truth (Victoria Park's file states a per-step heading std far below the
+        drift of its dead reckoning from the batch solution); scaling the
+        covariance widens the proposal to cover it. Default 1: the data's own
+        covariance.
     range_only : RangingConfig
         The shared range-only initialisation rule (:mod:`hybrid.ranging`).
     """

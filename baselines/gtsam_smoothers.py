@@ -184,10 +184,9 @@ class ISAM2Config(GraphConfig):
         delta exceeds this (max-abs, tangent-space units), >= 0. Default: gtsam's 0.1.
     relinearize_skip : int
         ``ISAM2Params.relinearizeSkip``: check for relinearisation every this many updates.
-        Default: gtsam's 10. (Threshold 0.01 with skip 1 costs 2-2.4 times as much per step
-        on 2000-step Victoria Park and Plaza1 prefixes; on Plaza1 it brings the per-step
-        trajectory 1.7 mm closer to the batch optimum (3.3 -> 1.6 mm at worst);
-        :meth:`ISAM2Mapper.finish` closes the gap anyway.)
+        Default: gtsam's 10. (A smaller threshold and skip bring the per-step estimate
+        closer to the batch optimum at a higher cost per step; :meth:`ISAM2Mapper.finish`
+        closes the gap anyway.)
     factorization : {"CHOLESKY", "QR"}
         ``ISAM2Params.setFactorization``; QR is slower but more robust on ill-conditioned
         problems.
@@ -1021,10 +1020,10 @@ def batch_reference(dataset: Dataset, config: BatchConfig | None = None
     """Batch LM solution of a whole dataset: the reference where ground truth is missing.
 
     The default initialises LM from an iSAM2 run (``init="isam2"``), not from dead
-    reckoning: on Victoria Park, LM from dead reckoning stops at its 100-iteration limit at
-    error 1.05e5 with the trajectory up to 126 m away, while from iSAM2's estimate it
-    converges in 3 iterations to error 2.34e3 (already on the 2000-step prefix dead
-    reckoning leads LM to a worse local minimum, 1773 against 920).
+    reckoning: on long runs with poor odometry (Victoria Park) LM started from dead
+    reckoning can reach its iteration limit far from the optimum or stall in a worse local
+    minimum, while iSAM2's estimate is already near the optimum, so LM converges in a few
+    iterations.
 
     Parameters
     ----------

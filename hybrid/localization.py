@@ -235,12 +235,10 @@ class AnchorEKF:
 
         Why iterate. A single linearisation at the prior mean fails when the prior
         position uncertainty is comparable to the range to the anchor (a re-sighting
-        after a long stretch without anchors): measured on a constant-density scaling
-        run with 9 lattice anchors (``scaling_family("domain", 3000, n_anchors=9)``) the
-        plain EKF turned a consistent prior (position sd 10.7 m, pose NEES 1.8) into a
-        posterior 2 m and 0.16 rad off with NEES 510 at the first re-sighting (range
-        < 6 m); the estimate then left the domain. The iterated update lands on the
-        optimum of the same cost.
+        after a long stretch without anchors): the measurement function is then far from
+        linear over the prior, so one Gauss-Newton step from the prior mean can turn a
+        consistent prior into an overconfident posterior far from the optimum. The
+        iterated update lands on the optimum of the same cost.
 
         Anchors seen for the first time are initialised afterwards from the updated
         pose (joint mode; range-only: buffered, see the module docstring).
