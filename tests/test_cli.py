@@ -231,7 +231,7 @@ def test_registry_holds_every_dataset_and_builds_like_the_spec():
     ("paper", {"n_anchorz": 3}, None, r"unknown parameter 'n_anchorz' \(did you mean "
                                       r"'n_anchors'\?\); valid parameters: .*n_steps"),
     ("paper", {"n_anchors": "x"}, None, "n_anchors expects an integer"),
-    ("paper", {"n_anchors": 2}, None, "n_anchors must be 1"),
+    ("paper", {"n_anchors": 2}, None, r"PaperScenarioConfig.n_anchors must be one of \(1, 3\)"),
     ("paper", {"anchors_known": "maybe"}, None, "true or false"),
     ("paper", {}, 0, "at least 1"),
     ("paper", {}, -3, "at least 1"),
@@ -369,7 +369,8 @@ def test_compare_validates_before_the_first_run(tmp_path, capsys, no_sweep, extr
      "conflicts with --anchors"),
     (["compare", "--scenario", "paper", "--steps", "5", "--param", "n_steps=5"],
      "conflicts with --steps"),
-    (["compare", "--scenario", "paper", "--anchors", "2"], "n_anchors must be 1"),
+    (["compare", "--scenario", "paper", "--anchors", "2"],
+     r"PaperScenarioConfig.n_anchors must be one of \(1, 3\)"),
     (["compare", "--scenario", "plaza1", "--param", "calibrate_ranges=maybe"],
      "calibrate_ranges expects true or false"),
     (["scale", "--family", "density", "--sizes", "10", "--param", "size=3"],
@@ -378,7 +379,7 @@ def test_compare_validates_before_the_first_run(tmp_path, capsys, no_sweep, extr
      "did you mean 'side'"),
     (["scale", "--family", "density", "--sizes", "10", "--methods", "hybrid",
       "--method-config", "hybrid:estimator.gate=maybe"], "true or false"),
-    (["paper", "--anchors", "2"], "n_anchors must be 1"),
+    (["paper", "--anchors", "2"], r"PaperScenarioConfig.n_anchors must be one of \(1, 3\)"),
     (["paper", "--baselines", "nope"], "unknown method 'nope'"),
     (["main", "--methods", "nope"], "unknown method 'nope'"),
 ])
