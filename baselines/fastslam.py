@@ -1,4 +1,4 @@
-"""FastSLAM 1.0: a Rao-Blackwellised particle filter (design section 3, issue 4 item 4).
+"""FastSLAM 1.0: a Rao-Blackwellised particle filter (design section 3).
 
 Each of ``N`` particles carries a pose hypothesis and, per landmark, a 2-D
 Gaussian (a 2 x 2 EKF) conditioned on that particle's path. Storage is
@@ -87,6 +87,7 @@ from hybrid.ranging import (
     most_redundant,
     require_config,
 )
+from hybrid.validation import check_fields, param
 
 __all__ = ["FastSLAMConfig", "FastSLAM", "systematic_resample", "psd_factor"]
 
@@ -117,35 +118,24 @@ class FastSLAMConfig:
         Factor (> 0) applied to the odometry covariance in the proposal. FastSLAM
         1.0 samples from the motion model only, so a dataset whose stated
         odometry covariance is overconfident starves it of hypotheses near the
-        truth: Victoria Park's file states a heading std of 0.002 rad per step
-        (0.06 rad over 1000 steps) while dead reckoning drifts 1.4 rad from the
-        batch solution; there 10 brings the 1000-step landmark RMSE against
-        batch LM from 26 m to 3 m. Default 1: the data's own covariance.
+        truth (Victoria Park's file states a per-step heading std far below the
+        drift of its dead reckoning from the batch solution); scaling the
+        covariance widens the proposal to cover it. Default 1: the data's own
+        covariance.
     range_only : RangingConfig
         The shared range-only initialisation rule (:mod:`hybrid.ranging`).
     """
 
-    n_particles: int = 100
-    resample_threshold: float = 0.5
-    odometry_cov_scale: float = 1.0
+    n_particles: int = param(100, integer=True, interval="[1, inf)")
+    resample_threshold: float = param(0.5, interval="(0, 1]")
+    odometry_cov_scale: float = param(1.0, interval="(0, inf)")
     use_anchor_positions: bool = False
-    anchor_std: float = ANCHOR_STD
-    initial_capacity: int = 16
+    anchor_std: float = param(ANCHOR_STD, interval="(0, inf)")
+    initial_capacity: int = param(16, integer=True, interval="[1, inf)")
     range_only: RangingConfig = field(default_factory=RangingConfig)
 
     def __post_init__(self) -> None:
-        for name in ("n_particles", "initial_capacity"):
-            v = getattr(self, name)
-            if int(v) != v or v < 1:
-                raise ValueError(f"{name} must be a positive integer, got {v}")
-        if not (0.0 < self.resample_threshold <= 1.0):
-            raise ValueError(f"resample_threshold must lie in (0, 1], got "
-                             f"{self.resample_threshold}")
-        if not (np.isfinite(self.anchor_std) and self.anchor_std > 0):
-            raise ValueError(f"anchor_std must be finite and > 0, got {self.anchor_std}")
-        if not (np.isfinite(self.odometry_cov_scale) and self.odometry_cov_scale > 0):
-            raise ValueError(f"odometry_cov_scale must be finite and > 0, got "
-                             f"{self.odometry_cov_scale}")
+        check_fields(self)
         require_config(self.range_only)
 
 
