@@ -26,6 +26,8 @@ the range variance of the datasets in this project).
 
 from __future__ import annotations
 
+import functools
+import math
 import warnings
 from dataclasses import dataclass, field
 
@@ -47,6 +49,24 @@ class ObservabilityWarning(UserWarning):
 
 class ConsistencyWarning(UserWarning):
     """Anchor measurements disagree with the EKF's pose prior beyond chance."""
+
+
+_TWO_PI = 2.0 * math.pi
+
+
+def _wrap_scalar(a: float) -> float:
+    """:func:`hybrid.models.wrap_angle` of one float, without array overhead.
+
+    Python's float ``%`` and ``np.mod`` both take ``fmod`` and shift it to the divisor's
+    sign, so the result is the same bits.
+    """
+    return math.pi - (math.pi - a) % _TWO_PI
+
+
+@functools.lru_cache(maxsize=64)
+def _chi2_quantile(dof: int, prob: float) -> float:
+    """Upper ``prob`` quantile of chi-square(``dof``) (constant per dof: cached)."""
+    return float(chdtri(dof, prob))
 
 
 @dataclass(frozen=True)
@@ -321,30 +341,44 @@ class AnchorEKF:
         return (None, None) if s is None else (self.x[s:s + 2], s)
 
     def _linearise(self, x: NDArray[np.float64], lm_known: NDArray[np.float64],
-                   slots: NDArray[np.int64], z: NDArray[np.float64]
+                   joint_at: tuple | None, z: NDArray[np.float64]
                    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Stacked residuals ``z - h(x)`` (m d,) and Jacobian ``dh/dx`` (m d, n) at ``x``."""
+        """Stacked residuals ``z - h(x)`` (m d,) and Jacobian ``dh/dx`` (m d, n) at ``x``.
+
+        ``joint_at`` is None when no measured anchor is in the state, else
+        ``(rows, state_idx, h_idx)`` from :meth:`_joint_index`: the measurement rows of the
+        anchors in the state, their state indices (j, 2) and the entries of ``H``
+        (as a (m, d, n) array) that receive ``dh/d landmark`` of those rows.
+        """
         m, d = z.shape
         n = x.shape[0]
-        joint = slots >= 0
-        lm = lm_known.copy()
-        if joint.any():
-            lm[joint] = x[slots[joint, None] + np.arange(2)]
-        pose = np.broadcast_to(x[:3], (m, 3))
+        if joint_at is None:
+            lm = lm_known
+        else:
+            lm = lm_known.copy()
+            lm[joint_at[0]] = x[joint_at[1]]
         if self.sensor is SensorKind.RANGE_BEARING:
-            zhat, H_x, H_l = models.range_bearing_jacobians(pose, lm)
+            zhat, H_x, H_l = models.range_bearing_jacobians(x[:3], lm)
             res = z - zhat
             res[:, 1] = models.wrap_angle(res[:, 1])
         else:
-            zhat, H_x, H_l = models.range_only_jacobians(pose, lm)
+            zhat, H_x, H_l = models.range_only_jacobians(x[:3], lm)
             res = z - zhat
         H = np.zeros((m, d, n))
         H[:, :, :3] = H_x
-        rows = np.flatnonzero(joint)
-        if rows.size:
-            cols = slots[rows, None] + np.arange(2)                      # (j, 2)
-            H[rows[:, None, None], np.arange(d)[None, :, None], cols[:, None, :]] = H_l[rows]
+        if joint_at is not None:
+            H[joint_at[2]] = H_l[joint_at[0]]
         return res.reshape(-1), H.reshape(m * d, n)
+
+    @staticmethod
+    def _joint_index(slots: NDArray[np.int64], d: int) -> tuple | None:
+        """Index arrays of :meth:`_linearise` for state offsets ``slots`` (m,), -1 = known."""
+        rows = np.flatnonzero(slots >= 0)
+        if not rows.size:
+            return None
+        cols = slots[rows, None] + np.arange(2)                          # (j, 2)
+        h_idx = (rows[:, None, None], np.arange(d)[None, :, None], cols[:, None, :])
+        return rows, cols, h_idx
 
     def _iterated_update(self, step: int, ids: NDArray[np.int64], z: NDArray[np.float64],
                          R: NDArray[np.float64]) -> None:
@@ -360,19 +394,27 @@ class AnchorEKF:
                 lm_known[i] = lm
             else:
                 slots[i] = s
+        joint_at = self._joint_index(slots, d)
+        # block diagonal R and its inverse, inverted per block (the off-block entries
+        # of the LU inverse of Rb are exact zeros, so this is the same matrix)
+        blk = np.arange(m)[:, None, None] * d
+        bi = blk + np.arange(d)[None, :, None]
+        bj = blk + np.arange(d)[None, None, :]
         Rb = np.zeros((m * d, m * d))
-        for i in range(m):
-            Rb[i * d:(i + 1) * d, i * d:(i + 1) * d] = R[i]
-        Rinv = np.linalg.inv(Rb)
+        Rb[bi, bj] = R
+        Rinv = np.zeros((m * d, m * d))
+        Rinv[bi, bj] = np.linalg.inv(R)
         try:  # positive definite (the usual case): an LU inverse; else the pseudo-inverse
             np.linalg.cholesky(P0)
             Pinv = np.linalg.inv(P0)
         except np.linalg.LinAlgError:
             Pinv = np.linalg.pinv(P0, hermitian=True)
 
+        x0_2 = float(x0[2])
+
         def dev(x):
             e = x - x0
-            e[2] = models.wrap_angle(e[2])
+            e[2] = _wrap_scalar(float(x[2]) - x0_2)
             return e
 
         def cost(x, res):
@@ -380,13 +422,13 @@ class AnchorEKF:
             return float(e @ Pinv @ e + res @ Rinv @ res)
 
         def gauss_newton(x):
-            res, H = self._linearise(x, lm_known, slots, z)
+            res, H = self._linearise(x, lm_known, joint_at, z)
             J = cost(x, res)
             for _ in range(self.config.max_iterations - 1):
                 PHt = P0 @ H.T
                 K = np.linalg.solve(H @ PHt + Rb, PHt.T).T
                 x_new = x0 + K @ (res + H @ dev(x))
-                x_new[2] = models.wrap_angle(x_new[2])
+                x_new[2] = _wrap_scalar(float(x_new[2]))
                 step_ = dev(x_new) - dev(x)
                 tol = 1e-12 * (1.0 + float(np.abs(x).max()))
                 if float(np.abs(step_).max()) <= tol:
@@ -396,9 +438,9 @@ class AnchorEKF:
                 accepted = False
                 for _ in range(30):  # halve the step until the cost decreases
                     cand = x + step_
-                    cand[2] = models.wrap_angle(cand[2])
+                    cand[2] = _wrap_scalar(float(cand[2]))
                     try:
-                        res_c, H_c = self._linearise(cand, lm_known, slots, z)
+                        res_c, H_c = self._linearise(cand, lm_known, joint_at, z)
                     except ValueError:  # the iterate hit an anchor: range zero
                         step_ = 0.5 * step_
                         continue
@@ -428,7 +470,7 @@ class AnchorEKF:
             x1[:2] = lm - z[0, 0] * np.array([np.cos(a), np.sin(a)])
             return x1
 
-        q = float(chdtri(m * d, self.config.consistency_prob))
+        q = _chi2_quantile(m * d, self.config.consistency_prob)
         best = None
         try:
             best = gauss_newton(x0.copy())
