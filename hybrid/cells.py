@@ -108,21 +108,24 @@ def candidate_blocks(map_grid: Grid, xy: ArrayLike, w: int, *,
     return cells, mask
 
 
-def cell_coords(map_grid: Grid, cells: ArrayLike) -> tuple[NDArray[np.int64],
-                                                           NDArray[np.int64]]:
+def cell_coords(map_grid: Grid, cells: ArrayLike, *, check_input: bool = True
+                ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     """Column and row indices of flat cells; ``-1`` stays ``-1`` (padding).
 
     Parameters
     ----------
     map_grid : Grid
     cells : array_like of int, any shape
+    check_input : bool
+        Check the range (default); ``False`` for a caller whose cells are an int64
+        array already in ``-1..n_cells-1``.
 
     Returns
     -------
     ix, iy : ndarray of int64, same shape as ``cells``
     """
     c = np.asarray(cells, dtype=np.int64)
-    if np.any((c < -1) | (c >= map_grid.n_cells)):
+    if check_input and ((c < -1) | (c >= map_grid.n_cells)).any():
         raise DataError(f"cell index out of range [-1, {map_grid.n_cells})")
     iy, ix = np.divmod(np.maximum(c, 0), map_grid.nx)
     pad = c < 0

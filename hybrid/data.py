@@ -106,11 +106,10 @@ class Grid:
         fx = (xy[..., 0] - self.x_min) / w
         fy = (xy[..., 1] - self.y_min) / h
         inside = (fx >= 0) & (fx <= self.nx) & (fy >= 0) & (fy <= self.ny)
-        ix = np.clip(np.floor(np.nan_to_num(fx, nan=-1.0)), 0, self.nx - 1).astype(np.int64)
-        iy = np.clip(np.floor(np.nan_to_num(fy, nan=-1.0)), 0, self.ny - 1).astype(np.int64)
-        ix = np.where(inside, ix, -1)
-        iy = np.where(inside, iy, -1)
-        return ix, iy
+        # outside points (NaN included) are zeroed before the cast, then set to -1
+        ix = np.minimum(np.floor(np.where(inside, fx, 0.0)), self.nx - 1).astype(np.int64)
+        iy = np.minimum(np.floor(np.where(inside, fy, 0.0)), self.ny - 1).astype(np.int64)
+        return np.where(inside, ix, -1), np.where(inside, iy, -1)
 
     def cell_index(self, xy: ArrayLike) -> NDArray[np.int64]:
         """Flat index of the cell holding each point; -1 outside the grid.

@@ -54,6 +54,8 @@ __all__ = ["DiscretisationConfig", "StepObservations", "DiscreteFrontEnd", "Doma
 MODELS = ("faithful", "fast")
 
 
+_INT64_MAX = np.iinfo(np.int64).max
+
 class DomainWarning(UserWarning):
     """The pose estimate or a first sighting fell outside the domain (valid data; counted)."""
 
@@ -468,9 +470,9 @@ class DiscreteFrontEnd:
                         ) -> NDArray[np.float64]:
         """Distance (map cells) from the estimate to each candidate block's rectangle, (n,)."""
         g = self.map_grid
-        ix, iy = cell_coords(g, cand)
+        ix, iy = cell_coords(g, cand, check_input=False)
         valid = cand >= 0
-        big = np.iinfo(np.int64).max
+        big = _INT64_MAX
         wx, wy = g.cell_size
         x0 = g.x_min + wx * np.where(valid, ix, big).min(axis=1)
         x1 = g.x_min + wx * (np.where(valid, ix, -1).max(axis=1) + 1)

@@ -387,6 +387,16 @@ def _direction_moments_loop(r, gx, gy, ww, eu, euu):  # pragma: no cover - compi
         euu[u, 1, 1] = s11
 
 
+_INT64_MAX = np.iinfo(np.int64).max
+
+
+def _broadcast(a: ArrayLike, shape: tuple[int, ...]) -> Array:
+    """``np.broadcast_to(a, shape)``, skipped for an array of that shape already."""
+    if isinstance(a, np.ndarray) and a.shape == shape:
+        return a
+    return np.broadcast_to(a, shape)
+
+
 def _error_moments(v: Array, nhat: Array, d: Array, V: Array, m_phi: Array, v_phi: Array,
                    c_dphi: Array, zc: Array, box: Array, kernels: tuple[Array, Array, Array],
                    nn: Array | None = None) -> tuple[Array, Array, Array]:
@@ -420,14 +430,14 @@ def _error_moments(v: Array, nhat: Array, d: Array, V: Array, m_phi: Array, v_ph
     lead = np.broadcast_shapes(v.shape[:-1], nhat.shape[:-1], d.shape[:-1], V.shape[:-2],
                                np.shape(m_phi), np.shape(v_phi), c_dphi.shape[:-1],
                                zc.shape[:-2])
-    v = np.broadcast_to(v, lead + (2,))
-    nhat = np.broadcast_to(nhat, lead + (2,))
-    d = np.broadcast_to(d, lead + (2,))
-    V = np.broadcast_to(V, lead + (2, 2))
-    m_phi = np.broadcast_to(m_phi, lead)
-    v_phi = np.broadcast_to(v_phi, lead)
-    c_dphi = np.broadcast_to(c_dphi, lead + (2,))
-    zc = np.broadcast_to(zc, lead + (2, 2))
+    v = _broadcast(v, lead + (2,))
+    nhat = _broadcast(nhat, lead + (2,))
+    d = _broadcast(d, lead + (2,))
+    V = _broadcast(V, lead + (2, 2))
+    m_phi = _broadcast(m_phi, lead)
+    v_phi = _broadcast(v_phi, lead)
+    c_dphi = _broadcast(c_dphi, lead + (2,))
+    zc = _broadcast(zc, lead + (2, 2))
     if bivariate.KERNEL == "numba":
         return _error_moments_compiled(lead, v, nhat, d, V, m_phi, v_phi, c_dphi, zc, box,
                                        kernels, nn)
@@ -685,8 +695,8 @@ class _Layout:
 
 def _layout(map_grid: Grid, cand: NDArray[np.int64]) -> _Layout:
     valid = cand >= 0
-    ix, iy = cell_coords(map_grid, cand)
-    big = np.iinfo(np.int64).max
+    ix, iy = cell_coords(map_grid, cand, check_input=False)
+    big = _INT64_MAX
     x0 = np.where(valid, ix, big).min(axis=1)
     y0 = np.where(valid, iy, big).min(axis=1)
     has = valid.any(axis=1)
@@ -705,7 +715,7 @@ def _layout(map_grid: Grid, cand: NDArray[np.int64]) -> _Layout:
 
 
 def _unit(v: Array) -> Array:
-    nrm = np.linalg.norm(v, axis=-1, keepdims=True)
+    nrm = np.sqrt((v * v).sum(axis=-1, keepdims=True))     # = np.linalg.norm, same bits
     return np.where(nrm > 0, v / np.where(nrm > 0, nrm, 1.0), np.array([1.0, 0.0]))
 
 
@@ -796,7 +806,8 @@ def _common(map_grid: Grid, world_T_body: ArrayLike, pose_cov: ArrayLike, candid
 
 def _reach_cells(lay: _Layout, mu: Array, wx: float, wy: float) -> Array:
     """Distance from the estimate to each component's farthest candidate, in cells (n,)."""
-    d = np.linalg.norm(lay.centres - mu[:2], axis=-1)
+    e = lay.centres - mu[:2]
+    d = np.sqrt((e * e).sum(axis=-1))                        # = np.linalg.norm, same bits
     return np.where(lay.valid, d, 0.0).max(axis=1) / min(wx, wy)
 
 
