@@ -92,11 +92,12 @@ def compose_jacobians(world_T_body: ArrayLike,
     pose = np.asarray(world_T_body, dtype=float)
     u = np.asarray(body_t_next, dtype=float)
     new = compose(pose, u)
-    shape = np.broadcast_shapes(pose.shape, u.shape)[:-1]
-    c = np.broadcast_to(np.cos(pose[..., 2]), shape)
-    s = np.broadcast_to(np.sin(pose[..., 2]), shape)
-    dx = np.broadcast_to(u[..., 0], shape)
-    dy = np.broadcast_to(u[..., 1], shape)
+    shape = new.shape[:-1]
+    c, s = np.cos(pose[..., 2]), np.sin(pose[..., 2])
+    dx, dy = u[..., 0], u[..., 1]
+    if pose.shape != u.shape:  # a batch of one against the other
+        c, s = np.broadcast_to(c, shape), np.broadcast_to(s, shape)
+        dx, dy = np.broadcast_to(dx, shape), np.broadcast_to(dy, shape)
     J_x = np.zeros(shape + (3, 3))
     J_x[..., 0, 0] = 1.0
     J_x[..., 1, 1] = 1.0
@@ -204,7 +205,7 @@ def _offset(pose: Array, landmark: Array) -> tuple[Array, Array, Array]:
     dx = landmark[..., 0] - pose[..., 0]
     dy = landmark[..., 1] - pose[..., 1]
     q = dx * dx + dy * dy
-    if np.any(q <= 0.0):
+    if (q <= 0.0).any():
         raise ValueError("landmark coincides with the sensor position: range is zero, "
                          "bearing and Jacobians are undefined")
     return dx, dy, q

@@ -430,6 +430,9 @@ def _error_moments(v: Array, nhat: Array, d: Array, V: Array, m_phi: Array, v_ph
     lead = np.broadcast_shapes(v.shape[:-1], nhat.shape[:-1], d.shape[:-1], V.shape[:-2],
                                np.shape(m_phi), np.shape(v_phi), c_dphi.shape[:-1],
                                zc.shape[:-2])
+    if bivariate.KERNEL == "numba":  # broadcasts while flattening to the unit axis
+        return _error_moments_compiled(lead, v, nhat, d, V, m_phi, v_phi, c_dphi, zc, box,
+                                       kernels, nn)
     v = _broadcast(v, lead + (2,))
     nhat = _broadcast(nhat, lead + (2,))
     d = _broadcast(d, lead + (2,))
@@ -438,9 +441,6 @@ def _error_moments(v: Array, nhat: Array, d: Array, V: Array, m_phi: Array, v_ph
     v_phi = _broadcast(v_phi, lead)
     c_dphi = _broadcast(c_dphi, lead + (2,))
     zc = _broadcast(zc, lead + (2, 2))
-    if bivariate.KERNEL == "numba":
-        return _error_moments_compiled(lead, v, nhat, d, V, m_phi, v_phi, c_dphi, zc, box,
-                                       kernels, nn)
     mu_e = -m_phi                                             # eps = n_beta - dphi
     var_e = zc[..., 1, 1] + v_phi
     sd_e = np.sqrt(var_e)
@@ -507,12 +507,17 @@ def _error_moments_compiled(lead: tuple[int, ...], v: Array, nhat: Array, d: Arr
     """:func:`_error_moments` through the compiled loop (same formulas, per unit)."""
     idx, zq, wq = kernels
     M = idx.size
-    U = int(np.prod(lead, dtype=np.int64))
+    U = math.prod(lead)
 
-    def flat(a: Array, tail: tuple[int, ...]) -> Array:
-        return np.ascontiguousarray(a, dtype=float).reshape((U,) + tail)
+    def flat(a: ArrayLike, tail: tuple[int, ...]) -> Array:
+        """``a`` broadcast to ``lead + tail``, as a contiguous float (U, *tail) array."""
+        if isinstance(a, np.ndarray) and a.shape == lead + tail:
+            return np.ascontiguousarray(a, dtype=float).reshape((U,) + tail)
+        out = np.empty((U,) + tail)
+        out.reshape(lead + tail)[...] = a
+        return out
 
-    nn_f = flat(nn if nn is not None else np.zeros(lead + (2, 2)), (2, 2))
+    nn_f = flat(nn if nn is not None else 0.0, (2, 2))
     mean = np.empty((U, M, 2))
     cov = np.empty((U, M, 2, 2))
     kw = np.empty((U, M))
