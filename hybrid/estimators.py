@@ -264,6 +264,7 @@ class DiscreteComponentEstimator:
                              f"{max_symbols}")
         self.max_states = int(max_states)
         self.max_symbols = int(max_symbols)
+        self._arange_states = np.arange(self.max_states)
         self.config = EstimatorConfig() if config is None else config
         if not isinstance(self.config, EstimatorConfig):
             raise ValueError(f"config must be an EstimatorConfig, got {type(config).__name__}")
@@ -447,11 +448,13 @@ class DiscreteComponentEstimator:
             return np.zeros(0, dtype=np.int8)
         cfg = self.config
         dk, sk = self._n_states[idx], self._n_symbols[idx]
-        smask = np.arange(d) < dk[:, None]  # (n, D)
+        ar_d = self._arange_states
+        smask = ar_d < dk[:, None]  # (n, D)
         if dk.min() < d or sk.min() < s:  # ragged: padding is ignored
             ymask = np.arange(s) < sk[:, None]  # (n, S)
             A = np.where(ymask[:, :, None] & smask[:, None, :], A, 0.0)
-        amin, amax = A.min(axis=(1, 2)), A.max(axis=(1, 2))  # NaN / inf propagate
+        amin = np.minimum.reduce(A, axis=(1, 2))  # NaN / inf propagate
+        amax = np.maximum.reduce(A, axis=(1, 2))
         finite = np.isfinite(amin) & np.isfinite(amax)
         if not finite.all():
             A = np.where(finite[:, None, None], A, 0.0)
@@ -459,32 +462,36 @@ class DiscreteComponentEstimator:
         nonneg = amin >= -cfg.model_tol
         if amin.min() < 0.0:
             A = np.maximum(A, 0.0)  # tiny negatives (rounding) clipped; larger ones flagged
-        cols = np.all((np.abs(A.sum(axis=1) - 1.0) <= cfg.model_tol) | ~smask, axis=1)
+        cols = ((np.abs(A.sum(axis=1) - 1.0) <= cfg.model_tol) | ~smask).all(axis=1)
         sym_ok = (sym >= 0) & (sym < sk)
         valid = finite & nonneg & cols & sym_ok
-        diag = A[:, np.arange(d), np.arange(d)]  # (n, D); S_max >= D_max
+        diag = A[:, ar_d, ar_d]  # (n, D); S_max >= D_max
         if cfg.gate:
             thr = 0.5 + cfg.gate_epsilon
             if gate_margin is not None:
                 thr = thr + np.asarray(gate_margin, dtype=float)[:, None]
-            gate_ok = np.all((diag > thr) | ~smask, axis=1)
+            gate_ok = ((diag > thr) | ~smask).all(axis=1)
         else:
             gate_ok = np.ones(n, dtype=bool)
-        accept = valid & gate_ok
+        all_valid, all_gated = bool(valid.all()), bool(gate_ok.all())
         status = np.full(n, _ACCEPTED, dtype=np.int8)
-        status[~gate_ok] = _REJECTED
-        status[~valid] = _DEGENERATE
 
         # --- mutation starts here; nothing below raises on data
-        self._degenerate[idx[~valid]] += 1
-        self._rejected[idx[valid & ~gate_ok]] += 1
-        ia = idx[accept]
-        if ia.size == 0:
-            return status
+        if all_valid and all_gated:  # the usual case: every observation accepted
+            accept, ia = None, idx
+        else:
+            accept = valid & gate_ok
+            status[~gate_ok] = _REJECTED
+            status[~valid] = _DEGENERATE
+            self._degenerate[idx[~valid]] += 1
+            self._rejected[idx[valid & ~gate_ok]] += 1
+            ia = idx[accept]
+            if ia.size == 0:
+                return status
         cnt = self._accepted[ia] + 1
         self._accepted[ia] = cnt
         g = cfg.step_sizes(cnt)
-        if accept.all():
+        if accept is None or accept.all():
             Aa, sa, ma = A, sym, smask
         else:
             Aa, sa, ma = A[accept], sym[accept], smask[accept]

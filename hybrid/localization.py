@@ -297,7 +297,7 @@ class AnchorEKF:
         ids = np.asarray(ids, dtype=np.int64)
         placed = np.array([self._landmark(int(a))[0] is not None for a in ids], dtype=bool)
         used = int(placed.sum())
-        where = "anchor " + ", ".join(str(int(a)) for a in ids[placed][:3])
+        where = None  # the anchor(s) named if the update fails
         try:
             if used:
                 self._iterated_update(step, ids[placed], np.asarray(z, float)[placed],
@@ -313,6 +313,8 @@ class AnchorEKF:
                     self._initialise(step, a, z[i], R[i])
         except (np.linalg.LinAlgError, EstimationError, ValueError) as exc:
             self.x, self.P, self.slot, self._pending = x0, P0, slot0, pending0
+            if where is None:
+                where = "anchor " + ", ".join(str(int(a)) for a in ids[placed][:3])
             raise EstimationError(f"anchor update failed: {exc}", step=step,
                                   key=where) from exc
         for a in ids:

@@ -674,8 +674,8 @@ def _probs_column(mean: Array, cov: Array, rx: NDArray[np.int64], ry: NDArray[np
     of landing in the box cell ``(bx, by)``.
     """
     lead = mean.shape[:-1]
-    rx = np.broadcast_to(rx, lead).reshape(-1)
-    ry = np.broadcast_to(ry, lead).reshape(-1)
+    rx = _broadcast(rx, lead).reshape(-1)
+    ry = _broadcast(ry, lead).reshape(-1)
     mean, cov = mean.reshape(-1, 2), cov.reshape(-1, 2, 2)
     sx, sy, r, q = _std_params(cov, jitter2)
     X = ((np.arange(ex + 2) - 1)[None, :] - rx[:, None]) * wx               # (U, ex+2)
