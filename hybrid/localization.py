@@ -424,11 +424,13 @@ class AnchorEKF:
             return float(e @ Pinv @ e + res @ Rinv @ res)
 
         def gauss_newton(x):
+            # returns x, res, H, J and the gain K at that H when already computed (else None)
             res, H = self._linearise(x, lm_known, joint_at, z)
             J = cost(x, res)
+            K_at = None
             for _ in range(self.config.max_iterations - 1):
                 PHt = P0 @ H.T
-                K = np.linalg.solve(H @ PHt + Rb, PHt.T).T
+                K = K_at = np.linalg.solve(H @ PHt + Rb, PHt.T).T
                 x_new = x0 + K @ (res + H @ dev(x))
                 x_new[2] = _wrap_scalar(float(x_new[2]))
                 step_ = dev(x_new) - dev(x)
@@ -454,10 +456,10 @@ class AnchorEKF:
                 if not accepted:
                     break
                 small = float(np.abs(step_).max()) <= tol
-                x, res, H, J = cand, res_c, H_c, J_c
+                x, res, H, J, K_at = cand, res_c, H_c, J_c, None
                 if small:
                     break
-            return x, res, H, J
+            return x, res, H, J, K_at
 
         def fallback_start() -> NDArray[np.float64] | None:
             # the pose the first measured anchor implies at the prior heading
@@ -490,9 +492,10 @@ class AnchorEKF:
         if best is None:
             raise EstimationError("no valid linearisation point (pose on an anchor)",
                                   step=step)
-        x, res, H, J = best
-        PHt = P0 @ H.T
-        K = np.linalg.solve(H @ PHt + Rb, PHt.T).T
+        x, res, H, J, K = best
+        if K is None:  # else the same gain, computed at this H by the last iteration
+            PHt = P0 @ H.T
+            K = np.linalg.solve(H @ PHt + Rb, PHt.T).T
         if self.config.max_iterations == 1:  # plain EKF: the update at the prior mean
             x = x0 + K @ res
         x = x.copy()
