@@ -299,7 +299,9 @@ class AnchorEKF:
         used = int(placed.sum())
         where = None  # the anchor(s) named if the update fails
         try:
-            if used:
+            if used == len(ids):  # the usual case: every anchor already placed
+                self._iterated_update(step, ids, np.asarray(z, float), np.asarray(R, float))
+            elif used:
                 self._iterated_update(step, ids[placed], np.asarray(z, float)[placed],
                                       np.asarray(R, float)[placed])
             for i in np.flatnonzero(~placed):
@@ -322,9 +324,11 @@ class AnchorEKF:
         self.n_updates += used
         tr = float(np.trace(self.P[:2, :2]))
         self._min_trace = min(self._min_trace, tr)
-        diag = self.diagnostics(step)
         needed = 2 if self.sensor is SensorKind.RANGE_BEARING else 3
-        if step >= self.config.observability_window and diag["anchors_recent"] < needed:
+        w = self.config.observability_window
+        if (step >= w and not self._warned
+                and sum(1 for t in self._seen_at.values() if step - t < w) < needed):
+            diag = self.diagnostics(step)
             self._warn(f"step {step}: only {int(diag['anchors_recent'])} anchor(s) measured in "
                        f"the last {self.config.observability_window} steps; the pose is not "
                        f"fully observable (position covariance trace {tr:.3g}, "
@@ -419,21 +423,21 @@ class AnchorEKF:
             e[2] = _wrap_scalar(float(x[2]) - x0_2)
             return e
 
-        def cost(x, res):
-            e = dev(x)
+        def cost(e, res):  # the MAP cost at x, given e = dev(x) and res = r(x)
             return float(e @ Pinv @ e + res @ Rinv @ res)
 
         def gauss_newton(x):
             # returns x, res, H, J and the gain K at that H when already computed (else None)
             res, H = self._linearise(x, lm_known, joint_at, z)
-            J = cost(x, res)
+            e = dev(x)
+            J = cost(e, res)
             K_at = None
             for _ in range(self.config.max_iterations - 1):
                 PHt = P0 @ H.T
                 K = K_at = np.linalg.solve(H @ PHt + Rb, PHt.T).T
-                x_new = x0 + K @ (res + H @ dev(x))
+                x_new = x0 + K @ (res + H @ e)
                 x_new[2] = _wrap_scalar(float(x_new[2]))
-                step_ = dev(x_new) - dev(x)
+                step_ = dev(x_new) - e
                 tol = 1e-12 * (1.0 + float(np.abs(x).max()))
                 if float(np.abs(step_).max()) <= tol:
                     # converged: a step this small changes the cost by round-off only, so
@@ -448,7 +452,8 @@ class AnchorEKF:
                     except ValueError:  # the iterate hit an anchor: range zero
                         step_ = 0.5 * step_
                         continue
-                    J_c = cost(cand, res_c)
+                    e_c = dev(cand)
+                    J_c = cost(e_c, res_c)
                     if J_c <= J + 1e-10 * J:  # no increase beyond round-off
                         accepted = True
                         break
@@ -456,7 +461,7 @@ class AnchorEKF:
                 if not accepted:
                     break
                 small = float(np.abs(step_).max()) <= tol
-                x, res, H, J, K_at = cand, res_c, H_c, J_c, None
+                x, res, H, J, e, K_at = cand, res_c, H_c, J_c, e_c, None
                 if small:
                     break
             return x, res, H, J, K_at
