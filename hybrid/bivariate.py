@@ -570,8 +570,10 @@ def cell_probs(X: ArrayLike, Y: ArrayLike, mx: ArrayLike, my: ArrayLike, sx: Arr
     U = mx.shape[0]
     X = np.asarray(X, dtype=float)
     Y = np.asarray(Y, dtype=float)
-    X = np.broadcast_to(X, (U, X.shape[-1]))
-    Y = np.broadcast_to(Y, (U, Y.shape[-1]))
+    if X.shape != (U, X.shape[-1]):
+        X = np.broadcast_to(X, (U, X.shape[-1]))
+    if Y.shape != (U, Y.shape[-1]):
+        Y = np.broadcast_to(Y, (U, Y.shape[-1]))
     if _resolve(kernel) == "numpy":
         mx, my, sx, sy, r, q = (np.asarray(a, dtype=float)[:, None, None]
                                 for a in (mx, my, sx, sy, r, q))

@@ -700,23 +700,21 @@ class _Layout:
 
 def _layout(map_grid: Grid, cand: NDArray[np.int64]) -> _Layout:
     valid = cand >= 0
-    ix, iy = cell_coords(map_grid, cand, check_input=False)
-    big = _INT64_MAX
-    x0 = np.where(valid, ix, big).min(axis=1)
-    y0 = np.where(valid, iy, big).min(axis=1)
+    # column and row indices stacked, (2, n, D): one array operation for both axes
+    ij = np.stack(cell_coords(map_grid, cand, check_input=False))
     has = valid.any(axis=1)
-    x0, y0 = np.where(has, x0, 0), np.where(has, y0, 0)
-    rx = np.where(valid, ix - x0[:, None], 0)
-    ry = np.where(valid, iy - y0[:, None], 0)
-    ex = int(rx.max(initial=0)) + 1
-    ey = int(ry.max(initial=0)) + 1
+    lo = np.where(valid, ij, _INT64_MAX).min(axis=2)                  # (2, n)
+    lo = np.where(has, lo, 0)
+    rr = np.where(valid, ij - lo[..., None], 0)                          # (2, n, D)
+    ex, ey = (int(e) + 1 for e in rr.max(axis=(1, 2), initial=0))
     wx, wy = map_grid.cell_size
-    centres = np.stack([map_grid.x_min + (ix + 0.5) * wx, map_grid.y_min + (iy + 0.5) * wy],
-                       axis=-1)
+    origin = np.array([map_grid.x_min, map_grid.y_min])[:, None, None]
+    w = np.array([wx, wy])[:, None, None]
+    centres = np.ascontiguousarray(np.moveaxis(origin + (ij + 0.5) * w, 0, -1))  # (n, D, 2)
     centres = np.where(valid[..., None], centres, 0.0)
     cnt = np.maximum(valid.sum(axis=1), 1)[:, None]
     centroid = centres.sum(axis=1) / cnt
-    return _Layout(valid, rx, ry, ex, ey, centres, centroid)
+    return _Layout(valid, rr[0], rr[1], ex, ey, centres, centroid)
 
 
 def _unit(v: Array) -> Array:
@@ -731,7 +729,7 @@ def _finish(P_rows: Array, lay: _Layout) -> ObservationModels:
     P = np.where(vv, P_rows, 0.0)
     col = P.sum(axis=1)                                        # (n, D)
     over = col > 1.0
-    if np.any(over):                                           # round-off only (~1e-13)
+    if over.any():                                             # round-off only (~1e-13)
         P = P / np.where(over, col, 1.0)[:, None, :]
         col = np.minimum(col, 1.0)
     A = np.zeros((n, D + 1, D))
