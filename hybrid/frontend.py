@@ -470,17 +470,16 @@ class DiscreteFrontEnd:
                         ) -> NDArray[np.float64]:
         """Distance (map cells) from the estimate to each candidate block's rectangle, (n,)."""
         g = self.map_grid
-        ix, iy = cell_coords(g, cand, check_input=False)
+        ij = np.stack(cell_coords(g, cand, check_input=False))        # (2, n, D)
         valid = cand >= 0
-        big = _INT64_MAX
         wx, wy = g.cell_size
-        x0 = g.x_min + wx * np.where(valid, ix, big).min(axis=1)
-        x1 = g.x_min + wx * (np.where(valid, ix, -1).max(axis=1) + 1)
-        y0 = g.y_min + wy * np.where(valid, iy, big).min(axis=1)
-        y1 = g.y_min + wy * (np.where(valid, iy, -1).max(axis=1) + 1)
-        dx = np.maximum(np.maximum(x0 - mu[0], mu[0] - x1), 0.0)
-        dy = np.maximum(np.maximum(y0 - mu[1], mu[1] - y1), 0.0)
-        return np.hypot(dx, dy) / min(wx, wy)
+        origin = np.array([[g.x_min], [g.y_min]])
+        w = np.array([[wx], [wy]])
+        lo = origin + w * np.where(valid, ij, _INT64_MAX).min(axis=2)     # (2, n) x0, y0
+        hi = origin + w * (np.where(valid, ij, -1).max(axis=2) + 1)       # (2, n) x1, y1
+        m = mu[:2, None]
+        dxy = np.maximum(np.maximum(lo - m, m - hi), 0.0)
+        return np.hypot(dxy[0], dxy[1]) / min(wx, wy)
 
     # ------------------------------------------------------------------ A1 (design 2.7, 2.11)
     def _resolve_auto_grid(self, z: NDArray[np.float64], R: NDArray[np.float64],
