@@ -64,6 +64,17 @@ def _wrap_scalar(a: float) -> float:
 
 
 @functools.lru_cache(maxsize=64)
+def _block_index(m: int, d: int) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """Row and column indices (m, d, d) of the ``m`` diagonal ``d x d`` blocks of an
+    ``(m d, m d)`` matrix (read-only, cached)."""
+    blk = np.arange(m)[:, None, None] * d
+    bi = blk + np.arange(d)[None, :, None]
+    bj = blk + np.arange(d)[None, None, :]
+    bi.flags.writeable = bj.flags.writeable = False
+    return bi, bj
+
+
+@functools.lru_cache(maxsize=64)
 def _chi2_quantile(dof: int, prob: float) -> float:
     """Upper ``prob`` quantile of chi-square(``dof``) (constant per dof: cached)."""
     return float(chdtri(dof, prob))
@@ -403,9 +414,7 @@ class AnchorEKF:
         joint_at = self._joint_index(slots, d)
         # block diagonal R and its inverse, inverted per block (the off-block entries
         # of the LU inverse of Rb are exact zeros, so this is the same matrix)
-        blk = np.arange(m)[:, None, None] * d
-        bi = blk + np.arange(d)[None, :, None]
-        bj = blk + np.arange(d)[None, None, :]
+        bi, bj = _block_index(m, d)
         Rb = np.zeros((m * d, m * d))
         Rb[bi, bj] = R
         Rinv = np.zeros((m * d, m * d))
@@ -504,7 +513,7 @@ class AnchorEKF:
         if self.config.max_iterations == 1:  # plain EKF: the update at the prior mean
             x = x0 + K @ res
         x = x.copy()
-        x[2] = models.wrap_angle(x[2])
+        x[2] = _wrap_scalar(float(x[2]))
         IKH = np.eye(n) - K @ H
         self.x = x
         self.P = symmetric_part(IKH @ P0 @ IKH.T + K @ Rb @ K.T)  # Joseph form
