@@ -243,3 +243,18 @@ def test_odometry_cov_scale_equals_scaled_data():
         LocalizationConfig(odometry_cov_scale=0.0)
     with pytest.raises(ValueError, match="max_iterations"):
         LocalizationConfig(max_iterations=0)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.one_of(st.floats(-1e6, 1e6, allow_nan=False),
+                 st.integers(-200, 200).map(lambda k: k * np.pi),
+                 st.integers(-200, 200).map(lambda k: np.nextafter(k * np.pi, 0.0))))
+def test_scalar_wrap_is_wrap_angle_bit_for_bit(a):
+    # the Gauss-Newton loop wraps headings with the float helper; it must give the same
+    # bits (sign of zero included) as the array function it replaces
+    from hybrid.localization import _wrap_scalar
+
+    ref = models.wrap_angle(np.array([a]))[0]
+    got = _wrap_scalar(float(a))
+    assert np.array_equal(np.array([got]), np.array([ref]))
+    assert np.signbit(got) == np.signbit(ref)
