@@ -77,3 +77,26 @@ def test_bench_paper_step(benchmark, anchors, model):
         m.step(next(steps))
 
     benchmark.pedantic(target, rounds=min(300, ds.n_steps), iterations=1)
+
+
+@pytest.mark.parametrize("anchors", [1, 3])
+def test_bench_anchor_ekf_step(benchmark, anchors):
+    """The anchor EKF alone per paper step: predict, then the iterated anchor update."""
+    ds = paper_scenario(PaperScenarioConfig(n_anchors=anchors), rng=np.random.default_rng(0))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ekf = HybridMapper(ds.info).front.ekf
+    anchor_ids = np.asarray(ds.info.anchor_ids)
+    steps = iter(list(ds.steps()))
+
+    def target():
+        s = next(steps)
+        a = np.isin(s.landmark_ids, anchor_ids)
+        ekf.predict(np.asarray(s.odometry, float), np.asarray(s.odometry_cov))
+        if a.any():
+            ekf.update(s.index, np.asarray(s.landmark_ids)[a], s.z[a], s.z_cov[a])
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        benchmark.pedantic(target, rounds=min(300, ds.n_steps), iterations=1)
+    assert ekf.n_updates > 0 and np.all(np.isfinite(ekf.pose_mean))
