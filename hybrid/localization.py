@@ -26,6 +26,8 @@ the range variance of the datasets in this project).
 
 from __future__ import annotations
 
+import functools
+import math
 import warnings
 from dataclasses import dataclass, field
 
@@ -48,6 +50,35 @@ class ObservabilityWarning(UserWarning):
 
 class ConsistencyWarning(UserWarning):
     """Anchor measurements disagree with the EKF's pose prior beyond chance."""
+
+
+_TWO_PI = 2.0 * math.pi
+
+
+def _wrap_scalar(a: float) -> float:
+    """:func:`hybrid.models.wrap_angle` of one float, without array overhead.
+
+    Python's float ``%`` and ``np.mod`` both take ``fmod`` and shift it to the divisor's
+    sign, so the result is the same bits.
+    """
+    return math.pi - (math.pi - a) % _TWO_PI
+
+
+@functools.lru_cache(maxsize=64)
+def _block_index(m: int, d: int) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """Row and column indices (m, d, d) of the ``m`` diagonal ``d x d`` blocks of an
+    ``(m d, m d)`` matrix (read-only, cached)."""
+    blk = np.arange(m)[:, None, None] * d
+    bi = blk + np.arange(d)[None, :, None]
+    bj = blk + np.arange(d)[None, None, :]
+    bi.flags.writeable = bj.flags.writeable = False
+    return bi, bj
+
+
+@functools.lru_cache(maxsize=64)
+def _chi2_quantile(dof: int, prob: float) -> float:
+    """Upper ``prob`` quantile of chi-square(``dof``) (constant per dof: cached)."""
+    return float(chdtri(dof, prob))
 
 
 @dataclass(frozen=True)
@@ -266,9 +297,11 @@ class AnchorEKF:
         ids = np.asarray(ids, dtype=np.int64)
         placed = np.array([self._landmark(int(a))[0] is not None for a in ids], dtype=bool)
         used = int(placed.sum())
-        where = "anchor " + ", ".join(str(int(a)) for a in ids[placed][:3])
+        where = None  # the anchor(s) named if the update fails
         try:
-            if used:
+            if used == len(ids):  # the usual case: every anchor already placed
+                self._iterated_update(step, ids, np.asarray(z, float), np.asarray(R, float))
+            elif used:
                 self._iterated_update(step, ids[placed], np.asarray(z, float)[placed],
                                       np.asarray(R, float)[placed])
             for i in np.flatnonzero(~placed):
@@ -282,6 +315,8 @@ class AnchorEKF:
                     self._initialise(step, a, z[i], R[i])
         except (np.linalg.LinAlgError, EstimationError, ValueError) as exc:
             self.x, self.P, self.slot, self._pending = x0, P0, slot0, pending0
+            if where is None:
+                where = "anchor " + ", ".join(str(int(a)) for a in ids[placed][:3])
             raise EstimationError(f"anchor update failed: {exc}", step=step,
                                   key=where) from exc
         for a in ids:
@@ -289,9 +324,11 @@ class AnchorEKF:
         self.n_updates += used
         tr = float(np.trace(self.P[:2, :2]))
         self._min_trace = min(self._min_trace, tr)
-        diag = self.diagnostics(step)
         needed = 2 if self.sensor is SensorKind.RANGE_BEARING else 3
-        if step >= self.config.observability_window and diag["anchors_recent"] < needed:
+        w = self.config.observability_window
+        if (step >= w and not self._warned
+                and sum(1 for t in self._seen_at.values() if step - t < w) < needed):
+            diag = self.diagnostics(step)
             self._warn(f"step {step}: only {int(diag['anchors_recent'])} anchor(s) measured in "
                        f"the last {self.config.observability_window} steps; the pose is not "
                        f"fully observable (position covariance trace {tr:.3g}, "
@@ -310,30 +347,44 @@ class AnchorEKF:
         return (None, None) if s is None else (self.x[s:s + 2], s)
 
     def _linearise(self, x: NDArray[np.float64], lm_known: NDArray[np.float64],
-                   slots: NDArray[np.int64], z: NDArray[np.float64]
+                   joint_at: tuple | None, z: NDArray[np.float64]
                    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Stacked residuals ``z - h(x)`` (m d,) and Jacobian ``dh/dx`` (m d, n) at ``x``."""
+        """Stacked residuals ``z - h(x)`` (m d,) and Jacobian ``dh/dx`` (m d, n) at ``x``.
+
+        ``joint_at`` is None when no measured anchor is in the state, else
+        ``(rows, state_idx, h_idx)`` from :meth:`_joint_index`: the measurement rows of the
+        anchors in the state, their state indices (j, 2) and the entries of ``H``
+        (as a (m, d, n) array) that receive ``dh/d landmark`` of those rows.
+        """
         m, d = z.shape
         n = x.shape[0]
-        joint = slots >= 0
-        lm = lm_known.copy()
-        if joint.any():
-            lm[joint] = x[slots[joint, None] + np.arange(2)]
-        pose = np.broadcast_to(x[:3], (m, 3))
+        if joint_at is None:
+            lm = lm_known
+        else:
+            lm = lm_known.copy()
+            lm[joint_at[0]] = x[joint_at[1]]
         if self.sensor is SensorKind.RANGE_BEARING:
-            zhat, H_x, H_l = models.range_bearing_jacobians(pose, lm)
+            zhat, H_x, H_l = models.range_bearing_jacobians(x[:3], lm)
             res = z - zhat
             res[:, 1] = models.wrap_angle(res[:, 1])
         else:
-            zhat, H_x, H_l = models.range_only_jacobians(pose, lm)
+            zhat, H_x, H_l = models.range_only_jacobians(x[:3], lm)
             res = z - zhat
         H = np.zeros((m, d, n))
         H[:, :, :3] = H_x
-        rows = np.flatnonzero(joint)
-        if rows.size:
-            cols = slots[rows, None] + np.arange(2)                      # (j, 2)
-            H[rows[:, None, None], np.arange(d)[None, :, None], cols[:, None, :]] = H_l[rows]
+        if joint_at is not None:
+            H[joint_at[2]] = H_l[joint_at[0]]
         return res.reshape(-1), H.reshape(m * d, n)
+
+    @staticmethod
+    def _joint_index(slots: NDArray[np.int64], d: int) -> tuple | None:
+        """Index arrays of :meth:`_linearise` for state offsets ``slots`` (m,), -1 = known."""
+        rows = np.flatnonzero(slots >= 0)
+        if not rows.size:
+            return None
+        cols = slots[rows, None] + np.arange(2)                          # (j, 2)
+        h_idx = (rows[:, None, None], np.arange(d)[None, :, None], cols[:, None, :])
+        return rows, cols, h_idx
 
     def _iterated_update(self, step: int, ids: NDArray[np.int64], z: NDArray[np.float64],
                          R: NDArray[np.float64]) -> None:
@@ -349,34 +400,42 @@ class AnchorEKF:
                 lm_known[i] = lm
             else:
                 slots[i] = s
+        joint_at = self._joint_index(slots, d)
+        # block diagonal R and its inverse, inverted per block (the off-block entries
+        # of the LU inverse of Rb are exact zeros, so this is the same matrix)
+        bi, bj = _block_index(m, d)
         Rb = np.zeros((m * d, m * d))
-        for i in range(m):
-            Rb[i * d:(i + 1) * d, i * d:(i + 1) * d] = R[i]
-        Rinv = np.linalg.inv(Rb)
+        Rb[bi, bj] = R
+        Rinv = np.zeros((m * d, m * d))
+        Rinv[bi, bj] = np.linalg.inv(R)
         try:  # positive definite (the usual case): an LU inverse; else the pseudo-inverse
             np.linalg.cholesky(P0)
             Pinv = np.linalg.inv(P0)
         except np.linalg.LinAlgError:
             Pinv = np.linalg.pinv(P0, hermitian=True)
 
+        x0_2 = float(x0[2])
+
         def dev(x):
             e = x - x0
-            e[2] = models.wrap_angle(e[2])
+            e[2] = _wrap_scalar(float(x[2]) - x0_2)
             return e
 
-        def cost(x, res):
-            e = dev(x)
+        def cost(e, res):  # the MAP cost at x, given e = dev(x) and res = r(x)
             return float(e @ Pinv @ e + res @ Rinv @ res)
 
         def gauss_newton(x):
-            res, H = self._linearise(x, lm_known, slots, z)
-            J = cost(x, res)
+            # returns x, res, H, J and the gain K at that H when already computed (else None)
+            res, H = self._linearise(x, lm_known, joint_at, z)
+            e = dev(x)
+            J = cost(e, res)
+            K_at = None
             for _ in range(self.config.max_iterations - 1):
                 PHt = P0 @ H.T
-                K = np.linalg.solve(H @ PHt + Rb, PHt.T).T
-                x_new = x0 + K @ (res + H @ dev(x))
-                x_new[2] = models.wrap_angle(x_new[2])
-                step_ = dev(x_new) - dev(x)
+                K = K_at = np.linalg.solve(H @ PHt + Rb, PHt.T).T
+                x_new = x0 + K @ (res + H @ e)
+                x_new[2] = _wrap_scalar(float(x_new[2]))
+                step_ = dev(x_new) - e
                 tol = 1e-12 * (1.0 + float(np.abs(x).max()))
                 if float(np.abs(step_).max()) <= tol:
                     # converged: a step this small changes the cost by round-off only, so
@@ -385,13 +444,14 @@ class AnchorEKF:
                 accepted = False
                 for _ in range(30):  # halve the step until the cost decreases
                     cand = x + step_
-                    cand[2] = models.wrap_angle(cand[2])
+                    cand[2] = _wrap_scalar(float(cand[2]))
                     try:
-                        res_c, H_c = self._linearise(cand, lm_known, slots, z)
+                        res_c, H_c = self._linearise(cand, lm_known, joint_at, z)
                     except ValueError:  # the iterate hit an anchor: range zero
                         step_ = 0.5 * step_
                         continue
-                    J_c = cost(cand, res_c)
+                    e_c = dev(cand)
+                    J_c = cost(e_c, res_c)
                     if J_c <= J + 1e-10 * J:  # no increase beyond round-off
                         accepted = True
                         break
@@ -399,10 +459,10 @@ class AnchorEKF:
                 if not accepted:
                     break
                 small = float(np.abs(step_).max()) <= tol
-                x, res, H, J = cand, res_c, H_c, J_c
+                x, res, H, J, e, K_at = cand, res_c, H_c, J_c, e_c, None
                 if small:
                     break
-            return x, res, H, J
+            return x, res, H, J, K_at
 
         def fallback_start() -> NDArray[np.float64] | None:
             # the pose the first measured anchor implies at the prior heading
@@ -417,7 +477,7 @@ class AnchorEKF:
             x1[:2] = lm - z[0, 0] * np.array([np.cos(a), np.sin(a)])
             return x1
 
-        q = float(chdtri(m * d, self.config.consistency_prob))
+        q = _chi2_quantile(m * d, self.config.consistency_prob)
         best = None
         try:
             best = gauss_newton(x0.copy())
@@ -435,13 +495,14 @@ class AnchorEKF:
         if best is None:
             raise EstimationError("no valid linearisation point (pose on an anchor)",
                                   step=step)
-        x, res, H, J = best
-        PHt = P0 @ H.T
-        K = np.linalg.solve(H @ PHt + Rb, PHt.T).T
+        x, res, H, J, K = best
+        if K is None:  # else the same gain, computed at this H by the last iteration
+            PHt = P0 @ H.T
+            K = np.linalg.solve(H @ PHt + Rb, PHt.T).T
         if self.config.max_iterations == 1:  # plain EKF: the update at the prior mean
             x = x0 + K @ res
         x = x.copy()
-        x[2] = models.wrap_angle(x[2])
+        x[2] = _wrap_scalar(float(x[2]))
         IKH = np.eye(n) - K @ H
         self.x = x
         self.P = symmetric_part(IKH @ P0 @ IKH.T + K @ Rb @ K.T)  # Joseph form

@@ -388,6 +388,16 @@ def _direction_moments_loop(r, gx, gy, ww, eu, euu):  # pragma: no cover - compi
         euu[u, 1, 1] = s11
 
 
+_INT64_MAX = np.iinfo(np.int64).max
+
+
+def _broadcast(a: ArrayLike, shape: tuple[int, ...]) -> Array:
+    """``np.broadcast_to(a, shape)``, skipped for an array of that shape already."""
+    if isinstance(a, np.ndarray) and a.shape == shape:
+        return a
+    return np.broadcast_to(a, shape)
+
+
 def _error_moments(v: Array, nhat: Array, d: Array, V: Array, m_phi: Array, v_phi: Array,
                    c_dphi: Array, zc: Array, box: Array, kernels: tuple[Array, Array, Array],
                    nn: Array | None = None) -> tuple[Array, Array, Array]:
@@ -421,17 +431,17 @@ def _error_moments(v: Array, nhat: Array, d: Array, V: Array, m_phi: Array, v_ph
     lead = np.broadcast_shapes(v.shape[:-1], nhat.shape[:-1], d.shape[:-1], V.shape[:-2],
                                np.shape(m_phi), np.shape(v_phi), c_dphi.shape[:-1],
                                zc.shape[:-2])
-    v = np.broadcast_to(v, lead + (2,))
-    nhat = np.broadcast_to(nhat, lead + (2,))
-    d = np.broadcast_to(d, lead + (2,))
-    V = np.broadcast_to(V, lead + (2, 2))
-    m_phi = np.broadcast_to(m_phi, lead)
-    v_phi = np.broadcast_to(v_phi, lead)
-    c_dphi = np.broadcast_to(c_dphi, lead + (2,))
-    zc = np.broadcast_to(zc, lead + (2, 2))
-    if bivariate.KERNEL == "numba":
+    if bivariate.KERNEL == "numba":  # broadcasts while flattening to the unit axis
         return _error_moments_compiled(lead, v, nhat, d, V, m_phi, v_phi, c_dphi, zc, box,
                                        kernels, nn)
+    v = _broadcast(v, lead + (2,))
+    nhat = _broadcast(nhat, lead + (2,))
+    d = _broadcast(d, lead + (2,))
+    V = _broadcast(V, lead + (2, 2))
+    m_phi = _broadcast(m_phi, lead)
+    v_phi = _broadcast(v_phi, lead)
+    c_dphi = _broadcast(c_dphi, lead + (2,))
+    zc = _broadcast(zc, lead + (2, 2))
     mu_e = -m_phi                                             # eps = n_beta - dphi
     var_e = zc[..., 1, 1] + v_phi
     sd_e = np.sqrt(var_e)
@@ -498,12 +508,17 @@ def _error_moments_compiled(lead: tuple[int, ...], v: Array, nhat: Array, d: Arr
     """:func:`_error_moments` through the compiled loop (same formulas, per unit)."""
     idx, zq, wq = kernels
     M = idx.size
-    U = int(np.prod(lead, dtype=np.int64))
+    U = math.prod(lead)
 
-    def flat(a: Array, tail: tuple[int, ...]) -> Array:
-        return np.ascontiguousarray(a, dtype=float).reshape((U,) + tail)
+    def flat(a: ArrayLike, tail: tuple[int, ...]) -> Array:
+        """``a`` broadcast to ``lead + tail``, as a contiguous float (U, *tail) array."""
+        if isinstance(a, np.ndarray) and a.shape == lead + tail:
+            return np.ascontiguousarray(a, dtype=float).reshape((U,) + tail)
+        out = np.empty((U,) + tail)
+        out.reshape(lead + tail)[...] = a
+        return out
 
-    nn_f = flat(nn if nn is not None else np.zeros(lead + (2, 2)), (2, 2))
+    nn_f = flat(nn if nn is not None else 0.0, (2, 2))
     mean = np.empty((U, M, 2))
     cov = np.empty((U, M, 2, 2))
     kw = np.empty((U, M))
@@ -660,8 +675,8 @@ def _probs_column(mean: Array, cov: Array, rx: NDArray[np.int64], ry: NDArray[np
     of landing in the box cell ``(bx, by)``.
     """
     lead = mean.shape[:-1]
-    rx = np.broadcast_to(rx, lead).reshape(-1)
-    ry = np.broadcast_to(ry, lead).reshape(-1)
+    rx = _broadcast(rx, lead).reshape(-1)
+    ry = _broadcast(ry, lead).reshape(-1)
     mean, cov = mean.reshape(-1, 2), cov.reshape(-1, 2, 2)
     sx, sy, r, q = _std_params(cov, jitter2)
     X = ((np.arange(ex + 2) - 1)[None, :] - rx[:, None]) * wx               # (U, ex+2)
@@ -686,27 +701,25 @@ class _Layout:
 
 def _layout(map_grid: Grid, cand: NDArray[np.int64]) -> _Layout:
     valid = cand >= 0
-    ix, iy = cell_coords(map_grid, cand)
-    big = np.iinfo(np.int64).max
-    x0 = np.where(valid, ix, big).min(axis=1)
-    y0 = np.where(valid, iy, big).min(axis=1)
+    # column and row indices stacked, (2, n, D): one array operation for both axes
+    ij = np.stack(cell_coords(map_grid, cand, check_input=False))
     has = valid.any(axis=1)
-    x0, y0 = np.where(has, x0, 0), np.where(has, y0, 0)
-    rx = np.where(valid, ix - x0[:, None], 0)
-    ry = np.where(valid, iy - y0[:, None], 0)
-    ex = int(rx.max(initial=0)) + 1
-    ey = int(ry.max(initial=0)) + 1
+    lo = np.where(valid, ij, _INT64_MAX).min(axis=2)                  # (2, n)
+    lo = np.where(has, lo, 0)
+    rr = np.where(valid, ij - lo[..., None], 0)                          # (2, n, D)
+    ex, ey = (int(e) + 1 for e in rr.max(axis=(1, 2), initial=0))
     wx, wy = map_grid.cell_size
-    centres = np.stack([map_grid.x_min + (ix + 0.5) * wx, map_grid.y_min + (iy + 0.5) * wy],
-                       axis=-1)
+    origin = np.array([map_grid.x_min, map_grid.y_min])[:, None, None]
+    w = np.array([wx, wy])[:, None, None]
+    centres = np.ascontiguousarray(np.moveaxis(origin + (ij + 0.5) * w, 0, -1))  # (n, D, 2)
     centres = np.where(valid[..., None], centres, 0.0)
     cnt = np.maximum(valid.sum(axis=1), 1)[:, None]
     centroid = centres.sum(axis=1) / cnt
-    return _Layout(valid, rx, ry, ex, ey, centres, centroid)
+    return _Layout(valid, rr[0], rr[1], ex, ey, centres, centroid)
 
 
 def _unit(v: Array) -> Array:
-    nrm = np.linalg.norm(v, axis=-1, keepdims=True)
+    nrm = np.sqrt((v * v).sum(axis=-1, keepdims=True))     # = np.linalg.norm, same bits
     return np.where(nrm > 0, v / np.where(nrm > 0, nrm, 1.0), np.array([1.0, 0.0]))
 
 
@@ -717,7 +730,7 @@ def _finish(P_rows: Array, lay: _Layout) -> ObservationModels:
     P = np.where(vv, P_rows, 0.0)
     col = P.sum(axis=1)                                        # (n, D)
     over = col > 1.0
-    if np.any(over):                                           # round-off only (~1e-13)
+    if over.any():                                             # round-off only (~1e-13)
         P = P / np.where(over, col, 1.0)[:, None, :]
         col = np.minimum(col, 1.0)
     A = np.zeros((n, D + 1, D))
@@ -797,7 +810,8 @@ def _common(map_grid: Grid, world_T_body: ArrayLike, pose_cov: ArrayLike, candid
 
 def _reach_cells(lay: _Layout, mu: Array, wx: float, wy: float) -> Array:
     """Distance from the estimate to each component's farthest candidate, in cells (n,)."""
-    d = np.linalg.norm(lay.centres - mu[:2], axis=-1)
+    e = lay.centres - mu[:2]
+    d = np.sqrt((e * e).sum(axis=-1))                        # = np.linalg.norm, same bits
     return np.where(lay.valid, d, 0.0).max(axis=1) / min(wx, wy)
 
 
