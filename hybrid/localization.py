@@ -152,6 +152,12 @@ class AnchorEKF:
         self.slot: dict[int, int] = {}  # anchor id -> state offset (joint mode)
         self._pending: dict[int, list[tuple[NDArray, NDArray, float, float]]] = {}
         self._seen_at: dict[int, int] = {}  # anchor id -> last step it was measured
+        # the (at most 3) most recently measured distinct anchors -> step, oldest first: all
+        # the observability warning needs, without a pass over every anchor each step
+        self._recent: dict[int, int] = {}
+        # (anchor, previous last-seen step) written since the live snapshot, for restore()
+        self._seen_undo: list[tuple[int, int | None]] | None = None
+        self._n_snapshots = 0
         self.n_updates = 0
         self._warned = False
         self.n_inconsistent = 0  # anchor updates failing the posterior chi-square test
@@ -217,17 +223,35 @@ class AnchorEKF:
                 "anchor_updates": float(self.n_checked)}
 
     def snapshot(self) -> tuple:
-        """The filter's mutable state, for :meth:`restore` (cheap: O(K^2))."""
-        return (self.x.copy(), self.P.copy(), dict(self.slot),
-                {k: list(v) for k, v in self._pending.items()}, dict(self._seen_at),
-                self.n_updates, self._warned, self._min_trace, self.n_inconsistent,
-                self._warned_consistency, self.n_checked)
+        """The filter's mutable state, for :meth:`restore`: O(n^2) for the state of size n
+        (the pose, plus the anchors in joint mode), independent of the anchors measured
+        so far (their last-seen steps are restored from an undo log)."""
+        self._seen_undo = []
+        self._n_snapshots += 1
+        return (self._n_snapshots, self.x.copy(), self.P.copy(), dict(self.slot),
+                {k: list(v) for k, v in self._pending.items()}, self._seen_undo,
+                dict(self._recent), self.n_updates, self._warned, self._min_trace,
+                self.n_inconsistent, self._warned_consistency, self.n_checked)
 
     def restore(self, snap: tuple) -> None:
-        """Return to a state taken by :meth:`snapshot`."""
-        (x, P, slot, pending, seen, n, warned, lo, n_inc, warned_c, n_chk) = snap
+        """Return to the state taken by the most recent :meth:`snapshot`.
+
+        Raises
+        ------
+        ValueError
+            ``snap`` is not the most recent snapshot.
+        """
+        (k, x, P, slot, pending, undo, recent, n, warned, lo, n_inc, warned_c, n_chk) = snap
+        if k != self._n_snapshots:
+            raise ValueError("restore() takes the most recent snapshot()")
         self.x, self.P, self.slot, self._pending = x.copy(), P.copy(), dict(slot), dict(pending)
-        self._seen_at, self.n_updates, self._warned, self._min_trace = dict(seen), n, warned, lo
+        for a, old in reversed(undo):
+            if old is None:
+                del self._seen_at[a]
+            else:
+                self._seen_at[a] = old
+        undo.clear()
+        self._recent, self.n_updates, self._warned, self._min_trace = dict(recent), n, warned, lo
         self.n_inconsistent, self._warned_consistency, self.n_checked = n_inc, warned_c, n_chk
 
     # ---------------------------------------------------------------- filter
@@ -319,15 +343,21 @@ class AnchorEKF:
                 where = "anchor " + ", ".join(str(int(a)) for a in ids[placed][:3])
             raise EstimationError(f"anchor update failed: {exc}", step=step,
                                   key=where) from exc
-        for a in ids:
-            self._seen_at[int(a)] = step
+        for a in ids.tolist():
+            if self._seen_undo is not None:
+                self._seen_undo.append((a, self._seen_at.get(a)))
+            self._seen_at[a] = step
+            self._recent.pop(a, None)
+            self._recent[a] = step  # newest last
+        while len(self._recent) > 3:
+            del self._recent[next(iter(self._recent))]
         self.n_updates += used
         tr = float(np.trace(self.P[:2, :2]))
         self._min_trace = min(self._min_trace, tr)
         needed = 2 if self.sensor is SensorKind.RANGE_BEARING else 3
         w = self.config.observability_window
         if (step >= w and not self._warned
-                and sum(1 for t in self._seen_at.values() if step - t < w) < needed):
+                and sum(1 for t in self._recent.values() if step - t < w) < needed):
             diag = self.diagnostics(step)
             self._warn(f"step {step}: only {int(diag['anchors_recent'])} anchor(s) measured in "
                        f"the last {self.config.observability_window} steps; the pose is not "

@@ -116,7 +116,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -391,7 +391,7 @@ def _direction_moments_loop(r, gx, gy, ww, eu, euu):  # pragma: no cover - compi
 _INT64_MAX = np.iinfo(np.int64).max
 
 
-def _broadcast(a: ArrayLike, shape: tuple[int, ...]) -> Array:
+def _broadcast(a: NDArray[Any], shape: tuple[int, ...]) -> NDArray[Any]:
     """``np.broadcast_to(a, shape)``, skipped for an array of that shape already."""
     if isinstance(a, np.ndarray) and a.shape == shape:
         return a

@@ -258,3 +258,25 @@ def test_scalar_wrap_is_wrap_angle_bit_for_bit(a):
     got = _wrap_scalar(float(a))
     assert np.array_equal(np.array([got]), np.array([ref]))
     assert np.signbit(got) == np.signbit(ref)
+
+
+def test_snapshot_restore_undoes_last_seen_and_refuses_a_stale_snapshot():
+    # the undo log restores exactly what was written since the live snapshot
+    info = _info(anchors=np.vstack([ANCHORS, [[9.0, 9.0], [1.0, 9.0]]]))
+    ekf = AnchorEKF(info)
+    R = np.tile(R_RB, (5, 1, 1))
+    for t, ids in enumerate([[0, 1], [2], [3, 4], [1]]):
+        ids = np.array(ids)
+        ekf.update(t, ids, models.range_bearing(ekf.x, info.anchor_positions[ids]), R[:len(ids)])
+    seen, recent, diag = dict(ekf._seen_at), dict(ekf._recent), ekf.diagnostics(3)
+    assert list(recent) == [3, 4, 1] and recent[1] == 3  # newest last, at most three
+    old = ekf.snapshot()
+    snap = ekf.snapshot()
+    ekf.predict(np.array([0.1, 0.0, 0.0]), Q)
+    ekf.update(4, np.array([0, 2]), models.range_bearing(ekf.x, ANCHORS[[0, 2]]), R[:2])
+    assert ekf._seen_at[0] == 4 and list(ekf._recent) == [4, 1, 0, 2][-3:]
+    with pytest.raises(ValueError, match="most recent"):
+        ekf.restore(old)
+    ekf.restore(snap)
+    assert ekf._seen_at == seen and ekf._recent == recent
+    assert ekf.diagnostics(3) == diag
