@@ -291,7 +291,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     + ", ".join(f"{b:g} s for {m}"
                                 for m, b in MAIN_SCALE["method_budgets"].items())
                     + "; a method stopped by its budget is skipped at larger sizes); prints "
-                      "where the reports are (<out>/compare and <out>/scale).")
+                      "where the reports are (<out>/compare and <out>/scale). The scaling "
+                      "part's budget stops are planned: only failed runs make the exit "
+                      "status 1 there.")
     m.add_argument("--methods", nargs="+", default=None, metavar="METHOD")
     m.add_argument("--quick", action="store_true",
                    help="a much smaller configuration (smoke test)")
@@ -569,12 +571,22 @@ def out_dir(args: argparse.Namespace, command: str) -> Path:
 
 
 # ============================================================================ running
-def exit_status(results: Iterable[Any]) -> int:
-    """0 when every run's status is ``"ok"``, else 1 (failed, timeout, skipped)."""
-    return EXIT_OK if all(r.status == STATUS_OK for r in results) else EXIT_RUNS_FAILED
+#: statuses of runs the time budget stopped: a planned outcome where a sweep sets budgets on
+#: purpose (the main job's scaling part), a shortfall elsewhere
+BUDGET_STATUSES = ("timeout", "skipped")
 
 
-def print_summary(results, out: Path, *, stream=None) -> None:
+def exit_status(results: Iterable[Any], *, budget_stops_ok: bool = False) -> int:
+    """0 when every run's status is ``"ok"``, else 1 (failed, timeout, skipped).
+
+    ``budget_stops_ok``: runs stopped by the time budget (``timeout``, ``skipped``) count as
+    ok; only failed runs give 1.
+    """
+    ok = (STATUS_OK, *BUDGET_STATUSES) if budget_stops_ok else (STATUS_OK,)
+    return EXIT_OK if all(r.status in ok for r in results) else EXIT_RUNS_FAILED
+
+
+def print_summary(results, out: Path, *, stream=None, budget_stops_ok: bool = False) -> None:
     """A compact table of the results on stdout (labels never cut), and where the report is.
 
     Landmark RMSE and ATE are against the ground truth, or against the converged reference
@@ -606,10 +618,20 @@ def print_summary(results, out: Path, *, stream=None) -> None:
     print(line(head), file=stream)
     for row in rows:
         print(line(row), file=stream)
-    n_bad = sum(r.status != STATUS_OK for r in results)
-    if n_bad:
-        print(f"{n_bad} run(s) failed, timed out or were skipped (exit status "
-              f"{EXIT_RUNS_FAILED}): see the report", file=stream)
+    if budget_stops_ok:
+        n_stop = sum(r.status in BUDGET_STATUSES for r in results)
+        n_bad = sum(r.status not in (STATUS_OK, *BUDGET_STATUSES) for r in results)
+        if n_stop:
+            print(f"{n_stop} run(s) stopped by the time budget, as this sweep plans (they "
+                  f"leave the exit status as it is): see the report", file=stream)
+        if n_bad:
+            print(f"{n_bad} run(s) failed (exit status {EXIT_RUNS_FAILED}): see the report",
+                  file=stream)
+    else:
+        n_bad = sum(r.status != STATUS_OK for r in results)
+        if n_bad:
+            print(f"{n_bad} run(s) failed, timed out or were skipped (exit status "
+                  f"{EXIT_RUNS_FAILED}): see the report", file=stream)
     print(f"report: {out / 'report.md'}", file=stream)
 
 
@@ -645,7 +667,8 @@ def _sweep(specs: Sequence[RunSpec], out: Path, args: argparse.Namespace,
            config: Mapping[str, Any], title: str, resume_cmd: str, *, paper: bool = False,
            budget: float | None = None, method_budgets: Mapping[str, float] | None = None,
            preamble: Callable[[list], Sequence[str]] | None = None,
-           figure_kinds: Sequence[str] | None = None, reference: Any = None) -> list:
+           figure_kinds: Sequence[str] | None = None, reference: Any = None,
+           budget_stops_ok: bool = False) -> list:
     from compare.report import FIGURE_KINDS, paper_sections, write_report
 
     interrupted = getattr(harness, "SweepInterrupted", KeyboardInterrupt)
@@ -665,7 +688,7 @@ def _sweep(specs: Sequence[RunSpec], out: Path, args: argparse.Namespace,
                  preamble=None if preamble is None else (lambda: preamble(results)),
                  figure_kinds=FIGURE_KINDS if figure_kinds is None else figure_kinds,
                  reference=reference)
-    print_summary(results, out)
+    print_summary(results, out, budget_stops_ok=budget_stops_ok)
     return results
 
 
@@ -771,10 +794,12 @@ def cmd_main(args: argparse.Namespace) -> int:
     resume_cmd = _command_line(args, out=base, resume=True)
     status = EXIT_OK
     for part in parts:
+        # a part given budgets on purpose (the scaling part) plans for the runs they stop
+        planned = part.budget is not None or bool(part.method_budgets)
         results = _sweep(part.specs, base / part.name, args, cfgs[part.name], part.title,
                          resume_cmd, budget=part.budget,
-                         method_budgets=part.method_budgets)
-        status = max(status, exit_status(results))
+                         method_budgets=part.method_budgets, budget_stops_ok=planned)
+        status = max(status, exit_status(results, budget_stops_ok=planned))
     print(f"main job done: {base / 'compare' / 'report.md'} and {base / 'scale' / 'report.md'}")
     return status
 

@@ -308,6 +308,10 @@ def test_exit_status_from_run_statuses():
     assert cli_harness.exit_status([]) == 0
     for bad in ("failed", "skipped", "timeout"):
         assert cli_harness.exit_status(rs("ok", bad)) == 1, bad
+    # where a sweep sets budgets on purpose, only a failed run is a failure
+    for stopped in ("skipped", "timeout"):
+        assert cli_harness.exit_status(rs("ok", stopped), budget_stops_ok=True) == 0, stopped
+    assert cli_harness.exit_status(rs("timeout", "failed"), budget_stops_ok=True) == 1
 
 
 def test_exit_status_1_when_a_run_fails_0_when_all_succeed(tmp_path, capsys):
@@ -770,3 +774,24 @@ def test_main_scale_part_spans_100_to_10000_with_the_four_methods(monkeypatch, t
     assert rc == 0, err
     assert {s.method for s in calls[1][0]} == {"dead_reckoning"}
     assert calls[1][1]["method_budgets"] == {}
+
+
+@pytest.mark.parametrize("scale_status, expect", [("timeout", 0), ("skipped", 0), ("failed", 1)])
+def test_main_job_plans_for_its_budget_stops_but_not_for_failures(monkeypatch, tmp_path,
+                                                                  capsys, scale_status, expect):
+    # `make main` must not report an error because the scaling part's budgets stopped the
+    # baselines at the sizes they cannot reach; a failed run still makes the exit status 1
+    def fake(specs, out, **kw):
+        status = scale_status if kw.get("budget") is not None else "ok"
+        return [harness.RunResult(spec=s, status=status if s.method != "hybrid" else "ok")
+                for s in specs]
+
+    monkeypatch.setattr(cli_harness, "run_sweep", fake)
+    monkeypatch.setattr("compare.report.write_report", lambda *a, **k: None)
+    rc, out, err = _run(["main", "--out", tmp_path / "m", "--quiet"], capsys)
+    assert rc == expect, (out, err)
+    if expect == 0:
+        assert "stopped by the time budget, as this sweep plans" in out
+    else:
+        assert "run(s) failed (exit status 1)" in out
+
