@@ -576,13 +576,17 @@ def out_dir(args: argparse.Namespace, command: str) -> Path:
 BUDGET_STATUSES = ("timeout", "skipped")
 
 
+def _accepted(budget_stops_ok: bool) -> tuple[str, ...]:
+    return (STATUS_OK, *BUDGET_STATUSES) if budget_stops_ok else (STATUS_OK,)
+
+
 def exit_status(results: Iterable[Any], *, budget_stops_ok: bool = False) -> int:
     """0 when every run's status is ``"ok"``, else 1 (failed, timeout, skipped).
 
     ``budget_stops_ok``: runs stopped by the time budget (``timeout``, ``skipped``) count as
     ok; only failed runs give 1.
     """
-    ok = (STATUS_OK, *BUDGET_STATUSES) if budget_stops_ok else (STATUS_OK,)
+    ok = _accepted(budget_stops_ok)
     return EXIT_OK if all(r.status in ok for r in results) else EXIT_RUNS_FAILED
 
 
@@ -618,20 +622,15 @@ def print_summary(results, out: Path, *, stream=None, budget_stops_ok: bool = Fa
     print(line(head), file=stream)
     for row in rows:
         print(line(row), file=stream)
-    if budget_stops_ok:
-        n_stop = sum(r.status in BUDGET_STATUSES for r in results)
-        n_bad = sum(r.status not in (STATUS_OK, *BUDGET_STATUSES) for r in results)
-        if n_stop:
-            print(f"{n_stop} run(s) stopped by the time budget, as this sweep plans (they "
-                  f"leave the exit status as it is): see the report", file=stream)
-        if n_bad:
-            print(f"{n_bad} run(s) failed (exit status {EXIT_RUNS_FAILED}): see the report",
-                  file=stream)
-    else:
-        n_bad = sum(r.status != STATUS_OK for r in results)
-        if n_bad:
-            print(f"{n_bad} run(s) failed, timed out or were skipped (exit status "
-                  f"{EXIT_RUNS_FAILED}): see the report", file=stream)
+    n_stop = sum(r.status in BUDGET_STATUSES for r in results) if budget_stops_ok else 0
+    if n_stop:
+        print(f"{n_stop} run(s) stopped by the time budget, as this sweep plans (they "
+              f"leave the exit status as it is): see the report", file=stream)
+    n_bad = sum(r.status not in _accepted(budget_stops_ok) for r in results)
+    if n_bad:
+        what = "failed" if budget_stops_ok else "failed, timed out or were skipped"
+        print(f"{n_bad} run(s) {what} (exit status {EXIT_RUNS_FAILED}): see the report",
+              file=stream)
     print(f"report: {out / 'report.md'}", file=stream)
 
 

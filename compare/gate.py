@@ -159,16 +159,12 @@ def gate_specs(seeds: Sequence[int], *, variants: Sequence[str] = ("paper", "slo
     ValueError
         An unknown variant or estimator, a repeated value, or an eps out of range.
     """
+    from compare.specs import distinct_choices
     from hybrid.estimators import ESTIMATORS
 
-    for v in variants:
-        if v not in VARIANTS:
-            raise ValueError(f"unknown variant {v!r}; known: {', '.join(VARIANTS)}")
-    for e in estimators:
-        if e not in ESTIMATORS:
-            raise ValueError(f"unknown estimator {e!r}; known: {', '.join(ESTIMATORS)}")
-    for name, vals in (("variants", variants), ("anchors", anchors),
-                       ("estimators", estimators), ("seeds", seeds)):
+    variants = distinct_choices(variants, VARIANTS, "variant")
+    estimators = distinct_choices(estimators, ESTIMATORS, "estimator")
+    for name, vals in (("anchors", anchors), ("seeds", seeds)):
         if len(set(vals)) != len(vals):
             raise ValueError(f"{name} given more than once: {list(vals)}")
     settings: list[float | None] = ([None] if gate_off else []) + list(_check_eps(eps))

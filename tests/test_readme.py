@@ -77,8 +77,8 @@ class Command:
         return shlex.join(self.tokens)
 
 
-def readme_commands(text: str) -> list[Command]:
-    """Lines of fenced code blocks that run ``splam``, ``.venv/bin/splam`` or ``make``."""
+def fenced_commands(text: str, keep) -> list[Command]:
+    """The lines of fenced code blocks whose shell tokens satisfy ``keep(tokens)``."""
     out, in_block = [], False
     for n, line in enumerate(text.splitlines(), 1):
         if line.lstrip().startswith("```"):
@@ -86,10 +86,15 @@ def readme_commands(text: str) -> list[Command]:
             continue
         if not in_block:
             continue
-        tokens = shlex.split(line, comments=True)
-        if tokens and (tokens[0] in ("splam", "make") or tokens[0].endswith("/splam")):
-            out.append(Command(n, tuple(tokens)))
+        tokens = tuple(shlex.split(line, comments=True))
+        if tokens and keep(tokens):
+            out.append(Command(n, tokens))
     return out
+
+
+def readme_commands(text: str) -> list[Command]:
+    """Lines of fenced code blocks that run ``splam``, ``.venv/bin/splam`` or ``make``."""
+    return fenced_commands(text, lambda t: t[0] in ("splam", "make") or t[0].endswith("/splam"))
 
 
 class NoTinyForm(ValueError):
@@ -273,19 +278,8 @@ TINY_BENCH = "coverage_step_map_full_100 and hybrid"
 def readme_benchmark_commands(text: str) -> list[Command]:
     """Lines of fenced code blocks that save (``pytest ... --benchmark-save``) or compare
     (``pytest-benchmark compare``) benchmark runs."""
-    out, in_block = [], False
-    for n, line in enumerate(text.splitlines(), 1):
-        if line.lstrip().startswith("```"):
-            in_block = not in_block
-            continue
-        if not in_block:
-            continue
-        tokens = shlex.split(line, comments=True)
-        if tokens and ((tokens[0].endswith("pytest-benchmark") and "compare" in tokens) or
-                       ("pytest" in tokens and any(t.startswith("--benchmark-save")
-                                                   for t in tokens))):
-            out.append(Command(n, tuple(tokens)))
-    return out
+    return fenced_commands(text, lambda t: (t[0].endswith("pytest-benchmark") and "compare" in t)
+                           or ("pytest" in t and any(a.startswith("--benchmark-save") for a in t)))
 
 
 def _tiny_bench_argv(tokens: tuple[str, ...], storage: Path) -> list[str]:

@@ -14,23 +14,13 @@ import warnings
 import numpy as np
 import pytest
 
-from compare.simulate import PaperScenarioConfig, ScalingConfig, paper_scenario, scaling_scenario
+from compare.simulate import PaperScenarioConfig, paper_scenario
 from hybrid.frontend import DiscretisationConfig
 from hybrid.mapper import HybridConfig, HybridMapper
 from hybrid.obsmodel import ObsModelOptions
+from tests.benchmarks._hybrid_setup import dense_dataset, second_step
 
 pytestmark = pytest.mark.benchmark
-
-
-def _dense_dataset(n_seen: int):
-    """A small square with a long-range sensor, so that ~n_seen landmarks are seen per step."""
-    side = 12.0  # ranges up to 17 m = 34 map cells, as in a long-range sensor
-    ds = scaling_scenario(ScalingConfig(n_landmarks=int(n_seen * 1.05) + 9, side=side,
-                                        boundary_margin=0.0, max_range=side * 1.42,
-                                        min_range=0.0, trajectory="circle",
-                                        n_steps=3, n_anchors=9),
-                          rng=np.random.default_rng(1))
-    return ds
 
 
 VARIANTS = [("fast", "column"), ("fast", "block"), ("faithful", "column")]
@@ -42,21 +32,9 @@ def test_bench_step_n_seen(benchmark, n_seen, variant):
     model, geometry = variant
     if model == "faithful" and n_seen > 1000:
         pytest.skip("faithful model benchmarked up to 1,000 per step (cost x pose cells)")
-    ds = _dense_dataset(n_seen)
-    cfg = HybridConfig(discretisation=DiscretisationConfig(
-        model=model, obs_model=ObsModelOptions(geometry=geometry)))
-
-    def setup():
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            m = HybridMapper(ds.info, cfg)
-            m.step(ds.step(0))
-        return (m, ds.step(1)), {}
-
-    def target(m, step):
-        m.step(step)
-        return m
-
+    ds = dense_dataset(n_seen)
+    setup, target = second_step(ds, HybridConfig(discretisation=DiscretisationConfig(
+        model=model, obs_model=ObsModelOptions(geometry=geometry))))
     m = benchmark.pedantic(target, setup=setup, rounds=3, iterations=1)
     n = int(m.stats()["updates_accepted"] + m.stats()["updates_rejected_gate"])
     benchmark.extra_info["components_updated"] = n

@@ -10,16 +10,14 @@ is called once before timing (its first call loads or compiles the cached machin
 
 from __future__ import annotations
 
-import warnings
-
 import numpy as np
 import pytest
 
-from compare.simulate import ScalingConfig, scaling_scenario
 from hybrid import bivariate as bv
 from hybrid.frontend import DiscretisationConfig
-from hybrid.mapper import HybridConfig, HybridMapper
+from hybrid.mapper import HybridConfig
 from hybrid.obsmodel import ObsModelOptions
+from tests.benchmarks._hybrid_setup import dense_dataset, second_step
 
 pytestmark = pytest.mark.benchmark
 
@@ -53,33 +51,13 @@ def test_bench_cell_probs(benchmark, kernel, heading_kernels):
             args[0].shape[0] * 25) * 1e9
 
 
-def _dataset(n_seen: int):
-    side = 12.0
-    return scaling_scenario(ScalingConfig(n_landmarks=int(n_seen * 1.05) + 9, side=side,
-                                          boundary_margin=0.0, max_range=side * 1.42,
-                                          min_range=0.0, trajectory="circle", n_steps=3,
-                                          n_anchors=9), rng=np.random.default_rng(1))
-
-
 @pytest.mark.parametrize("kernel", KERNELS)
 @pytest.mark.parametrize("heading_kernels", [1, 7])
 def test_bench_per_sighting(benchmark, monkeypatch, kernel, heading_kernels):
     monkeypatch.setattr(bv, "KERNEL", kernel)
-    ds = _dataset(100)
-    cfg = HybridConfig(discretisation=DiscretisationConfig(
-        obs_model=ObsModelOptions(heading_kernels=heading_kernels)))
-
-    def setup():
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            m = HybridMapper(ds.info, cfg)
-            m.step(ds.step(0))
-        return (m, ds.step(1)), {}
-
-    def target(m, step):
-        m.step(step)
-        return m
-
+    setup, target = second_step(dense_dataset(100), HybridConfig(
+        discretisation=DiscretisationConfig(
+            obs_model=ObsModelOptions(heading_kernels=heading_kernels))))
     m, st = setup()[0]
     target(m, st)                                          # warm-up (JIT / cache load)
     m = benchmark.pedantic(target, setup=setup, rounds=7, iterations=1)
