@@ -24,10 +24,14 @@ lint: $(STAMP)
 	$(BIN)/mypy
 
 # pytest exit code 5 means "no tests collected": that is a failure here, never a silent pass.
+# --hypothesis-profile=ci: derandomized, no example database (tests/conftest.py).
+HYPOTHESIS_PROFILE ?= ci
 test: $(STAMP) lint
-	$(BIN)/python -m pytest -q -p no:cacheprovider --ignore=tests/benchmarks tests; rc=$$?; \
+	$(BIN)/python -m pytest -q -p no:cacheprovider --hypothesis-profile=$(HYPOTHESIS_PROFILE) \
+	    --ignore=tests/benchmarks tests; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no tests: failing"; exit 1; fi; exit $$rc
-	$(BIN)/python -m pytest -q -p no:cacheprovider tests/benchmarks --benchmark-enable \
+	$(BIN)/python -m pytest -q -p no:cacheprovider --hypothesis-profile=$(HYPOTHESIS_PROFILE) \
+	    tests/benchmarks --benchmark-enable \
 	    --benchmark-min-rounds=3 --benchmark-max-time=0.5 --benchmark-warmup=off \
 	    --benchmark-json=benchmark.json -m "benchmark and not slow"; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "no benchmarks collected: failing"; exit 1; fi; exit $$rc

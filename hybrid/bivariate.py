@@ -24,7 +24,7 @@ The standardised bivariate normal CDF ``Phi2(h, k; rho) = P(X < h, Y < k)``
 through Owen's T function::
 
     Phi2 = (Phi(h) + Phi(k)) / 2 - T(h, a_h) - T(k, a_k) - beta,
-    a_h = (k - rho h) / (h sqrt(1 - rho^2)),  a_k = (h - rho k) / (k sqrt(1 - rho^2)),
+    a_h = (k / h - rho) / sqrt(1 - rho^2),  a_k = (h / k - rho) / sqrt(1 - rho^2),
     beta = 1/2 if h k < 0 or (h k = 0 and h + k < 0), else 0,
 
 with the limits ``h = 0`` / ``k = 0`` exact and the singular correlations
@@ -150,9 +150,12 @@ def bvn_cdf_regular(h: Array, k: Array, rho: Array, s: Array) -> Array:
     h, k, rho, s = np.broadcast_arrays(h, k, rho, s)
     hz = h == 0.0
     kz = k == 0.0
+    # a_h = (k - rho h) / (h s) as (k / h - rho) / s: the product form underflows for
+    # subnormal h, k (h = 0, k = 5e-324 gave a_k = 0 instead of -rho / s); k / h may
+    # overflow to +-inf, where T(h, +-inf) = +-Phi(-|h|) / 2 is exact.
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        a_h = np.where(hz, 0.0, (k - rho * h) / np.where(hz, 1.0, h * s))
-        a_k = np.where(kz, 0.0, (h - rho * k) / np.where(kz, 1.0, k * s))
+        a_h = np.where(hz, 0.0, (k / np.where(hz, 1.0, h) - rho) / s)
+        a_k = np.where(kz, 0.0, (h / np.where(kz, 1.0, k) - rho) / s)
     # T(0, +-inf) = +-1/4 with the sign of the other argument (limit h -> 0+, which is the
     # side the beta rule below assumes).
     t_h = np.where(hz, 0.25 * np.sign(k), _owens_t_scipy(h, a_h))
@@ -344,11 +347,11 @@ def _phi2_owen(h: float, k: float, r: float, q: float, ph: float, pk: float,
         if h == 0.0:
             t_h = 0.25 * (1.0 if k > 0.0 else -1.0)
         else:
-            t_h = _owens_t_s(h, (k - r * h) / (h * q), gx, gw)
+            t_h = _owens_t_s(h, (k / h - r) / q, gx, gw)  # ratio form: no underflow
         if k == 0.0:
             t_k = 0.25 * (1.0 if h > 0.0 else -1.0)
         else:
-            t_k = _owens_t_s(k, (h - r * k) / (k * q), gx, gw)
+            t_k = _owens_t_s(k, (h / k - r) / q, gx, gw)
         sh = 1.0 if h > 0.0 else (-1.0 if h < 0.0 else 0.0)
         sk = 1.0 if k > 0.0 else (-1.0 if k < 0.0 else 0.0)
         sgn = sh * sk

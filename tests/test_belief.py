@@ -20,6 +20,7 @@ from hybrid.belief import cell_moments, gaussian_rect_prob, pose_belief
 from hybrid.bivariate import bvn_cdf
 from hybrid.data import Grid
 from hybrid.errors import DataError
+from tests._hyp import examples
 
 GRID = Grid(0.0, 0.0, 10.0, 10.0, 20, 20)   # the paper's pose grid
 
@@ -251,7 +252,7 @@ def test_gaussian_rect_prob_matches_scipy():
     np.testing.assert_allclose(ours, ref, atol=1e-11)
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=examples(60), deadline=None)
 @given(mx=st.floats(-3.0, 13.0), my=st.floats(-3.0, 13.0), s1=st.floats(1e-4, 5.0),
        ratio=st.floats(0.0, 1.0), theta=st.floats(-np.pi, np.pi),
        n_sigma=st.sampled_from([3.0, 5.0, np.inf]))

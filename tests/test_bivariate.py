@@ -15,12 +15,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from scipy.special import ndtr
 from scipy.special import owens_t as scipy_owens_t
 
 from hybrid import bivariate as bv
+from tests._hyp import examples
 
 needs_numba = pytest.mark.skipif(bv._nb is None, reason="numba not installed")
 
@@ -33,7 +34,7 @@ any_a = st.one_of(st.floats(-50.0, 50.0, allow_nan=False), tiny_or_big,
 
 # ----------------------------------------------------------------------------- Owen's T
 @needs_numba
-@settings(max_examples=400, deadline=None)
+@settings(max_examples=examples(400), deadline=None)
 @given(h=st.one_of(finite_h, st.sampled_from([0.0, 1e-300, 9.0, 40.0, np.inf, -np.inf])), a=any_a)
 def test_owens_t_kernel_matches_scipy(h, a):
     ours = float(bv.owens_t(h, a, kernel="numba"))
@@ -63,15 +64,38 @@ corr = st.one_of(st.floats(-0.999999, 0.999999),
                  st.sampled_from([0.0, 0.3, -0.3, 0.75, -0.75, 0.925, -0.925, 0.9999999]))
 
 
+subnormal = st.sampled_from([5e-324, -5e-324, 1e-310, -1e-310, 2.2250738585072014e-308])
+
+
 @needs_numba
-@settings(max_examples=400, deadline=None)
-@given(h=st.one_of(st.floats(-12, 12), st.sampled_from([0.0, 1e-300, -9.0, 9.0])),
-       k=st.one_of(st.floats(-12, 12), st.sampled_from([0.0, -1e-300, -9.0, 9.0])), r=corr)
+@settings(max_examples=examples(400), deadline=None)
+@given(h=st.one_of(st.floats(-12, 12), subnormal,
+                   st.sampled_from([0.0, 1e-300, -9.0, 9.0])),
+       k=st.one_of(st.floats(-12, 12), subnormal,
+                   st.sampled_from([0.0, -1e-300, -9.0, 9.0])), r=corr)
+# Found by hypothesis on another machine: the numpy path's a_k = (h - r k) / (k q)
+# underflowed to 0 at a subnormal k (0.25 instead of 1/3).
+@example(h=0.0, k=5e-324, r=0.5)
+@example(h=0.0, k=5e-324, r=0.95)   # the same underflow in the kernel's Owen branch
+@example(h=5e-324, k=0.0, r=-0.5)
 def test_phi2_kernel_matches_numpy(h, k, r):
     q = np.sqrt((1 - r) * (1 + r))
     a = float(bv.bvn_cdf_tail_cut(h, k, r, q, kernel="numba"))
     b = float(bv.bvn_cdf_tail_cut(h, k, r, q, kernel="numpy"))
     assert abs(a - b) <= 1e-12, (h, k, r, a, b)
+
+
+@pytest.mark.parametrize("kern", ["numpy"] + (["numba"] if bv._nb is not None else []))
+@pytest.mark.parametrize("r", [-0.99, -0.95, -0.5, 0.0, 0.3, 0.5, 0.8, 0.95, 0.99])
+@pytest.mark.parametrize("tiny", [5e-324, -5e-324, 1e-310, -1e-310, 1e-300])
+def test_phi2_continuous_at_subnormal_arguments(kern, r, tiny):
+    """``Phi2(0, tiny; r)`` and ``Phi2(tiny, 0; r)`` equal ``Phi2(0, 0; r) = 1/4 +
+    asin(r) / (2 pi)`` to 1e-15 (the density is bounded: the change is below |tiny|)."""
+    q = np.sqrt((1 - r) * (1 + r))
+    ref = 0.25 + np.arcsin(r) / (2 * np.pi)
+    for h, k in ((0.0, tiny), (tiny, 0.0), (tiny, tiny), (tiny, -tiny)):
+        got = float(bv.bvn_cdf_tail_cut(h, k, r, q, kernel=kern))
+        assert abs(got - ref) <= 1e-15, (kern, h, k, r, got, ref)
 
 
 def test_tail_cut_agrees_with_full_cdf():
@@ -97,7 +121,7 @@ def _lattice(rng, U, nx, ny, scale):
 
 
 @needs_numba
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=examples(60), deadline=None)
 @given(seed=st.integers(0, 2 ** 32 - 1), nx=st.integers(3, 9), ny=st.integers(3, 9),
        scale=st.floats(0.01, 3.0), wx=st.floats(0.1, 2.0), wy=st.floats(0.1, 2.0))
 def test_cell_probs_kernel_matches_numpy_on_random_lattices(seed, nx, ny, scale, wx, wy):

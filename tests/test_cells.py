@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 from hybrid.cells import block_offsets, candidate_blocks, cell_coords
 from hybrid.data import Grid
 from hybrid.errors import DataError
+from tests._hyp import examples
 
 GRID = Grid(0.0, 0.0, 10.0, 10.0, 20, 20)
 
@@ -72,7 +73,7 @@ def test_w_zero_is_the_single_cell():
     assert cells.tolist() == [[int(GRID.cell_index(xy)[0])]] and mask.all()
 
 
-@settings(max_examples=50, deadline=None)
+@settings(max_examples=examples(50), deadline=None)
 @given(x=st.floats(-2.0, 12.0), y=st.floats(-2.0, 12.0), w=st.integers(0, 4),
        factor=st.integers(1, 3))
 def test_property_blocks_are_in_domain_and_unique(x, y, w, factor):

@@ -32,6 +32,7 @@ from hybrid.models import (
     wrap_angle,
 )
 from hybrid.ranging import RangingConfig
+from tests._hyp import examples
 from tests._simdata import circle_dataset
 
 RB, RO = SensorKind.RANGE_BEARING, SensorKind.RANGE_ONLY
@@ -373,7 +374,7 @@ class TestInvariants:
         np.testing.assert_allclose(small.state_mean(), big.state_mean(), atol=1e-12)
         np.testing.assert_allclose(small.full_covariance(), big.full_covariance(), atol=1e-12)
 
-    @settings(max_examples=15, deadline=None)
+    @settings(max_examples=examples(15), deadline=None)
     @given(seed=st.integers(0, 2 ** 31 - 1), sensor=st.sampled_from([RB, RO]))
     def test_random_sequences_keep_covariance_symmetric_psd(self, seed, sensor):
         rng = np.random.default_rng(seed)

@@ -18,6 +18,7 @@ from hybrid.data import DatasetInfo, Grid, SensorKind, Step
 from hybrid.errors import DataError, EstimationError
 from hybrid.models import compose, range_bearing, wrap_angle
 from hybrid.ranging import RangingConfig
+from tests._hyp import examples
 from tests._simdata import circle_dataset
 
 RB, RO = SensorKind.RANGE_BEARING, SensorKind.RANGE_ONLY
@@ -88,7 +89,7 @@ class TestSamplingHelpers:
         np.testing.assert_allclose(F @ F.T, Q, atol=1e-15)
         assert np.all(np.isfinite(F))
 
-    @settings(max_examples=60, deadline=None)
+    @settings(max_examples=examples(60), deadline=None)
     @given(st.lists(st.floats(0.0, 1.0), min_size=1, max_size=60), st.integers(0, 1000))
     def test_systematic_resample_counts(self, raw, seed):
         w = np.asarray(raw) + 1e-12

@@ -25,6 +25,7 @@ from baselines.gtsam_smoothers import (
 from hybrid import models
 from hybrid.data import Dataset, Grid, SensorKind, Step
 from hybrid.errors import DataError, EstimationError
+from tests._hyp import examples
 
 HAVE_DATASETS = importlib.util.find_spec("compare.datasets") is not None
 HAVE_SIMULATE = importlib.util.find_spec("compare.simulate") is not None
@@ -97,7 +98,7 @@ coord = st.floats(-20, 20, allow_nan=False)
 angle = st.floats(-np.pi, np.pi, allow_nan=False)
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=examples(60), deadline=None)
 @given(coord, coord, angle, coord, coord)
 def test_bearing_range_factor_zero_at_truth(x, y, phi, lx, ly):
     """Our noise-free (range, bearing) built into the factor has zero error at the truth."""
@@ -122,7 +123,7 @@ def test_bearing_range_factor_zero_at_truth(x, y, phi, lx, ly):
     np.testing.assert_allclose(f2.unwhitenedError(v), [-0.01, -0.02], atol=1e-9)
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=examples(40), deadline=None)
 @given(angle, st.integers(0, 2**32 - 1))
 def test_pose_noise_frame_round_trip(a, seed):
     """The factor-frame covariance rotated back is the original (floors off), PSD always."""

@@ -23,6 +23,7 @@ from compare.simulate import (
 )
 from hybrid.data import Dataset, Grid, SensorKind
 from hybrid.errors import DataError, FileFormatError
+from tests._hyp import examples
 
 ARRAY_FIELDS = [f.name for f in dataclasses.fields(Dataset)
                 if f.name not in ("name", "sensor", "domain", "max_range", "meta")]
@@ -196,7 +197,7 @@ def datasets(draw) -> Dataset:
     )
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow,
+@settings(max_examples=examples(60), deadline=None, suppress_health_check=[HealthCheck.too_slow,
                                                                    HealthCheck.data_too_large])
 @given(ds=datasets())
 def test_round_trip_property(tmp_path_factory, ds):

@@ -14,6 +14,7 @@ from hybrid import models
 from hybrid.data import DatasetInfo, Grid, SensorKind
 from hybrid.errors import EstimationError
 from hybrid.localization import AnchorEKF, LocalizationConfig, ObservabilityWarning
+from tests._hyp import examples
 
 ANCHORS = np.array([[2.0, 2.0], [8.0, 3.0], [5.0, 8.5]])
 Q = np.diag([0.02, 0.01, 0.005]) ** 2
@@ -196,7 +197,7 @@ def _map_cost(ekf_prior_x, ekf_prior_P, x, z, R, lm):
     return float(e @ np.linalg.solve(ekf_prior_P, e) + r @ np.linalg.solve(Rb, r))
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=examples(40), deadline=None)
 @given(sx=st.floats(0.01, 8.0), sphi=st.floats(0.001, 0.3), seed=st.integers(0, 2**31 - 1),
        n_anchor=st.integers(1, 3))
 def test_property_iterated_update_is_the_map_optimum(sx, sphi, seed, n_anchor):
@@ -245,7 +246,7 @@ def test_odometry_cov_scale_equals_scaled_data():
         LocalizationConfig(max_iterations=0)
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=examples(300), deadline=None)
 @given(st.one_of(st.floats(-1e6, 1e6, allow_nan=False),
                  st.integers(-200, 200).map(lambda k: k * np.pi),
                  st.integers(-200, 200).map(lambda k: np.nextafter(k * np.pi, 0.0))))

@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 from compare import metrics as M
 from hybrid.contract import CellDistribution, LandmarkEstimates
 from hybrid.data import Grid
+from tests._hyp import examples
 
 
 def test_summarize_errors_hand_values():
@@ -103,7 +104,7 @@ def test_pose_errors_wrap_heading():
     assert pe[0] == pytest.approx(5.0) and he[0] == pytest.approx(0.2)
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=examples(40), deadline=None)
 @given(theta=st.floats(-3.1, 3.1), tx=st.floats(-50, 50), ty=st.floats(-50, 50),
        seed=st.integers(0, 2 ** 31))
 def test_align_se2_recovers_rigid_motion(theta, tx, ty, seed):

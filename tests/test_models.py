@@ -10,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hybrid import models as m
+from tests._hyp import examples
 
 
 def _random_poses(rng, n):
@@ -73,7 +74,7 @@ class TestCompose:
 
 
 class TestChain:
-    @settings(max_examples=30, deadline=None)
+    @settings(max_examples=examples(30), deadline=None)
     @given(seed=st.integers(0, 2 ** 32 - 1), n=st.integers(0, 40))
     def test_chain_equals_repeated_compose(self, seed, n):
         rng = np.random.default_rng(seed)
@@ -165,7 +166,7 @@ class TestRangeBearing:
         with pytest.raises(ValueError, match="range is zero"):
             m.range_bearing_jacobians([1.0, 2.0, 0.3], [1.0, 2.0])
 
-    @settings(max_examples=50)
+    @settings(max_examples=examples(50))
     @given(st.floats(0.1, 50), st.floats(-np.pi, np.pi), st.floats(-5, 5), st.floats(-5, 5),
            st.floats(-np.pi, np.pi))
     def test_inverse_roundtrip(self, r, b, x, y, phi):

@@ -26,6 +26,7 @@ from hybrid.obsmodel import (
     observation_models_fast,
     observed_symbols,
 )
+from tests._hyp import examples
 
 POSE_GRID = Grid(0.0, 0.0, 10.0, 10.0, 20, 20)       # the paper's grid, 0.5 cells
 R_DEFAULT = np.diag([0.05 ** 2, np.deg2rad(1.0) ** 2])
@@ -304,7 +305,7 @@ from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=examples(25), deadline=None)
 @given(x=st.floats(0.2, 9.8), y=st.floats(0.2, 9.8), phi=st.floats(-np.pi, np.pi),
        lx=st.floats(-1.0, 11.0), ly=st.floats(-1.0, 11.0), pos=st.floats(1e-4, 1.0),
        corr=st.floats(-0.95, 0.95), sphi=st.floats(0.0, 0.3), pcorr=st.floats(-0.9, 0.9),

@@ -20,6 +20,7 @@ from hybrid.ranging import (
     linear_start,
     most_redundant,
 )
+from tests._hyp import examples
 
 LM = np.array([3.0, 4.0])
 
@@ -278,7 +279,7 @@ def test_anchor_prior_is_one_definition():
 
 
 # --------------------------------------------------------------------- properties
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=examples(60), deadline=None)
 @given(seed=st.integers(0, 2 ** 31 - 1), m=st.integers(3, 9),
        spread=st.floats(0.01, 10.0), noise=st.floats(0.0, 0.5))
 def test_property_information_symmetric_psd(seed, m, spread, noise):
@@ -303,7 +304,7 @@ def test_property_information_symmetric_psd(seed, m, spread, noise):
         np.testing.assert_allclose(fix.d_positions.sum(0), np.eye(2), atol=1e-6)
 
 
-@settings(max_examples=30, deadline=None)
+@settings(max_examples=examples(30), deadline=None)
 @given(seed=st.integers(0, 2 ** 31 - 1))
 def test_property_same_input_same_bits(seed):
     rng = np.random.default_rng(seed)

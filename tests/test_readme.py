@@ -314,3 +314,45 @@ def test_readme_benchmark_comparison_runs(tmp_path):
     assert "(0001_before)" in outputs[1] and "(NOW)" in outputs[1]  # compared as it ran
     assert "(0001_before)" in outputs[2] and "(0002_after)" in outputs[2]
     assert "hybrid" in outputs[2] and "Median" in outputs[2]
+
+
+# ============================================================================ hypothesis profiles
+#: A fast property test the README's profile commands are run on in the test.
+TINY_PROPERTY = ("tests/test_simplex.py", "test_idempotent")
+
+
+def readme_profile_commands(text: str) -> list[Command]:
+    """Lines of fenced code blocks that run the test suite under pytest (not benchmarks)."""
+    return fenced_commands(text, lambda t: t[0].endswith("python") and "pytest" in t
+                           and not any(a.startswith("--benchmark") for a in t))
+
+
+PROFILE_COMMANDS = readme_profile_commands(README.read_text())
+
+
+def test_hypothesis_profiles_are_what_readme_says():
+    from hypothesis import settings
+
+    ci = settings.get_profile("ci")
+    assert ci.derandomize and ci.database is None
+    assert not settings.get_profile("dev").derandomize
+    assert settings.get_profile("explore").max_examples == 10 * settings.get_profile(
+        "dev").max_examples
+    make = MAKEFILE.read_text()
+    assert "HYPOTHESIS_PROFILE ?= ci" in make
+    assert make.count("--hypothesis-profile=$(HYPOTHESIS_PROFILE)") == 2  # tests, benchmarks
+    profiles = [next((a.split("=", 1)[1] for a in c.tokens
+                      if a.startswith("--hypothesis-profile=")), "dev") for c in PROFILE_COMMANDS]
+    assert profiles == ["ci", "dev", "explore"], [c.text for c in PROFILE_COMMANDS]
+
+
+@pytest.mark.parametrize("cmd", PROFILE_COMMANDS, ids=lambda c: f"line{c.line}")
+def test_readme_profile_command_runs(cmd):
+    path, name = TINY_PROPERTY
+    args = [a for a in cmd.tokens[1:] if not a.startswith("tests")]
+    argv = [sys.executable, *args[args.index("pytest") - 1:], path, "-k", name,
+            "-p", "no:cacheprovider", "-q"]
+    proc = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0 and " passed" in proc.stdout, (
+        f"README line {cmd.line}: `{cmd.text}` as `{shlex.join(argv)}`:\n{proc.stdout}\n"
+        f"{proc.stderr}")

@@ -12,6 +12,7 @@ from hypothesis.extra import numpy as hnp
 from scipy.optimize import minimize
 
 from hybrid.simplex import frank_wolfe_gap, project_simplex, simplex_lstsq
+from tests._hyp import examples
 
 # ----------------------------------------------------------------------------- strategies
 finite = st.floats(-50.0, 50.0, allow_nan=False, allow_infinity=False)
@@ -63,7 +64,7 @@ def _brute_force(A, b):
 
 # ----------------------------------------------------------------------------- projection
 class TestProjection:
-    @settings(max_examples=150, deadline=None)
+    @settings(max_examples=examples(150), deadline=None)
     @given(vectors_and_masks())
     def test_on_simplex_and_zero_off_mask(self, vm):
         v, mask = vm
@@ -73,14 +74,14 @@ class TestProjection:
         assert np.all(p[~mask] == 0.0)
         np.testing.assert_allclose(p.sum(-1), 1.0, atol=1e-12)
 
-    @settings(max_examples=150, deadline=None)
+    @settings(max_examples=examples(150), deadline=None)
     @given(vectors_and_masks())
     def test_idempotent(self, vm):
         v, mask = vm
         p = project_simplex(v, mask)
         np.testing.assert_allclose(project_simplex(p, mask), p, atol=1e-13)
 
-    @settings(max_examples=150, deadline=None)
+    @settings(max_examples=examples(150), deadline=None)
     @given(vectors_and_masks())
     def test_optimality_variational_inequality(self, vm):
         # p = Pi(v) iff <v - p, q - p> <= 0 for every q in the simplex; the simplex is the
@@ -92,7 +93,7 @@ class TestProjection:
         lhs = vertex_terms.max(-1) - np.sum(np.where(mask, r * p, 0.0), -1)
         assert np.all(lhs <= 1e-10 * (1 + np.abs(v).max()))
 
-    @settings(max_examples=150, deadline=None)
+    @settings(max_examples=examples(150), deadline=None)
     @given(vectors_and_masks())
     def test_threshold_characterisation(self, vm):
         # p_i = max(v_i - theta, 0) for one theta per row
@@ -107,7 +108,7 @@ class TestProjection:
             off = mask[row] & (p[row] == 0)
             assert np.all(v[row, off] <= theta.mean() + scale)
 
-    @settings(max_examples=100, deadline=None)
+    @settings(max_examples=examples(100), deadline=None)
     @given(vectors_and_masks())
     def test_mask_equals_compressed_projection(self, vm):
         v, mask = vm
@@ -157,7 +158,7 @@ def _grad(A, b, P):
 
 
 class TestSimplexLstsq:
-    @settings(max_examples=150, deadline=None)
+    @settings(max_examples=examples(150), deadline=None)
     @given(lstsq_problems())
     def test_kkt_conditions(self, prob):
         A, b, mask = prob
@@ -176,7 +177,7 @@ class TestSimplexLstsq:
         big = mask & (P > 1e-3)
         assert np.all(np.abs(g - lam)[big] <= 1e-8 + 1e-12 * np.abs(g).max())
 
-    @settings(max_examples=80, deadline=None)
+    @settings(max_examples=examples(80), deadline=None)
     @given(lstsq_problems(max_n=2, max_d=5, max_m=7))
     def test_matches_support_enumeration(self, prob):
         A, b, mask = prob

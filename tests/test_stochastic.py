@@ -15,6 +15,7 @@ from baselines.occupancy_grid import LogOddsGrid, PStarGrid
 from compare import stochastic as S
 from hybrid.data import Grid, Step
 from hybrid.errors import DataError
+from tests._hyp import examples
 
 #: the small world of the recovery tests: 4 x 4 cells of 1.5 m, the paper's circle,
 #: 4 known anchors; every cell is read in most of the 400 steps
@@ -28,7 +29,7 @@ MAX_ERROR_BOUND = 0.25
 
 
 # ============================================================================ model
-@settings(max_examples=50, deadline=None)
+@settings(max_examples=examples(50), deadline=None)
 @given(st.lists(st.floats(0.0, 10.0), min_size=1, max_size=20),
        st.floats(0.5, 1.0), st.floats(0.0, 1.0), st.floats(0.1, 5.0))
 def test_confusion_columns_are_distributions_and_accuracy_falls_with_range(r, p_near, frac,
