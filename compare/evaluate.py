@@ -28,17 +28,20 @@ from numpy.typing import NDArray
 
 from compare import metrics as M
 from compare.record import (
+    CLOCKS,
     STATUS_FAILED,
     STATUS_SKIPPED,
     STATUS_TIMEOUT,
     CheckpointSeries,
     RunRecord,
+    Timings,
 )
 from hybrid.contract import LandmarkEstimates
 
 __all__ = [
     "CURVE_CAP", "TAIL_FRACTION", "CheckpointTracker", "checkpoint_interval",
-    "evaluate", "Reference", "choose_references", "add_reference_metrics", "consistency",
+    "evaluate", "time_metrics", "time_key", "is_timing_key", "Reference", "choose_references",
+    "add_reference_metrics", "consistency",
     "summary_table", "scaling_fits", "per_size_table", "by_dataset_method", "dataset_group",
     "pose_errors", "pose_nees", "REFERENCE_METHOD", "full_map_window", "solution_map",
 ]
@@ -121,10 +124,13 @@ class CheckpointTracker:
         posc = np.minimum(pos, max(L - 1, 0))
         hit = (pos < L) & (self.ids[posc] == est.ids) if L else np.zeros(len(est.ids), bool)
         rows = pos[hit]
-        err[rows] = M.landmark_errors(est.mean[hit], self.xy[rows])
+        e = M.landmark_errors(est.mean[hit], self.xy[rows])
+        err[rows] = e
+        e = e[np.isfinite(e)]
         self.steps.append(int(step_count))
-        self.rmse.append(M.summarize_errors(err).rmse)
-        self.coverage.append(float(np.count_nonzero(np.isfinite(err)) / L) if L else np.nan)
+        # the RMSE of summarize_errors(err), without its other statistics
+        self.rmse.append(float(np.sqrt(np.dot(e, e) / e.size)) if e.size else math.nan)
+        self.coverage.append(float(e.size / L) if L else np.nan)
         self.last_bad[~(err < self.thr)] = j
         if est.cells is not None:
             self.discrete = True
@@ -208,14 +214,70 @@ def _stat_metrics(stats: Mapping[str, Any]) -> dict[str, float]:
     return out
 
 
+#: Metrics that describe the machine and the clocks rather than the estimates.
+_MACHINE_KEYS = frozenset({"cpu_threaded", "cpu_count", "load_start", "load_end"})
+_TIMING_SUFFIXES = ("_s", "_us", "_mb", "_frac")
+
+
+def is_timing_key(key: str) -> bool:
+    """Whether a metric is a timing, memory or machine figure (differs between repeated
+    runs of the same spec) rather than a result (bit for bit the same)."""
+    return key.endswith(_TIMING_SUFFIXES) or key in _MACHINE_KEYS
+
+
+def time_key(name: str, clock: str = "cpu") -> str:
+    """The metric key of a per-step time on ``clock``: ``step_median_full_us`` is wall
+    time, ``cpu_step_median_full_us`` CPU time (:class:`compare.record.Timings`)."""
+    if clock not in CLOCKS:
+        raise ValueError(f"clock must be one of {CLOCKS}, got {clock!r}")
+    return f"cpu_{name}" if clock == "cpu" else name
+
+
+def time_metrics(t: Timings, full_from: int) -> dict[str, float]:
+    """Time metrics of a run's :class:`~compare.record.Timings`.
+
+    Per-step times on both clocks: wall (``step_median_us``, ``step_p95_us``,
+    ``step_mean_us``, ``step_max_us``, ``step_total_s``, ``step_median_full_us`` over the
+    steps from ``full_from`` on, once the map is full) and CPU (the same keys with a
+    ``cpu_`` prefix; wall time where the record has no CPU times), ``cpu_threaded`` (1 when
+    the process clock was used: the method ran threads), ``cpu_wall_frac`` (CPU over wall
+    time of the steps: well below 1 when the machine was oversubscribed). Where the time
+    went (s): ``startup_s``, ``dataset_s``, ``construct_s``, ``warmup_s``, ``finish_s``,
+    ``method_s``, ``method_cpu_s``, ``query_s``, ``final_query_s``, ``eval_s``,
+    ``harness_s``, ``wall_s``; ``harness_frac`` and ``query_frac`` are those two over
+    ``method_s``. ``load_start``, ``load_end`` (1-minute load averages), ``cpu_count``.
+    """
+    out: dict[str, float] = {}
+    out.update(M.time_summary(t.step_ns))
+    cpu = t.step_times_ns("cpu")
+    out.update({f"cpu_{k}": v for k, v in M.time_summary(cpu).items() if k != "n_steps"})
+    for prefix, arr in (("", t.step_ns), ("cpu_", cpu)):
+        tail = np.asarray(arr[full_from:], float)
+        out[f"{prefix}step_median_full_us"] = (float(np.median(tail) / 1e3) if len(tail)
+                                               else math.nan)
+    out["full_from_step"] = float(full_from)
+    out["cpu_threaded"] = float(t.cpu_clock == "process")
+    wall_total = float(np.sum(t.step_ns))
+    out["cpu_wall_frac"] = (float(np.sum(cpu)) / wall_total if wall_total > 0
+                             and t.cpu_clock != "none" else math.nan)
+    method = t.method_s
+    out.update(startup_s=t.startup_s, dataset_s=t.dataset_s, construct_s=t.construct_s,
+               warmup_s=t.warmup_s, finish_s=t.finish_s, method_s=method,
+               method_cpu_s=t.method_cpu_s, query_s=t.query_s, final_query_s=t.final_query_s,
+               eval_s=t.eval_s, harness_s=t.harness_s, wall_s=t.wall_s,
+               harness_frac=t.harness_s / method if method > 0 else math.nan,
+               query_frac=t.query_s / method if method > 0 else math.nan,
+               load_start=float(t.load_start[0]), load_end=float(t.load_end[0]),
+               cpu_count=float(t.cpu_count))
+    return out
+
+
 def evaluate(rec: RunRecord) -> dict[str, float]:
     """Scalar metrics of one run (NaN where not applicable).
 
-    Keys: time (``step_*`` from :func:`compare.metrics.time_summary`, ``step_median_full_us``
-    over the steps once the map is full (:func:`full_map_window`, first step
-    ``full_from_step``); ``construct_s``,
-    ``finish_s``, ``dataset_s``, ``query_s``, ``final_query_s``, ``method_s``, ``harness_s``,
-    ``harness_frac`` = harness / method time, ``wall_s``); memory (``*_rss_mb``); sizes
+    Keys: time (:func:`time_metrics`: per-step times on the wall and CPU clocks, over
+    the run and once the map is full (:func:`full_map_window`, first step
+    ``full_from_step``), and where the run's time went); memory (``*_rss_mb``); sizes
     (``n_landmarks``, ``n_mapped_truth``, ``n_estimated``, ``n_measurements``,
     ``n_in_map_final``, ``n_seen_mean``, ``steps_done``); with ground truth the landmark
     metrics of :func:`compare.metrics.landmark_accuracy` (``lm_*``, ``p_true_cell_*``;
@@ -228,17 +290,10 @@ def evaluate(rec: RunRecord) -> dict[str, float]:
     out: dict[str, float] = {}
     t = rec.timings
     if t is not None:
-        out.update(M.time_summary(t.step_ns))
         n = len(t.step_ns)
         start = full_map_window(rec.dataset.n_in_map[:n] if rec.dataset is not None and
                                 rec.dataset.n_in_map is not None else None, n)
-        tail = np.asarray(t.step_ns[start:], float)
-        out["step_median_full_us"] = float(np.median(tail) / 1e3) if len(tail) else math.nan
-        out["full_from_step"] = float(start)
-        out.update(construct_s=t.construct_s, finish_s=t.finish_s, dataset_s=t.dataset_s,
-                   query_s=t.query_s, final_query_s=t.final_query_s, method_s=t.method_s,
-                   harness_s=t.harness_s, wall_s=t.wall_s,
-                   harness_frac=t.harness_s / t.method_s if t.method_s > 0 else math.nan)
+        out.update(time_metrics(t, start))
     m = rec.memory
     out.update(peak_rss_mb=m.peak_rss_mb, baseline_rss_mb=m.baseline_rss_mb,
                mapper_rss_mb=m.mapper_rss_mb)

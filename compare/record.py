@@ -36,14 +36,15 @@ from hybrid.contract import CellDistribution, LandmarkEstimates
 from hybrid.data import Grid
 
 __all__ = [
-    "SCHEMA_VERSION", "STATUS_OK", "STATUS_FAILED", "STATUS_SKIPPED", "STATUS_TIMEOUT",
+    "SCHEMA_VERSION", "CLOCKS", "THREADED_EXCESS", "STATUS_OK", "STATUS_FAILED",
+    "STATUS_SKIPPED", "STATUS_TIMEOUT",
     "STATUSES", "RecordSchemaError", "DatasetSummary", "Timings", "Memory",
     "TrajectoryRecord", "CheckpointSeries", "Diagnostics", "RunRecord", "save_record",
     "load_record", "record_to_bytes", "record_from_bytes",
 ]
 
 #: Version of the run-record file layout; files of another version are refused.
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 STATUS_OK, STATUS_FAILED, STATUS_SKIPPED, STATUS_TIMEOUT = "ok", "failed", "skipped", "timeout"
 #: Every status a run can end with.
@@ -108,49 +109,138 @@ class DatasetSummary:
     n_seen: IntArray | None = None
 
 
+#: Process CPU time above thread CPU time by more than this fraction (and 1 ms) means the
+#: method ran threads of its own (BLAS, TBB): its CPU clock is then the process's.
+THREADED_EXCESS = 0.02
+#: Clocks a per-step time can be read on.
+CLOCKS = ("cpu", "wall")
+
+
 @dataclass
 class Timings:
-    """Where a run's wall time went (seconds unless the name says ns).
+    """Where a run's time went (seconds unless the name says ns).
+
+    Three clocks are read around every ``Mapper.step`` call: wall time
+    (``time.perf_counter_ns``), the calling thread's CPU time (``time.thread_time_ns``)
+    and the worker process's CPU time (``time.process_time_ns``, every thread). The
+    run's CPU clock (:attr:`cpu_clock`) is the thread's unless the process used
+    measurably more (:data:`THREADED_EXCESS`): then the method ran threads of its own and
+    the process clock counts them. CPU time is what ratios and slopes use by default: on
+    a shared machine wall time also measures the other processes.
 
     Attributes
     ----------
     step_ns : ndarray of int64, shape (steps done,)
-        ``time.perf_counter_ns`` around each ``Mapper.step`` call: the method's cost.
-    dataset_s, construct_s, finish_s : float
-        Building the dataset, constructing the mapper, ``Mapper.finish`` (the batch
-        smoother's optimisation happens there).
+        Wall time of each ``Mapper.step`` call: the method's cost.
+    step_thread_ns, step_process_ns : ndarray of int64, shape (steps done,) or None
+        Thread and process CPU time of each call (None in records without them).
+    startup_s : float
+        Before the run: the worker process's start-up (its age when the run began,
+        first run of a process only), importing the method's module and the
+        environment query.
+    dataset_s : float
+        Building (and validating) the dataset.
+    construct_s, warmup_s, finish_s : float
+        Constructing the mapper, :meth:`~hybrid.contract.Mapper.warm_up` (compiling or
+        loading its kernels, outside the steps), ``Mapper.finish`` (the batch smoother's
+        optimisation happens there).
+    construct_cpu_s, finish_cpu_s : float
+        The same two on the process's CPU clock.
     query_s : float
-        The harness's queries during the run: the pose mean after every step, the pose
-        covariance and the landmark means at checkpoints.
+        The method answering the harness's queries during the run: the pose mean after
+        every step, the pose covariance and the landmark means at checkpoints.
     final_query_s : float
-        The one final ``landmarks()`` call with covariances.
+        The method's final answer: ``landmarks()`` with covariances, ``anchors()`` and the
+        smoothed trajectory (its own column: a smoother's marginals are costly).
+    eval_s : float
+        The harness's evaluation of the record (metrics).
     wall_s : float
-        The whole run in the worker, evaluation included.
+        The whole run in the worker from the dataset build on, evaluation included.
+    load_start, load_end : tuple of 3 floats
+        ``os.getloadavg()`` (1, 5, 15 min) when the run started and ended (NaN where the
+        platform has none).
+    cpu_count : int
+        Cores of the machine (``os.cpu_count()``).
     """
 
     step_ns: IntArray
+    step_thread_ns: IntArray | None = None
+    step_process_ns: IntArray | None = None
+    startup_s: float = 0.0
     dataset_s: float = 0.0
     construct_s: float = 0.0
+    warmup_s: float = 0.0
     finish_s: float = 0.0
+    construct_cpu_s: float = math.nan
+    finish_cpu_s: float = math.nan
     query_s: float = 0.0
     final_query_s: float = 0.0
+    eval_s: float = 0.0
     wall_s: float = 0.0
+    load_start: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+    load_end: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+    cpu_count: int = 0
+
+    @property
+    def cpu_clock(self) -> str:
+        """``"thread"`` or ``"process"``: which CPU clock the run's CPU times are read on
+        (``"none"`` in a record without CPU times)."""
+        if self.step_thread_ns is None or self.step_process_ns is None:
+            return "none"
+        th = float(np.sum(self.step_thread_ns))
+        pr = float(np.sum(self.step_process_ns))
+        return "process" if pr > th * (1.0 + THREADED_EXCESS) + 1e6 else "thread"
+
+    @property
+    def step_cpu_ns(self) -> IntArray | None:
+        """CPU time of each step call on :attr:`cpu_clock` (None without CPU times)."""
+        clock = self.cpu_clock
+        if clock == "none":
+            return None
+        return self.step_process_ns if clock == "process" else self.step_thread_ns
+
+    def step_times_ns(self, clock: str = "cpu") -> IntArray:
+        """Per-step times on ``clock`` (``"cpu"``, falling back to wall time in a record
+        without CPU times, or ``"wall"``), shape (steps done,)."""
+        if clock not in CLOCKS:
+            raise ValueError(f"clock must be one of {CLOCKS}, got {clock!r}")
+        cpu = self.step_cpu_ns if clock == "cpu" else None
+        return self.step_ns if cpu is None else cpu
 
     @property
     def step_total_s(self) -> float:
-        """Sum of the step calls (s)."""
+        """Sum of the step calls, wall time (s)."""
         return float(np.sum(self.step_ns)) * 1e-9
 
     @property
+    def step_cpu_total_s(self) -> float:
+        """Sum of the step calls on the CPU clock (s; NaN without CPU times)."""
+        cpu = self.step_cpu_ns
+        return math.nan if cpu is None else float(np.sum(cpu)) * 1e-9
+
+    @property
     def method_s(self) -> float:
-        """The method's own work: construction, steps and ``finish`` (s)."""
+        """The method's own work, wall time: construction, steps and ``finish`` (s)."""
         return self.construct_s + self.step_total_s + self.finish_s
 
     @property
+    def method_cpu_s(self) -> float:
+        """The method's own work on the CPU clock (s; NaN without CPU times)."""
+        return self.construct_cpu_s + self.step_cpu_total_s + self.finish_cpu_s
+
+    @property
     def harness_s(self) -> float:
-        """Wall time that is neither the method's work nor the dataset build (s): the
-        harness's queries, bookkeeping and the evaluation."""
-        return max(self.wall_s - self.dataset_s - self.method_s, 0.0)
+        """Wall time of the run that is the harness's own: not the dataset build, the
+        warm-up, the method's work, its queries or its final answer (s). That is the
+        bookkeeping around the steps and the evaluation."""
+        return max(self.wall_s - self.dataset_s - self.warmup_s - self.method_s
+                   - self.query_s - self.final_query_s, 0.0)
+
+    @property
+    def max_load(self) -> float:
+        """The larger 1-minute load average of the run's start and end."""
+        vals = [v for v in (self.load_start[0], self.load_end[0]) if math.isfinite(v)]
+        return max(vals) if vals else math.nan
 
 
 @dataclass

@@ -3,16 +3,23 @@ entry points :func:`execute` / :func:`execute_subprocess`.
 
 What is measured
 ----------------
-* Time: ``time.perf_counter_ns`` around the contract's ``step`` call only: the
-  method's cost. Everything else the harness does is timed apart
-  (:class:`~compare.record.Timings`): the pose mean after every step
-  (:meth:`~hybrid.contract.Mapper.pose_mean`), the pose covariance and the landmark
-  *means* at checkpoints (:meth:`~hybrid.contract.Mapper.landmark_means`: no
-  marginal covariances during the run), and one final ``landmarks()`` call with
-  covariances after ``finish``.
+* Time: three clocks around the contract's ``step`` call only, the method's cost: wall
+  time (``time.perf_counter_ns``), the thread's and the process's CPU time
+  (:class:`~compare.record.Timings`, whose ``cpu_clock`` picks the process clock where
+  the method ran threads of its own). The steps come from a validated ``Dataset`` and are
+  passed with ``checked=True`` (the input checks ran once, at the data build), and the
+  mapper's :meth:`~hybrid.contract.Mapper.warm_up` compiles or loads its kernels before
+  the first step. Everything else is timed apart: start-up (process age at the first run,
+  imports), the data build, the warm-up, the method's answers to the harness's queries
+  during the run (the pose mean after every step, the pose covariance and the landmark
+  *means* at checkpoints: :meth:`~hybrid.contract.Mapper.landmark_means`, no marginal
+  covariances), the final answer (``landmarks()`` with covariances, ``anchors()``, the
+  smoothed trajectory), the evaluation, and the harness's own bookkeeping. The load
+  average is read when the run starts and ends.
 * Budget: with ``budget_s`` the run stops after the first step that ends past the
-  budget (counted from the start of the run); it is recorded as ``timeout`` with
-  its partial timings and estimates (``finish`` is not called).
+  budget of the method's time (wall time of construction and steps: not the data build,
+  the warm-up or the harness's work); it is recorded as
+  ``timeout`` with its partial timings and estimates (``finish`` is not called).
 * Memory: the resident-set high-water mark of the worker process. On Linux it
   is reset (``/proc/self/clear_refs``) after the dataset is built, so
   ``peak_rss_mb`` is the peak while the mapper ran (it includes the
@@ -27,6 +34,7 @@ from __future__ import annotations
 
 import dataclasses
 import gc
+import math
 import os
 import platform
 import subprocess
@@ -186,14 +194,49 @@ def _summary(ds: Dataset, spec_ds: DatasetSpec, mapped: tuple | None) -> Dataset
         n_in_map=n_in_map, n_seen=n_seen)
 
 
+def _load() -> tuple[float, float, float]:
+    """``os.getloadavg()``, NaN where the platform has none."""
+    try:
+        a, b, c = os.getloadavg()
+        return float(a), float(b), float(c)
+    except (OSError, AttributeError):
+        return math.nan, math.nan, math.nan
+
+
+def _process_age_s() -> float:
+    """Seconds since this process started (Linux ``/proc``; NaN elsewhere)."""
+    try:
+        with open("/proc/self/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        with open("/proc/uptime") as f:
+            uptime = float(f.read().split()[0])
+        return max(uptime - int(fields[19]) / os.sysconf("SC_CLK_TCK"), 0.0)
+    except (OSError, ValueError, IndexError):
+        return math.nan
+
+
+#: The first run in a process pays for the process's start-up (reported as ``startup_s``).
+_first_run_in_process = True
+
+
 def _drive(cls, cfg, ds: Dataset, seed: int, tracker: E.CheckpointTracker | None, every: int,
-           deadline: float | None, progress: ProgressFile, bar: Any) -> dict[str, Any]:
-    """Construct the mapper, feed the steps (timing only ``step``), finish, final query."""
+           budget_s: float | None, progress: ProgressFile, bar: Any) -> dict[str, Any]:
+    """Construct the mapper, warm it up, feed the steps (timing only ``step``), finish,
+    final query.
+
+    The steps come from a validated :class:`~hybrid.data.Dataset` (its construction runs
+    every check of :meth:`~hybrid.data.DatasetInfo.check_step` on all steps at once), so
+    they are handed on with ``checked=True``: the timed call is the method's work only.
+    The budget counts the method's time: the wall time of its construction and steps.
+    """
     T = ds.n_steps
-    clock = time.perf_counter_ns
-    t0 = time.perf_counter()
+    clock, th_clock, pr_clock = time.perf_counter_ns, time.thread_time_ns, time.process_time_ns
+    t0, p0 = time.perf_counter(), pr_clock()
     mapper = cls(ds.info, cfg, rng=mapper_rng(seed))
-    construct_s = time.perf_counter() - t0
+    construct_s, construct_cpu_ns = time.perf_counter() - t0, pr_clock() - p0
+    t0 = time.perf_counter()
+    mapper.warm_up()
+    warmup_s = time.perf_counter() - t0
     online = bool(getattr(cls, "online", True))
     poses = np.full((T + 1, 3), np.nan)
     n_ck = T // every + 2
@@ -201,6 +244,10 @@ def _drive(cls, cfg, ds: Dataset, seed: int, tracker: E.CheckpointTracker | None
     covs = np.full((n_ck, 3, 3), np.nan)
     any_cov = False
     step_ns = np.zeros(T, dtype=np.int64)
+    thread_ns = np.zeros(T, dtype=np.int64)
+    process_ns = np.zeros(T, dtype=np.int64)
+    budget_ns = None if budget_s is None else float(budget_s) * 1e9
+    used_ns = int(construct_s * 1e9)
     q_ns = 0
     c = 0
 
@@ -214,9 +261,10 @@ def _drive(cls, cfg, ds: Dataset, seed: int, tracker: E.CheckpointTracker | None
             any_cov = True
         cov_steps[c] = t_done
         c += 1
-        if tracker is not None:
-            tracker.record(t_done, mapper.landmark_means())
+        means = mapper.landmark_means() if tracker is not None else None
         q_ns += clock() - a
+        if tracker is not None:
+            tracker.record(t_done, means)
 
     if online:
         checkpoint(0)
@@ -226,47 +274,59 @@ def _drive(cls, cfg, ds: Dataset, seed: int, tracker: E.CheckpointTracker | None
     timed_out = False
     for t in range(T):
         step = ds.step(t)
-        a = clock()
+        a, a_t, a_p = clock(), th_clock(), pr_clock()
         try:
-            mapper.step(step)
+            mapper.step(step, checked=True)
         except Exception as exc:
             exc.splam_step = t  # type: ignore[attr-defined]
             exc.add_note(f"(splam harness: raised by {cls.__name__}.step at step {t})")
             raise
-        b = clock()
+        b_p, b_t, b = pr_clock(), th_clock(), clock()
         step_ns[t] = b - a
+        thread_ns[t] = b_t - a_t
+        process_ns[t] = b_p - a_p
+        used_ns += b - a
         done = t + 1
         if online and (done % every == 0 or done == T):
             checkpoint(done)
         else:
+            b = clock()
             poses[done] = mapper.pose_mean() if online else np.nan
             q_ns += clock() - b
         progress.update(done, T)
         if bar is not None:
             bar.update(1)
-        if deadline is not None and time.perf_counter() > deadline and done < T:
+        if budget_ns is not None and used_ns > budget_ns and done < T:
             timed_out = True
             break
     finish_s = 0.0
+    finish_cpu_ns = 0
     if not timed_out:
-        t0 = time.perf_counter()
+        t0, p0 = time.perf_counter(), pr_clock()
         mapper.finish()
-        finish_s = time.perf_counter() - t0
+        finish_s, finish_cpu_ns = time.perf_counter() - t0, pr_clock() - p0
     t0 = time.perf_counter()
     final = mapper.landmarks() if not timed_out else mapper.landmark_means()
     if not online or not timed_out:
         poses[done] = mapper.pose_mean()
     anchors = mapper.anchors()
+    smoothed = None
+    if not timed_out:
+        s = mapper.trajectory()
+        smoothed = None if s is None else np.asarray(s, dtype=float)
     final_query_s = time.perf_counter() - t0
     if tracker is not None and T > 0 and (online or not timed_out):
         # the state after finish() replaces the last checkpoint (smoothers move at finish)
         tracker.record(done, final, replace_last=bool(tracker.steps)
                        and tracker.steps[-1] == done)
     progress.update(done, T, force=True)
-    return {"mapper": mapper, "construct_s": construct_s, "finish_s": finish_s,
+    return {"mapper": mapper, "construct_s": construct_s, "warmup_s": warmup_s,
+            "finish_s": finish_s, "construct_cpu_s": construct_cpu_ns * 1e-9,
+            "finish_cpu_s": finish_cpu_ns * 1e-9,
             "poses": poses[: done + 1], "cov_steps": cov_steps[:c],
             "covs": covs[:c] if any_cov else None, "step_ns": step_ns[:done],
-            "final": final, "anchors": anchors, "query_s": q_ns * 1e-9,
+            "thread_ns": thread_ns[:done], "process_ns": process_ns[:done],
+            "final": final, "anchors": anchors, "smoothed": smoothed, "query_s": q_ns * 1e-9,
             "final_query_s": final_query_s,
             "done": done, "timed_out": timed_out, "online": online}
 
@@ -297,7 +357,9 @@ def run_method(method: str, dataset: Dataset | DatasetSpec, *, seed: int = 0,
     progress : bool
         Show a tqdm bar over the steps.
     budget_s : float, optional
-        Wall-time budget of the run (s): past it the run stops as ``timeout``.
+        Budget of the method's time (s; wall time of the construction and the steps): the
+        run stops as ``timeout`` after the first step that ends past it. The data build,
+        the warm-up (compilation), the harness's queries and bookkeeping are not counted.
     progress_path : path, optional
         File to which the run's progress is written (see :class:`ProgressFile`).
 
@@ -307,10 +369,16 @@ def run_method(method: str, dataset: Dataset | DatasetSpec, *, seed: int = 0,
         Status ``ok`` or ``timeout``; exceptions propagate (:func:`execute` turns them
         into a failed record).
     """
+    global _first_run_in_process
+    t_enter = time.perf_counter()
+    age = _process_age_s() if _first_run_in_process else 0.0
+    _first_run_in_process = False
     env = {"host": platform.node(), "pid": os.getpid(), **environment()}  # before the clock
     cls = resolve_method(method)  # importing the method's code is not part of the run
+    gc.collect()
+    load_start = _load()
     t_wall = time.perf_counter()
-    deadline = None if budget_s is None else t_wall + float(budget_s)
+    startup_s = (age if math.isfinite(age) else 0.0) + (t_wall - t_enter)
     if isinstance(dataset, DatasetSpec):
         spec_ds = dataset
         ds = dataset.build()
@@ -338,7 +406,6 @@ def run_method(method: str, dataset: Dataset | DatasetSpec, *, seed: int = 0,
     every = int(record_every) if record_every else E.checkpoint_interval(T, tracked)
     tracker = None if mapped is None else E.CheckpointTracker(
         *mapped, thr, p_threshold, every, keep_curves=tracked <= E.CURVE_CAP)
-    gc.collect()
     reset = _reset_peak_rss()
     baseline_mb = (_status_kb("VmRSS") or 0) / 1024.0 if reset else _ru_maxrss_mb()
     bar = None
@@ -349,7 +416,7 @@ def run_method(method: str, dataset: Dataset | DatasetSpec, *, seed: int = 0,
     try:
         with warnings.catch_warnings(record=True) as caught:  # diagnostics go to the record
             warnings.simplefilter("always")
-            d = _drive(cls, cfg, ds, seed, tracker, every, deadline,
+            d = _drive(cls, cfg, ds, seed, tracker, every, budget_s,
                        ProgressFile(progress_path), bar)
     finally:
         if bar is not None:
@@ -368,26 +435,29 @@ def run_method(method: str, dataset: Dataset | DatasetSpec, *, seed: int = 0,
                      method="resource.getrusage ru_maxrss (lifetime peak of the worker "
                             "process)")
     mapper = d["mapper"]
-    smoothed = None
-    if not d["timed_out"]:
-        s = mapper.trajectory()
-        smoothed = None if s is None else np.asarray(s, dtype=float)
+    smoothed = d["smoothed"]
     stats = {str(k): (float(v) if isinstance(v, int | float | np.number) else v)
              for k, v in (mapper.stats() or {}).items()}
     status, reason = STATUS_OK, None
     if d["timed_out"]:
         status = STATUS_TIMEOUT
-        reason = (f"timeout: stopped after step {d['done']} of {T} at "
-                  f"{time.perf_counter() - t_wall:.3g} s (budget {budget_s:g} s)")
+        reason = (f"timeout: stopped after step {d['done']} of {T}: the method's time "
+                  f"(construction and steps) passed the budget {budget_s:g} s (run wall "
+                  f"time {time.perf_counter() - t_wall:.3g} s)")
     used = getattr(mapper, "config", None)
     used_cfg = dataclasses.asdict(used) if dataclasses.is_dataclass(used) and \
         not isinstance(used, type) else dict(cfg_items)
     rec = RunRecord(
         spec=spec, status=status, config=used_cfg,
         environment=env, dataset=summary,
-        timings=Timings(step_ns=d["step_ns"], dataset_s=dataset_s, construct_s=d["construct_s"],
-                        finish_s=d["finish_s"], query_s=d["query_s"],
-                        final_query_s=d["final_query_s"]),
+        timings=Timings(step_ns=d["step_ns"], step_thread_ns=d["thread_ns"],
+                        step_process_ns=d["process_ns"], startup_s=startup_s,
+                        dataset_s=dataset_s, construct_s=d["construct_s"],
+                        warmup_s=d["warmup_s"], finish_s=d["finish_s"],
+                        construct_cpu_s=d["construct_cpu_s"], finish_cpu_s=d["finish_cpu_s"],
+                        query_s=d["query_s"], final_query_s=d["final_query_s"],
+                        load_start=load_start, load_end=_load(),
+                        cpu_count=int(os.cpu_count() or 0)),
         memory=mem,
         trajectory=TrajectoryRecord(online=d["poses"], smoothed=smoothed,
                                     cov_steps=d["cov_steps"], cov=d["covs"],
@@ -396,10 +466,13 @@ def run_method(method: str, dataset: Dataset | DatasetSpec, *, seed: int = 0,
         checkpoints=None if tracker is None else tracker.series(),
         diagnostics=Diagnostics(warnings=list(seen_w)[:20], stats=stats,
                                 steps_done=d["done"], reason=reason))
-    rec.timings.wall_s = time.perf_counter() - t_wall
+    t_eval = time.perf_counter()
+    rec.timings.wall_s = t_eval - t_wall
     rec.metrics = E.evaluate(rec)
-    rec.timings.wall_s = time.perf_counter() - t_wall  # evaluation included
-    rec.metrics["wall_s"] = rec.timings.wall_s
+    done_s = time.perf_counter()
+    rec.timings.eval_s = done_s - t_eval
+    rec.timings.wall_s = done_s - t_wall  # evaluation included
+    rec.metrics.update(E.time_metrics(rec.timings, int(rec.metrics.get("full_from_step", 0))))
     return rec
 
 

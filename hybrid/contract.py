@@ -3,8 +3,9 @@
 The harness only ever calls this contract:
 
 >>> mapper = SomeMapper(dataset.info, config, rng=np.random.default_rng(0))
+>>> mapper.warm_up()                 # compiled kernels, before the first step (timed apart)
 >>> for step in dataset.steps():
-...     mapper.step(step)            # the only timed call
+...     mapper.step(step, checked=True)  # the only timed call (the Dataset validated it)
 >>> mapper.finish()                  # optional final smoothing / optimisation
 >>> mean, cov = mapper.pose()
 >>> est = mapper.landmarks()         # the map: every landmark but the anchors
@@ -207,11 +208,20 @@ class Mapper(abc.ABC):
         self._is_anchor_lm = np.isin(lids, info.anchor_ids)  # per landmark index
         self._anchor_measured = np.zeros(len(lids), dtype=bool)  # per landmark index
 
-    def step(self, step: Step) -> None:
+    def step(self, step: Step, *, checked: bool = False) -> None:
         """Consume one step (odometry, then the measurements at the new pose).
 
         Validates the step once (:meth:`hybrid.data.DatasetInfo.check_step`), then hands
         it to :meth:`_update`.
+
+        Parameters
+        ----------
+        step : Step
+        checked : bool
+            True when the step has passed those checks already: a step of a
+            :class:`hybrid.data.Dataset`, whose construction applies every check of
+            ``check_step`` to all its steps at once. The harness passes True so that its
+            timing of this call is the method's work only.
 
         Raises
         ------
@@ -219,7 +229,8 @@ class Mapper(abc.ABC):
             On bad input, naming the step and landmark; the state is left as it
             was before the call.
         """
-        self.info.check_step(step)
+        if not checked:
+            self.info.check_step(step)
         self._update(step)
         if len(step.landmark_ids):  # ids are known landmarks: check_step passed
             idx = np.searchsorted(self.info.landmark_ids, step.landmark_ids)
@@ -282,6 +293,15 @@ class Mapper(abc.ABC):
     def is_anchor(self, ids: NDArray[np.int64]) -> NDArray[np.bool_]:
         """Which of the landmark ``ids`` (shape (n,)) are anchors, shape (n,)."""
         return np.isin(np.asarray(ids, dtype=np.int64), self.info.anchor_ids)
+
+    def warm_up(self) -> None:  # noqa: B027 - optional hook, default does nothing
+        """Compile or load the method's compiled kernels before the first step.
+
+        Called once by the harness after construction, outside the timed steps (its time
+        is reported apart as ``warmup_s``). It must not change the estimates: a mapper
+        warmed up gives the same results, bit for bit, as one that is not. The default
+        does nothing (no compiled code).
+        """
 
     def finish(self) -> None:  # noqa: B027 - optional hook, default does nothing
         """Called once after the last step (smoothers run their final optimisation)."""

@@ -40,6 +40,7 @@ from hybrid.errors import DataError
 from hybrid.localization import AnchorEKF, LocalizationConfig
 from hybrid.models import inverse_range_bearing
 from hybrid.obsmodel import (
+    ObservationModels,
     ObsModelOptions,
     a1_cell_size,
     near_field_excess,
@@ -386,17 +387,7 @@ class DiscreteFrontEnd:
                                                  np.array([d.x_max, d.y_max])))
                 outside_mass = min(max(1.0 - p_dom, 0.0), 1.0)
         if len(sel):
-            if self.config.model == "faithful":
-                lattice = pose_lattice(self.info.domain, mu[:2], P[:2, :2],
-                                       self.config.belief_n_sigma)
-                belief = pose_belief(mu[:2], P[:2, :2], lattice,
-                                     n_sigma=self.config.belief_n_sigma,
-                                     min_mass=self.config.belief_min_mass, step=t)
-                models = observation_models_faithful(self.map_grid, mu, P, belief, cand, Rs,
-                                                     self.config.obs_model, check_input=False)
-            else:
-                models = observation_models_fast(self.map_grid, mu, P, cand, Rs,
-                                                 self.config.obs_model, check_input=False)
+            models = self._models(t, mu, P, cand, Rs)
             A = models.A
             sym = observed_symbols(self.map_grid, mu, zs, cand)
             dmin = np.where(models.valid, models.diagonal(), np.inf).min(axis=1)   # (n,)
@@ -443,6 +434,43 @@ class DiscreteFrontEnd:
         return StepObservations(components=comps.astype(np.intp),
                                 new=np.arange(m0, m0 + n_new, dtype=np.intp), A=A, symbols=sym,
                                 model_error=err)
+
+    def _models(self, t: int, mu: NDArray[np.float64], P: NDArray[np.float64],
+                cand: NDArray[np.int64], R: NDArray[np.float64]) -> ObservationModels:
+        """``A^(k)`` (eq. 8) of the components with candidates ``cand`` (n, D) and noise
+        ``R`` (n, 2, 2) at the pose belief ``N(mu, P)``, with the configured model."""
+        if self.config.model == "faithful":
+            lattice = pose_lattice(self.info.domain, mu[:2], P[:2, :2],
+                                   self.config.belief_n_sigma)
+            belief = pose_belief(mu[:2], P[:2, :2], lattice,
+                                 n_sigma=self.config.belief_n_sigma,
+                                 min_mass=self.config.belief_min_mass, step=t)
+            return observation_models_faithful(self.map_grid, mu, P, belief, cand, R,
+                                               self.config.obs_model, check_input=False)
+        return observation_models_fast(self.map_grid, mu, P, cand, R, self.config.obs_model,
+                                       check_input=False)
+
+    def warm_up(self) -> None:
+        """Compile or load the observation model's compiled kernels (numba) on a synthetic
+        component, so that the first step does not pay for it. Changes no state.
+
+        The component is a candidate block at the middle of the map grid, seen from a pose
+        one cell away with the initial pose covariance and a range-bearing noise of
+        0.1 m / 1 deg: the same array types and code path as :meth:`process`.
+        """
+        g = self.map_grid
+        centre = np.array([[0.5 * (g.x_min + g.x_max), 0.5 * (g.y_min + g.y_max)]])
+        cells, mask = candidate_blocks(g, centre, self.config.candidate_halfwidth)
+        order = np.argsort(~mask, axis=1, kind="stable")
+        cand = np.take_along_axis(cells, order, axis=1)
+        mu = np.array([centre[0, 0] - g.cell_size[0], centre[0, 1], 0.0])
+        P = np.array(self.info.initial_cov, dtype=float) + 1e-6 * np.eye(3)
+        R = np.diag([0.1 ** 2, math.radians(1.0) ** 2])[None]
+        models = self._models(0, mu, P, cand, R)
+        models.diagonal()
+        if self.config.near_field_margin:
+            near_field_excess(self._block_distance(mu, cand),
+                              np.sqrt(R[:, 0, 0]) / min(g.cell_size))
 
     def _block_distance(self, mu: NDArray[np.float64], cand: NDArray[np.int64]
                         ) -> NDArray[np.float64]:

@@ -132,6 +132,11 @@ class HybridMapper(Mapper):
                               gate_margin=obs.model_error, check_input=False)
         self._last_step = step.index
 
+    def warm_up(self) -> None:
+        """Compile or load the observation model's kernels (numba) before the first step
+        (:meth:`hybrid.frontend.DiscreteFrontEnd.warm_up`); no state changes."""
+        self.front.warm_up()
+
     def pose(self) -> PoseEstimate:
         """EKF pose mean (3,) and covariance (3, 3)."""
         return PoseEstimate(self.front.ekf.pose_mean, self.front.ekf.pose_cov)

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from baselines.dead_reckoning import DeadReckoning, DeadReckoningConfig
+from compare.evaluate import is_timing_key
 from compare.harness import (
     DatasetSpec,
     RecordSchemaError,
@@ -40,7 +41,6 @@ from tests.harness_fixtures import tiny_dataset
 
 TINY = "tests.harness_fixtures:tiny_dataset"
 FAILING = "tests.failing_mapper:FailingMapper"
-TIMING_KEYS = re.compile(r"(_s|_us|_mb|_frac)$")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -166,7 +166,7 @@ def test_same_seed_same_results(compare_out):
                if r.spec.display == "dead_reckoning"]
     for r in spawned:
         again = record_from_bytes(execute(r.spec))
-        keys = [k for k in r.metrics if not TIMING_KEYS.search(k)]
+        keys = [k for k in r.metrics if not is_timing_key(k)]
 
         def same(a, b):
             return a == b or (isinstance(a, float) and np.isnan(a) and np.isnan(b))
