@@ -587,18 +587,30 @@ def _slope_if_spread(x: NDArray[np.float64], y: NDArray[np.float64]) -> float:
     return M.fit_loglog(x, y)[0]
 
 
-def scaling_fits(records: Sequence[RunRecord]) -> dict[str, dict[str, dict[str, Any]]]:
+#: Per-step time metrics that exist on both clocks (:func:`time_key`).
+CLOCKED = frozenset({"step_median_us", "step_p95_us", "step_mean_us", "step_max_us",
+                     "step_total_s", "step_median_full_us"})
+
+
+def _metric(r: RunRecord, key: str, clock: str) -> float:
+    """``r.metrics[key]``, read on ``clock`` where ``key`` is a per-step time."""
+    return r.metrics.get(time_key(key, clock) if key in CLOCKED else key, math.nan)
+
+
+def scaling_fits(records: Sequence[RunRecord], clock: str = "cpu"
+                 ) -> dict[str, dict[str, dict[str, Any]]]:
     """Log-log least-squares slopes per scaling family and method.
 
     Slopes are fitted against the size parameter M and against the landmarks actually in
     the map at the end (``n_in_map_final``) and seen per step (``n_seen_mean``); per-step
-    time is the median over the steps once the map is full. Slopes against an abscissa that
-    spans less than :data:`MIN_SPREAD` are NaN.
+    time is the median over the steps once the map is full, on ``clock`` (``"cpu"``, the
+    default, or ``"wall"``). Slopes against an abscissa that spans less than
+    :data:`MIN_SPREAD` are NaN.
 
     Returns
     -------
     dict
-        ``{family: {method: {"sizes", "n_seeds", "skipped_sizes", "failed_sizes",
+        ``{family: {method: {"sizes", "n_seeds", "clock", "skipped_sizes", "failed_sizes",
         "timeout_sizes", "slope_<metric>" (against M), "slope_<metric>_vs_map",
         "slope_<metric>_vs_seen", "intercept_step_median_full_us",
         "r2_step_median_full_us"}}}``.
@@ -623,9 +635,10 @@ def scaling_fits(records: Sequence[RunRecord]) -> dict[str, dict[str, dict[str, 
                                      if r.status == STATUS_TIMEOUT}),
             "n_seeds": len({r.spec.seed for r in ok}),
         }
+        entry["clock"] = clock
         for key in ("step_median_full_us", "step_median_us", "lm_rmse", "mapper_rss_mb",
                     "wall_s"):
-            y = np.array([r.metrics.get(key, math.nan) for r in ok], dtype=float)
+            y = np.array([_metric(r, key, clock) for r in ok], dtype=float)
             slope, b, r2 = M.fit_loglog(x, y)
             entry[f"slope_{key}"] = slope
             entry[f"slope_{key}_vs_map"] = _slope_if_spread(xm, y)
@@ -637,8 +650,10 @@ def scaling_fits(records: Sequence[RunRecord]) -> dict[str, dict[str, dict[str, 
     return dict(out)
 
 
-def per_size_table(records: Sequence[RunRecord], family: str) -> list[dict[str, Any]]:
-    """Mean and std over seeds per (method, size) of one scaling family."""
+def per_size_table(records: Sequence[RunRecord], family: str, clock: str = "cpu"
+                   ) -> list[dict[str, Any]]:
+    """Mean and std over seeds per (method, size) of one scaling family (per-step times on
+    ``clock``)."""
     groups: dict[tuple[str, int], list[RunRecord]] = defaultdict(list)
     for r in records:
         if r.spec.dataset.family == family and r.spec.dataset.size is not None:
@@ -651,6 +666,6 @@ def per_size_table(records: Sequence[RunRecord], family: str) -> list[dict[str, 
         for k in ("step_median_full_us", "step_median_us", "lm_rmse", "p_true_cell_mean",
                   "ate_rmse", "peak_rss_mb", "wall_s", "harness_frac", "n_in_map_final",
                   "n_seen_mean", "method_s"):
-            row[k], row[f"{k}_std"], _ = _mean_std([r.metrics.get(k) for r in ok])
+            row[k], row[f"{k}_std"], _ = _mean_std([_metric(r, k, clock) for r in ok])
         rows.append(row)
     return rows

@@ -51,6 +51,28 @@ SCHEMA_VERSION = RECORD_SCHEMA
 LEAD_COLUMNS = ["run_id", "method", "dataset", "dataset_key", "family", "size", "seed",
                 "status", "error", "reason"]
 
+#: Time columns of the head-to-head tables; ``{clock}`` keys and headers are set by
+#: :func:`time_columns` (the report's clock first, the other clock's median beside it).
+TIME_COLUMNS = [
+    ("{clock}step_median_us", "step median, {Clock} (us)", ".4g"),
+    ("{other}step_median_us", "step median, {Other} (us)", ".4g"),
+    ("{clock}step_p95_us", "step p95, {Clock} (us)", ".4g"),
+    ("{clock}step_total_s", "steps total, {Clock} (s)", ".3g"),
+    ("finish_s", "finish (s)", ".3g"), ("final_query_s", "final answer (s)", ".3g"),
+    ("harness_frac", "harness / method time", ".2f"),
+]
+_CLOCK_NAMES = {"cpu": "CPU", "wall": "wall"}
+
+
+def time_columns(table: Sequence[tuple[str, str, str]], clock: str
+                 ) -> list[tuple[str, str, str]]:
+    """``table`` with its time columns on ``clock`` (``"cpu"`` or ``"wall"``)."""
+    other = "wall" if clock == "cpu" else "cpu"
+    sub = {"clock": "cpu_" if clock == "cpu" else "", "other": "cpu_" if other == "cpu" else "",
+           "Clock": _CLOCK_NAMES[clock], "Other": _CLOCK_NAMES[other]}
+    return [(k.format(**sub), h.format(**sub), f) for k, h, f in table]
+
+
 #: (metric key, column header with unit, format) of the head-to-head table
 TABLE = [
     ("lm_rmse", "lm RMSE (m)", ".3g"), ("lm_median", "lm median (m)", ".3g"),
@@ -64,9 +86,7 @@ TABLE = [
     ("conv_p_step_median", "P-conv. step (median)", "conv_p"),
     ("gate_rejected_frac", "gate rejected (fraction)", ".2f"),
     ("a1_violated_frac", "A1 violated (fraction of observations)", ".2f"),
-    ("step_median_us", "step median (us)", ".4g"), ("step_p95_us", "step p95 (us)", ".4g"),
-    ("step_total_s", "steps total (s)", ".3g"), ("finish_s", "finish (s)", ".3g"),
-    ("harness_frac", "harness / method time", ".2f"),
+    *TIME_COLUMNS,
     ("peak_rss_mb", "peak RSS (MB)", ".4g"),
 ]
 REF_TABLE = [
@@ -78,9 +98,7 @@ REF_TABLE = [
     ("gate_rejected_frac", "gate rejected (fraction)", ".2f"),
     ("a1_violated_frac", "A1 violated (fraction of observations)", ".2f"),
     ("observability_inconsistent_updates", "inconsistent anchor updates", ".0f"),
-    ("step_median_us", "step median (us)", ".4g"), ("step_p95_us", "step p95 (us)", ".4g"),
-    ("step_total_s", "steps total (s)", ".3g"), ("finish_s", "finish (s)", ".3g"),
-    ("harness_frac", "harness / method time", ".2f"),
+    *TIME_COLUMNS,
     ("peak_rss_mb", "peak RSS (MB)", ".4g"),
 ]
 _REF_KEYS = {k for k, _, _ in REF_TABLE if k.startswith("ref_")}
@@ -154,6 +172,7 @@ def _references_json(refs: Mapping[tuple[str, int], E.Reference]) -> list[dict[s
 
 def _results_json(results: Sequence[RunRecord], config: Mapping[str, Any],
                   refs: Mapping[tuple[str, int], E.Reference]) -> dict[str, Any]:
+    clock = report_clock(config)
     return {
         "schema_version": SCHEMA_VERSION,
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
@@ -170,8 +189,50 @@ def _results_json(results: Sequence[RunRecord], config: Mapping[str, Any],
                   "warnings": r.diagnostics.warnings, "traceback": r.traceback}
                  for r in results],
         "summary": E.summary_table(results),
-        "scaling": E.scaling_fits(results),
+        "clock": clock,
+        "load": load_summary(results),
+        "scaling": E.scaling_fits(results, clock),
     }
+
+
+def report_clock(config: Mapping[str, Any] | None) -> str:
+    """The clock per-step times are read on: ``config["clock"]``, default ``"cpu"``."""
+    clock = str((config or {}).get("clock") or "cpu")
+    if clock not in _CLOCK_NAMES:
+        raise ValueError(f"clock must be one of {tuple(_CLOCK_NAMES)}, got {clock!r}")
+    return clock
+
+
+def load_summary(results: Sequence[RunRecord]) -> dict[str, Any]:
+    """The machine's load during the runs: the largest 1-minute load average read at a
+    run's start or end, the cores, and the runs during which it exceeded the cores."""
+    worst, cores, over = math.nan, 0, []
+    for r in results:
+        t = r.timings
+        if t is None or not t.cpu_count:
+            continue
+        cores = max(cores, int(t.cpu_count))
+        ld = t.max_load
+        if math.isfinite(ld):
+            worst = ld if not math.isfinite(worst) else max(worst, ld)
+            if ld > t.cpu_count:
+                over.append(r.spec.display + " / " + r.spec.dataset.label()
+                            + f" / seed {r.spec.seed}")
+    return {"max_load_1min": worst, "cpu_count": cores, "overloaded_runs": over}
+
+
+def _load_lines(results: Sequence[RunRecord], clock: str) -> list[str]:
+    """The report's first warning when the load exceeded the cores during the runs."""
+    ld = load_summary(results)
+    if not ld["overloaded_runs"]:
+        return []
+    n, tot = len(ld["overloaded_runs"]), sum(r.timings is not None for r in results)
+    tail = ("the tables and slopes use CPU time, which the other processes hardly change; "
+            "compare wall times only between runs of one sweep" if clock == "cpu" else
+            "the tables and slopes use wall time (`--clock wall`), which then also measures "
+            "the other processes: use the default CPU clock to compare methods")
+    return [f"**Machine load.** The 1-minute load average exceeded the {ld['cpu_count']} "
+            f"cores during {n} of {tot} runs (at most {ld['max_load_1min']:.3g}): {tail}.", ""]
 
 
 def write_aggregates(out_dir: str | Path, results: Sequence[RunRecord],
@@ -256,7 +317,8 @@ FIGURE_KINDS = ("map", "cells", "error_vs_time", "convergence", "step_times")
 
 
 def _dataset_figures(out: Path, dkey: str, by_m: Mapping[str, list[RunRecord]], colours,
-                     kinds: Sequence[str], ref: E.Reference | None) -> list[tuple[str, str]]:
+                     kinds: Sequence[str], ref: E.Reference | None, clock: str = "cpu"
+                     ) -> list[tuple[str, str]]:
     from compare import plots
 
     figs: list[tuple[str, str]] = []
@@ -363,13 +425,14 @@ def _dataset_figures(out: Path, dkey: str, by_m: Mapping[str, list[RunRecord]], 
         plots.save_figure(fig, out / "figures" / f"convergence__{dkey}")
         figs.append(("Convergence of each landmark's estimate (one line per landmark; the "
                      "last checkpoint is after finish())", f"figures/convergence__{dkey}.png"))
-    times = {m: np.concatenate([r.timings.step_ns.astype(float) / 1e3 for r in _ok(rs)
-                                if r.timings is not None] or [np.zeros(0)])
+    times = {m: np.concatenate([r.timings.step_times_ns(clock).astype(float) / 1e3
+                                for r in _ok(rs) if r.timings is not None] or [np.zeros(0)])
              for m, rs in by_m.items()}
     if any(len(t) for t in times.values()) and "step_times" in kinds:
         fig, axes = plots.new_figure(1, 1, width=max(5.0, 1.2 * len(times)), height=4.0)
         plots.plot_step_times(axes[0, 0], times, colours=colours)
-        plots.set_title(axes[0, 0], "Wall time per step call (5-95 % whiskers, all seeds)")
+        plots.set_title(axes[0, 0], f"{_CLOCK_NAMES[clock]} time per step call (5-95 % "
+                        f"whiskers, all seeds)")
         plots.save_figure(fig, out / "figures" / f"step_times__{dkey}")
         figs.append(("Per-step time distributions", f"figures/step_times__{dkey}.png"))
     return figs
@@ -444,17 +507,19 @@ def _budget_section(results: Sequence[RunRecord]) -> list[str]:
                          f"{e['size']} ({'; '.join(p for p in parts if p)}).")
     lines.append("")
     lines.append(md_table(
-        ["method", "dataset", "seed", "status", "steps done", "step median, steps done (us)",
-         "why"],
+        ["method", "dataset", "seed", "status", "steps done",
+         "step median, steps done, CPU (us)", "why"],
         [[r.spec.display, r.spec.dataset.label(), str(r.spec.seed), r.status,
           (f"{r.diagnostics.steps_done}/{r.dataset.n_steps}"
            if r.status == STATUS_TIMEOUT and r.dataset is not None else "-"),
-          _fmt(r.metrics.get("step_median_us"), ".4g") if r.status == STATUS_TIMEOUT else "-",
+          _fmt(r.metrics.get("cpu_step_median_us"), ".4g") if r.status == STATUS_TIMEOUT
+          else "-",
           _first_line(r.reason or r.error)] for r in stopped]))
     return lines
 
 
-def _scaling_figures(out: Path, results: Sequence[RunRecord], colours) -> list[tuple[str, str]]:
+def _scaling_figures(out: Path, results: Sequence[RunRecord], colours, clock: str = "cpu"
+                     ) -> list[tuple[str, str]]:
     from compare import plots
 
     figs = []
@@ -466,8 +531,9 @@ def _scaling_figures(out: Path, results: Sequence[RunRecord], colours) -> list[t
             continue
         meths = list(dict.fromkeys(r.spec.display for r in rs))
         fig, axes = plots.new_figure(1, 3, width=5.2, height=4.2)
-        for ax, key, lab in ((axes[0, 0], "step_median_full_us",
-                              "median time per step, map full (us)"),
+        step_key = E.time_key("step_median_full_us", clock)
+        for ax, key, lab in ((axes[0, 0], step_key,
+                              f"median {_CLOCK_NAMES[clock]} time per step, map full (us)"),
                              (axes[0, 1], "lm_rmse", "landmark RMSE (m)"),
                              (axes[0, 2], "mapper_rss_mb", "mapper peak RSS above baseline (MB)")):
             data = {m: ([r.metrics.get("n_in_map_final", r.spec.dataset.size) for r in rs
@@ -488,17 +554,20 @@ def _scaling_figures(out: Path, results: Sequence[RunRecord], colours) -> list[t
         if not rs:
             continue
         fig, axes = plots.new_figure(1, 1, width=6.5, height=4.8)
-        data = {m: (np.array([r.metrics.get("step_median_full_us", np.nan) for r in rs
+        data = {m: (np.array([r.metrics.get(step_key, np.nan) for r in rs
                               if r.spec.display == m]),
                     np.array([r.metrics.get("lm_rmse", np.nan) for r in rs
                               if r.spec.display == m]),
                     np.array([r.spec.dataset.size for r in rs if r.spec.display == m]))
                 for m in meths}
-        plots.plot_accuracy_vs_cost(axes[0, 0], data, colours=colours)
+        plots.plot_accuracy_vs_cost(axes[0, 0], data, colours=colours,
+                                    xlabel=f"median {_CLOCK_NAMES[clock]} time per step, map "
+                                           f"full (us)")
         plots.set_title(axes[0, 0], f"Accuracy against cost, family '{fam}'")
         plots.save_figure(fig, out / "figures" / f"accuracy_vs_cost__{fam}")
         figs.append((f"Accuracy against cost, family '{fam}': landmark RMSE against the median "
-                     f"per-step time once the map is full, one point per method and size M "
+                     f"per-step {_CLOCK_NAMES[clock]} time once the map is full, one point per "
+                     f"method and size M "
                      f"(down and to the left is better; sizes a method was stopped at by the "
                      f"time budget have no point, see 'Stopped by the time budget')",
                      f"figures/accuracy_vs_cost__{fam}.png"))
@@ -545,6 +614,7 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
     """
     out = Path(out_dir)
     config = dict(config or {})
+    clock = report_clock(config)
     refs = write_aggregates(out, results, config, reference=reference)
     if callable(preamble):
         preamble = preamble()
@@ -556,6 +626,7 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
     v = env["versions"]
     lines = [f"# {title or 'splam comparison report'}", ""]
     lines += _reference_lines(refs)
+    lines += _load_lines(results, clock)
     lines.append(f"Generated {datetime.now(UTC).isoformat(timespec='seconds')}"
                  + (f" by `{config['command']}`" if config.get("command") else "") + ".")
     lines.append(f"Python {v['python']}, numpy {v['numpy']}, scipy {v['scipy']}, "
@@ -578,7 +649,7 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
         lines += [f"## {label}", "", f"Seeds: {', '.join(map(str, seeds))} (mean ± standard "
                   f"deviation over seeds where more than one)."]
         has_truth = any(s.get("has_truth", 0) for s in rows)
-        table = TABLE if has_truth else REF_TABLE
+        table = time_columns(TABLE if has_truth else REF_TABLE, clock)
         dref = [ref for (k, _), ref in refs.items() if k == dkey]
         if not has_truth:
             if dref and all(ref.usable for ref in dref):
@@ -629,12 +700,14 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
             lines.append("")
         if figures:
             ref = dref[0] if dref else None
-            for cap, path in _dataset_figures(out, dkey, by_m, colours, figure_kinds, ref):
+            for cap, path in _dataset_figures(out, dkey, by_m, colours, figure_kinds, ref,
+                                              clock):
                 lines += [f"**{cap}**", "", f"![{cap}]({path})", ""]
-    fits = E.scaling_fits(results)
+    fits = E.scaling_fits(results, clock)
     for fam, by_m in fits.items():
         lines += [f"## Scaling: family `{fam}`", "",
-                  "Least-squares slopes in log-log over every seed's run: per-step time is the "
+                  f"Least-squares slopes in log-log over every seed's run: per-step time "
+                  f"({_CLOCK_NAMES[clock]} time) is the "
                   "median over the steps after the last landmark entered the map (or the last "
                   f"{E.TAIL_FRACTION:.0%} of the steps when that window is shorter than 5 % of "
                   "the run), against the size parameter M, the landmarks actually in the map at "
@@ -656,7 +729,7 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
                                 "vs map size", "vs seen per step", "R^2", "slope: run wall",
                                 "slope: lm RMSE", "slope: memory", "budget: timed out at",
                                 "budget: skipped at", "failed sizes"], body))
-        rows = E.per_size_table(results, fam)
+        rows = E.per_size_table(results, fam, clock)
         window = _full_windows(results, fam)
         body = [[r["method"], str(r["size"]), f"{r['ok']}/{r['runs']}",
                  _fmt(r["n_in_map_final"], ".0f"), _fmt(r["n_seen_mean"], ".3g"),
@@ -669,17 +742,19 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
                  ", ".join(_BUDGET_NOTE.get(s, s) for s in r["statuses"] if s != STATUS_OK)
                  or "-"] for r in rows]
         lines.append(md_table(["method", "M", "ok/runs", "in map (end)", "seen per step",
-                                "map-full window (steps)", "step median, map full (us)",
+                                "map-full window (steps)",
+                                f"step median, map full, {_CLOCK_NAMES[clock]} (us)",
                                 "lm RMSE (m)", "P(true cell)", "ATE (m)", "peak RSS (MB)",
                                 "run wall (s)",
                                 "harness / method time", "other statuses"], body))
-        lines += ["(`run wall` includes building the dataset, construction, `finish()`, the "
-                  "harness's queries and the evaluation; for the batch smoother the "
-                  "optimisation happens in `finish()`. `harness / method time` is the wall "
-                  "time spent outside the dataset build and the method's own work "
-                  "(construction, steps, `finish()`), relative to that work.)", ""]
+        lines += ["(`run wall` includes building the dataset, the warm-up, construction, "
+                  "`finish()`, the method's answers to the harness's queries and the "
+                  "evaluation; for the batch smoother the optimisation happens in `finish()`. "
+                  "`harness / method time` is the wall time of the harness's own bookkeeping "
+                  "and evaluation relative to the method's own work (construction, steps, "
+                  "`finish()`).)", ""]
     if figures:
-        for cap, path in _scaling_figures(out, results, colours):
+        for cap, path in _scaling_figures(out, results, colours, clock):
             lines += [f"**{cap}**", "", f"![{cap}]({path})", ""]
     lines += _budget_section(results)
     failed = [r for r in results if r.status == STATUS_FAILED]
@@ -720,10 +795,19 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
                  "domain-grid cell); `converged` is the fraction of seen landmarks that did; for "
                  "discrete methods `P-conv. step` is the first checkpoint after which P(true "
                  "cell) stays above 0.5."] if any_truth else []),
-              "- Time (us, s): `time.perf_counter_ns` around each `step` call only, in a "
-              "fresh worker process per run; the harness's own queries (pose mean after each "
-              "step, pose covariance and landmark means at checkpoints, one final landmark "
-              "query with covariances) are timed apart.",
+              f"- Time (us, s): around each `step` call only, in a worker process per run, "
+              f"on three clocks: wall time (`time.perf_counter_ns`), the thread's CPU time "
+              f"and the process's CPU time (used instead where the method ran threads of "
+              f"its own). Tables, slopes and the accuracy-against-cost figure use "
+              f"{_CLOCK_NAMES[clock]} time"
+              + (" (the default; `--clock wall` selects wall time)" if clock == "cpu" else
+                 " (`--clock wall`)") + ". The input checks run once when the dataset is "
+              "built, the compiled kernels are loaded before the first step (`warmup_s`); "
+              "the method's answers to the harness's queries (pose mean after each step, "
+              "pose covariance and landmark means at checkpoints), its final answer "
+              "(landmarks with covariances: `final answer`), the evaluation and the worker's "
+              "start-up are timed apart. Each run records the load average at its start and "
+              "end.",
               f"- Memory (MB): {mem or 'peak resident set size of the worker process'}."]
     text = "\n".join(lines) + "\n"
     path = out / "report.md"
@@ -911,11 +995,11 @@ def anchor_sweep_section(out_dir: str | Path, results: Sequence[RunRecord], sets
                          _fmt(mt.get("ref_lm_rmse"), ".3g"), _fmt(mt.get("ref_lm_median"),
                                                                     ".3g"),
                          _fmt(mt.get("ref_ate_rmse_se2"), ".3g"),
-                         _fmt(mt.get("step_median_us"), ".4g"),
+                         _fmt(mt.get("cpu_step_median_us"), ".4g"),
                          _fmt(mt.get("gate_rejected_frac"), ".2f")])
     lines.append(md_table(["K", "min anchor spacing (m)", "K / trees", "method", "status",
                             "lm RMSE vs reference (m)", "lm median vs reference (m)",
-                            "ATE vs reference (m)", "step median (us)",
+                            "ATE vs reference (m)", "step median, CPU (us)",
                             "gate rejected (fraction)"], body))
     if figures and body:
         fig, axes = plots.new_figure(1, 2, width=5.6, height=4.2)

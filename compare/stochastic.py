@@ -709,7 +709,7 @@ class MethodCurves:
         ``1 - SATURATION_EPS``.
     gate_rejected : ndarray, shape (n_runs,)
     step_us : ndarray, shape (n_runs,)
-        Median step time (us).
+        Median step CPU time (us).
     p_hat : ndarray, shape (M,)
         The first run's final map (for the figure).
     """
@@ -774,7 +774,7 @@ def analyse(results: Sequence[Any]) -> tuple[dict[str, MethodCurves],
             fr[i] = float(np.sqrt(np.mean((ph - p_star) ** 2)))
             sat[i] = float(_saturated(ph, p_star))
             gr[i] = float(r.stats.get("gate_rejected_frac", math.nan))
-            su[i] = float(r.metrics.get("step_median_us", math.nan))
+            su[i] = float(r.metrics.get("cpu_step_median_us", math.nan))
             if r.spec.seed == first_seed and p_first is None:
                 p_first = ph
                 if first_truth is None:
@@ -884,7 +884,7 @@ def stochastic_section(out_dir: str | Path, results: Sequence[Any], *,
         ["method", "runs", f"MAE at step {rows[0]['half_step']}", "MAE at the end",
          "MAE sd over runs", "RMSE at the end",
          f"saturated ({lo:g} < p* < {hi:g}, est. < {SATURATION_EPS:g} or > "
-         f"{1 - SATURATION_EPS:g})", "gate rejected (fraction)", "step median (us)"], body))
+         f"{1 - SATURATION_EPS:g})", "gate rejected (fraction)", "step median, CPU (us)"], body))
     lines += ["", "Means over runs. Step times were measured on a machine possibly shared "
               "with other work: compare them only within one report.", ""]
     if figures and truth is not None:
