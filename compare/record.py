@@ -225,7 +225,8 @@ class Timings:
 
     @property
     def method_cpu_s(self) -> float:
-        """The method's own work on the CPU clock (s; NaN without CPU times)."""
+        """The method's own work on the CPU clock (s; NaN without CPU times). A run's
+        budget counts construction and steps on the process clock."""
         return self.construct_cpu_s + self.step_cpu_total_s + self.finish_cpu_s
 
     @property

@@ -17,8 +17,8 @@ What is measured
   smoothed trajectory), the evaluation, and the harness's own bookkeeping. The load
   average is read when the run starts and ends.
 * Budget: with ``budget_s`` the run stops after the first step that ends past the
-  budget of the method's time (wall time of construction and steps: not the data build,
-  the warm-up or the harness's work); it is recorded as
+  budget of the method's CPU time (construction and steps: not the data build, the
+  warm-up or the harness's work; other processes do not inflate it); it is recorded as
   ``timeout`` with its partial timings and estimates (``finish`` is not called).
 * Memory: the resident-set high-water mark of the worker process. On Linux it
   is reset (``/proc/self/clear_refs``) after the dataset is built, so
@@ -227,7 +227,8 @@ def _drive(cls, cfg, ds: Dataset, seed: int, tracker: E.CheckpointTracker | None
     The steps come from a validated :class:`~hybrid.data.Dataset` (its construction runs
     every check of :meth:`~hybrid.data.DatasetInfo.check_step` on all steps at once), so
     they are handed on with ``checked=True``: the timed call is the method's work only.
-    The budget counts the method's time: the wall time of its construction and steps.
+    The budget counts the method's time: the CPU time (process clock) of its construction
+    and steps, which another process on the machine does not inflate.
     """
     T = ds.n_steps
     clock, th_clock, pr_clock = time.perf_counter_ns, time.thread_time_ns, time.process_time_ns
@@ -247,7 +248,7 @@ def _drive(cls, cfg, ds: Dataset, seed: int, tracker: E.CheckpointTracker | None
     thread_ns = np.zeros(T, dtype=np.int64)
     process_ns = np.zeros(T, dtype=np.int64)
     budget_ns = None if budget_s is None else float(budget_s) * 1e9
-    used_ns = int(construct_s * 1e9)
+    used_ns = construct_cpu_ns
     q_ns = 0
     c = 0
 
@@ -285,7 +286,7 @@ def _drive(cls, cfg, ds: Dataset, seed: int, tracker: E.CheckpointTracker | None
         step_ns[t] = b - a
         thread_ns[t] = b_t - a_t
         process_ns[t] = b_p - a_p
-        used_ns += b - a
+        used_ns += b_p - a_p
         done = t + 1
         if online and (done % every == 0 or done == T):
             checkpoint(done)
@@ -357,9 +358,10 @@ def run_method(method: str, dataset: Dataset | DatasetSpec, *, seed: int = 0,
     progress : bool
         Show a tqdm bar over the steps.
     budget_s : float, optional
-        Budget of the method's time (s; wall time of the construction and the steps): the
-        run stops as ``timeout`` after the first step that ends past it. The data build,
-        the warm-up (compilation), the harness's queries and bookkeeping are not counted.
+        Budget of the method's time (s; CPU time, process clock, of the construction and
+        the steps): the run stops as ``timeout`` after the first step that ends past it.
+        The data build, the warm-up (compilation), the harness's queries and bookkeeping
+        are not counted, and a loaded machine stops a run where an idle one does.
     progress_path : path, optional
         File to which the run's progress is written (see :class:`ProgressFile`).
 
@@ -441,7 +443,7 @@ def run_method(method: str, dataset: Dataset | DatasetSpec, *, seed: int = 0,
     status, reason = STATUS_OK, None
     if d["timed_out"]:
         status = STATUS_TIMEOUT
-        reason = (f"timeout: stopped after step {d['done']} of {T}: the method's time "
+        reason = (f"timeout: stopped after step {d['done']} of {T}: the method's CPU time "
                   f"(construction and steps) passed the budget {budget_s:g} s (run wall "
                   f"time {time.perf_counter() - t_wall:.3g} s)")
     used = getattr(mapper, "config", None)

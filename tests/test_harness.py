@@ -257,7 +257,7 @@ def test_scale_slopes_and_files(tmp_path):
 def test_budget_stops_a_run_and_skips_larger_sizes(tmp_path):
     """A run past its budget is stopped and recorded as a timeout with its partial timings;
     larger sizes of the same method are then skipped with the reason."""
-    specs = _fake_family([4, 8], n_steps=40, method="tests.failing_mapper:SlowMapper")
+    specs = _fake_family([4, 8], n_steps=40, method="tests.test_timing:BurningMapper")
     ran = []
     results = run_sweep(specs, tmp_path, jobs=0, budget=0.5, quiet=True,
                         on_result=lambda r: ran.append((r.spec.dataset.size, r.status)))

@@ -58,6 +58,16 @@ class SleepingMapper(WarningMapper):
         super()._update(step)
 
 
+class BurningMapper(WarningMapper):
+    """Burns ``SPLAM_TEST_BURN`` seconds of CPU (default 0.05) per step."""
+
+    def _update(self, step):
+        end = time.thread_time() + float(os.environ.get("SPLAM_TEST_BURN", "0.05"))
+        while time.thread_time() < end:
+            pass
+        super()._update(step)
+
+
 class BusyThreadMapper(WarningMapper):
     """Each step burns about 20 ms of CPU in a thread of its own while the caller waits."""
 
@@ -197,6 +207,17 @@ def test_warm_up_changes_no_result():
     np.testing.assert_array_equal(ea.mean, eb.mean)
     np.testing.assert_array_equal(ea.cells.probs, eb.cells.probs)
     np.testing.assert_array_equal(a.pose().cov, b.pose().cov)
+
+
+def test_budget_counts_cpu_time_not_waiting():
+    """A method that waits (sleeps) uses no CPU: the budget does not stop it; one that
+    burns CPU is stopped after the first step past the budget."""
+    ds = _paper(20)
+    rec = run_method("tests.test_timing:SleepingMapper", ds, seed=0, budget_s=0.1)
+    assert rec.status == "ok" and rec.timings.step_total_s > 0.3
+    rec = run_method("tests.test_timing:BurningMapper", ds, seed=0, budget_s=0.2)
+    assert rec.status == "timeout" and 3 <= rec.diagnostics.steps_done <= 6
+    assert "the method's CPU time" in rec.reason and "budget 0.2 s" in rec.reason
 
 
 def test_warm_up_time_is_reported_apart_and_not_budgeted():
