@@ -356,3 +356,28 @@ def test_readme_profile_command_runs(cmd):
     assert proc.returncode == 0 and " passed" in proc.stdout, (
         f"README line {cmd.line}: `{cmd.text}` as `{shlex.join(argv)}`:\n{proc.stdout}\n"
         f"{proc.stderr}")
+
+
+# ============================================================================ load script
+BURN_COMMANDS = fenced_commands(README.read_text(), lambda t: "compare.burn" in t)
+
+
+def test_readme_has_a_burn_command():
+    assert BURN_COMMANDS, "README shows no `python -m compare.burn` command"
+
+
+@pytest.mark.parametrize("cmd", BURN_COMMANDS, ids=lambda c: f"line{c.line}")
+def test_readme_burn_command_runs(cmd, tmp_path):
+    """The README's loaded run, with one burner and the wrapped splam command tiny."""
+    tokens = list(cmd.tokens)
+    inner = tokens[tokens.index("--") + 1:]
+    assert inner[0].endswith("splam"), cmd.text
+    argv = [sys.executable, "-m", "compare.burn", "--procs", "1", "--", sys.executable, "-m",
+            "compare.cli", *tiny_argv(inner, tmp_path)]
+    proc = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    where = f"README line {cmd.line}: `{cmd.text}` as `{shlex.join(argv)}`"
+    assert proc.returncode == 0, f"{where}:\n{proc.stdout}\n{proc.stderr}"
+    out = Path(argv[argv.index("--out") + 1])
+    res = json.loads((out / "results.json").read_text())
+    assert res["runs"] and all(r["status"] == "ok" for r in res["runs"]), where
+    assert res["clock"] == "cpu" and res["load"]["cpu_count"] >= 1
