@@ -215,6 +215,14 @@ def _process_age_s() -> float:
         return math.nan
 
 
+def _harness_imports() -> None:
+    """Import what the harness imports lazily (dataset analysis, metrics), so that the first
+    run of a worker counts it in its start-up, not in its harness time."""
+    import scipy.special  # noqa: F401  (compare.metrics' chi-square quantiles)
+
+    import compare.simulate  # noqa: F401  (map_growth)
+
+
 #: The first run in a process pays for the process's start-up (reported as ``startup_s``).
 _first_run_in_process = True
 
@@ -377,6 +385,7 @@ def run_method(method: str, dataset: Dataset | DatasetSpec, *, seed: int = 0,
     _first_run_in_process = False
     env = {"host": platform.node(), "pid": os.getpid(), **environment()}  # before the clock
     cls = resolve_method(method)  # importing the method's code is not part of the run
+    _harness_imports()
     gc.collect()
     load_start = _load()
     t_wall = time.perf_counter()
