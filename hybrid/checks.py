@@ -25,7 +25,8 @@ What is checked (each a function ``check(cls, dataset, config=None)``):
   (none before the first step; sorted ids, each measured; positions finite; covariances
   symmetric PSD), the trajectory (None or (T + 1, 3)) and ``stats`` (str -> float);
 * ``check_deterministic``: the same seed gives the same pose, map, anchors and
-  trajectory bit for bit;
+  trajectory bit for bit, also run the harness's way (``warm_up()`` first, steps passed
+  with ``checked=True``);
 * ``check_bad_step``: a step with a NaN measurement, an unknown landmark id or a negative
   range raises :class:`hybrid.errors.DataError` naming the step and the landmark, leaves
   pose, map and anchors exactly as they were, and the mapper goes on with the good step.
@@ -83,12 +84,16 @@ def _psd(cov: NDArray[np.float64], cls: type, check: str, what: str) -> None:
 
 
 def _quiet_run(cls: type[Mapper], dataset: Dataset, config: Any, seed: int,
-               stop: int | None = None, finish: bool = True) -> Mapper:
+               stop: int | None = None, finish: bool = True, harness: bool = False) -> Mapper:
+    """Run ``cls`` over the dataset; ``harness``: as the harness does (``warm_up()`` first,
+    steps passed with ``checked=True``)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         mapper = cls(dataset.info, config, rng=np.random.default_rng(seed))
+        if harness:
+            mapper.warm_up()
         for step in dataset.steps(0, stop):
-            mapper.step(step)
+            mapper.step(step, checked=harness)
         if finish:
             mapper.finish()
     return mapper
@@ -251,11 +256,15 @@ def check_run(cls: type[Mapper], dataset: Dataset, config: Any = None) -> None:
 
 
 def check_deterministic(cls: type[Mapper], dataset: Dataset, config: Any = None) -> None:
-    """Two runs with the same seed give the same pose, map, anchors and trajectory."""
+    """Two runs with the same seed give the same pose, map, anchors and trajectory, and so
+    does a third run the harness's way (``warm_up()``, then ``step(step, checked=True)``)."""
     a = _snapshot(_quiet_run(cls, dataset, config, 3))
     b = _snapshot(_quiet_run(cls, dataset, config, 3))
     _require(_same(a, b), cls, "check_deterministic",
              "two runs with the same seed differ")
+    c = _snapshot(_quiet_run(cls, dataset, config, 3, harness=True))
+    _require(_same(a, c), cls, "check_deterministic",
+             "a run after warm_up() with steps passed checked=True differs from a plain run")
 
 
 def _bad_steps(good: Step, info_ids: NDArray[np.int64]) -> Iterator[tuple[str, Step]]:
