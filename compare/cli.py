@@ -11,12 +11,15 @@ from compare.cli_harness import (
     EXIT_INTERRUPTED,
     EXIT_OK,
     EXIT_RUNS_FAILED,
+    EXIT_TERMINATED,
     EXIT_USAGE,
+    SweepAborted,
     SweepStopped,
 )
+from compare.interrupts import catch_signals, exit_status_of
 
 __all__ = ["build_parser", "main", "EXIT_OK", "EXIT_RUNS_FAILED", "EXIT_USAGE",
-           "EXIT_INTERRUPTED"]
+           "EXIT_INTERRUPTED", "EXIT_TERMINATED"]
 
 #: modules that contribute sub-commands through ``register(subparsers)``
 COMMAND_MODULES = [cli_data, cli_harness, cli_separation, cli_gate, cli_stochastic]
@@ -38,26 +41,43 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``splam`` console script; returns the exit status.
 
-    0: every run succeeded; 1: some runs failed, timed out or were skipped; 2: usage
-    or validation error (argparse's own errors exit with 2 too); 130: interrupted.
+    0: every run succeeded; 1: some runs failed, timed out or were skipped, or an error
+    stopped the sweep after runs had run (the saved runs and the ``--resume`` command are
+    printed); 2: usage or validation error, nothing was run (argparse's own errors exit
+    with 2 too); 130: interrupted (SIGINT), 143: terminated (SIGTERM), the finished runs
+    kept. SIGTERM is handled as Ctrl-C is (:func:`compare.interrupts.catch_signals`).
     """
     parser = build_parser()
-    try:
-        args = parser.parse_args(argv)
-    except KeyboardInterrupt:
-        print("splam: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
+    with catch_signals():
+        try:
+            args = parser.parse_args(argv)
+        except KeyboardInterrupt as exc:
+            print("splam: interrupted", file=sys.stderr)
+            return exit_status_of(exc)
+        return _dispatch(args)
+
+
+def _dispatch(args: argparse.Namespace) -> int:
+    name = f"splam {args.command}"
     try:
         return int(args.func(args) or 0)
     except SweepStopped as exc:
-        print(f"splam {args.command}: {exc}", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    except KeyboardInterrupt:
-        print(f"splam {args.command}: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        print(f"{name}: {exc}", file=sys.stderr)
+        return exc.status
+    except SweepAborted as exc:
+        print(f"{name}: error: {exc}", file=sys.stderr)
+        return EXIT_RUNS_FAILED
+    except KeyboardInterrupt as exc:
+        print(f"{name}: interrupted", file=sys.stderr)
+        return exit_status_of(exc)
     except (ValueError, OSError, KeyError) as exc:  # project errors derive from ValueError
         msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
-        print(f"splam {args.command}: error: {msg}", file=sys.stderr)
+        if getattr(args, "_runs_ran", False):  # e.g. the second part of a job, after the first
+            resume = getattr(args, "_resume_cmd", None)
+            print(f"{name}: error: {msg}; the runs finished so far are kept"
+                  + (f"; continue with: {resume}" if resume else ""), file=sys.stderr)
+            return EXIT_RUNS_FAILED
+        print(f"{name}: error: {msg}", file=sys.stderr)
         return EXIT_USAGE
 
 

@@ -7,8 +7,10 @@ Every argument and every run spec is validated (methods resolve, configs coerce,
 datasets check) before the first run starts, so a typo costs a second, not a sweep.
 
 Exit status (:data:`EXIT_CODES`): 0 every run succeeded; 1 some runs failed,
-timed out or were skipped; 2 usage or validation error (nothing ran); 130
-interrupted (the finished runs are kept and ``--resume`` continues).
+timed out or were skipped, or the sweep stopped on an error after runs had run (a
+full disk, a report that could not be written); 2 usage or validation error (nothing
+ran); 130 interrupted (Ctrl-C) and 143 terminated (SIGTERM): the finished runs are
+kept and ``--resume`` continues.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import math
 import re
 import shlex
 import shutil
+import signal
 import sys
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -42,28 +45,41 @@ from compare.experiments import (  # noqa: F401 - re-exported for old imports
     paper_specs,
     reference_spec,
 )
-from compare.harness import RunSpec, run_sweep, scaling_specs
-from compare.scenarios import SCENARIOS, check_dataset, coerce_dataset_params, resolve_source
+from compare.harness import RunSpec, check_scheduler, run_sweep, scaling_specs
+from compare.interrupts import Interrupt, last_signal, signal_count, signal_name
+from compare.scenarios import (
+    MAX_SIZE,
+    MAX_STEPS,
+    SCENARIOS,
+    check_dataset,
+    coerce_dataset_params,
+    resolve_source,
+)
 
 __all__ = ["register", "compare_specs", "paper_specs", "cmd_compare", "cmd_scale",
            "method_budgets",
            "cmd_paper", "cmd_main", "cmd_anchors", "parse_assignments", "print_summary",
            "exit_status",
-           "validate_specs", "method_configs", "prepare_out", "SweepStopped", "EXIT_OK",
-           "run_options", "experiment_config", "run_experiment", "out_dir",
-           "EXIT_RUNS_FAILED", "EXIT_USAGE", "EXIT_INTERRUPTED", "EXIT_CODES", "EXIT_EPILOG"]
+           "validate_specs", "method_configs", "prepare_out", "SweepStopped", "SweepAborted",
+           "EXIT_OK", "run_options", "experiment_config", "run_experiment", "out_dir",
+           "EXIT_RUNS_FAILED", "EXIT_USAGE", "EXIT_INTERRUPTED", "EXIT_TERMINATED",
+           "EXIT_CODES", "EXIT_EPILOG", "MAX_SEEDS", "steps_int", "seeds_int", "size_int"]
 
 EXIT_OK = 0
 EXIT_RUNS_FAILED = 1
 EXIT_USAGE = 2
-EXIT_INTERRUPTED = 130
+EXIT_INTERRUPTED = 128 + signal.SIGINT
+EXIT_TERMINATED = 128 + signal.SIGTERM
 
 #: exit status -> meaning (shown in ``--help``)
 EXIT_CODES = {
     EXIT_OK: "every run succeeded",
-    EXIT_RUNS_FAILED: "some runs failed, timed out or were skipped (see the report)",
+    EXIT_RUNS_FAILED: "some runs failed, timed out or were skipped (see the report), or the "
+                      "sweep stopped on an error after runs had run (e.g. a full disk): the "
+                      "saved runs are named, --resume continues",
     EXIT_USAGE: "usage or validation error (nothing was run)",
     EXIT_INTERRUPTED: "interrupted (Ctrl-C): finished runs kept, --resume continues",
+    EXIT_TERMINATED: "terminated (SIGTERM): finished runs kept, --resume continues",
 }
 EXIT_EPILOG = "exit status:\n" + "\n".join(f"  {k:<4} {v}" for k, v in EXIT_CODES.items())
 
@@ -89,18 +105,37 @@ IDENTITY = {
 }
 
 
+#: the most seeds (Monte Carlo runs per setting) a sweep command takes
+MAX_SEEDS = 10_000
+
+
 class SweepStopped(Exception):
-    """The sweep was interrupted; the message is the one line to print (exit status 130)."""
+    """The sweep was interrupted; the message is the one line to print.
+
+    Attributes
+    ----------
+    status : int
+        ``128 + signal number``: 130 (SIGINT, Ctrl-C) or 143 (SIGTERM).
+    """
+
+    def __init__(self, message: str, status: int = EXIT_INTERRUPTED) -> None:
+        super().__init__(message)
+        self.status = int(status)
+
+
+class SweepAborted(Exception):
+    """The sweep stopped on an error after runs had run; the message is the one line to
+    print, naming the saved runs and the ``--resume`` command (exit status 1)."""
 
 
 # ============================================================================ argument types
-def _int_type(lo: int, what: str) -> Callable[[str], int]:
+def _int_type(lo: int, what: str, hi: int | None = None) -> Callable[[str], int]:
     def parse(text: str) -> int:
         try:
             value = int(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
-        if value < lo:
+        if value < lo or (hi is not None and value > hi):
             raise argparse.ArgumentTypeError(f"expected {what}, got {value}")
         return value
 
@@ -131,6 +166,15 @@ def _address(text: str) -> str:
 
 positive_int = _int_type(1, "an integer >= 1")
 non_negative_int = _int_type(0, "an integer >= 0")
+#: ``--steps``: at most :data:`compare.scenarios.MAX_STEPS`
+steps_int = _int_type(1, f"an integer from 1 to {MAX_STEPS} (the limit of a run's steps, "
+                         f"compare.scenarios.MAX_STEPS)", MAX_STEPS)
+#: ``--sizes``: at most :data:`compare.scenarios.MAX_SIZE` landmarks
+size_int = _int_type(1, f"an integer from 1 to {MAX_SIZE} (the limit of a scaling size, "
+                        f"compare.scenarios.MAX_SIZE)", MAX_SIZE)
+#: ``--seeds``: at most :data:`MAX_SEEDS`
+seeds_int = _int_type(1, f"an integer from 1 to {MAX_SEEDS} (the limit of seeds, "
+                         f"compare.cli_harness.MAX_SEEDS)", MAX_SEEDS)
 positive_float = _float_type(0.0, True, "a finite number > 0")
 
 
@@ -170,12 +214,12 @@ def _sweep_options(p: argparse.ArgumentParser, command: str) -> None:
                         "nested settings, e.g. hybrid:estimator.gate=false, "
                         "hybrid:discretisation.map_refine=2; values are parsed by the "
                         "field's type (booleans true/false, JSON for lists)")
-    p.add_argument("--seeds", type=positive_int, default=1,
-                   help="number of seeds (Monte Carlo runs, default 1)")
+    p.add_argument("--seeds", type=seeds_int, default=1,
+                   help=f"number of seeds (Monte Carlo runs, default 1, at most {MAX_SEEDS})")
     p.add_argument("--seed-base", type=non_negative_int, default=0,
                    help="first seed (default 0)")
-    p.add_argument("--steps", type=positive_int, default=None,
-                   help="number of steps per run (>= 1)")
+    p.add_argument("--steps", type=steps_int, default=None,
+                   help=f"number of steps per run (1 to {MAX_STEPS})")
     p.add_argument("--param", action="append", default=None, metavar="KEY=VALUE",
                    help="dataset parameter (simulator config field or loader option), "
                         "parsed by its type")
@@ -215,8 +259,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "--budget is recorded as skipped there (and at larger sizes).")
     s.add_argument("--family", required=True, choices=tuple(SCALING_FAMILIES),
                    help="scaling family of compare.simulate.scaling_family")
-    s.add_argument("--sizes", type=positive_int, nargs="+", required=True, metavar="M",
-                   help="numbers of landmarks (>= 1)")
+    s.add_argument("--sizes", type=size_int, nargs="+", required=True, metavar="M",
+                   help=f"numbers of landmarks (1 to {MAX_SIZE})")
     s.add_argument("--budget", type=positive_float, default=None, metavar="SECONDS",
                    help="per-run time budget (> 0; projected from smaller sizes)")
     s.add_argument("--method-budget", action="append", default=None,
@@ -239,11 +283,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     help="the hybrid's estimator (default E1, as in the paper's section 3)")
     pp.add_argument("--baselines", nargs="*", default=[], metavar="METHOD",
                     help="also run these methods on the same data (e.g. discrete_bayes)")
-    pp.add_argument("--seeds", type=positive_int, default=1, help="number of seeds")
+    pp.add_argument("--seeds", type=seeds_int, default=1,
+                    help=f"number of seeds (at most {MAX_SEEDS})")
     pp.add_argument("--seed-base", type=non_negative_int, default=0,
                     help="first seed (default 0)")
-    pp.add_argument("--steps", type=positive_int, default=None,
-                    help="number of steps (>= 1; default: the scenario's 4 laps)")
+    pp.add_argument("--steps", type=steps_int, default=None,
+                    help=f"number of steps (1 to {MAX_STEPS}; default: the scenario's 4 laps)")
     pp.add_argument("--record-every", type=positive_int, default=None,
                     help="checkpoint interval (default: ~100 checkpoints)")
     run_options(pp, jobs=2, command="paper", figures=False)
@@ -271,8 +316,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    metavar="METHOD:KEY=VALUE", help="as for compare")
     a.add_argument("--param", action="append", default=None, metavar="KEY=VALUE",
                    help="dataset parameter (loader option)")
-    a.add_argument("--steps", type=positive_int, default=None,
-                   help="use only the first steps of the data (>= 1)")
+    a.add_argument("--steps", type=steps_int, default=None,
+                   help=f"use only the first steps of the data (1 to {MAX_STEPS})")
     a.add_argument("--seed-base", type=non_negative_int, default=0,
                    help="seed of the data and the mappers (default 0)")
     a.add_argument("--budget", type=positive_float, default=None, metavar="SECONDS",
@@ -516,7 +561,7 @@ def prepare_out(out: Path, args: argparse.Namespace, config: Mapping[str, Any]) 
         _clear(out)
         return
     if not getattr(args, "resume", False):
-        n = len(list((out / "runs").iterdir())) if (out / "runs").is_dir() else 0
+        n = len(list((out / "runs").glob("*.npz"))) if (out / "runs").is_dir() else 0
         what = f"it holds {n} run(s) of an earlier sweep" if n else "it is not empty"
         raise ValueError(f"--out {out}: {what}; pass --resume to continue that sweep, --force "
                          f"to delete its results and start again, or choose another folder")
@@ -634,7 +679,7 @@ def print_summary(results, out: Path, *, stream=None, budget_stops_ok: bool = Fa
     print(f"report: {out / 'report.md'}", file=stream)
 
 
-def _finished(exc: BaseException, specs: Sequence[RunSpec], out: Path) -> list:
+def _finished(exc: BaseException | None, specs: Sequence[RunSpec], out: Path) -> list:
     results = getattr(exc, "results", None)
     if results is not None:
         return list(results)
@@ -645,21 +690,53 @@ def _finished(exc: BaseException, specs: Sequence[RunSpec], out: Path) -> list:
     return [recorded[s.run_id] for s in specs if s.run_id in recorded]
 
 
-def _stopped(exc: BaseException, specs: Sequence[RunSpec], out: Path,
-             config: Mapping[str, Any], title: str, resume_cmd: str) -> SweepStopped:
+def _partial_report(out: Path, done: Sequence[Any], config: Mapping[str, Any],
+                    title: str) -> str:
+    """Write the report of the runs ``done`` (tables only: quick, and the resumed sweep draws
+    the figures); says where it is, or why it is not there."""
     from compare.report import write_report
 
+    if not done:
+        return "no report"
+    try:
+        write_report(out, done, config, title=title, figures=False)
+    except KeyboardInterrupt:
+        return "report not written"
+    except Exception as exc:  # noqa: BLE001 - the disk that stopped the sweep, say
+        return f"report not written ({type(exc).__name__}: {exc})"
+    return f"report of those: {out / 'report.md'}"
+
+
+def _stopped(exc: BaseException | None, specs: Sequence[RunSpec], out: Path,
+             config: Mapping[str, Any], title: str, resume_cmd: str, *,
+             done: Sequence[Any] | None = None) -> SweepStopped:
+    signum = int(getattr(exc, "signum", signal.SIGINT))
+    what = "interrupted" if signum == signal.SIGINT else f"terminated ({signal_name(signum)})"
+    done = _finished(exc, specs, out) if done is None else list(done)
+    where = _partial_report(out, done, config, f"{title} ({what})")
+    return SweepStopped(f"{what}: {len(done)} of {len(specs)} run(s) finished and kept in "
+                        f"{out}; {where}; continue with: {resume_cmd}", 128 + signum)
+
+
+def _aborted(exc: BaseException, specs: Sequence[RunSpec], out: Path,
+             config: Mapping[str, Any], title: str, resume_cmd: str) -> SweepAborted:
+    """The one line for an error after runs had run: what failed, what is kept, how to go
+    on (the sweep's own errors already name the saved runs)."""
     done = _finished(exc, specs, out)
-    if done:
-        try:  # tables only: quick, and the resumed sweep draws the figures
-            write_report(out, done, config, title=f"{title} (interrupted)", figures=False)
-            where = f"report of those: {out / 'report.md'}"
-        except KeyboardInterrupt:
-            where = "report not written"
+    if isinstance(exc, harness.SweepWriteError | harness.SweepFailed):
+        error = str(exc.strerror or exc) if isinstance(exc, OSError) else str(exc)
     else:
-        where = "no report"
-    return SweepStopped(f"interrupted: {len(done)} of {len(specs)} run(s) finished and kept "
-                        f"in {out}; {where}; continue with: {resume_cmd}")
+        error = (f"{type(exc).__name__}: {exc}; {len(done)} of {len(specs)} run(s) of this "
+                 f"sweep saved in {out / 'runs'}")
+    where = _partial_report(out, done, config, f"{title} (stopped by an error)")
+    return SweepAborted(f"{error}; {where}; after fixing the cause, continue with: "
+                        f"{resume_cmd}")
+
+
+def _check_scheduler(args: argparse.Namespace) -> None:
+    """A ``--scheduler`` that cannot be reached is an error before anything is written."""
+    if getattr(args, "scheduler", None):
+        check_scheduler(args.scheduler)
 
 
 def _sweep(specs: Sequence[RunSpec], out: Path, args: argparse.Namespace,
@@ -668,25 +745,54 @@ def _sweep(specs: Sequence[RunSpec], out: Path, args: argparse.Namespace,
            preamble: Callable[[list], Sequence[str]] | None = None,
            figure_kinds: Sequence[str] | None = None, reference: Any = None,
            budget_stops_ok: bool = False) -> list:
+    """Run one sweep and write its report; every way it can stop becomes one line to print.
+
+    Raises
+    ------
+    SweepStopped
+        SIGINT or SIGTERM (while runs ran or while the report was written): the finished
+        runs are kept, a report of them is written, the ``--resume`` command is named.
+    SweepAborted
+        An error once runs had run (in this sweep or an earlier one of the command): a
+        result or the report could not be written, and so on.
+    """
     from compare.report import FIGURE_KINDS, paper_sections, write_report
 
-    interrupted = getattr(harness, "SweepInterrupted", KeyboardInterrupt)
+    args._resume_cmd = resume_cmd
     try:
         results = run_sweep(specs, out, jobs=args.jobs, scheduler=args.scheduler,
                             resume=args.resume, retry_failed=getattr(args, "retry_failed", False),
                             quiet=args.quiet, budget=budget, method_budgets=method_budgets,
                             sweep_config=config)
-    except (interrupted, KeyboardInterrupt) as exc:
+    except KeyboardInterrupt as exc:  # SweepInterrupted, or one before the sweep began
         raise _stopped(exc, specs, out, config, title, resume_cmd) from None
+    except Exception as exc:
+        if getattr(exc, "started", False) or getattr(args, "_runs_ran", False):
+            args._runs_ran = True
+            raise _aborted(exc, specs, out, config, title, resume_cmd) from exc
+        raise  # nothing ran: a usage-level error (exit status 2)
+    args._runs_ran = True
     if paper:
         preamble = lambda rs: paper_sections(out, rs)  # noqa: E731
         # the paper's figures already show the map and the convergence curves
         figure_kinds = ("error_vs_time", "step_times")
-    write_report(out, results, config, title=title,
-                 figures=not getattr(args, "no_figures", False),
-                 preamble=None if preamble is None else (lambda: preamble(results)),
-                 figure_kinds=FIGURE_KINDS if figure_kinds is None else figure_kinds,
-                 reference=reference)
+    signals = signal_count()
+    try:
+        write_report(out, results, config, title=title,
+                     figures=not getattr(args, "no_figures", False),
+                     preamble=None if preamble is None else (lambda: preamble(results)),
+                     figure_kinds=FIGURE_KINDS if figure_kinds is None else figure_kinds,
+                     reference=reference)
+    except KeyboardInterrupt as exc:
+        raise _stopped(exc, specs, out, config, title, resume_cmd, done=results) from None
+    except Exception as exc:
+        if signal_count() != signals:  # a library turned the interrupt into its own error
+            raise _stopped(Interrupt(last_signal() or signal.SIGINT), specs, out, config,
+                           title, resume_cmd, done=results) from None
+        raise SweepAborted(f"all {len(results)} run(s) finished and are saved in "
+                           f"{out / 'runs'}, but the report could not be written "
+                           f"({type(exc).__name__}: {exc}; no partial file is left); write it "
+                           f"with: {resume_cmd}") from exc
     print_summary(results, out, budget_stops_ok=budget_stops_ok)
     return results
 
@@ -696,6 +802,7 @@ def _run(specs: list[RunSpec], args: argparse.Namespace, command: str, config: d
     if not specs:
         raise ValueError("the arguments define no runs")
     validate_specs(specs)
+    _check_scheduler(args)
     out = out_dir(args, command)
     prepare_out(out, args, config)
     results = _sweep(specs, out, args, config, title, _command_line(args, out=out, resume=True),
@@ -787,6 +894,7 @@ def cmd_main(args: argparse.Namespace) -> int:
         raise ValueError(f"--out {base} is not empty; pass --resume to continue the main job "
                          f"recorded there, --force to delete its results and start again, or "
                          f"choose another folder")
+    _check_scheduler(args)
     cfgs = {p.name: {**config, **p.settings} for p in parts}
     for part in parts:
         prepare_out(base / part.name, args, cfgs[part.name])
@@ -821,6 +929,7 @@ def cmd_anchors(args: argparse.Namespace) -> int:
                                     **params)
     ref_specs = [reference_spec(base)]
     validate_specs(ref_specs + [RunSpec(m, base, config=mc.get(m, {})) for m in methods])
+    _check_scheduler(args)
     out = out_dir(args, "anchors")
     config = _config(args, "anchors", methods=methods, method_config=mc, param=params)
     for part in ("reference", "sweep"):

@@ -29,8 +29,11 @@ from compare.record import (
 from compare.runner import environment, execute, execute_subprocess, run_method
 from compare.specs import DatasetSpec, RunSpec, build_config, config_type, resolve_method
 from compare.sweep import (
+    SchedulerUnreachable,
+    SweepFailed,
     SweepInterrupted,
     SweepWriteError,
+    check_scheduler,
     load_results,
     project_time,
     run_sweep,
@@ -47,4 +50,5 @@ __all__ = [
     "resolve_method", "build_config", "config_type", "run_method", "execute",
     "execute_subprocess", "run_sweep", "project_time", "load_results", "write_result",
     "scaling_specs", "to_tum", "environment", "SweepInterrupted", "SweepWriteError",
+    "SweepFailed", "SchedulerUnreachable", "check_scheduler",
 ]

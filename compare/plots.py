@@ -26,6 +26,7 @@ Conventions
 
 from __future__ import annotations
 
+import io
 import textwrap
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -43,6 +44,7 @@ from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.text import Text  # noqa: E402
 from numpy.typing import ArrayLike, NDArray  # noqa: E402
 
+from compare.io import atomic_write_bytes  # noqa: E402
 from compare.metrics import fit_loglog  # noqa: E402
 from hybrid.data import Grid  # noqa: E402
 
@@ -259,18 +261,28 @@ def save_figure(fig: Figure, stem: str | Path) -> list[Path]:
     """Write ``<stem>.png`` (120 dpi) and ``<stem>.svg`` after wrapping the titles
     (:func:`fit_titles`).
 
+    Each file is drawn in memory and written atomically
+    (:func:`compare.io.atomic_write_bytes`): a full disk or an interrupt leaves the
+    earlier file or none, never a truncated one.
+
     Returns
     -------
     list of Path
         The PNG and the SVG path.
+
+    Raises
+    ------
+    OSError
+        Naming the file that could not be written.
     """
     stem = Path(stem)
-    stem.parent.mkdir(parents=True, exist_ok=True)
     fit_titles(fig)
     out = []
     for ext, kw in (("png", {"dpi": 120}), ("svg", {})):
         p = stem.parent / f"{stem.name}.{ext}"  # not with_suffix: stems may contain dots
-        fig.savefig(p, format=ext, **kw)
+        buf = io.BytesIO()
+        fig.savefig(buf, format=ext, **kw)
+        atomic_write_bytes(p, buf.getvalue())
         out.append(p)
     return out
 

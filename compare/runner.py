@@ -430,21 +430,38 @@ def execute(spec: RunSpec | Mapping[str, Any], budget_s: float | None = None,
     return record_to_bytes(rec)
 
 
-def _watch_parent(ppid: int) -> None:
-    """Exit this worker when the process that started it is gone (killed with -9)."""
+def _watch_parent(ppid: int, interval: float = 0.5) -> None:
+    """Exit this worker when the process that started it is gone (killed with -9).
+
+    Checks at once and then every ``interval`` seconds: a parent killed before this
+    worker started is noticed on the first check (the worker was re-parented, so
+    ``os.getppid()`` no longer gives ``ppid``).
+    """
     while True:
-        time.sleep(0.5)
         if os.getppid() != ppid:
             os._exit(70)
+        time.sleep(interval)
 
 
-def worker_init() -> None:
+def worker_init(parent_pid: int | None = None) -> None:
     """Initialiser of every worker process: Ctrl-C is the sweep's to handle (workers
-    ignore SIGINT and are terminated by it), and a worker whose parent dies exits."""
+    ignore SIGINT and are terminated by it), and a worker whose parent dies exits.
+
+    Parameters
+    ----------
+    parent_pid : int, optional
+        Process id of the sweep that starts the worker, read by the sweep (``os.getpid()``
+        there) and passed in the pool's ``initargs``. Reading ``os.getppid()`` here instead
+        races a parent killed while the worker starts: the worker would then record its
+        new parent (init) and never notice. None (a subprocess worker started by a
+        long-lived Dask worker): ``os.getppid()``.
+    """
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    threading.Thread(target=_watch_parent, args=(os.getppid(),), daemon=True).start()
+    ppid = os.getppid() if parent_pid is None else int(parent_pid)
+    threading.Thread(target=_watch_parent, args=(ppid,), daemon=True,
+                     name="splam-watch-parent").start()
 
 
 def execute_subprocess(spec: RunSpec | Mapping[str, Any], budget_s: float | None = None,

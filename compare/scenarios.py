@@ -33,9 +33,18 @@ from compare.configs import coerce_value, field_hints, unknown_key_error
 from hybrid.data import Dataset
 
 __all__ = ["Scenario", "SCENARIOS", "register_scenario", "scenario_names", "resolve_source",
-           "coerce_dataset_params", "check_dataset", "build_dataset", "check_steps"]
+           "coerce_dataset_params", "check_dataset", "build_dataset", "check_steps",
+           "check_file", "MAX_STEPS", "MAX_SIZE"]
 
 Builder = Callable[[np.random.Generator, dict[str, Any]], Dataset]
+
+#: The most steps a run may have: ten times the longest run of the README's sweeps (the
+#: coverage family at M = 100,000, 211,000 steps), about 1 GB of data. More is refused
+#: before anything runs, not found out by allocating it.
+MAX_STEPS = 2_000_000
+#: The most landmarks a scaling dataset may have (``size``): five times the README's
+#: largest; a coverage run at this size is about 1.05 million steps.
+MAX_SIZE = 500_000
 
 
 @dataclass(frozen=True)
@@ -65,6 +74,8 @@ class Scenario:
         The parameter that sets the number of anchors (for ``--anchors K``).
     simulated : bool
         Whether the scenario is a simulator (``splam simulate`` offers those).
+    path : str or None
+        The file of a saved dataset (:func:`check_dataset` loads it once to check it).
     ground_truth : bool
         Whether its datasets carry ground truth; comparisons on those without it add a
         reference run (:func:`compare.experiments.compare_specs`).
@@ -80,6 +91,7 @@ class Scenario:
     anchors_param: str | None = None
     simulated: bool = False
     ground_truth: bool = True
+    path: str | None = None
 
 
 # ============================================================================ built-ins
@@ -121,6 +133,9 @@ def _scaling_check(p: dict[str, Any]) -> None:
     if size < 1:
         raise ValueError(f"size must be a positive integer (the number of landmarks), got "
                          f"{size}")
+    if size > MAX_SIZE:
+        raise ValueError(f"size must be at most {MAX_SIZE} landmarks (the limit of a scaling "
+                         f"dataset, compare.scenarios.MAX_SIZE), got {size}")
     scaling_family(family, int(size), **rest)
 
 
@@ -249,7 +264,7 @@ def _file(source: str) -> Scenario:
 
         return load_dataset(Path(source))
 
-    return Scenario(source, f"saved dataset {source}", build, dict)
+    return Scenario(source, f"saved dataset {source}", build, dict, path=source)
 
 
 def _looks_like_path(source: str) -> bool:
@@ -284,18 +299,48 @@ def resolve_source(source: str) -> Scenario:
 
 # ============================================================================ checks
 def check_steps(steps: Any, what: str = "steps") -> None:
-    """``steps`` must be None or an integer >= 1 (a bool is not an integer).
+    """``steps`` must be None or an integer from 1 to :data:`MAX_STEPS` (a bool is not an
+    integer).
 
     Raises
     ------
     ValueError
-        Naming ``what`` and the value.
+        Naming ``what``, the value and the limit.
     """
     if steps is None:
         return
     if isinstance(steps, bool | np.bool_) or not isinstance(steps, int | np.integer) \
             or steps < 1:
         raise ValueError(f"{what} must be a positive integer (at least 1), got {steps!r}")
+    if steps > MAX_STEPS:
+        raise ValueError(f"{what} must be at most {MAX_STEPS} (the limit of a run's steps, "
+                         f"compare.scenarios.MAX_STEPS), got {steps}")
+
+
+#: saved dataset files already checked in this process: (path, mtime, size)
+_FILES_CHECKED: set[tuple[str, int, int]] = set()
+
+
+def check_file(path: str | os.PathLike) -> None:
+    """Load a saved dataset once to check it (again only when the file changed).
+
+    Raises
+    ------
+    FileNotFoundError
+        The file does not exist.
+    hybrid.errors.FileFormatError
+        A ``ValueError`` naming the file and what is wrong (truncated, corrupt, invalid
+        contents with the step and landmark): the message of ``splam dataset info``.
+    """
+    from compare.io import load_dataset
+
+    p = Path(path)
+    st = p.stat()
+    key = (str(p.resolve()), st.st_mtime_ns, st.st_size)
+    if key in _FILES_CHECKED:
+        return
+    load_dataset(p)
+    _FILES_CHECKED.add(key)
 
 
 def coerce_dataset_params(source: str, params: Mapping[str, Any]) -> dict[str, Any]:
@@ -344,7 +389,8 @@ def check_dataset(source: str, params: Mapping[str, Any] | None = None,
     Checks that the source is known, that every parameter is one the scenario
     takes and has a value of the right type, that required parameters are there,
     the scenario's own cheap checks (building its config dataclass), and that
-    ``steps`` is None or at least 1.
+    ``steps`` is None or from 1 to :data:`MAX_STEPS`. A saved ``.npz`` file is the data
+    itself: it is loaded and validated (once per process, :func:`check_file`).
 
     Raises
     ------
@@ -361,6 +407,8 @@ def check_dataset(source: str, params: Mapping[str, Any] | None = None,
             sc.check(typed)
         except (ValueError, TypeError) as exc:
             raise ValueError(f"dataset {sc.name!r}: {exc}") from None
+    if sc.path is not None:
+        check_file(sc.path)
 
 
 def build_dataset(source: str, seed: int, params: Mapping[str, Any] | None = None,

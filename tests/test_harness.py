@@ -658,14 +658,55 @@ def test_kill_9_leaves_no_orphaned_worker(tmp_path):
 
 
 def test_progress_names_the_run_and_counts_its_steps(tmp_path, capsys, monkeypatch):
-    """The sweep's bar names each running run and shows the steps done inside it (read from
-    the worker's progress file, written once a second: the run lasts about 3 s)."""
+    """On a terminal the sweep's bar names each running run and shows the steps done inside
+    it (read from the worker's progress file, written once a second: the run lasts about
+    3 s)."""
+    from compare import sweep
+
+    monkeypatch.setattr(sweep, "_is_terminal", lambda stream: True)
     monkeypatch.setenv("SPLAM_TEST_SLEEP", "0.02")
     spec = RunSpec("tests.failing_mapper:SlowMapper", DatasetSpec.make(TINY, n_steps=150))
     run_sweep([spec], tmp_path, jobs=1, quiet=False)
     err = capsys.readouterr().err
     assert "SlowMapper on tiny" in err or "SlowMapper on tests" in err, err[-500:]
     assert re.search(r"step \d+/150", err), err[-500:]
+    assert "\r" in err  # the bar redraws itself
+
+
+def test_progress_on_a_non_terminal_is_one_line_per_run(tmp_path, capsys):
+    """stderr is not a terminal (captured here, a log file in a batch job): no bar and no
+    carriage returns, one line per finished run naming it and its status."""
+    specs = _compare_specs(["dead_reckoning", FAILING], [0, 1], n_steps=6)
+    run_sweep(specs, tmp_path, jobs=0, quiet=False)
+    err = capsys.readouterr().err
+    assert "\r" not in err, err[:300]
+    lines = err.splitlines()
+    assert len(lines) == len(specs), err
+    assert lines[0].startswith("[1/4] ok: dead_reckoning on ") and " seed 0 in " in lines[0]
+    assert lines[1].startswith("[2/4] failed: FailingMapper on ")
+    assert "deliberate failure at step 3" in lines[1]
+
+
+def test_progress_on_a_non_terminal_has_a_heartbeat_for_long_runs(tmp_path, capsys,
+                                                                   monkeypatch):
+    """While a long run is in flight a line at most every HEARTBEAT_S seconds (0.5 s here, 30 s
+    by default) names it and its step."""
+    from compare import sweep
+
+    monkeypatch.setattr(sweep, "HEARTBEAT_S", 0.5)
+    monkeypatch.setenv("SPLAM_TEST_SLEEP", "0.02")
+    spec = RunSpec("tests.failing_mapper:SlowMapper", DatasetSpec.make(TINY, n_steps=150))
+    run_sweep([spec], tmp_path, jobs=1, quiet=False)
+    err = capsys.readouterr().err
+    assert "\r" not in err
+    lines = err.splitlines()
+    beats = [ln for ln in lines if ln.startswith("[0/1] running (")]
+    assert beats and all("SlowMapper on tests" in ln for ln in beats), err
+    assert any(re.search(r"step \d+/150", ln) for ln in beats), err
+    assert lines[-1].startswith("[1/1] ok: SlowMapper") and len(lines) == len(beats) + 1
+    # at most one line per 0.5 s (the run lasts about 3 s plus the worker's start)
+    wall = float(re.search(r" in ([\d.]+) s", lines[-1]).group(1))
+    assert len(beats) <= wall / 0.5 + 4, err
 
 
 @pytest.mark.parametrize("method", ["hybrid", "discrete_bayes", "ekf_slam", "fastslam", "isam2",
