@@ -19,6 +19,8 @@ from compare.cli_harness import (
     positive_int,
     run_experiment,
     run_options,
+    seeds_int,
+    steps_int,
 )
 
 __all__ = ["register", "cmd_gate", "IDENTITY", "RUN_SECONDS"]
@@ -88,11 +90,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="every estimator at every gate setting (default: E1 at every "
                         "setting, E2 off and at the smallest eps, E2_printed at the smallest "
                         "eps)")
-    p.add_argument("--seeds", type=positive_int, default=G.DEFAULT_SEEDS,
+    p.add_argument("--seeds", type=seeds_int, default=G.DEFAULT_SEEDS,
                    help=f"Monte Carlo runs per setting (default {G.DEFAULT_SEEDS})")
     p.add_argument("--seed-base", type=non_negative_int, default=0,
                    help="first seed (default 0)")
-    p.add_argument("--steps", type=positive_int, default=G.DEFAULT_STEPS,
+    p.add_argument("--steps", type=steps_int, default=G.DEFAULT_STEPS,
                    help=f"steps per run (default {G.DEFAULT_STEPS}, 1.6 laps; the scenario's "
                         f"4 laps are 1006)")
     p.add_argument("--record-every", type=positive_int, default=G.DEFAULT_RECORD_EVERY,

@@ -16,9 +16,10 @@ from compare.cli_harness import (
     EXIT_EPILOG,
     experiment_config,
     non_negative_int,
-    positive_int,
     run_experiment,
     run_options,
+    seeds_int,
+    steps_int,
 )
 
 __all__ = ["register", "cmd_separation", "IDENTITY"]
@@ -47,11 +48,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--policies", nargs="+", default=list(DEFAULT_POLICIES),
                    choices=tuple(POLICIES), metavar="POLICY",
                    help=f"{' | '.join(POLICIES)} (default: all)")
-    p.add_argument("--seeds", type=positive_int, default=20,
+    p.add_argument("--seeds", type=seeds_int, default=20,
                    help="Monte Carlo runs per policy (default 20)")
     p.add_argument("--seed-base", type=non_negative_int, default=0,
                    help="first seed (default 0)")
-    p.add_argument("--steps", type=positive_int, default=DEFAULT_STEPS,
+    p.add_argument("--steps", type=steps_int, default=DEFAULT_STEPS,
                    help=f"steps per run (default {DEFAULT_STEPS})")
     p.add_argument("--method", default="hybrid",
                    help="the online mapper in the loop (default hybrid)")

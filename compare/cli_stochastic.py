@@ -16,9 +16,10 @@ from compare.cli_harness import (
     experiment_config,
     non_negative_int,
     out_dir,  # the harness's default-folder rule
-    positive_int,
     run_experiment,
     run_options,
+    seeds_int,
+    steps_int,
 )
 
 __all__ = ["register", "cmd_stochastic", "IDENTITY", "RUN_SECONDS"]
@@ -55,11 +56,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     f"a machine busy with other work.")
     p.add_argument("--methods", nargs="+", default=list(S.METHODS), choices=S.METHODS,
                    metavar="METHOD", help=f"{' | '.join(S.METHODS)} (default: all)")
-    p.add_argument("--seeds", type=positive_int, default=S.DEFAULT_SEEDS,
+    p.add_argument("--seeds", type=seeds_int, default=S.DEFAULT_SEEDS,
                    help=f"Monte Carlo runs per method (default {S.DEFAULT_SEEDS})")
     p.add_argument("--seed-base", type=non_negative_int, default=0,
                    help="first seed (default 0)")
-    p.add_argument("--steps", type=positive_int, default=S.DEFAULT_STEPS,
+    p.add_argument("--steps", type=steps_int, default=S.DEFAULT_STEPS,
                    help=f"steps per run (default {S.DEFAULT_STEPS})")
     p.add_argument("--param", action="append", default=None, metavar="KEY=VALUE",
                    help="world parameter of compare.stochastic.stochastic_dataset (side, "

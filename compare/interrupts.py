@@ -11,6 +11,7 @@ the same way and the command exits with ``128 + signal number`` (130, 143).
 ``KeyboardInterrupt`` raised inside their C code into another error (matplotlib
 drawing a figure reports "Invalid affine transformation matrix"); a caller that
 compares the count before and after a call can tell such an error from a real one.
+:func:`deferred` holds a signal back over a short step that must not be cut in half.
 """
 
 from __future__ import annotations
@@ -21,13 +22,15 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from types import FrameType
 
-__all__ = ["Interrupt", "catch_signals", "signal_count", "last_signal", "exit_status_of",
-           "signal_name"]
+__all__ = ["Interrupt", "catch_signals", "deferred", "signal_count", "last_signal",
+           "exit_status_of", "signal_name"]
 
 #: the signals :func:`catch_signals` turns into :class:`Interrupt`
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 _received: list[int] = []
+_defer_depth = 0
+_pending: int | None = None
 
 
 class Interrupt(KeyboardInterrupt):
@@ -68,8 +71,32 @@ def last_signal() -> int | None:
 
 
 def _raise(signum: int, frame: FrameType | None) -> None:
+    global _pending
     _received.append(int(signum))
+    if _defer_depth:
+        _pending = int(signum)
+        return
     raise Interrupt(signum)
+
+
+@contextmanager
+def deferred() -> Iterator[None]:
+    """Inside the block a signal caught by :func:`catch_signals` is held back and raised as
+    :class:`Interrupt` when the block ends.
+
+    For short steps that must not be cut in half: starting a worker process (interrupted
+    between its start and the hand-over of its instructions, the worker dies with a
+    traceback on the sweep's stderr).
+    """
+    global _defer_depth, _pending
+    _defer_depth += 1
+    try:
+        yield
+    finally:
+        _defer_depth -= 1
+        if not _defer_depth and _pending is not None:
+            signum, _pending = _pending, None
+            raise Interrupt(signum)
 
 
 @contextmanager

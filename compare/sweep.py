@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from compare.interrupts import deferred
 from compare.record import (
     STATUS_FAILED,
     STATUS_OK,
@@ -258,19 +259,23 @@ class _LocalBackend:
                                    initargs=(os.getpid(),))
 
     def submit(self, spec: RunSpec, budget: float | None, progress: str | None):
-        try:
-            fut = self.pool.submit(execute, spec.to_dict(), budget, progress)
-        except RuntimeError:  # BrokenProcessPool (a RuntimeError) or shut down: renew
-            self.pool = self._make(self.capacity)
-            fut = self.pool.submit(execute, spec.to_dict(), budget, progress)
-        self._owner[fut] = self.pool
+        # submitting starts a worker process: a signal is held back until it has its
+        # instructions (cut in between, the worker dies with a traceback on stderr)
+        with deferred():
+            try:
+                fut = self.pool.submit(execute, spec.to_dict(), budget, progress)
+            except RuntimeError:  # BrokenProcessPool (a RuntimeError) or shut down: renew
+                self.pool = self._make(self.capacity)
+                fut = self.pool.submit(execute, spec.to_dict(), budget, progress)
+            self._owner[fut] = self.pool
         return fut
 
     def isolate(self, spec: RunSpec, budget: float | None, progress: str | None):
         """Run alone in a pool of its own (after a worker death broke the shared pool)."""
-        pool = self._make(1)
-        fut = pool.submit(execute, spec.to_dict(), budget, progress)
-        self._owner[fut] = pool
+        with deferred():
+            pool = self._make(1)
+            fut = pool.submit(execute, spec.to_dict(), budget, progress)
+            self._owner[fut] = pool
         return fut
 
     def wait(self, futures, timeout: float):
@@ -721,8 +726,10 @@ def run_sweep(specs: Sequence[RunSpec], out_dir: str | Path, *, jobs: int = 1,
     def resume_from_folder() -> None:
         def corrupt(path: Path, exc: Exception) -> None:
             dest = set_aside(path)
-            notes.append(f"{path}: not a readable run record ({_first_line(str(exc))}); "
-                         f"moved to {dest}; its run will run again")
+            why = (_first_line(str(exc), 300) if isinstance(exc, RecordSchemaError) else
+                   f"{path}: not a readable run record ({type(exc).__name__}: "
+                   f"{_first_line(str(exc))})")
+            notes.append(f"{why}; moved to {dest}; its run will run again")
 
         keep = (STATUS_OK,) if retry_failed else (STATUS_OK, STATUS_FAILED, STATUS_TIMEOUT)
         fallback = _sweep_budgets(out)
