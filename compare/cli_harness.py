@@ -191,15 +191,17 @@ def run_options(p: argparse.ArgumentParser, *, jobs: int, command: str,
                    help=f"results folder (default results/{command}-<time>); a folder that is "
                         f"not empty needs --resume or --force")
     p.add_argument("--resume", action="store_true",
-                   help="continue the sweep recorded in --out: keep its finished runs (ok or "
-                        "failed) and run the rest; refused if the arguments that define the "
-                        "runs differ")
+                   help="continue the sweep recorded in --out: keep its finished runs (ok, "
+                        "failed, or timed out under a budget not smaller than now) and run "
+                        "the rest; unreadable run files are moved to runs/corrupt/ and run "
+                        "again; refused if the arguments that define the runs differ")
     p.add_argument("--retry-failed", action="store_true",
-                   help="with --resume, run the recorded failures again")
+                   help="with --resume, run the recorded failures and timeouts again")
     p.add_argument("--force", action="store_true",
                    help="delete earlier results in --out (runs/, figures/, trajectories/, "
                         "report.md, results.json, runs.csv) and start again")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--quiet", action="store_true",
+                   help="no progress (a bar on a terminal, else one line per finished run)")
     if figures:
         p.add_argument("--no-figures", action="store_true", help="skip the figures")
 

@@ -295,7 +295,8 @@ def test_help_documents_the_exit_status(command, capsys):
     text = capsys.readouterr().out
     assert "exit status:" in text
     for code, words in ((0, "every run succeeded"), (1, "failed, timed out or were skipped"),
-                        (2, "usage or validation error"), (130, "interrupted")):
+                        (2, "usage or validation error"), (130, "interrupted"),
+                        (143, "terminated (SIGTERM)")):
         assert any(line.split()[:1] == [str(code)] and words in line
                    for line in text.splitlines()), (code, text)
 

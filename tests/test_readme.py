@@ -202,6 +202,18 @@ def test_readme_has_the_commands_it_promises():
     assert {"main", "test"} <= {c.tokens[1] for c in MAKE_COMMANDS}
 
 
+def test_readme_exit_status_table_and_limits_match_the_code():
+    """The README's exit-status table lists the statuses the commands return, and the size
+    limits it states are the ones the options enforce."""
+    from compare.cli_harness import EXIT_CODES, MAX_SEEDS
+    from compare.scenarios import MAX_SIZE, MAX_STEPS
+
+    text = README.read_text()
+    assert [int(c) for c in re.findall(r"^\| (\d+) \|", text, flags=re.M)] == sorted(EXIT_CODES)
+    for option, limit in (("--steps", MAX_STEPS), ("--sizes", MAX_SIZE), ("--seeds", MAX_SEEDS)):
+        assert f"`{option}` (1 to {limit:,}" in " ".join(text.split()), option
+
+
 def test_tiny_form_rules(tmp_path):
     assert tiny_argv(["splam", "scale", "--family", "density", "--sizes", "100", "1000",
                       "--seeds", "3", "--jobs", "8"], tmp_path) == [
