@@ -495,10 +495,14 @@ def test_a_corrupt_run_file_is_set_aside_and_rerun_on_resume(tmp_path, capsys, d
 
 
 # ============================================================================ budgets
+#: Burns CPU per step: a budget counts the method's CPU time (sleeping would not count).
+BURN = "tests.test_timing:BurningMapper"
+
+
 def test_resume_with_a_larger_budget_reruns_the_timeouts_and_says_so(tmp_path, capsys,
                                                                      monkeypatch):
-    monkeypatch.setenv("SPLAM_TEST_SLEEP", "0.05")
-    specs = [RunSpec(SLOW, DatasetSpec.make(TINY, seed=0, n_steps=30)),
+    monkeypatch.setenv("SPLAM_TEST_BURN", "0.05")
+    specs = [RunSpec(BURN, DatasetSpec.make(TINY, seed=0, n_steps=30)),
              RunSpec("dead_reckoning", DatasetSpec.make(TINY, seed=0, n_steps=30))]
     first = run_sweep(specs, tmp_path, jobs=0, quiet=True, budget=0.3)
     assert [r.status for r in first] == ["timeout", "ok"]
@@ -511,22 +515,22 @@ def test_resume_with_a_larger_budget_reruns_the_timeouts_and_says_so(tmp_path, c
     assert not seen and [r.status for r in again] == ["timeout", "ok"]
     assert capsys.readouterr().err == ""
     # a larger one: a timeout under 0.3 s is no result under 60 s
-    monkeypatch.setenv("SPLAM_TEST_SLEEP", "0")
+    monkeypatch.setenv("SPLAM_TEST_BURN", "0")
     later = run_sweep(specs, tmp_path, jobs=0, quiet=True, resume=True, budget=60.0,
                       on_result=seen.append)
     err = capsys.readouterr().err
     assert "--resume: 1 run(s) that timed out under a smaller budget will run again: " \
-           "SlowMapper on " in err and "(budget 0.3 s, now 60 s)" in err, err
+           "BurningMapper on " in err and "(budget 0.3 s, now 60 s)" in err, err
     assert [r.run_id for r in seen] == [specs[0].run_id]
     assert [r.status for r in later] == ["ok", "ok"]
     assert later[0].environment["budget_s"] == 60.0
 
 
 def test_resume_without_a_budget_reruns_the_timeouts(tmp_path, capsys, monkeypatch):
-    monkeypatch.setenv("SPLAM_TEST_SLEEP", "0.05")
-    specs = [RunSpec(SLOW, DatasetSpec.make(TINY, seed=0, n_steps=30))]
+    monkeypatch.setenv("SPLAM_TEST_BURN", "0.05")
+    specs = [RunSpec(BURN, DatasetSpec.make(TINY, seed=0, n_steps=30))]
     assert run_sweep(specs, tmp_path, jobs=0, quiet=True, budget=0.3)[0].status == "timeout"
-    monkeypatch.setenv("SPLAM_TEST_SLEEP", "0")
+    monkeypatch.setenv("SPLAM_TEST_BURN", "0")
     res = run_sweep(specs, tmp_path, jobs=0, quiet=True, resume=True)
     assert res[0].status == "ok"
     assert "(budget 0.3 s, now none)" in capsys.readouterr().err
