@@ -257,17 +257,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     s = _subparser(
         subparsers, "scale", help="scaling sweep: per-step time and accuracy against map size",
         description="Every method x size x seed on a scaling family; log-log plots with "
-                    "fitted slopes. A method whose projected run time at a size exceeds "
+                    "fitted slopes. A method whose projected method time at a size exceeds "
                     "--budget is recorded as skipped there (and at larger sizes).")
     s.add_argument("--family", required=True, choices=tuple(SCALING_FAMILIES),
                    help="scaling family of compare.simulate.scaling_family")
     s.add_argument("--sizes", type=size_int, nargs="+", required=True, metavar="M",
                    help=f"numbers of landmarks (1 to {MAX_SIZE})")
     s.add_argument("--budget", type=positive_float, default=None, metavar="SECONDS",
-                   help="per-run time budget (> 0; projected from smaller sizes)")
+                   help="per-run budget of the method's CPU time (construction and steps; "
+                        "> 0; projected from smaller sizes)")
     s.add_argument("--method-budget", action="append", default=None,
                    metavar="METHOD=SECONDS",
-                   help="per-run time budget of one method in place of --budget "
+                   help="per-run CPU-time budget of one method in place of --budget "
                         "(repeatable), e.g. hybrid=1800")
     _sweep_options(s, "scale")
     s.set_defaults(func=cmd_scale, _parser=s)
@@ -323,7 +324,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     a.add_argument("--seed-base", type=non_negative_int, default=0,
                    help="seed of the data and the mappers (default 0)")
     a.add_argument("--budget", type=positive_float, default=None, metavar="SECONDS",
-                   help="per-run time budget (> 0)")
+                   help="per-run budget of the method's CPU time (construction and steps; "
+                        "> 0)")
     run_options(a, jobs=1, command="anchors")
     a.set_defaults(func=cmd_anchors, _parser=a)
 

@@ -243,7 +243,8 @@ def time_metrics(t: Timings, full_from: int) -> dict[str, float]:
     the process clock was used: the method ran threads), ``cpu_wall_frac`` (CPU over wall
     time of the steps: well below 1 when the machine was oversubscribed). Where the time
     went (s): ``startup_s``, ``dataset_s``, ``construct_s``, ``warmup_s``, ``finish_s``,
-    ``method_s``, ``method_cpu_s``, ``query_s``, ``final_query_s``, ``eval_s``,
+    ``method_s``, ``method_cpu_s``, ``budgeted_s`` (what the budget counts), ``query_s``,
+    ``final_query_s``, ``eval_s``,
     ``harness_s``, ``wall_s``; ``harness_frac`` and ``query_frac`` are those two over
     ``method_s``. ``load_start``, ``load_end`` (1-minute load averages), ``cpu_count``.
     """
@@ -263,7 +264,8 @@ def time_metrics(t: Timings, full_from: int) -> dict[str, float]:
     method = t.method_s
     out.update(startup_s=t.startup_s, dataset_s=t.dataset_s, construct_s=t.construct_s,
                warmup_s=t.warmup_s, finish_s=t.finish_s, method_s=method,
-               method_cpu_s=t.method_cpu_s, query_s=t.query_s, final_query_s=t.final_query_s,
+               method_cpu_s=t.method_cpu_s, budgeted_s=t.budgeted_s, query_s=t.query_s,
+               final_query_s=t.final_query_s,
                eval_s=t.eval_s, harness_s=t.harness_s, wall_s=t.wall_s,
                harness_frac=t.harness_s / method if method > 0 else math.nan,
                query_frac=t.query_s / method if method > 0 else math.nan,

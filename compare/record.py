@@ -230,6 +230,14 @@ class Timings:
         return self.construct_cpu_s + self.step_cpu_total_s + self.finish_cpu_s
 
     @property
+    def budgeted_s(self) -> float:
+        """What a run's budget counts (s): the process CPU time of the construction and the
+        steps (wall time in a record without CPU times)."""
+        if self.step_process_ns is None:
+            return self.construct_s + self.step_total_s
+        return self.construct_cpu_s + float(np.sum(self.step_process_ns)) * 1e-9
+
+    @property
     def harness_s(self) -> float:
         """Wall time of the run that is the harness's own: not the dataset build, the
         warm-up, the method's work, its queries or its final answer (s). That is the

@@ -492,9 +492,10 @@ def _budget_section(results: Sequence[RunRecord]) -> list[str]:
     if not stopped:
         return []
     lines = ["## Stopped by the time budget", "",
-             "Not failures: a run past the sweep's per-run wall-time budget stops after its "
+             "Not failures: a run past the sweep's per-run budget of the method's CPU time "
+             "(construction and steps) stops after its "
              "current step (`timeout`, its partial timings kept), and a scaling sweep then "
-             "skips the method's larger sizes, as it does a size whose run time projected "
+             "skips the method's larger sizes, as it does a size whose method time projected "
              "from two smaller sizes exceeds the budget (`skipped`).", ""]
     for fam in sorted({r.spec.dataset.family for r in stopped
                        if r.spec.dataset.size is not None}):

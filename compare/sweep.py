@@ -9,14 +9,16 @@ as ``failed`` with the error and its traceback; a worker process that dies
 is retried once in a pool of its own so that only the culprit is recorded as
 failed.
 
-Budget. With ``budget`` every run gets that many seconds of wall time
-(``method_budgets`` gives some methods their own); a run past it stops after its
-current step and is recorded as ``timeout`` with its partial timings
+Budget. With ``budget`` every run gets that many seconds of the method's CPU time
+(construction and steps; ``method_budgets`` gives some methods their own); a run past it
+stops after its current step and is recorded as ``timeout`` with its partial timings
 (:func:`compare.runner.run_method`). Scaling sweeps run each method's sizes in
 increasing order; a size is skipped (status ``skipped``, with the reason) when a
-smaller size of the same method and family timed out or was skipped, or when the run
-time projected from at least two measured sizes (log-log slope of the last two)
-exceeds the budget. Nothing is skipped on an assumed slope.
+smaller size of the same method and family timed out or was skipped, or when the method
+time the budget counts (``budgeted_s``), projected from at least two measured sizes
+(log-log slope of the last two), exceeds the budget. Nothing is skipped on an assumed
+slope, and another process on the machine changes neither the stops nor the
+projections.
 
 Interrupts. Ctrl-C terminates the workers, writes the aggregates of the
 finished runs and raises :class:`SweepInterrupted` (a ``KeyboardInterrupt``)
@@ -701,10 +703,10 @@ def run_sweep(specs: Sequence[RunSpec], out_dir: str | Path, *, jobs: int = 1,
                     f"of {budget:g} s")
         ok = [r for r in smaller if r.status == STATUS_OK]
         proj, slope, used = project_time([r.spec.dataset.size for r in ok],
-                                         [r.metrics.get("wall_s", np.nan) for r in ok],
+                                         [r.metrics.get("budgeted_s", np.nan) for r in ok],
                                          s.dataset.size)
         if math.isfinite(proj) and proj > budget:
-            return (f"skipped: projected run time {proj:.3g} s exceeds the budget of "
+            return (f"skipped: projected method time {proj:.3g} s exceeds the budget of "
                     f"{budget:g} s (projected from sizes {used[0]:g}, {used[1]:g}, log-log "
                     f"slope {slope:.2f})")
         return None

@@ -282,7 +282,7 @@ def test_budget_projection_needs_two_measured_sizes(tmp_path):
     assert ran == ["ok", "ok"]  # one measured size never skips the next
     # give the measured sizes a steep growth so the projection exceeds the budget
     for r, wall in zip(results, (1.0, 100.0), strict=True):
-        r.metrics["wall_s"] = wall
+        r.metrics["budgeted_s"] = wall
         save_record(tmp_path / "a" / "runs" / f"{r.run_id}.npz", r)
     out = run_sweep(specs, tmp_path / "a", jobs=0, budget=1e3, quiet=True, resume=True)
     assert [r.status for r in out] == ["ok", "ok", "skipped", "skipped"]
