@@ -31,6 +31,7 @@ from typing import Any
 
 from compare import harness
 from compare.configs import coerce_config, parse_assignments, parse_method_configs
+from compare.evaluate import time_key
 from compare.experiments import (  # noqa: F401 - re-exported for old imports
     ANCHOR_COUNTS,
     ANCHOR_METHODS,
@@ -202,6 +203,10 @@ def run_options(p: argparse.ArgumentParser, *, jobs: int, command: str,
                         "report.md, results.json, runs.csv) and start again")
     p.add_argument("--quiet", action="store_true",
                    help="no progress (a bar on a terminal, else one line per finished run)")
+    p.add_argument("--clock", choices=("cpu", "wall"), default="cpu",
+                   help="clock of the per-step times in the tables, slopes, ratios and "
+                        "figures: the method's CPU time (default; other processes on the "
+                        "machine hardly change it) or wall time; both are recorded")
     if figures:
         p.add_argument("--no-figures", action="store_true", help="skip the figures")
 
@@ -639,7 +644,8 @@ def exit_status(results: Iterable[Any], *, budget_stops_ok: bool = False) -> int
     return EXIT_OK if all(r.status in ok for r in results) else EXIT_RUNS_FAILED
 
 
-def print_summary(results, out: Path, *, stream=None, budget_stops_ok: bool = False) -> None:
+def print_summary(results, out: Path, *, stream=None, budget_stops_ok: bool = False,
+                  clock: str = "cpu") -> None:
     """A compact table of the results on stdout (labels never cut), and where the report is.
 
     Landmark RMSE and ATE are against the ground truth, or against the converged reference
@@ -658,8 +664,9 @@ def print_summary(results, out: Path, *, stream=None, budget_stops_ok: bool = Fa
         lm = f(m, "lm_rmse") if truth else f(m, "ref_lm_rmse") + " (ref)"
         ate = f(m, "ate_rmse") if truth else f(m, "ref_ate_rmse_se2") + " (ref)"
         rows.append([r.spec.display, r.spec.dataset.label(), str(r.spec.seed), r.status, lm,
-                     ate, f(m, "step_median_us")])
-    head = ["method", "dataset", "seed", "status", "lm RMSE (m)", "ATE (m)", "step median (us)"]
+                     ate, f(m, time_key("step_median_us", clock))])
+    head = ["method", "dataset", "seed", "status", "lm RMSE (m)", "ATE (m)",
+            f"step median, {'CPU' if clock == 'cpu' else 'wall'} (us)"]
     widths = [max(len(h), *(len(row[i]) for row in rows)) if rows else len(h)
               for i, h in enumerate(head)]
     right = {2, 4, 5, 6}
@@ -797,7 +804,8 @@ def _sweep(specs: Sequence[RunSpec], out: Path, args: argparse.Namespace,
                            f"{out / 'runs'}, but the report could not be written "
                            f"({type(exc).__name__}: {exc}; no partial file is left); write it "
                            f"with: {resume_cmd}") from exc
-    print_summary(results, out, budget_stops_ok=budget_stops_ok)
+    print_summary(results, out, budget_stops_ok=budget_stops_ok,
+                  clock=getattr(args, "clock", "cpu"))
     return results
 
 

@@ -303,3 +303,24 @@ def test_load_is_recorded_and_reported(tmp_path):
     wall = write_report(tmp_path / "wall", [dataclasses.replace(rec, timings=busy)],
                         {"clock": "wall"}, figures=False).read_text()
     assert "`--clock wall`" in wall.split("## ")[0]
+
+
+def test_clock_option_selects_the_report_clock(tmp_path, capsys):
+    """``--clock wall`` reads the tables on wall time; a resume may change the clock."""
+    from compare.cli import main
+
+    out = tmp_path / "o"
+    argv = ["compare", "--scenario", "paper", "--anchors", "3", "--seeds", "1", "--steps",
+            "12", "--methods", "dead_reckoning", "--out", str(out), "--jobs", "0",
+            "--quiet", "--no-figures"]
+    assert main([*argv, "--clock", "wall"]) == 0
+    assert "step median, wall (us)" in capsys.readouterr().out
+    assert json.loads((out / "results.json").read_text())["clock"] == "wall"
+    assert "| step median, wall (us) | step median, CPU (us) |" in (out / "report.md").read_text()
+    assert main([*argv, "--resume"]) == 0
+    assert "step median, CPU (us)" in capsys.readouterr().out
+    assert json.loads((out / "results.json").read_text())["clock"] == "cpu"
+    assert "| step median, CPU (us) | step median, wall (us) |" in (out / "report.md").read_text()
+    with pytest.raises(SystemExit) as exc:
+        main([*argv, "--clock", "tsc"])
+    assert exc.value.code == 2
