@@ -100,7 +100,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--record-every", type=positive_int, default=G.DEFAULT_RECORD_EVERY,
                    help=f"checkpoint interval in steps: the resolution of the convergence "
                         f"steps (default {G.DEFAULT_RECORD_EVERY})")
-    run_options(p, jobs=2, command="gate")
+    run_options(p, jobs=2, command="gate", clock=False)  # no per-step tables
     p.set_defaults(func=cmd_gate, _parser=p)
 
 

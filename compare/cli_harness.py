@@ -181,9 +181,10 @@ positive_float = _float_type(0.0, True, "a finite number > 0")
 
 # ============================================================================ parser
 def run_options(p: argparse.ArgumentParser, *, jobs: int, command: str,
-                figures: bool = True) -> None:
+                figures: bool = True, clock: bool = True) -> None:
     """Add the options every sweep command shares (``--jobs``, ``--scheduler``, ``--out``,
-    ``--resume``, ``--retry-failed``, ``--force``, ``--quiet``, ``--no-figures``)."""
+    ``--resume``, ``--retry-failed``, ``--force``, ``--quiet``, ``--no-figures``, and
+    with ``clock`` the reports' ``--clock``)."""
     p.add_argument("--jobs", type=non_negative_int, default=jobs,
                    help=f"local worker processes (default {jobs}; 0 runs in this process)")
     p.add_argument("--scheduler", type=_address, default=None, metavar="ADDR",
@@ -203,10 +204,11 @@ def run_options(p: argparse.ArgumentParser, *, jobs: int, command: str,
                         "report.md, results.json, runs.csv) and start again")
     p.add_argument("--quiet", action="store_true",
                    help="no progress (a bar on a terminal, else one line per finished run)")
-    p.add_argument("--clock", choices=("cpu", "wall"), default="cpu",
-                   help="clock of the per-step times in the tables, slopes, ratios and "
-                        "figures: the method's CPU time (default; other processes on the "
-                        "machine hardly change it) or wall time; both are recorded")
+    if clock:
+        p.add_argument("--clock", choices=("cpu", "wall"), default="cpu",
+                       help="clock of the per-step times in the tables, slopes, ratios and "
+                            "figures: the method's CPU time (default; other processes on the "
+                            "machine hardly change it) or wall time; both are recorded")
     if figures:
         p.add_argument("--no-figures", action="store_true", help="skip the figures")
 

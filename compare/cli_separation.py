@@ -59,7 +59,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--param", action="append", default=None, metavar="KEY=VALUE",
                    help="world parameter of compare.closedloop.closed_loop_dataset (side, "
                         "n_landmarks, n_anchors, max_range, speed, ...), parsed by its type")
-    run_options(p, jobs=2, command="separation")
+    run_options(p, jobs=2, command="separation", clock=False)  # no per-step tables
     p.set_defaults(func=cmd_separation, _parser=p)
 
 

@@ -69,7 +69,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--method-config", action="append", default=None, metavar="KEY=VALUE",
                    help="field of compare.stochastic.OccupancyMapperConfig for every method "
                         "(gate, gate_epsilon, n_bins, l_max, pose_cell, history_every)")
-    run_options(p, jobs=2, command="stochastic")
+    run_options(p, jobs=2, command="stochastic", clock=False)  # no per-step tables
     p.set_defaults(func=cmd_stochastic, _parser=p)
 
 
