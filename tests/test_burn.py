@@ -102,3 +102,33 @@ def test_usage_errors():
                            "no-such-command-xyz"], cwd=ROOT, capture_output=True, text=True,
                           timeout=60)
     assert proc.returncode == 127 and "command not found" in proc.stderr
+
+
+# ----------------------------------------------------------------------------- loadcheck
+def test_loadcheck_compares_two_sweeps(tmp_path, capsys):
+    """The same folder against itself agrees; a run whose CPU time doubled is named."""
+    import shutil
+
+    from compare.cli import main as splam
+    from compare.loadcheck import main as loadcheck
+    from compare.record import load_record, save_record
+
+    ref = tmp_path / "idle"
+    assert splam(["scale", "--family", "coverage", "--sizes", "20", "30", "40", "--methods",
+                  "hybrid", "ekf_slam", "--steps", "30", "--out", str(ref), "--jobs", "0",
+                  "--quiet", "--no-figures"]) == 0
+    capsys.readouterr()
+    assert loadcheck([str(ref), str(ref)]) == 0
+    out = capsys.readouterr().out
+    assert "CPU slopes and ratios agree" in out and "M = 40" in out and "diff +0.000" in out
+    other = tmp_path / "loaded"
+    shutil.copytree(ref, other)
+    for path in (other / "runs").glob("ekf_slam*.npz"):
+        rec = load_record(path)
+        if rec.spec.dataset.size == 40:
+            rec.metrics["cpu_step_median_full_us"] *= 2.0
+            save_record(path, rec)
+    assert loadcheck([str(ref), str(other)]) == 1
+    out = capsys.readouterr().out
+    assert "change -50.0%  <-- beyond +/-25%" in out
+    assert loadcheck([str(ref), str(tmp_path / "nothing")]) == 2
