@@ -18,9 +18,25 @@ smaller size of the same method and family timed out or was skipped, or when the
 time projected from at least two measured sizes (log-log slope of the last two)
 exceeds the budget. Nothing is skipped on an assumed slope.
 
-Interrupts. Ctrl-C terminates the workers, writes the aggregates of the
-finished runs and raises :class:`SweepInterrupted` (a ``KeyboardInterrupt``)
-carrying them. Workers ignore SIGINT and exit when their parent process dies.
+Interrupts and errors. Ctrl-C (and SIGTERM, inside
+:func:`compare.interrupts.catch_signals`) terminates the workers, writes the
+aggregates of the finished runs and raises :class:`SweepInterrupted` (a
+``KeyboardInterrupt``) carrying them. Workers ignore SIGINT and exit when the sweep's
+process dies (its pid is passed to them; :func:`compare.runner.worker_init`). An
+error once runs have started (a result that cannot be written, anything else) also
+terminates the workers and raises :class:`SweepWriteError` or :class:`SweepFailed`
+naming the runs saved; ``results.json`` is written before the first run, so
+``resume=True`` can always continue. A Dask scheduler is connected to before anything
+is written (:class:`SchedulerUnreachable`).
+
+Resume. Runs recorded in ``runs/`` are kept (see :func:`run_sweep`); a file there that
+is not a readable run record is moved to ``runs/corrupt/`` and its run runs again, and a
+``timeout`` is run again when its budget (``environment["budget_s"]`` of the record) is
+smaller than the budget now.
+
+Progress (:class:`_Progress`): a tqdm bar on a terminal; elsewhere one line per
+finished run and a line at most every :data:`HEARTBEAT_S` seconds while runs are in
+flight.
 """
 
 from __future__ import annotations

@@ -540,3 +540,22 @@ def test_exit_2_means_nothing_ran(tmp_path, capsys):
     blocker.write_text("a file where the results folder should go")
     rc, _, err = _run(_tiny(blocker / "o", "--methods", "dead_reckoning"), capsys)
     assert rc == 2 and "cannot create the results folder" in err, err
+
+
+def test_an_error_in_a_later_part_of_a_job_is_exit_1(tmp_path, capsys, monkeypatch):
+    """``splam main`` runs its comparison, then its scaling part cannot even start (its folder
+    cannot be created): runs did run, so exit 1 with the resume command, not 2."""
+    def fake(specs, out, **kw):
+        if kw.get("budget") is not None:  # the scaling part
+            raise harness.SweepWriteError(errno.ENOSPC, f"cannot create the results folder "
+                                                        f"{out}: No space left on device")
+        return [harness.RunResult(spec=s, status="ok") for s in specs]
+
+    monkeypatch.setattr(cli_harness, "run_sweep", fake)
+    monkeypatch.setattr("compare.report.write_report", lambda *a, **k: None)
+    base = tmp_path / "m"
+    rc, _, err = _run(["main", "--out", base, "--quiet"], capsys)
+    assert rc == 1, err
+    line = err.strip().splitlines()[-1]
+    assert line.startswith("splam main: error: cannot create the results folder")
+    assert f"continue with: splam main --quiet --out {base} --resume" in line, line
