@@ -817,21 +817,22 @@ def run_sweep(specs: Sequence[RunSpec], out_dir: str | Path, *, jobs: int = 1,
                 break
             for fut in backend.wait(list(running), 0.5):
                 s, isolated = running.pop(fut)
-                data, exc = backend.outcome(fut)
-                if exc is not None and backend.is_broken(exc) and not isolated:
+                data, err = backend.outcome(fut)
+                if err is not None and backend.is_broken(err) and not isolated:
                     running[backend.isolate(s, budget_of(s), progress_path(s))] = (s, True)
                     continue  # retry alone to find the culprit
-                res = None
-                if exc is None:
+                res: RunRecord | None = None
+                if err is None:
                     try:
                         res = decode(data, where=f"result of {s.run_id}")
                     except Exception as bad:  # noqa: BLE001 - a damaged result is a failure
-                        exc = bad
+                        err = bad
                 if res is None:
-                    msg = (f"worker process died ({type(exc).__name__}: {exc})"
-                           if backend.is_broken(exc) else f"{type(exc).__name__}: {exc}")
+                    assert err is not None
+                    msg = (f"worker process died ({type(err).__name__}: {err})"
+                           if backend.is_broken(err) else f"{type(err).__name__}: {err}")
                     res = RunRecord(spec=s, status=STATUS_FAILED, diagnostics=Diagnostics(
-                        error=msg, traceback="".join(traceback.format_exception(exc))))
+                        error=msg, traceback="".join(traceback.format_exception(err))))
                 finish(res)
                 Path(progress_path(s)).unlink(missing_ok=True)
         results = [done[i] for i in ids]
@@ -850,6 +851,8 @@ def run_sweep(specs: Sequence[RunSpec], out_dir: str | Path, *, jobs: int = 1,
                 report.write_aggregates(out, saved(), cfg)
             except OSError:
                 pass
+        else:
+            _remove_empty(created)
         raise SweepInterrupted(saved(), out, getattr(exc, "signum", signal.SIGINT)) from None
     except BaseException as exc:
         if backend is not None:
