@@ -550,6 +550,7 @@ def _sweep_budgets(out: Path) -> tuple[float | None, dict[str, float]] | None:
     except (OSError, ValueError, AttributeError):
         return None
     per = cfg.get("method_budgets") or cfg.get("method_budget") or {}
+    per = per if isinstance(per, dict) else {}
     budget = cfg.get("budget")
     return (float(budget) if isinstance(budget, int | float) else None,
             {str(k): float(v) for k, v in per.items() if isinstance(v, int | float)})
