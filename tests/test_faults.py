@@ -532,6 +532,27 @@ def test_resume_without_a_budget_reruns_the_timeouts(tmp_path, capsys, monkeypat
     assert "(budget 0.3 s, now none)" in capsys.readouterr().err
 
 
+def test_a_timeout_without_its_budget_uses_the_sweep_budget_recorded(tmp_path, capsys,
+                                                                     monkeypatch):
+    """A record written before runs carried their budget: the budget of the sweep recorded in
+    results.json decides (kept under the same budget, run again under a larger one)."""
+    from compare.record import save_record
+
+    monkeypatch.setenv("SPLAM_TEST_SLEEP", "0.05")
+    specs = [RunSpec(SLOW, DatasetSpec.make(TINY, seed=0, n_steps=30))]
+    rec = run_sweep(specs, tmp_path, jobs=0, quiet=True, budget=0.3)[0]
+    assert rec.status == "timeout"
+    rec.environment.pop("budget_s")
+    save_record(tmp_path / "runs" / f"{rec.run_id}.npz", rec)
+    assert run_sweep(specs, tmp_path, jobs=0, quiet=True, resume=True,
+                     budget=0.3)[0].status == "timeout"
+    assert capsys.readouterr().err == ""
+    monkeypatch.setenv("SPLAM_TEST_SLEEP", "0")
+    assert run_sweep(specs, tmp_path, jobs=0, quiet=True, resume=True,
+                     budget=30.0)[0].status == "ok"
+    assert "(budget 0.3 s, now 30 s)" in capsys.readouterr().err
+
+
 # ============================================================================ exit status 2
 def test_exit_2_means_nothing_ran(tmp_path, capsys):
     """A folder that cannot be created: nothing ran, exit 2; after a run has run every error
