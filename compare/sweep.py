@@ -20,9 +20,25 @@ time the budget counts (``budgeted_s``), projected from at least two measured si
 slope, and another process on the machine changes neither the stops nor the
 projections.
 
-Interrupts. Ctrl-C terminates the workers, writes the aggregates of the
-finished runs and raises :class:`SweepInterrupted` (a ``KeyboardInterrupt``)
-carrying them. Workers ignore SIGINT and exit when their parent process dies.
+Interrupts and errors. Ctrl-C (and SIGTERM, inside
+:func:`compare.interrupts.catch_signals`) terminates the workers, writes the
+aggregates of the finished runs and raises :class:`SweepInterrupted` (a
+``KeyboardInterrupt``) carrying them. Workers ignore SIGINT and exit when the sweep's
+process dies (its pid is passed to them; :func:`compare.runner.worker_init`). An
+error once runs have started (a result that cannot be written, anything else) also
+terminates the workers and raises :class:`SweepWriteError` or :class:`SweepFailed`
+naming the runs saved; ``results.json`` is written before the first run, so
+``resume=True`` can always continue. A Dask scheduler is connected to before anything
+is written (:class:`SchedulerUnreachable`).
+
+Resume. Runs recorded in ``runs/`` are kept (see :func:`run_sweep`); a file there that
+is not a readable run record is moved to ``runs/corrupt/`` and its run runs again, and a
+``timeout`` is run again when its budget (``environment["budget_s"]`` of the record) is
+smaller than the budget now.
+
+Progress (:class:`_Progress`): a tqdm bar on a terminal; elsewhere one line per
+finished run and a line at most every :data:`HEARTBEAT_S` seconds while runs are in
+flight.
 """
 
 from __future__ import annotations
@@ -536,6 +552,7 @@ def _sweep_budgets(out: Path) -> tuple[float | None, dict[str, float]] | None:
     except (OSError, ValueError, AttributeError):
         return None
     per = cfg.get("method_budgets") or cfg.get("method_budget") or {}
+    per = per if isinstance(per, dict) else {}
     budget = cfg.get("budget")
     return (float(budget) if isinstance(budget, int | float) else None,
             {str(k): float(v) for k, v in per.items() if isinstance(v, int | float)})
@@ -803,21 +820,22 @@ def run_sweep(specs: Sequence[RunSpec], out_dir: str | Path, *, jobs: int = 1,
                 break
             for fut in backend.wait(list(running), 0.5):
                 s, isolated = running.pop(fut)
-                data, exc = backend.outcome(fut)
-                if exc is not None and backend.is_broken(exc) and not isolated:
+                data, err = backend.outcome(fut)
+                if err is not None and backend.is_broken(err) and not isolated:
                     running[backend.isolate(s, budget_of(s), progress_path(s))] = (s, True)
                     continue  # retry alone to find the culprit
-                res = None
-                if exc is None:
+                res: RunRecord | None = None
+                if err is None:
                     try:
                         res = decode(data, where=f"result of {s.run_id}")
                     except Exception as bad:  # noqa: BLE001 - a damaged result is a failure
-                        exc = bad
+                        err = bad
                 if res is None:
-                    msg = (f"worker process died ({type(exc).__name__}: {exc})"
-                           if backend.is_broken(exc) else f"{type(exc).__name__}: {exc}")
+                    assert err is not None
+                    msg = (f"worker process died ({type(err).__name__}: {err})"
+                           if backend.is_broken(err) else f"{type(err).__name__}: {err}")
                     res = RunRecord(spec=s, status=STATUS_FAILED, diagnostics=Diagnostics(
-                        error=msg, traceback="".join(traceback.format_exception(exc))))
+                        error=msg, traceback="".join(traceback.format_exception(err))))
                 finish(res)
                 Path(progress_path(s)).unlink(missing_ok=True)
         results = [done[i] for i in ids]
@@ -836,6 +854,8 @@ def run_sweep(specs: Sequence[RunSpec], out_dir: str | Path, *, jobs: int = 1,
                 report.write_aggregates(out, saved(), cfg)
             except OSError:
                 pass
+        else:
+            _remove_empty(created)
         raise SweepInterrupted(saved(), out, getattr(exc, "signum", signal.SIGINT)) from None
     except BaseException as exc:
         if backend is not None:

@@ -536,6 +536,27 @@ def test_resume_without_a_budget_reruns_the_timeouts(tmp_path, capsys, monkeypat
     assert "(budget 0.3 s, now none)" in capsys.readouterr().err
 
 
+def test_a_timeout_without_its_budget_uses_the_sweep_budget_recorded(tmp_path, capsys,
+                                                                     monkeypatch):
+    """A record written before runs carried their budget: the budget of the sweep recorded in
+    results.json decides (kept under the same budget, run again under a larger one)."""
+    from compare.record import save_record
+
+    monkeypatch.setenv("SPLAM_TEST_SLEEP", "0.05")
+    specs = [RunSpec(SLOW, DatasetSpec.make(TINY, seed=0, n_steps=30))]
+    rec = run_sweep(specs, tmp_path, jobs=0, quiet=True, budget=0.3)[0]
+    assert rec.status == "timeout"
+    rec.environment.pop("budget_s")
+    save_record(tmp_path / "runs" / f"{rec.run_id}.npz", rec)
+    assert run_sweep(specs, tmp_path, jobs=0, quiet=True, resume=True,
+                     budget=0.3)[0].status == "timeout"
+    assert capsys.readouterr().err == ""
+    monkeypatch.setenv("SPLAM_TEST_SLEEP", "0")
+    assert run_sweep(specs, tmp_path, jobs=0, quiet=True, resume=True,
+                     budget=30.0)[0].status == "ok"
+    assert "(budget 0.3 s, now 30 s)" in capsys.readouterr().err
+
+
 # ============================================================================ exit status 2
 def test_exit_2_means_nothing_ran(tmp_path, capsys):
     """A folder that cannot be created: nothing ran, exit 2; after a run has run every error
@@ -544,3 +565,22 @@ def test_exit_2_means_nothing_ran(tmp_path, capsys):
     blocker.write_text("a file where the results folder should go")
     rc, _, err = _run(_tiny(blocker / "o", "--methods", "dead_reckoning"), capsys)
     assert rc == 2 and "cannot create the results folder" in err, err
+
+
+def test_an_error_in_a_later_part_of_a_job_is_exit_1(tmp_path, capsys, monkeypatch):
+    """``splam main`` runs its comparison, then its scaling part cannot even start (its folder
+    cannot be created): runs did run, so exit 1 with the resume command, not 2."""
+    def fake(specs, out, **kw):
+        if kw.get("budget") is not None:  # the scaling part
+            raise harness.SweepWriteError(errno.ENOSPC, f"cannot create the results folder "
+                                                        f"{out}: No space left on device")
+        return [harness.RunResult(spec=s, status="ok") for s in specs]
+
+    monkeypatch.setattr(cli_harness, "run_sweep", fake)
+    monkeypatch.setattr("compare.report.write_report", lambda *a, **k: None)
+    base = tmp_path / "m"
+    rc, _, err = _run(["main", "--out", base, "--quiet"], capsys)
+    assert rc == 1, err
+    line = err.strip().splitlines()[-1]
+    assert line.startswith("splam main: error: cannot create the results folder")
+    assert f"continue with: splam main --quiet --out {base} --resume" in line, line
