@@ -542,8 +542,8 @@ def test_a_timeout_without_its_budget_uses_the_sweep_budget_recorded(tmp_path, c
     results.json decides (kept under the same budget, run again under a larger one)."""
     from compare.record import save_record
 
-    monkeypatch.setenv("SPLAM_TEST_SLEEP", "0.05")
-    specs = [RunSpec(SLOW, DatasetSpec.make(TINY, seed=0, n_steps=30))]
+    monkeypatch.setenv("SPLAM_TEST_BURN", "0.05")
+    specs = [RunSpec(BURN, DatasetSpec.make(TINY, seed=0, n_steps=30))]
     rec = run_sweep(specs, tmp_path, jobs=0, quiet=True, budget=0.3)[0]
     assert rec.status == "timeout"
     rec.environment.pop("budget_s")
@@ -551,7 +551,7 @@ def test_a_timeout_without_its_budget_uses_the_sweep_budget_recorded(tmp_path, c
     assert run_sweep(specs, tmp_path, jobs=0, quiet=True, resume=True,
                      budget=0.3)[0].status == "timeout"
     assert capsys.readouterr().err == ""
-    monkeypatch.setenv("SPLAM_TEST_SLEEP", "0")
+    monkeypatch.setenv("SPLAM_TEST_BURN", "0")
     assert run_sweep(specs, tmp_path, jobs=0, quiet=True, resume=True,
                      budget=30.0)[0].status == "ok"
     assert "(budget 0.3 s, now 30 s)" in capsys.readouterr().err
