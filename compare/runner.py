@@ -537,8 +537,9 @@ def worker_init(parent_pid: int | None = None) -> None:
         Process id of the sweep that starts the worker, read by the sweep (``os.getpid()``
         there) and passed in the pool's ``initargs``. Reading ``os.getppid()`` here instead
         races a parent killed while the worker starts: the worker would then record its
-        new parent (init) and never notice. None (a subprocess worker started by a
-        long-lived Dask worker): ``os.getppid()``.
+        new parent (init) and never notice. The subprocess worker of a Dask worker
+        (:func:`execute_subprocess`) gets the Dask worker's pid in its job file. None:
+        ``os.getppid()``.
     """
     import signal
 
@@ -562,7 +563,8 @@ def execute_subprocess(spec: RunSpec | Mapping[str, Any], budget_s: float | None
     with tempfile.TemporaryDirectory(prefix="splam-run-") as tmp:
         spec_path, out_path = Path(tmp) / "spec.json", Path(tmp) / "result.npz"
         spec_path.write_text(json.dumps({"spec": d, "budget_s": budget_s,
-                                         "progress_path": progress_path}))
+                                         "progress_path": progress_path,
+                                         "parent_pid": os.getpid()}))
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p)
         proc = subprocess.run([sys.executable, "-m", "compare.runner", str(spec_path),
@@ -585,8 +587,8 @@ def _main(argv: list[str]) -> int:
     if len(argv) != 2:
         print("usage: python -m compare.runner SPEC.json RESULT.npz", file=sys.stderr)
         return 2
-    worker_init()
     job = json.loads(Path(argv[0]).read_text())
+    worker_init(job.get("parent_pid"))  # the pid of the process that started this one
     atomic_write_bytes(Path(argv[1]), execute(job["spec"], job.get("budget_s"),
                                               job.get("progress_path")))
     return 0
