@@ -93,7 +93,10 @@ def _quiet_run(cls: type[Mapper], dataset: Dataset, config: Any, seed: int,
         if harness:
             mapper.warm_up()
         for step in dataset.steps(0, stop):
-            mapper.step(step, checked=harness)
+            if harness:
+                mapper.step(step, checked=True)
+            else:
+                mapper.step(step)
         if finish:
             mapper.finish()
     return mapper
