@@ -33,16 +33,38 @@ max_range]``, Gaussian noise (``compare.simulate.measure``, the generator's sens
 Seeds
 -----
 The dataset's ``rng`` (the harness's ``default_rng(dataset seed)``) is split with
-``rng.spawn(4)`` into the world, the motion noise, the measurement noise and the
-policy's own generator. The mapper in the loop gets ``compare.runner.mapper_rng(s)``
+``rng.spawn(3)`` into the world, the motion noise and the measurement noise. The policy's
+generator is *not* spawned from it: a child of the dataset's seed sequence carries the
+dataset's entropy and its spawn key (``bit_generator.seed_seq``), from which the world's
+and the noise's generators are rebuilt exactly. :func:`policy_rng` gives the policy a seed
+sequence of its own instead, whose entropy is a SHA-256 digest of
+:data:`POLICY_STREAM_TAG` and the dataset's entropy and spawn key: the same dataset seed
+gives the same policy stream bit for bit, and nothing in the policy's generator holds
+the dataset's entropy. (A digest of a small integer seed can still be matched by
+enumerating seeds, as can the estimates a policy sees; a deterministic simulation cannot
+keep its seed secret from code that knows how it is made. What the closed loop
+guarantees is that nothing it hands a policy *leads* to the world.)
+
+The mapper in the loop gets ``compare.runner.mapper_rng(s)``
 with ``s = mapper_seed``, or, when ``mapper_seed`` is None, ``s`` = the integer seed of
 ``rng`` itself (its ``SeedSequence`` entropy): the same seed the harness gives the
 mapper of a :class:`~compare.specs.RunSpec` whose ``seed`` equals its dataset's seed
 (:func:`compare.separation.separation_specs` builds those), so the replay matches.
+
+What the policy is handed
+-------------------------
+Only objects no one else holds (:func:`compare.policies.detached` copies): its
+:class:`~compare.policies.VehicleLimits`, a read-only copy of the dataset's static
+information (:func:`compare.policies.read_only_info`; its domain grid and range are
+copies too, not the world's objects), its own generator, and per step a
+:class:`~compare.policies.MapperView` built from copies of the mapper's outputs and the
+step index ``view.t``. ``gc.get_referrers`` on any of them leads to the policy and its
+views only (``tests/test_integrity.py`` walks both directions).
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
 import warnings
 from dataclasses import dataclass
@@ -51,13 +73,16 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from compare.policies import MapperView, VehicleLimits, make_policy, read_only_info
+from compare.policies import MapperView, VehicleLimits, detached, make_policy, read_only_info
 from hybrid.contract import LandmarkEstimates, Mapper
 from hybrid.data import Dataset, DatasetInfo, SensorKind, Step
 from hybrid.models import compose
 
 __all__ = ["closed_loop_dataset", "run_closed_loop", "ClosedLoopRun", "build_mapper",
-           "mapper_seed_of", "closed_loop_world"]
+           "mapper_seed_of", "closed_loop_world", "policy_rng", "POLICY_STREAM_TAG"]
+
+#: Domain-separation tag hashed into every policy's seed sequence (:func:`policy_rng`).
+POLICY_STREAM_TAG = "hybrid-splam/closed-loop/policy-stream/v1"
 
 
 def mapper_seed_of(rng: np.random.Generator) -> int:
@@ -75,6 +100,48 @@ def mapper_seed_of(rng: np.random.Generator) -> int:
         raise ValueError("cannot tell the integer seed of this generator (not made by "
                          "numpy.random.default_rng(seed)); pass mapper_seed explicitly")
     return int(ent)
+
+
+def _seed_ints(x: object) -> list[int]:
+    """A seed sequence's entropy or spawn key as a list of Python ints."""
+    if x is None:
+        return []
+    if isinstance(x, int | np.integer):
+        return [int(x)]
+    return [int(e) for e in np.asarray(x, dtype=object).ravel()]
+
+
+def policy_rng(rng: np.random.Generator) -> np.random.Generator:
+    """The policy's own generator for a closed loop driven by ``rng`` (module notes).
+
+    Its seed sequence has the entropy ``SHA-256(POLICY_STREAM_TAG, entropy, spawn key)``
+    of ``rng``'s seed sequence (as a 256-bit integer) and an empty spawn key: a pure
+    function of ``rng``'s seed, independent of the streams ``rng.spawn`` gives, and
+    holding neither the entropy nor the spawn key of ``rng``. ``rng`` is not advanced.
+
+    Parameters
+    ----------
+    rng : numpy.random.Generator
+        The dataset's generator (made from a ``SeedSequence``).
+
+    Returns
+    -------
+    numpy.random.Generator
+        PCG64, as ``numpy.random.default_rng``.
+
+    Raises
+    ------
+    ValueError
+        ``rng``'s bit generator has no ``SeedSequence`` (then it cannot be spawned either).
+    """
+    ss = getattr(rng.bit_generator, "seed_seq", None)
+    if not isinstance(ss, np.random.SeedSequence):
+        raise ValueError("the closed loop needs a generator made from a SeedSequence "
+                         "(numpy.random.default_rng(seed))")
+    material = repr((POLICY_STREAM_TAG, _seed_ints(ss.entropy), _seed_ints(ss.spawn_key),
+                     int(ss.pool_size)))
+    digest = hashlib.sha256(material.encode("ascii")).digest()
+    return np.random.default_rng(np.random.SeedSequence(int.from_bytes(digest, "little")))
 
 
 def build_mapper(method: str, info: DatasetInfo, seed: int,
@@ -160,7 +227,7 @@ def _loop(m: Mapper, pol: Any, limits: VehicleLimits, world: Dataset, Q: NDArray
     dt = limits.dt
     for t in range(len(controls)):
         view = MapperView.snapshot(m, t, sightings, info=view_info)
-        v, om = limits.clip(*pol.control(view, t))
+        v, om = limits.clip(*pol.control(view, view.t))
         controls[t] = (v, om)
         odo[t] = arc_increment(v, om, float(dt))
         true_poses[t + 1] = compose(true_poses[t], odo[t] + rng_path.standard_normal(3) * sig)
@@ -219,8 +286,9 @@ def run_closed_loop(rng: np.random.Generator, *, policy: str = "info",
     Parameters
     ----------
     rng : numpy.random.Generator
-        Source of the world, the motion and measurement noise and the policy's
-        generator; its integer seed is the default mapper seed.
+        Source of the world and the motion and measurement noise (spawned), and of the
+        policy's own generator (:func:`policy_rng`, not spawned); its integer seed is the
+        default mapper seed.
     policy : str
         A name of :data:`compare.policies.POLICIES`.
     mapper : str
@@ -255,7 +323,7 @@ def run_closed_loop(rng: np.random.Generator, *, policy: str = "info",
     seed = mapper_seed_of(rng) if mapper_seed is None else int(mapper_seed)
     limits = VehicleLimits(speed=float(speed), dt=float(dt),
                            min_turn_radius=float(min_turn_radius))
-    rng_world, rng_path, rng_z, rng_policy = rng.spawn(4)
+    rng_world, rng_path, rng_z = rng.spawn(3)
     world = closed_loop_world(rng_world, side=side, cell_size=cell_size,
                               n_landmarks=n_landmarks, n_anchors=n_anchors,
                               boundary_margin=boundary_margin, max_range=max_range,
@@ -268,7 +336,7 @@ def run_closed_loop(rng: np.random.Generator, *, policy: str = "info",
         raise ValueError(f"method {mapper!r} is an offline smoother: its estimates before "
                          f"finish() are not estimates, so no policy can plan from them")
     view_info = read_only_info(info)
-    pol = make_policy(policy, limits, view_info, rng=rng_policy)
+    pol = make_policy(policy, detached(limits), view_info, rng=policy_rng(rng))
     Q = np.diag(np.asarray(odometry_sigma, dtype=float) ** 2)
     lids = np.asarray(info.landmark_ids, dtype=np.int64)
     sightings = np.zeros(len(lids), dtype=np.int64)

@@ -19,9 +19,14 @@ policy interface that makes that structural:
 
 Nothing in this interface leads to the true world: the closed-loop driver
 (:mod:`compare.closedloop`) keeps the truth in local variables and hands policies
-only views (``tests/test_separation.py`` walks every object reachable from a view and a
-policy and finds no truth). Python cannot stop code from inspecting interpreter frames
-(``sys._getframe``); a policy that does so is outside the interface, not in it.
+only objects nobody else holds (:func:`detached` copies, a generator of the policy's
+own seed sequence), so neither following references (``gc.get_referents``) nor asking
+who refers to an object (``gc.get_referrers``) leads from them to the world
+(``tests/test_separation.py`` walks forward from a view and a policy,
+``tests/test_integrity.py`` both ways, and tries to rebuild the world from the
+policy's generator). Python cannot stop code from inspecting interpreter frames
+(``sys._getframe``) or scanning the heap (``gc.get_objects``); a policy that does so
+is outside the interface, not in it.
 
 Four policies (:data:`POLICIES`):
 
@@ -45,9 +50,10 @@ on the *estimated* pose.
 from __future__ import annotations
 
 import abc
+import enum
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, is_dataclass
 from types import MappingProxyType
 from typing import Any, ClassVar
 
@@ -61,7 +67,7 @@ from hybrid.validation import check_fields, param
 
 __all__ = ["VehicleLimits", "MapperView", "Policy", "CirclePolicy", "RandomWaypointPolicy",
            "LawnmowerPolicy", "InformationPolicy", "POLICIES", "make_policy",
-           "component_uncertainty", "steer"]
+           "component_uncertainty", "steer", "detached", "read_only_info"]
 
 
 def _frozen(a: Any, dtype: Any = float) -> NDArray | None:
@@ -71,6 +77,53 @@ def _frozen(a: Any, dtype: Any = float) -> NDArray | None:
     out = np.array(a, dtype=dtype, copy=True)
     out.flags.writeable = False
     return out
+
+
+def detached(x: Any) -> Any:
+    """An equal copy of ``x`` that shares no object with it (what a policy may be handed).
+
+    A policy must not get objects the simulation also holds: ``gc.get_referrers`` on a
+    shared object leads to its other holders (a :class:`~hybrid.data.Grid` shared with
+    the world's :class:`~hybrid.data.Dataset` leads to the dataset and its truth; so does
+    a shared ``float``). Copies, recursively: ``float``, ``int`` and ``str`` values into
+    new objects (the interpreter's own cached small ints and one-character strings stay
+    what they are: every object of the program shares them), tuples, lists and dicts,
+    frozen dataclasses (field by field, through the constructor), arrays into read-only
+    copies. ``None``, booleans and enum members are singletons and returned as they are.
+
+    Parameters
+    ----------
+    x : object
+        One of the types above (or a nesting of them).
+
+    Returns
+    -------
+    object
+        Equal to ``x`` (arrays: same dtype and values, read-only).
+
+    Raises
+    ------
+    TypeError
+        Any other type (nothing is handed over uncopied by accident).
+    """
+    if x is None or isinstance(x, bool | enum.Enum):
+        return x
+    if isinstance(x, np.ndarray):
+        return _frozen(x, x.dtype)
+    if isinstance(x, float | np.floating):
+        return np.float64(x).item()  # a new Python float, bit for bit
+    if isinstance(x, int | np.integer):
+        v = int(x)
+        return np.int64(v).item() if -2**63 <= v < 2**63 else int(str(v))
+    if isinstance(x, str):
+        return "".join(list(x))
+    if isinstance(x, tuple | list):
+        return type(x)(detached(e) for e in x)
+    if isinstance(x, dict):
+        return {detached(k): detached(v) for k, v in x.items()}
+    if is_dataclass(x) and not isinstance(x, type):
+        return type(x)(**{f.name: detached(getattr(x, f.name)) for f in fields(x) if f.init})
+    raise TypeError(f"cannot detach a {type(x).__name__}")
 
 
 # ============================================================================ limits
@@ -185,7 +238,7 @@ class MapperView:
         cells = max_prob = None
         if est.cells is not None:
             c = est.cells
-            cells = CellDistribution(grid=c.grid, offsets=_frozen(c.offsets, np.int64),
+            cells = CellDistribution(grid=detached(c.grid), offsets=_frozen(c.offsets, np.int64),
                                      cells=_frozen(c.cells, np.int64),
                                      probs=_frozen(c.probs))
             counts = np.diff(c.offsets)
@@ -195,9 +248,9 @@ class MapperView:
                 mp[nz] = np.maximum.reduceat(np.asarray(c.probs, dtype=float),
                                              np.asarray(c.offsets[:-1][nz], dtype=np.int64))
             max_prob = _frozen(mp)
-        stats = {str(k): float(v) for k, v in (mapper.stats() or {}).items()
+        stats = {detached(str(k)): detached(float(v)) for k, v in (mapper.stats() or {}).items()
                  if isinstance(v, int | float | np.number)}
-        return cls(t=int(t), pose_mean=_frozen(pe.mean), pose_cov=_frozen(pe.cov),
+        return cls(t=detached(int(t)), pose_mean=_frozen(pe.mean), pose_cov=_frozen(pe.cov),
                    ids=_frozen(est.ids, np.int64), mean=_frozen(est.mean).reshape(-1, 2),
                    cov=_frozen(est.cov), cells=cells, max_prob=max_prob,
                    sightings=_frozen(sightings, np.int64),
@@ -206,13 +259,14 @@ class MapperView:
 
 
 def read_only_info(info: DatasetInfo) -> DatasetInfo:
-    """A copy of ``info`` whose arrays are read-only (shared by every view of a run)."""
+    """A copy of ``info`` that shares no object with it (:func:`detached`; arrays
+    read-only): one per run, shared by the policy and every view of the run."""
     return DatasetInfo(sensor=info.sensor, initial_pose=_frozen(info.initial_pose),
                        initial_cov=_frozen(info.initial_cov),
                        landmark_ids=_frozen(info.landmark_ids, np.int64),
                        anchor_ids=_frozen(info.anchor_ids, np.int64),
                        anchor_positions=_frozen(info.anchor_positions),
-                       domain=info.domain, max_range=float(info.max_range))
+                       domain=detached(info.domain), max_range=detached(float(info.max_range)))
 
 
 def component_uncertainty(view: MapperView, *, n_sure: float = 5.0) -> NDArray[np.float64]:
