@@ -129,7 +129,8 @@ def format_key(key: int) -> str:
 
 
 class ConvergenceWarning(UserWarning):
-    """Levenberg-Marquardt stopped at its iteration limit before meeting its tolerances."""
+    """Levenberg-Marquardt stopped before meeting its tolerances (at its iteration limit):
+    the result is not an optimum (``stats()["lm_converged"]`` is 0)."""
 
 
 # --------------------------------------------------------------------------- configs
@@ -213,23 +214,29 @@ class BatchConfig(GraphConfig):
 
     Attributes
     ----------
-    init : {"dead_reckoning", "isam2"}
-        Initial values for the optimiser: dead reckoning plus first sightings (default), or
-        the estimate of an :class:`ISAM2Mapper` run alongside (its graph is then used too).
-        Dead reckoning is cheap and fine on short or well-conditioned runs; on long runs with
-        poor odometry (Victoria Park) LM from it can stall in a bad local minimum, see
-        :func:`batch_reference`.
+    init : {"isam2", "dead_reckoning"}
+        Initial values for the optimiser: the estimate of an :class:`ISAM2Mapper` run
+        alongside (default; its graph is then used too), or dead reckoning plus first
+        sightings. On the shipped real data LM from iSAM2 converges in 3-4 iterations to
+        the optimum (Victoria Park error 2,339). From dead reckoning it reaches the same
+        optimum on Plaza1/Plaza2 (6 and 9 iterations, at a tenth of the cost) but not on
+        Victoria Park: it stops at the 100-iteration limit at error 105,114, and given
+        1,000 iterations it settles at 105,113, a local minimum (see
+        ``tests/test_integrity.py``). Dead reckoning is cheap and fine on short or
+        well-conditioned runs.
     isam2 : ISAM2Config or None
         iSAM2 parameters for ``init="isam2"`` (its graph options are replaced by this
         config's so that both build the same graph); None for the defaults.
     max_iterations : int
         ``LevenbergMarquardtParams.setMaxIterations``, >= 1.
     relative_error_tol, absolute_error_tol : float
-        LM stops when the error decreases by less than these (relative / absolute), > 0.
+        LM stops when the error decreases by less than these (relative / absolute), > 0;
+        a run that stops otherwise (at ``max_iterations``) is not converged
+        (:meth:`BatchMapper.finish`).
     """
 
-    init: Literal["dead_reckoning", "isam2"] = param("dead_reckoning",
-                                                     one_of=("dead_reckoning", "isam2"))
+    init: Literal["isam2", "dead_reckoning"] = param("isam2",
+                                                     one_of=("isam2", "dead_reckoning"))
     isam2: ISAM2Config | None = None
     max_iterations: int = param(100, integer=True, interval="[1, inf)")
     relative_error_tol: float = param(1e-9, interval="(0, inf)")
@@ -806,15 +813,23 @@ class ISAM2Mapper(Mapper):
 class BatchMapper(Mapper):
     """Whole-graph Levenberg-Marquardt (the offline reference; design section 3).
 
-    :meth:`step` only accumulates factors and initial values (dead reckoning plus first
-    sightings, or an :class:`ISAM2Mapper` run alongside with ``init="isam2"``); the
-    optimisation runs in :meth:`finish`. Before :meth:`finish` (and after a step that
-    follows it) :meth:`pose` and :meth:`landmarks` return the current initial values: the
-    dead-reckoned pose with its linearly propagated covariance, and first-sighting
-    landmark positions without covariance (or iSAM2's estimates with ``init="isam2"``).
-    After :meth:`finish` they return the optimum with ``gtsam.Marginals`` covariances.
-    A step after :meth:`finish` keeps the optimum as the initial values of the old
-    variables.
+    :meth:`step` only accumulates factors and initial values (by default an
+    :class:`ISAM2Mapper` run alongside, ``init="isam2"``; or dead reckoning plus first
+    sightings, ``init="dead_reckoning"``); the optimisation runs in :meth:`finish`. Before
+    :meth:`finish` (and after a step that follows it) :meth:`pose` and :meth:`landmarks`
+    return the current initial values: iSAM2's estimates, or the dead-reckoned pose with
+    its linearly propagated covariance and first-sighting landmark positions without
+    covariance. After :meth:`finish` they return LM's result with ``gtsam.Marginals``
+    covariances. A step after :meth:`finish` keeps the result as the initial values of the
+    old variables (dead reckoning).
+
+    Convergence. LM's result is an optimum only if LM met its tolerances: the last
+    iteration decreased the error by at most ``relative_error_tol`` (relative) or
+    ``absolute_error_tol`` (gtsam's ``checkConvergence``, on the errors before and after
+    that iteration). Otherwise (it stopped at ``max_iterations``) :meth:`finish` warns
+    (:class:`ConvergenceWarning`, with the errors and the last decrease) and
+    ``stats()["lm_converged"]`` is 0, which the harness reads before using a run as the
+    reference (:func:`compare.evaluate.choose_references`).
 
     Parameters
     ----------
@@ -899,6 +914,12 @@ class BatchMapper(Mapper):
         params.setAbsoluteErrorTol(float(cfg.absolute_error_tol))
         params.setVerbosity("SILENT")
         params.setVerbosityLM("SILENT")
+        last: list[tuple[float, float]] = []  # (error before, error after) of the last iteration
+
+        def hook(_iteration: int, before: float, after: float) -> None:
+            last[:] = [(float(before), float(after))]
+
+        params.iterationHook = hook
         start = time.perf_counter()
         try:
             err0 = graph.error(initial)
@@ -921,14 +942,26 @@ class BatchMapper(Mapper):
         self._marginals = marginals
         self._lm_cov = None
         self._warm = None
-        converged = opt.iterations() < cfg.max_iterations
-        self._lm = {"lm_iterations": float(opt.iterations()), "lm_initial_error": float(err0),
+        iterations = int(opt.iterations())
+        if last:
+            before, after = last[0]
+            converged = bool(gtsam.checkConvergence(
+                float(cfg.relative_error_tol), float(cfg.absolute_error_tol),
+                float(params.getErrorTol()), before, after))
+            rel = (before - after) / before if before > 0 else 0.0
+        else:  # no iteration: the initial error was already below LM's error tolerance
+            converged, rel = bool(err0 <= params.getErrorTol()), 0.0
+        self._lm = {"lm_iterations": float(iterations), "lm_initial_error": float(err0),
                     "lm_final_error": float(err1), "lm_seconds": seconds,
+                    "lm_last_relative_decrease": float(rel),
                     "lm_converged": float(converged)}
         if not converged:
-            warnings.warn(f"Levenberg-Marquardt hit max_iterations={cfg.max_iterations} "
-                          f"(error {err0:.6g} -> {err1:.6g}) without meeting its tolerances; "
-                          f"init={cfg.init!r}", ConvergenceWarning, stacklevel=2)
+            warnings.warn(f"Levenberg-Marquardt did not converge: it stopped after "
+                          f"{iterations} iterations (max_iterations={cfg.max_iterations}) at "
+                          f"error {err1:.6g} (from {err0:.6g}), the last iteration decreasing "
+                          f"it by {rel:.3g} (relative_error_tol={cfg.relative_error_tol:g}); "
+                          f"init={cfg.init!r}. The result is not an optimum "
+                          f"(stats()['lm_converged'] = 0)", ConvergenceWarning, stacklevel=2)
 
     def pose(self) -> PoseEstimate:
         """Last pose: optimum after :meth:`finish`, else the initial value (class notes)."""
@@ -1003,7 +1036,9 @@ class BatchMapper(Mapper):
         return _poses_of(self._graph_and_initial()[1])
 
     def stats(self) -> dict[str, float]:
-        """LM iterations, errors and time; pending range-only landmarks."""
+        """LM iterations, errors (initial, final), last relative decrease, time and
+        ``lm_converged`` (1 or 0, see the class notes) after :meth:`finish`; pending
+        range-only landmarks."""
         out = dict(self._lm)
         out["landmarks"] = float(self._builder.n_estimated())
         out["pending_landmarks"] = float(len(self._builder.pending))
@@ -1019,11 +1054,12 @@ def batch_reference(dataset: Dataset, config: BatchConfig | None = None
                     ) -> tuple[Array, NDArray[np.int64], Array]:
     """Batch LM solution of a whole dataset: the reference where ground truth is missing.
 
-    The default initialises LM from an iSAM2 run (``init="isam2"``), not from dead
-    reckoning: on long runs with poor odometry (Victoria Park) LM started from dead
-    reckoning can reach its iteration limit far from the optimum or stall in a worse local
-    minimum, while iSAM2's estimate is already near the optimum, so LM converges in a few
-    iterations.
+    The default initialises LM from an iSAM2 run (``init="isam2"``, the class default),
+    not from dead reckoning: on long runs with poor odometry (Victoria Park) LM started from
+    dead reckoning can reach its iteration limit far from the optimum or stall in a worse
+    local minimum, while iSAM2's estimate is already near the optimum, so LM converges in a
+    few iterations. A solution LM did not converge to comes with a
+    :class:`ConvergenceWarning` (turn it into an error with ``warnings.simplefilter``).
 
     Parameters
     ----------

@@ -25,9 +25,9 @@ METHODS: dict[str, str] = {
 #: a comparison has the same prior information: the a-priori anchor positions the hybrid
 #: mapper and the gtsam smoothers use are also handed to EKF-SLAM and FastSLAM (whose own
 #: defaults keep every landmark unknown, the textbook full-Bayesian set-up).
-#: The batch smoother starts from iSAM2's solution: from dead reckoning Levenberg-Marquardt
-#: stalls in a bad local minimum on long runs (Victoria Park), and its solution is the
-#: reference on data without ground truth.
+#: The batch smoother starts from iSAM2's solution (its class default too, pinned here
+#: because its solution is the reference on data without ground truth): from dead
+#: reckoning Levenberg-Marquardt stalls in a bad local minimum on long runs (Victoria Park).
 COMPARISON_DEFAULTS: dict[str, dict] = {
     "ekf_slam": {"use_anchor_positions": True},
     "fastslam": {"use_anchor_positions": True},

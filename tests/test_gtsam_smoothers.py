@@ -203,7 +203,8 @@ def test_covariance_floor_only_inflates_and_handles_rank_one():
 
 def _agreement(dataset: Dataset):
     isam = run(ISAM2Mapper(dataset.info), dataset)
-    batch = run(BatchMapper(dataset.info, BatchConfig(pose_covariance=False,
+    batch = run(BatchMapper(dataset.info, BatchConfig(init="dead_reckoning",
+                                                      pose_covariance=False,
                                                       landmark_covariance=False)), dataset)
     ti, tb = isam.trajectory(), batch.trajectory()
     li, lb = isam.landmarks(), batch.landmarks()
@@ -227,7 +228,7 @@ def test_isam2_after_final_relinearisation_matches_batch(small_rb):
     assert isam.stats()["finish_updates"] >= 1
     assert batch.stats()["lm_converged"] == 1.0
     # not trivially equal to dead reckoning: optimisation moved the estimate
-    dr = BatchMapper(small_rb.info)
+    dr = BatchMapper(small_rb.info, BatchConfig(init="dead_reckoning"))
     run(dr, small_rb, finish=False)
     assert np.abs(dr.trajectory()[:, :2] - batch.trajectory()[:, :2]).max() > 1e-3
 
@@ -255,7 +256,8 @@ def test_isam2_matches_batch_on_paper_scenario_k3():
 
 def test_batch_init_from_isam2_reaches_same_optimum(small_rb):
     ds = small_rb
-    a = run(BatchMapper(ds.info, BatchConfig(landmark_covariance=False)), ds)
+    a = run(BatchMapper(ds.info, BatchConfig(init="dead_reckoning", landmark_covariance=False)),
+            ds)
     b = run(BatchMapper(ds.info, BatchConfig(init="isam2", landmark_covariance=False)), ds)
     np.testing.assert_allclose(a.trajectory(), b.trajectory(), atol=1e-6)
     np.testing.assert_allclose(a.landmarks().mean, b.landmarks().mean, atol=1e-6)
@@ -298,7 +300,7 @@ def test_isam2_options_qr_and_extra_updates_reach_the_same_optimum(small_rb):
 
 def test_batch_before_finish_returns_initial_values_and_warm_starts(small_rb):
     ds = small_rb.truncated(40)
-    m = run(BatchMapper(ds.info), ds, finish=False)
+    m = run(BatchMapper(ds.info, BatchConfig(init="dead_reckoning")), ds, finish=False)
     dr = [ds.initial_pose]
     P = ds.initial_cov
     for s in ds.steps():
@@ -323,7 +325,7 @@ def test_batch_before_finish_returns_initial_values_and_warm_starts(small_rb):
     again = m.landmarks()
     np.testing.assert_allclose(again.mean[np.isin(again.ids, est.ids)], opt, atol=1e-12)
     m.finish()
-    full = run(BatchMapper(ds.info), small_rb.truncated(41))
+    full = run(BatchMapper(ds.info, BatchConfig(init="dead_reckoning")), small_rb.truncated(41))
     np.testing.assert_allclose(m.trajectory(), full.trajectory(), atol=1e-6)
 
 
@@ -383,7 +385,7 @@ def test_bad_input_raises_and_leaves_state(cls):
     if cls is ISAM2Mapper:
         assert m.isam.size() == 0
     else:
-        assert m.graph.size() == 1  # only the prior
+        assert m.graph.size() == (1 if m.config.init == "dead_reckoning" else 0)  # the prior
     run(m, ds)  # still usable and gives the same answer as a fresh mapper
     fresh = run(cls(ds.info), ds)
     np.testing.assert_array_equal(m.trajectory(), fresh.trajectory())
@@ -427,7 +429,8 @@ def test_batch_marginals_failure_names_key():
     ds = simulate(np.random.default_rng(0), n_steps=30, sensor=SensorKind.RANGE_ONLY)
     first = int(np.flatnonzero(np.diff(ds.meas_offsets) > 0)[0])
     ds = ds.truncated(first + 1)  # the first sighting of each landmark is its only one
-    m = run(BatchMapper(ds.info, BatchConfig(range_only_init="immediate")), ds, finish=False)
+    m = run(BatchMapper(ds.info, BatchConfig(init="dead_reckoning", range_only_init="immediate")),
+            ds, finish=False)
     with pytest.raises(EstimationError) as e:
         m.finish()
     assert e.value.step == first

@@ -334,3 +334,85 @@ def test_detached_copies_share_nothing():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         P.detached({"a": [1.5, None, True]})
+
+
+# ============================================================================ batch start
+def _lm(ds: Dataset, **config: object) -> tuple[dict[str, float], list[warnings.WarningMessage]]:
+    """LM's stats on the whole of ``ds`` (no marginals) and the warnings of ``finish``."""
+    from baselines.gtsam_smoothers import BatchConfig, BatchMapper
+
+    m = BatchMapper(ds.info, BatchConfig(pose_covariance=False, landmark_covariance=False,
+                                         **config))  # type: ignore[arg-type]
+    for s in ds.steps():
+        m.step(s)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        m.finish()
+    return m.stats(), list(caught)
+
+
+def test_batch_defaults_to_the_isam2_start_and_warns_when_unconverged():
+    from baselines.gtsam_smoothers import BatchConfig, BatchMapper, ConvergenceWarning
+    from compare.methods import COMPARISON_DEFAULTS
+
+    assert BatchConfig().init == "isam2"
+    assert BatchConfig(init="dead_reckoning").init == "dead_reckoning"  # still selectable
+    assert COMPARISON_DEFAULTS["batch"]["init"] == BatchConfig().init
+    from tests._simdata import circle_dataset
+
+    ds = circle_dataset(rng=np.random.default_rng(0), n_steps=60)  # LM from DR: 5 iterations
+    st, caught = _lm(ds)
+    assert st["lm_converged"] == 1.0 and not caught
+    assert st["lm_last_relative_decrease"] <= BatchConfig().relative_error_tol
+    # stopped by max_iterations while still decreasing: converged 0, and a warning that
+    # says so (also when the limit is reached exactly at the last allowed iteration)
+    for it in (1, 2, 3):
+        st, caught = _lm(ds, init="dead_reckoning", max_iterations=it)
+        assert st["lm_iterations"] == it and st["lm_converged"] == 0.0
+        assert st["lm_last_relative_decrease"] > BatchConfig().relative_error_tol
+        assert [w.category for w in caught] == [ConvergenceWarning]
+        msg = str(caught[0].message)
+        assert "did not converge" in msg and f"max_iterations={it}" in msg
+    # LM that meets its tolerance on its very last allowed iteration is converged
+    n = int(_lm(ds, init="dead_reckoning")[0]["lm_iterations"])
+    st, caught = _lm(ds, init="dead_reckoning", max_iterations=n)
+    assert st["lm_converged"] == 1.0 and not caught
+    m = BatchMapper(ds.info)
+    assert m.stats().get("lm_converged") is None  # nothing to report before finish()
+
+
+@pytest.mark.slow
+def test_default_batch_start_converges_on_victoria_park():
+    """The issue: from dead reckoning LM stops at its 100 iterations at error 105,114, 45
+    times the optimum; the default start (iSAM2) reaches the optimum, 2,339, in a few."""
+    from baselines.gtsam_smoothers import ConvergenceWarning
+    from compare.datasets import victoria_park
+
+    ds = victoria_park()
+    st, caught = _lm(ds)
+    assert st["lm_converged"] == 1.0 and not caught, st
+    assert st["lm_iterations"] <= 10 and st["lm_final_error"] < 2400, st
+    dr, caught = _lm(ds, init="dead_reckoning")
+    assert dr["lm_converged"] == 0.0 and dr["lm_iterations"] == 100
+    assert dr["lm_final_error"] > 10 * st["lm_final_error"]
+    assert [w.category for w in caught] == [ConvergenceWarning]
+    print(f"victoria: isam2 start {st['lm_iterations']:.0f} it, {st['lm_initial_error']:.6g} -> "
+          f"{st['lm_final_error']:.6g}; dead reckoning {dr['lm_iterations']:.0f} it, "
+          f"{dr['lm_initial_error']:.6g} -> {dr['lm_final_error']:.6g}")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("which", [1, 2])
+def test_default_batch_start_converges_on_plaza(which):
+    """Plaza (range-only): both starts reach the same optimum; the default converges."""
+    from compare.datasets import plaza
+
+    ds = plaza(which)
+    st, caught = _lm(ds)
+    dr, _ = _lm(ds, init="dead_reckoning")
+    assert st["lm_converged"] == 1.0 and not caught, st
+    assert dr["lm_converged"] == 1.0
+    assert abs(st["lm_final_error"] - dr["lm_final_error"]) < 1e-6 * dr["lm_final_error"]
+    print(f"plaza{which}: isam2 start {st['lm_iterations']:.0f} it, {st['lm_initial_error']:.6g}"
+          f" -> {st['lm_final_error']:.6g}; dead reckoning {dr['lm_iterations']:.0f} it, "
+          f"{dr['lm_initial_error']:.6g} -> {dr['lm_final_error']:.6g}")

@@ -165,10 +165,11 @@ def victoria():
 def test_bench_batch_victoria_full_10_iterations(benchmark, victoria):
     """Ten LM iterations on the whole of Victoria Park (6968 steps) from dead reckoning:
     the cost of one full-graph iteration is a tenth. (LM from dead reckoning needs all 100
-    default iterations here and still stalls; :func:`batch_reference` starts from iSAM2,
-    after which it converges in 3 iterations.)"""
+    default iterations here and still stalls; the default start, iSAM2's estimate, converges
+    in 3 iterations.)"""
     ds = victoria
-    cfg = BatchConfig(max_iterations=10, pose_covariance=False, landmark_covariance=False)
+    cfg = BatchConfig(init="dead_reckoning", max_iterations=10, pose_covariance=False,
+                      landmark_covariance=False)
     m = BatchMapper(ds.info, cfg)
     for s in ds.steps():
         m.step(s)
@@ -187,7 +188,8 @@ def test_bench_batch_victoria_full_10_iterations(benchmark, victoria):
 def test_bench_batch_victoria_prefix(benchmark, victoria):
     """LM to convergence on the first 1000 steps of Victoria Park from dead reckoning."""
     ds = victoria.truncated(1000)
-    m = BatchMapper(ds.info, BatchConfig(pose_covariance=False, landmark_covariance=False))
+    m = BatchMapper(ds.info, BatchConfig(init="dead_reckoning", pose_covariance=False,
+                                         landmark_covariance=False))
     for s in ds.steps():
         m.step(s)
     benchmark.pedantic(m.finish, rounds=1, iterations=1)
