@@ -541,7 +541,11 @@ def test_plaza1_range_only_against_ground_truth():
     for cal in (False, True):
         ds = plaza(1, calibrate_ranges=cal)
         assert ds.sensor is SensorKind.RANGE_ONLY
-        batch = run(BatchMapper(ds.info, BatchConfig(landmark_covariance=False)), ds)
+        # from dead reckoning: on Plaza it reaches the optimum of the iSAM2 start (error
+        # 135.609 on Plaza1 either way) in a tenth of the time
+        batch = run(BatchMapper(ds.info, BatchConfig(landmark_covariance=False,
+                                                     init="dead_reckoning")), ds)
+        assert batch.stats()["lm_converged"] == 1.0
         est = batch.landmarks().merged(batch.anchors())  # Plaza's beacons are anchors
         assert len(est) == 4
         out[cal] = (ate(batch.trajectory(), ds.true_poses),
