@@ -404,10 +404,14 @@ def test_default_batch_start_converges_on_victoria_park():
 @pytest.mark.slow
 @pytest.mark.parametrize("which", [1, 2])
 def test_default_batch_start_converges_on_plaza(which):
-    """Plaza (range-only): both starts reach the same optimum; the default converges."""
+    """Plaza (range-only): both starts reach the same optimum; the default converges.
+
+    On the first 2,000 steps (the whole files take 90 s per iSAM2 start; measured on the
+    whole files: Plaza1 135.609 from either start in 3 / 6 iterations, Plaza2 149.717 in
+    4 / 9)."""
     from compare.datasets import plaza
 
-    ds = plaza(which)
+    ds = plaza(which).truncated(2000)
     st, caught = _lm(ds)
     dr, _ = _lm(ds, init="dead_reckoning")
     assert st["lm_converged"] == 1.0 and not caught, st
