@@ -369,11 +369,10 @@ def _paper(seed, n_steps=None):
     return ds if n_steps is None else ds.truncated(n_steps)
 
 
-FACTOR = 2.0  # FastSLAM(100) landmark RMSE <= FACTOR x EKF-SLAM's, averaged over seeds
-
-
 def _compare(seeds, n_steps):
-    ratios, fr, er = [], [], []
+    """Landmark RMSE of FastSLAM(100) (particle seed = dataset seed) and of EKF-SLAM on the
+    paper scenario (K = 3) for each dataset seed."""
+    fr, er = [], []
     for seed in seeds:
         ds = _paper(seed, n_steps)
         e = EKFSLAM(ds.info)
@@ -383,19 +382,37 @@ def _compare(seeds, n_steps):
         assert f.stats()["resamples"] > 0
         fr.append(_rmse(f, ds))
         er.append(_rmse(e, ds))
-        ratios.append(fr[-1] / er[-1])
     return np.array(fr), np.array(er)
+
+
+#: seeds and bound of the one-lap accuracy comparison (docstring below)
+LAP_SEEDS = range(16)
+LAP_FACTOR = 2.5
+FULL_SEEDS, FULL_FACTOR = range(4), 2.0
 
 
 class TestPaperScenario:
     def test_fastslam_rmse_within_factor_of_ekf_one_lap(self):
-        fr, er = _compare(range(3), 252)
-        assert fr.mean() <= FACTOR * er.mean(), (fr, er)
+        """FastSLAM(100)'s landmark RMSE after one lap (252 steps), averaged over the dataset
+        seeds 0-15, is at most LAP_FACTOR = 2.5 times EKF-SLAM's averaged over the same seeds.
+
+        A per-seed FastSLAM result is not reproducible across processors (round-off changes
+        the resampling and the run diverges), so the bound is sized for a fresh particle draw
+        on every seed. Measured over dataset seeds 0-39, each with two particle seeds: per
+        seed EKF-SLAM 0.020 +/- 0.012 m, FastSLAM 0.026 +/- 0.015 m (max 0.075 m); FastSLAM's
+        error is almost uncorrelated with EKF-SLAM's (r = 0.27) and with the same data's
+        other particle seed (r = 0.01). The ratio of the 16-seed means is 1.30 +/- 0.23
+        (bootstrap over those runs; max per-seed ratio 6.0): 2.5 is 5.3 sd away, the bootstrap
+        P(ratio > 2.5) is 5e-5. (The former test, 3 seeds against a factor 2, fails with
+        probability 0.13 on a fresh draw: 0.0255 m against 2 x 0.0125 m on another machine.)
+        """
+        fr, er = _compare(LAP_SEEDS, 252)
+        assert fr.mean() <= LAP_FACTOR * er.mean(), (fr.mean() / er.mean(), fr, er)
 
     @pytest.mark.slow
     def test_fastslam_rmse_within_factor_of_ekf_full_run(self):
-        fr, er = _compare(range(4), None)
-        assert fr.mean() <= FACTOR * er.mean(), (fr, er)
+        fr, er = _compare(FULL_SEEDS, None)
+        assert fr.mean() <= FULL_FACTOR * er.mean(), (fr.mean() / er.mean(), fr, er)
 
     def test_deterministic_on_paper_scenario(self):
         ds = _paper(0, 40)
