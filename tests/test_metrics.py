@@ -55,16 +55,23 @@ def test_nees_bounds_closed_form():
 
 
 def test_anees_detects_consistent_and_overconfident():
+    """Exact Gaussian errors (R = 50 runs x S = 40 steps, seed 0) with their true covariance
+    and with it understated 4 times. Bounds from the exact distributions, so that any draw
+    fails with probability below 1e-4: the ANEES is chi-square(3 R S) / (R S) = 3 +/- 0.055,
+    abs 0.25 is 4.6 sd (the former 0.15: 2.7 sd, P = 0.006); the number of the 40 steps
+    inside the 95% band is binomial(40, 0.95), P(fewer than 31) = 2e-5 (the former 34:
+    P = 3.4e-3); understated 4 times the ANEES is 12 +/- 0.22, rel 0.1 is 5.5 sd (the former
+    0.06: 3.3 sd), and a step's average is inside the band with probability 1e-17."""
     rng = np.random.default_rng(0)
     R, S, d = 50, 40, 3
     C = np.array([[2.0, 0.5, 0.1], [0.5, 1.0, 0.2], [0.1, 0.2, 0.5]])
     e = rng.multivariate_normal(np.zeros(d), C, size=(R, S))
     good = M.anees_test(M.nees(e, np.broadcast_to(C, (R, S, d, d))), d)
-    assert good["anees"] == pytest.approx(3.0, abs=0.15)
-    assert good["frac_inside"] >= 0.85
+    assert good["anees"] == pytest.approx(3.0, abs=0.25)
+    assert good["frac_inside"] >= 31 / 40
     assert good["lo"] < 3.0 < good["hi"] and good["n_runs"] == R
     bad = M.anees_test(M.nees(e, np.broadcast_to(C / 4, (R, S, d, d))), d)
-    assert bad["anees"] == pytest.approx(12.0, rel=0.06) and bad["frac_inside"] == 0.0
+    assert bad["anees"] == pytest.approx(12.0, rel=0.1) and bad["frac_inside"] == 0.0
 
 
 def test_convergence_step_hand_cases():
