@@ -320,15 +320,32 @@ class TestConsistency:
     R = 50
 
     def test_pose_nees_within_chi2_bounds(self):
-        nees, lm_nees, M = _nees_runs(self.R)
+        """Runs 1000-1049 (150 steps): pose NEES and the joint landmark NEES of the 5
+        landmarks against chi-square, with levels that keep a false failure below 1e-3.
+
+        Measured over runs 1000-1299 (per run): time-averaged pose NEES 3.07 +/- 1.45,
+        landmark NEES 9.89 +/- 4.64 (chi-square(10): 10 +/- 4.47). Bootstrap over 50-run
+        sets of those runs:
+        * the average over runs and steps is 3.07 +/- 0.20 (one run's steps are strongly
+          correlated, so a chi-square(3 R T) band would be far too narrow); [2.2, 4.0] is 4.3
+          sd from it, P(outside) 3e-5;
+        * every step's ANEES inside the chi-square(3 R) / R band at family-wise level 1e-5
+          (Bonferroni over the 150 steps): P(some step outside) 1.1e-4. (The former check,
+          90% of the steps inside the 95% band, failed for 20% of the 50-run sets, e.g. runs
+          1050-1099: 83%: one run far out moves many steps);
+        * the landmark NEES inside the two-sided 1e-4 chi-square(10 R) / R band: P(outside)
+          2.1e-4 (the former 95% band: 6%).
+        """
+        R, T = self.R, 150
+        nees, lm_nees, M = _nees_runs(R, n_steps=T)
         anees = nees.mean(axis=0)
-        lo, hi = scipy.stats.chi2.ppf([0.025, 0.975], 3 * self.R) / self.R
-        inside = np.mean((anees >= lo) & (anees <= hi))
-        assert inside >= 0.9, (inside, anees.min(), anees.max())
-        assert lo <= anees.mean() <= hi
+        assert 2.2 <= anees.mean() <= 4.0, anees.mean()
+        a = 1e-5 / T
+        lo, hi = scipy.stats.chi2.ppf([a / 2, 1 - a / 2], 3 * R) / R
+        assert np.all((anees >= lo) & (anees <= hi)), (anees.min(), anees.max(), lo, hi)
         # landmarks: joint NEES of all M landmarks per run (2M dof), averaged over runs
-        lo_l, hi_l = scipy.stats.chi2.ppf([0.025, 0.975], 2 * M * self.R) / self.R
-        assert lo_l <= lm_nees.mean() <= hi_l, lm_nees.mean()
+        lo_l, hi_l = scipy.stats.chi2.ppf([5e-5, 1 - 5e-5], 2 * M * R) / R
+        assert lo_l <= lm_nees.mean() <= hi_l, (lm_nees.mean(), lo_l, hi_l)
 
     def test_overconfident_odometry_is_detected(self):
         """The check has teeth: odometry covariance understated 20 times fails it."""
@@ -338,11 +355,21 @@ class TestConsistency:
         assert np.mean(nees.mean(axis=0) > hi) > 0.5
 
     def test_uncertain_start_is_overconfident(self):
-        """Documented EKF-SLAM behaviour, not a target: with an uncertain start pose the
-        unobservable global rotation gains spurious information (ANEES above 3)."""
+        """Documented EKF-SLAM behaviour, not a target: with an uncertain start pose (sd 0.2
+        m / 0.2 rad) the unobservable global rotation gains spurious information and the
+        filter, linearised about a wrong heading, is overconfident: runs 1000-1019, the
+        ANEES over runs and steps is above 6, twice the consistent value.
+
+        Measured over runs 1000-1059: time-averaged NEES per run 22.5 +/- 21.0 (median 13.7,
+        min 0.5); bootstrap over 20-run sets 22.5 +/- 4.7, min 5.9, P(ANEES <= 6) 5e-6. A
+        known start gives 3.07 +/- 0.32 over 20 runs (test_pose_nees_within_chi2_bounds).
+        (The former start sd 0.01 against 3.3 was no check: 3.22 +/- 0.34 over 20-run sets,
+        runs 1020-1099 gave 2.99-3.17, P(false failure) 0.6; the seeds 1000-1019, 3.9,
+        passed.)
+        """
         R = 20
-        nees, _, _ = _nees_runs(R, initial_sigma=0.01)
-        assert nees.mean() > 3.3
+        nees, _, _ = _nees_runs(R, initial_sigma=0.2)
+        assert nees.mean() > 6.0, nees.mean()
 
 
 # --------------------------------------------------------------------- invariants
@@ -539,8 +566,15 @@ class TestRangeOnly:
         assert s["clones"] > 0
 
     def test_range_only_pose_nees_reasonable(self):
+        """Runs 1000-1019 (200 steps, range-only): the pose ANEES over the last 100 steps
+        inside the two-sided 1e-3 chi-square(3 R) / R band [1.52, 5.14].
+
+        Measured over runs 1000-1199, bootstrap over 20-run sets: 3.25 +/- 0.42 (max 5.6);
+        the band is 4.2 sd below and 4.5 sd above, P(outside) 1.2e-4. (The former 95% band
+        [2.02, 4.17] failed for 2.3% of the sets.)
+        """
         nees, lm_nees, M = _nees_runs(20, sensor=RO, n_steps=200)
-        lo, hi = scipy.stats.chi2.ppf([0.025, 0.975], 3 * 20) / 20
+        lo, hi = scipy.stats.chi2.ppf([0.0005, 0.9995], 3 * 20) / 20
         anees = nees.mean(axis=0)
         assert lo <= anees[-100:].mean() <= hi, anees[-100:].mean()
 
