@@ -97,8 +97,16 @@ def test_covariance_is_exact_linearisation(sensor, dup):
 
 
 def test_monte_carlo_nees_within_chi2_bounds():
-    """Over 200 simulated runs of the generative model the average NEES of the final
-    pose (3 dof) and of every landmark (2 dof) lies inside the two-sided 99% bounds."""
+    """Over the 200 simulated runs 1000-1199 of the generative model: the average NEES of
+    the final pose (3 dof) inside the two-sided 1e-4 chi-square(3 R) / R band [2.37, 3.72];
+    the average NEES of the landmarks (2 dof, 3 per run) within 2 +/- 0.55.
+
+    Measured over runs 0-1999, bootstrap over 200-run sets: pose 2.93 +/- 0.17, P(outside)
+    1.8e-4 (the former 99% band [2.57, 3.47]: 1.5%; e.g. runs 400-599 give 3.38). The
+    landmark NEES of one run share its pose drift, so their average is wider than the
+    chi-square(2 n) band (1.98 +/- 0.124 against +/- 0.082; the former 99% band failed for
+    10% of the sets): 0.55 is 4.4 sd, bootstrap P(outside) 2.5e-5.
+    """
     runs = 200
     pose_nees, lm_nees = [], []
     for r in range(runs):
@@ -112,10 +120,9 @@ def test_monte_carlo_nees_within_chi2_bounds():
         est = m.landmarks()
         el = est.mean - ds.true_landmark(est.ids)
         lm_nees.extend(np.einsum("ni,ni->n", el, np.linalg.solve(est.cov, el[..., None])[..., 0]))
-    for vals, dof in ((np.array(pose_nees), 3), (np.array(lm_nees), 2)):
-        n = len(vals)
-        lo, hi = stats.chi2.ppf([0.005, 0.995], n * dof) / n
-        assert lo <= vals.mean() <= hi, (dof, vals.mean(), lo, hi)
+    lo, hi = stats.chi2.ppf([5e-5, 1 - 5e-5], 3 * runs) / runs
+    assert lo <= np.mean(pose_nees) <= hi, (np.mean(pose_nees), lo, hi)
+    assert abs(np.mean(lm_nees) - 2.0) <= 0.55, np.mean(lm_nees)
 
 
 def test_range_only_needs_three_spread_sightings():
