@@ -412,7 +412,7 @@ def _compare(seeds, n_steps):
 #: seeds and bound of the one-lap accuracy comparison (docstring below)
 LAP_SEEDS = range(16)
 LAP_FACTOR = 2.5
-FULL_SEEDS, FULL_FACTOR = range(4), 2.0
+FULL_SEEDS, FULL_FACTOR = range(12), 3.0
 
 
 class TestPaperScenario:
@@ -435,6 +435,15 @@ class TestPaperScenario:
 
     @pytest.mark.slow
     def test_fastslam_rmse_within_factor_of_ekf_full_run(self):
+        """As the one-lap test over the full run (about 4 laps): dataset seeds 0-11, FastSLAM's
+        mean landmark RMSE at most FULL_FACTOR = 3 times EKF-SLAM's.
+
+        Measured over dataset seeds 0-19, each with two particle seeds: per seed EKF-SLAM
+        0.018 +/- 0.011 m, FastSLAM 0.023 +/- 0.016 m (max 0.067 m), correlation with
+        EKF-SLAM's -0.12, with the other particle seed 0.16. The ratio of the 12-seed means
+        is 1.32 +/- 0.34 (bootstrap): 3 is 4.9 sd away, bootstrap P(ratio > 3) 2.5e-5. (The
+        former 4 seeds against 2 fail with probability 0.15 on a fresh particle draw.)
+        """
         fr, er = _compare(FULL_SEEDS, None)
         assert fr.mean() <= FULL_FACTOR * er.mean(), (fr.mean() / er.mean(), fr, er)
 
