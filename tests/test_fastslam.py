@@ -455,30 +455,42 @@ class TestPaperScenario:
 # ----------------------------------------------------------------- real data
 @pytest.mark.slow
 def test_victoria_park_prefix_against_batch():
-    """1000 steps; landmarks against batch LM (no ground truth). Measured (seeds 0, 1):
-    landmark RMSE 3.2 / 2.8 m, pose RMSE 2.5 m, with odometry_cov_scale = 10 (the file's
-    odometry covariance is far too small for a motion-only proposal: 26 m with 1)."""
+    """1000 steps; landmarks against batch LM (no ground truth), with odometry_cov_scale = 10
+    (the file's odometry covariance is far too small for a motion-only proposal: 26 m with
+    1). Particle seeds 0-4: every run maps every landmark, and the landmark / pose RMSE
+    averaged over the 5 runs are below 6 / 5 m.
+
+    Measured over particle seeds 0-19: landmark RMSE 3.5 +/- 1.1 m (max 5.7 m: the former
+    single-draw bound 6 m was 2.3 sd away), pose RMSE 2.8 +/- 0.5 m (max 4.0 m). Means of
+    5 draws: 3.5 +/- 0.48 and 2.8 +/- 0.24, the bounds are 5.2 and 9 sd away.
+    """
     from tests._simdata import victoria_prefix_reference
 
     ds, traj, ids, pos = victoria_prefix_reference(1000)
-    f = FastSLAM(ds.info, FastSLAMConfig(odometry_cov_scale=10.0),
-                 rng=np.random.default_rng(0))
-    poses = []
-    for step in ds.steps():
-        f.step(step)
-        poses.append(f.pose().mean)
-    est = f.landmarks().merged(f.anchors())  # the beacons / default trees are anchors
-    np.testing.assert_array_equal(est.ids, ids)
-    d = np.hypot(*(est.mean - pos).T)
-    assert np.sqrt(np.mean(d ** 2)) < 6.0, d
-    pe = np.hypot(*(np.asarray(poses)[:, :2] - traj[1:, :2]).T)
-    assert np.sqrt(np.mean(pe ** 2)) < 5.0
+    lm_rmse, pose_rmse = [], []
+    for seed in range(5):
+        f = FastSLAM(ds.info, FastSLAMConfig(odometry_cov_scale=10.0),
+                     rng=np.random.default_rng(seed))
+        poses = []
+        for step in ds.steps():
+            f.step(step)
+            poses.append(f.pose().mean)
+        est = f.landmarks().merged(f.anchors())  # the beacons / default trees are anchors
+        np.testing.assert_array_equal(est.ids, ids)
+        d = np.hypot(*(est.mean - pos).T)
+        lm_rmse.append(np.sqrt(np.mean(d ** 2)))
+        pe = np.hypot(*(np.asarray(poses)[:, :2] - traj[1:, :2]).T)
+        pose_rmse.append(np.sqrt(np.mean(pe ** 2)))
+    assert np.mean(lm_rmse) < 6.0, lm_rmse
+    assert np.mean(pose_rmse) < 5.0, pose_rmse
 
 
 @pytest.mark.slow
 def test_plaza1_prefix_against_ground_truth():
     """1000 steps of range-only data. Measured: all 4 beacons, errors 4.2 / 2.5 / 3.5 /
-    2.4 m (raw ranges are 7 % long, see compare.datasets.plaza), pose RMSE 1.1 m."""
+    2.4 m (raw ranges are 7 % long, see compare.datasets.plaza), pose RMSE 1.1 m. Over
+    particle seeds 0-19: largest beacon error 4.20 +/- 0.13 m (max 4.43; the bound 6 m is
+    14 sd away), pose RMSE 1.11 +/- 0.04 m (bound 2 m: 21 sd)."""
     from compare.datasets import plaza
 
     ds = plaza(1).truncated(1000)
