@@ -245,6 +245,14 @@ class TestInvariants:
         assert not np.array_equal(a[0], c.particle_poses())
 
     def test_estimates_for_seen_only_and_psd(self):
+        """Seen landmarks only, symmetric PSD covariances (particle seed 0); accuracy: the
+        largest landmark error, averaged over particle seeds 0-4, below 0.5 m.
+
+        A single particle draw does not reproduce across processors. Measured on this data
+        over particle seeds 0-39: largest error 0.22 +/- 0.10 m (max 0.60; the former bound
+        0.3 m on seed 0, which gave 0.293, fails for 12% of the draws); the mean of 5 draws
+        is 0.22 +/- 0.045, the bound is 6 sd away (bootstrap P(> 0.5) < 1e-5).
+        """
         ds = circle_dataset(rng=np.random.default_rng(4), n_steps=80, extra_ids=2)
         f = _run(ds)
         est = f.landmarks().merged(f.anchors())  # the anchors are landmarks to FastSLAM
@@ -257,7 +265,12 @@ class TestInvariants:
         _, cov = f.pose()
         np.testing.assert_array_equal(cov, cov.T)
         assert np.linalg.eigvalsh(cov)[0] >= -1e-15
-        assert np.hypot(*(est.mean - ds.true_landmark(est.ids)).T).max() < 0.3
+        worst = []
+        for seed in range(5):
+            g = f if seed == 0 else _run(ds, seed)
+            e = g.landmarks().merged(g.anchors())
+            worst.append(np.hypot(*(e.mean - ds.true_landmark(e.ids)).T).max())
+        assert np.mean(worst) < 0.5, worst
 
     def test_mixture_moments(self):
         ds = circle_dataset(rng=np.random.default_rng(4), n_steps=30)
@@ -339,13 +352,24 @@ class TestBadInput:
 
 class TestRangeOnly:
     def test_simulated_range_only_run(self):
+        """Range-only, 50 particles, particle seeds 0-4: every run initialises at least 5 of
+        the 6 landmarks, and the largest landmark error averaged over the 5 runs is below
+        0.6 m.
+
+        Measured on this data over particle seeds 0-39: all 6 initialised every time;
+        largest error 0.29 +/- 0.13 m (max 0.54; the former bound 0.4 m on one seed fails
+        for 20% of the draws); the mean of 5 draws is 0.29 +/- 0.06, the bound is 5.3 sd
+        away (bootstrap P(> 0.55) < 3e-6).
+        """
         ds = circle_dataset(rng=np.random.default_rng(21), n_steps=300, n_landmarks=6,
                             sensor=RO, sigma_r=0.05)
-        f = _run(ds, 2, FastSLAMConfig(n_particles=50))
-        est = f.landmarks().merged(f.anchors())
-        assert f.stats()["initialised"] == len(est) >= 5
-        err = np.hypot(*(est.mean - ds.true_landmark(est.ids)).T)
-        assert err.max() < 0.4, err
+        worst = []
+        for seed in range(5):
+            f = _run(ds, seed, FastSLAMConfig(n_particles=50))
+            est = f.landmarks().merged(f.anchors())
+            assert f.stats()["initialised"] == len(est) >= 5
+            worst.append(np.hypot(*(est.mean - ds.true_landmark(est.ids)).T).max())
+        assert np.mean(worst) < 0.6, worst
 
     def test_buffered_positions_follow_resampling(self):
         ds = circle_dataset(rng=np.random.default_rng(22), n_steps=80, n_landmarks=6,
@@ -369,11 +393,10 @@ def _paper(seed, n_steps=None):
     return ds if n_steps is None else ds.truncated(n_steps)
 
 
-FACTOR = 2.0  # FastSLAM(100) landmark RMSE <= FACTOR x EKF-SLAM's, averaged over seeds
-
-
 def _compare(seeds, n_steps):
-    ratios, fr, er = [], [], []
+    """Landmark RMSE of FastSLAM(100) (particle seed = dataset seed) and of EKF-SLAM on the
+    paper scenario (K = 3) for each dataset seed."""
+    fr, er = [], []
     for seed in seeds:
         ds = _paper(seed, n_steps)
         e = EKFSLAM(ds.info)
@@ -383,19 +406,46 @@ def _compare(seeds, n_steps):
         assert f.stats()["resamples"] > 0
         fr.append(_rmse(f, ds))
         er.append(_rmse(e, ds))
-        ratios.append(fr[-1] / er[-1])
     return np.array(fr), np.array(er)
+
+
+#: seeds and bound of the one-lap accuracy comparison (docstring below)
+LAP_SEEDS = range(16)
+LAP_FACTOR = 2.5
+FULL_SEEDS, FULL_FACTOR = range(12), 3.0
 
 
 class TestPaperScenario:
     def test_fastslam_rmse_within_factor_of_ekf_one_lap(self):
-        fr, er = _compare(range(3), 252)
-        assert fr.mean() <= FACTOR * er.mean(), (fr, er)
+        """FastSLAM(100)'s landmark RMSE after one lap (252 steps), averaged over the dataset
+        seeds 0-15, is at most LAP_FACTOR = 2.5 times EKF-SLAM's averaged over the same seeds.
+
+        A per-seed FastSLAM result is not reproducible across processors (round-off changes
+        the resampling and the run diverges), so the bound is sized for a fresh particle draw
+        on every seed. Measured over dataset seeds 0-39, each with two particle seeds: per
+        seed EKF-SLAM 0.020 +/- 0.012 m, FastSLAM 0.026 +/- 0.015 m (max 0.075 m); FastSLAM's
+        error is almost uncorrelated with EKF-SLAM's (r = 0.27) and with the same data's
+        other particle seed (r = 0.01). The ratio of the 16-seed means is 1.30 +/- 0.23
+        (bootstrap over those runs; max per-seed ratio 6.0): 2.5 is 5.3 sd away, the bootstrap
+        P(ratio > 2.5) is 5e-5. (The former test, 3 seeds against a factor 2, fails with
+        probability 0.13 on a fresh draw: 0.0255 m against 2 x 0.0125 m on another machine.)
+        """
+        fr, er = _compare(LAP_SEEDS, 252)
+        assert fr.mean() <= LAP_FACTOR * er.mean(), (fr.mean() / er.mean(), fr, er)
 
     @pytest.mark.slow
     def test_fastslam_rmse_within_factor_of_ekf_full_run(self):
-        fr, er = _compare(range(4), None)
-        assert fr.mean() <= FACTOR * er.mean(), (fr, er)
+        """As the one-lap test over the full run (about 4 laps): dataset seeds 0-11, FastSLAM's
+        mean landmark RMSE at most FULL_FACTOR = 3 times EKF-SLAM's.
+
+        Measured over dataset seeds 0-19, each with two particle seeds: per seed EKF-SLAM
+        0.018 +/- 0.011 m, FastSLAM 0.023 +/- 0.016 m (max 0.067 m), correlation with
+        EKF-SLAM's -0.12, with the other particle seed 0.16. The ratio of the 12-seed means
+        is 1.32 +/- 0.34 (bootstrap): 3 is 4.9 sd away, bootstrap P(ratio > 3) 2.5e-5. (The
+        former 4 seeds against 2 fail with probability 0.15 on a fresh particle draw.)
+        """
+        fr, er = _compare(FULL_SEEDS, None)
+        assert fr.mean() <= FULL_FACTOR * er.mean(), (fr.mean() / er.mean(), fr, er)
 
     def test_deterministic_on_paper_scenario(self):
         ds = _paper(0, 40)
@@ -405,30 +455,42 @@ class TestPaperScenario:
 # ----------------------------------------------------------------- real data
 @pytest.mark.slow
 def test_victoria_park_prefix_against_batch():
-    """1000 steps; landmarks against batch LM (no ground truth). Measured (seeds 0, 1):
-    landmark RMSE 3.2 / 2.8 m, pose RMSE 2.5 m, with odometry_cov_scale = 10 (the file's
-    odometry covariance is far too small for a motion-only proposal: 26 m with 1)."""
+    """1000 steps; landmarks against batch LM (no ground truth), with odometry_cov_scale = 10
+    (the file's odometry covariance is far too small for a motion-only proposal: 26 m with
+    1). Particle seeds 0-4: every run maps every landmark, and the landmark / pose RMSE
+    averaged over the 5 runs are below 6 / 5 m.
+
+    Measured over particle seeds 0-19: landmark RMSE 3.5 +/- 1.1 m (max 5.7 m: the former
+    single-draw bound 6 m was 2.3 sd away), pose RMSE 2.8 +/- 0.5 m (max 4.0 m). Means of
+    5 draws: 3.5 +/- 0.48 and 2.8 +/- 0.24, the bounds are 5.2 and 9 sd away.
+    """
     from tests._simdata import victoria_prefix_reference
 
     ds, traj, ids, pos = victoria_prefix_reference(1000)
-    f = FastSLAM(ds.info, FastSLAMConfig(odometry_cov_scale=10.0),
-                 rng=np.random.default_rng(0))
-    poses = []
-    for step in ds.steps():
-        f.step(step)
-        poses.append(f.pose().mean)
-    est = f.landmarks().merged(f.anchors())  # the beacons / default trees are anchors
-    np.testing.assert_array_equal(est.ids, ids)
-    d = np.hypot(*(est.mean - pos).T)
-    assert np.sqrt(np.mean(d ** 2)) < 6.0, d
-    pe = np.hypot(*(np.asarray(poses)[:, :2] - traj[1:, :2]).T)
-    assert np.sqrt(np.mean(pe ** 2)) < 5.0
+    lm_rmse, pose_rmse = [], []
+    for seed in range(5):
+        f = FastSLAM(ds.info, FastSLAMConfig(odometry_cov_scale=10.0),
+                     rng=np.random.default_rng(seed))
+        poses = []
+        for step in ds.steps():
+            f.step(step)
+            poses.append(f.pose().mean)
+        est = f.landmarks().merged(f.anchors())  # the beacons / default trees are anchors
+        np.testing.assert_array_equal(est.ids, ids)
+        d = np.hypot(*(est.mean - pos).T)
+        lm_rmse.append(np.sqrt(np.mean(d ** 2)))
+        pe = np.hypot(*(np.asarray(poses)[:, :2] - traj[1:, :2]).T)
+        pose_rmse.append(np.sqrt(np.mean(pe ** 2)))
+    assert np.mean(lm_rmse) < 6.0, lm_rmse
+    assert np.mean(pose_rmse) < 5.0, pose_rmse
 
 
 @pytest.mark.slow
 def test_plaza1_prefix_against_ground_truth():
     """1000 steps of range-only data. Measured: all 4 beacons, errors 4.2 / 2.5 / 3.5 /
-    2.4 m (raw ranges are 7 % long, see compare.datasets.plaza), pose RMSE 1.1 m."""
+    2.4 m (raw ranges are 7 % long, see compare.datasets.plaza), pose RMSE 1.1 m. Over
+    particle seeds 0-19: largest beacon error 4.20 +/- 0.13 m (max 4.43; the bound 6 m is
+    14 sd away), pose RMSE 1.11 +/- 0.04 m (bound 2 m: 21 sd)."""
     from compare.datasets import plaza
 
     ds = plaza(1).truncated(1000)
