@@ -332,12 +332,22 @@ def test_interrupt_while_figures_are_drawn(tmp_path, capsys, monkeypatch, sig, s
     a report of them written, the resume command printed."""
     from matplotlib.figure import Figure
 
+    from compare import interrupts
+
+    # the signal must not be ignored by how pytest was started (a background job of a
+    # non-interactive shell starts with SIGINT ignored), nor held back by another test
+    monkeypatch.setattr(interrupts, "_defer_depth", 0)
+    monkeypatch.setattr(interrupts, "_pending", None)
+    old = signal.signal(sig, signal.default_int_handler)
+    request_restore = lambda: signal.signal(sig, old)  # noqa: E731
     real = Figure.savefig
     calls: list = []
+    seen: dict = {}
 
     def savefig(self, fname, **kw):
         calls.append(fname)
         if len(calls) == 3:
+            seen.update(handler=signal.getsignal(sig), depth=interrupts._defer_depth)
             try:
                 os.kill(os.getpid(), sig)
                 time.sleep(5)  # the handler raises here
@@ -347,8 +357,11 @@ def test_interrupt_while_figures_are_drawn(tmp_path, capsys, monkeypatch, sig, s
 
     monkeypatch.setattr(Figure, "savefig", savefig)
     out = tmp_path / "o"
-    rc, _, err = _run(_tiny(out, "--methods", "dead_reckoning", "--seeds", 2), capsys)
-    assert rc == status, err
+    try:
+        rc, _, err = _run(_tiny(out, "--methods", "dead_reckoning", "--seeds", 2), capsys)
+    finally:
+        request_restore()
+    assert rc == status, (err, len(calls), seen)
     line = err.strip().splitlines()[-1]
     assert "error" not in line and "2 of 2 run(s) finished and kept" in line, err
     assert f"report of those: {out / 'report.md'}" in line and "--resume" in line

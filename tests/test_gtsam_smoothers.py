@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import time
+import warnings
 
 import gtsam
 import numpy as np
@@ -14,6 +15,7 @@ from hypothesis import strategies as st
 from baselines.gtsam_smoothers import (
     BatchConfig,
     BatchMapper,
+    ConvergenceWarning,
     GraphConfig,
     ISAM2Config,
     ISAM2Mapper,
@@ -483,15 +485,21 @@ def test_real_data_prefixes_isam2_equals_batch():
 
 @pytest.mark.slow
 def test_victoria_park_batch_full_and_isam2_prefix():
-    """Full Victoria Park: batch LM initialised from iSAM2 (the reference) converges and
-    improves on iSAM2's own estimate; on a 1000-step prefix, iSAM2 and LM from dead
-    reckoning (independent routes) reach the same optimum."""
+    """Full Victoria Park: batch LM from its default start, iSAM2's estimate (the
+    reference), converges to the optimum in a few iterations (measured: 3, error 3,126 ->
+    2,339; from dead reckoning LM stops at its 100 iterations at 105,114) and improves on
+    iSAM2's own estimate; on a 1000-step prefix, iSAM2 and LM from dead reckoning
+    (independent routes) reach the same optimum."""
     ds = _victoria()
     start = time.perf_counter()
-    m = run(BatchMapper(ds.info, BatchConfig(init="isam2", pose_covariance=False,
-                                             landmark_covariance=False)), ds)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ConvergenceWarning)  # converged: no warning
+        m = run(BatchMapper(ds.info, BatchConfig(pose_covariance=False,
+                                                 landmark_covariance=False)), ds)
     seconds = time.perf_counter() - start
     st = m.stats()
+    assert m.config.init == "isam2"
+    assert st["lm_iterations"] <= 10 and st["lm_final_error"] < 2400, st
     est = m.landmarks().merged(m.anchors())  # every tree: the map and the 4 anchors
     traj, ids = m.trajectory(), est.ids
     assert traj.shape == (ds.n_steps + 1, 3)

@@ -381,24 +381,10 @@ def test_batch_defaults_to_the_isam2_start_and_warns_when_unconverged():
     assert m.stats().get("lm_converged") is None  # nothing to report before finish()
 
 
-@pytest.mark.slow
-def test_default_batch_start_converges_on_victoria_park():
-    """The issue: from dead reckoning LM stops at its 100 iterations at error 105,114, 45
-    times the optimum; the default start (iSAM2) reaches the optimum, 2,339, in a few."""
-    from baselines.gtsam_smoothers import ConvergenceWarning
-    from compare.datasets import victoria_park
-
-    ds = victoria_park()
-    st, caught = _lm(ds)
-    assert st["lm_converged"] == 1.0 and not caught, st
-    assert st["lm_iterations"] <= 10 and st["lm_final_error"] < 2400, st
-    dr, caught = _lm(ds, init="dead_reckoning")
-    assert dr["lm_converged"] == 0.0 and dr["lm_iterations"] == 100
-    assert dr["lm_final_error"] > 10 * st["lm_final_error"]
-    assert [w.category for w in caught] == [ConvergenceWarning]
-    print(f"victoria: isam2 start {st['lm_iterations']:.0f} it, {st['lm_initial_error']:.6g} -> "
-          f"{st['lm_final_error']:.6g}; dead reckoning {dr['lm_iterations']:.0f} it, "
-          f"{dr['lm_initial_error']:.6g} -> {dr['lm_final_error']:.6g}")
+# The default start on the whole of Victoria Park (LM from iSAM2 converges to 2,339 in a
+# few iterations) is checked by tests/test_gtsam_smoothers.py::
+# test_victoria_park_batch_full_and_isam2_prefix, which runs that batch anyway; from dead
+# reckoning LM stops at its 100 iterations at 105,114 (measured; not rerun here, 20 s).
 
 
 @pytest.mark.slow
