@@ -70,7 +70,31 @@ from compare.specs import DatasetSpec, RunSpec, build_config, resolve_method
 from hybrid.data import Dataset
 
 __all__ = ["run_method", "execute", "execute_subprocess", "environment", "worker_init",
+           "WORKER_THREADS", "worker_environment", "single_threaded_workers",
            "mapper_rng", "ProgressFile", "decode"]
+
+#: Thread settings of numpy's BLAS (and OpenMP) that worker processes start with unless
+#: the environment sets them: one thread, so that a method's CPU time is its own work (a
+#: multi-threaded BLAS spins idle threads, and other processes on the machine make that
+#: spinning cost CPU time) and every method runs on one core, as the others do.
+WORKER_THREADS = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+def worker_environment(env: Mapping[str, str] | None = None) -> dict[str, str]:
+    """``env`` (default ``os.environ``) with :data:`WORKER_THREADS` where it sets none."""
+    out = dict(os.environ if env is None else env)
+    for k, v in WORKER_THREADS.items():
+        out.setdefault(k, v)
+    return out
+
+
+def single_threaded_workers() -> None:
+    """Make the worker processes this process starts from now on single-threaded
+    (:data:`WORKER_THREADS`, where the environment sets none). Numpy in this process keeps
+    the threads it started with."""
+    for k, v in WORKER_THREADS.items():
+        os.environ.setdefault(k, v)
+
 
 #: Seconds between progress-file updates inside a run.
 PROGRESS_EVERY_S = 1.0
@@ -565,7 +589,7 @@ def execute_subprocess(spec: RunSpec | Mapping[str, Any], budget_s: float | None
         spec_path.write_text(json.dumps({"spec": d, "budget_s": budget_s,
                                          "progress_path": progress_path,
                                          "parent_pid": os.getpid()}))
-        env = dict(os.environ)
+        env = worker_environment()
         env["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p)
         proc = subprocess.run([sys.executable, "-m", "compare.runner", str(spec_path),
                                str(out_path)], env=env, capture_output=True, text=True,

@@ -68,7 +68,14 @@ from compare.record import (
     load_record,
     save_record,
 )
-from compare.runner import ProgressFile, decode, execute, execute_subprocess, worker_init
+from compare.runner import (
+    ProgressFile,
+    decode,
+    execute,
+    execute_subprocess,
+    single_threaded_workers,
+    worker_init,
+)
 from compare.specs import DatasetSpec, RunSpec, short_hash
 
 __all__ = ["run_sweep", "project_time", "load_results", "scaling_specs", "SweepInterrupted",
@@ -262,6 +269,7 @@ class _LocalBackend:
 
     def __init__(self, jobs: int) -> None:
         self.capacity = jobs
+        single_threaded_workers()  # BLAS threads of the workers (runner.WORKER_THREADS)
         self.pool = self._make(jobs)
         self._owner: dict[Any, Any] = {}
 

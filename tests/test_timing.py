@@ -324,3 +324,20 @@ def test_clock_option_selects_the_report_clock(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         main([*argv, "--clock", "tsc"])
     assert exc.value.code == 2
+
+
+def test_workers_run_blas_single_threaded_unless_told(tmp_path, monkeypatch):
+    """Pool workers start with one BLAS/OpenMP thread (a spinning BLAS thread makes CPU
+    time depend on the machine's load); a setting in the environment is kept."""
+    from compare.runner import WORKER_THREADS, worker_environment
+    from compare.specs import DatasetSpec, RunSpec
+    from compare.sweep import run_sweep
+
+    for k in WORKER_THREADS:
+        monkeypatch.delenv(k, raising=False)
+    assert worker_environment({"OMP_NUM_THREADS": "4"})["OMP_NUM_THREADS"] == "4"
+    assert worker_environment({})["OPENBLAS_NUM_THREADS"] == "1"
+    spec = RunSpec("dead_reckoning", DatasetSpec.make("paper", seed=0, steps=10, n_anchors=3))
+    rec = run_sweep([spec], tmp_path, jobs=1, quiet=True)[0]
+    assert rec.status == "ok", rec.error
+    assert rec.environment["threads"] == WORKER_THREADS
