@@ -227,8 +227,9 @@ def _load_lines(results: Sequence[RunRecord], clock: str) -> list[str]:
     if not ld["overloaded_runs"]:
         return []
     n, tot = len(ld["overloaded_runs"]), sum(r.timings is not None for r in results)
-    tail = ("the tables and slopes use CPU time, which the other processes hardly change; "
-            "compare wall times only between runs of one sweep" if clock == "cpu" else
+    tail = ("the tables and slopes use CPU time, which the other processes change far less "
+            "than wall time (a few tens of percent per run, through shared caches and "
+            "cores); compare wall times only between runs of one sweep" if clock == "cpu" else
             "the tables and slopes use wall time (`--clock wall`), which then also measures "
             "the other processes: use the default CPU clock to compare methods")
     return [f"**Machine load.** The 1-minute load average exceeded the {ld['cpu_count']} "
