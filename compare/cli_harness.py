@@ -48,6 +48,7 @@ from compare.experiments import (  # noqa: F401 - re-exported for old imports
 )
 from compare.harness import RunSpec, check_scheduler, run_sweep, scaling_specs
 from compare.interrupts import Interrupt, last_signal, signal_count, signal_name
+from compare.record import CLOCKS
 from compare.scenarios import (
     MAX_SIZE,
     MAX_STEPS,
@@ -205,7 +206,7 @@ def run_options(p: argparse.ArgumentParser, *, jobs: int, command: str,
     p.add_argument("--quiet", action="store_true",
                    help="no progress (a bar on a terminal, else one line per finished run)")
     if clock:
-        p.add_argument("--clock", choices=("cpu", "wall"), default="cpu",
+        p.add_argument("--clock", choices=CLOCKS, default="cpu",
                        help="clock of the per-step times in the tables, slopes, ratios and "
                             "figures: the method's CPU time (default; other processes on the "
                             "machine hardly change it) or wall time; both are recorded")

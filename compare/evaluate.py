@@ -40,8 +40,8 @@ from hybrid.contract import LandmarkEstimates
 
 __all__ = [
     "CURVE_CAP", "TAIL_FRACTION", "CheckpointTracker", "checkpoint_interval",
-    "evaluate", "time_metrics", "time_key", "is_timing_key", "Reference", "choose_references",
-    "add_reference_metrics", "consistency",
+    "evaluate", "time_metrics", "time_split", "time_key", "is_timing_key", "Reference",
+    "choose_references", "add_reference_metrics", "consistency",
     "summary_table", "scaling_fits", "per_size_table", "by_dataset_method", "dataset_group",
     "pose_errors", "pose_nees", "REFERENCE_METHOD", "full_map_window", "solution_map",
 ]
@@ -261,17 +261,23 @@ def time_metrics(t: Timings, full_from: int) -> dict[str, float]:
     wall_total = float(np.sum(t.step_ns))
     out["cpu_wall_frac"] = (float(np.sum(cpu)) / wall_total if wall_total > 0
                              and t.cpu_clock != "none" else math.nan)
-    method = t.method_s
-    out.update(startup_s=t.startup_s, dataset_s=t.dataset_s, construct_s=t.construct_s,
-               warmup_s=t.warmup_s, finish_s=t.finish_s, method_s=method,
-               method_cpu_s=t.method_cpu_s, budgeted_s=t.budgeted_s, query_s=t.query_s,
-               final_query_s=t.final_query_s,
-               eval_s=t.eval_s, harness_s=t.harness_s, wall_s=t.wall_s,
-               harness_frac=t.harness_s / method if method > 0 else math.nan,
-               query_frac=t.query_s / method if method > 0 else math.nan,
-               load_start=float(t.load_start[0]), load_end=float(t.load_end[0]),
-               cpu_count=float(t.cpu_count))
+    out.update(time_split(t))
     return out
+
+
+def time_split(t: Timings) -> dict[str, float]:
+    """Where a run's time went (the second part of :func:`time_metrics`): the keys that
+    change when ``wall_s`` and ``eval_s`` are completed after the evaluation."""
+    method = t.method_s
+    return dict(startup_s=t.startup_s, dataset_s=t.dataset_s, construct_s=t.construct_s,
+                warmup_s=t.warmup_s, finish_s=t.finish_s, method_s=method,
+                method_cpu_s=t.method_cpu_s, budgeted_s=t.budgeted_s, query_s=t.query_s,
+                final_query_s=t.final_query_s, eval_s=t.eval_s, harness_s=t.harness_s,
+                wall_s=t.wall_s,
+                harness_frac=t.harness_s / method if method > 0 else math.nan,
+                query_frac=t.query_s / method if method > 0 else math.nan,
+                load_start=float(t.load_start[0]), load_end=float(t.load_end[0]),
+                cpu_count=float(t.cpu_count))
 
 
 def evaluate(rec: RunRecord) -> dict[str, float]:

@@ -21,6 +21,7 @@ import numpy as np
 
 from compare import evaluate as E
 from compare.record import STATUS_OK, RunRecord
+from compare.report import load_summary
 from compare.sweep import load_results
 
 __all__ = ["slopes", "ratios", "main"]
@@ -93,9 +94,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"  M = {size:<7} {_fmt(ra[size], '.4g'):>8} {_fmt(rb[size], '.4g'):>8}  "
                   f"change {rel:+.1%}" + (f"  <-- beyond +/-{args.ratio_tol:.0%}" if bad
                                           else ""))
-    loads = {name: max((r.timings.max_load for r in rs if r.timings is not None
-                        and math.isfinite(r.timings.max_load)), default=math.nan)
-             for name, rs in (("reference", a), ("other", b))}
+    loads = {name: load_summary(rs)["max_load_1min"] for name, rs in (("reference", a),
+                                                                      ("other", b))}
     print(f"largest 1-minute load average: reference {_fmt(loads['reference'], '.2f')}, "
           f"other {_fmt(loads['other'], '.2f')}")
     print("CPU slopes and ratios agree" if ok else "CPU slopes or ratios differ beyond the "

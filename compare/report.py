@@ -30,8 +30,8 @@ import numpy as np
 
 from compare import evaluate as E
 from compare.io import atomic_write_text, to_tum
-from compare.record import SCHEMA_VERSION as RECORD_SCHEMA
 from compare.record import (
+    CLOCKS,
     STATUS_FAILED,
     STATUS_OK,
     STATUS_SKIPPED,
@@ -39,6 +39,7 @@ from compare.record import (
     STATUSES,
     RunRecord,
 )
+from compare.record import SCHEMA_VERSION as RECORD_SCHEMA
 from compare.runner import environment
 
 __all__ = ["flat_row", "write_aggregates", "write_report", "paper_sections", "md_table",
@@ -198,8 +199,8 @@ def _results_json(results: Sequence[RunRecord], config: Mapping[str, Any],
 def report_clock(config: Mapping[str, Any] | None) -> str:
     """The clock per-step times are read on: ``config["clock"]``, default ``"cpu"``."""
     clock = str((config or {}).get("clock") or "cpu")
-    if clock not in _CLOCK_NAMES:
-        raise ValueError(f"clock must be one of {tuple(_CLOCK_NAMES)}, got {clock!r}")
+    if clock not in CLOCKS:
+        raise ValueError(f"clock must be one of {CLOCKS}, got {clock!r}")
     return clock
 
 

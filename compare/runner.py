@@ -507,7 +507,7 @@ def run_method(method: str, dataset: Dataset | DatasetSpec, *, seed: int = 0,
     done_s = time.perf_counter()
     rec.timings.eval_s = done_s - t_eval
     rec.timings.wall_s = done_s - t_wall  # evaluation included
-    rec.metrics.update(E.time_metrics(rec.timings, int(rec.metrics.get("full_from_step", 0))))
+    rec.metrics.update(E.time_split(rec.timings))  # with the evaluation's time
     return rec
 
 

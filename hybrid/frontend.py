@@ -353,12 +353,8 @@ class DiscreteFrontEnd:
             keep = np.flatnonzero(fresh)[inside]
             fresh = np.zeros_like(fresh)
             fresh[keep] = True
-            cells, mask = candidate_blocks(self.map_grid, xy[inside],
-                                           self.config.candidate_halfwidth, step=t,
-                                           landmark_ids=ids[keep])
-            order = np.argsort(~mask, axis=1, kind="stable")  # valid cells first
-            new_cand = np.take_along_axis(cells, order, axis=1)
-            new_n = mask.sum(axis=1)
+            new_cand, new_n = self._candidate_rows(xy[inside], step=t,
+                                                   landmark_ids=ids[keep])
         m0 = self.n_components
         comp = comp.copy()
         comp[fresh] = m0 + np.arange(int(fresh.sum()))
@@ -435,6 +431,17 @@ class DiscreteFrontEnd:
                                 new=np.arange(m0, m0 + n_new, dtype=np.intp), A=A, symbols=sym,
                                 model_error=err)
 
+    def _candidate_rows(self, xy: NDArray[np.float64], step: int | None = None,
+                        landmark_ids: NDArray[np.int64] | None = None
+                        ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        """Candidate blocks around map points ``xy`` (n, 2) as rows, valid cells first
+        (``-1`` padding), shape (n, D), and the valid count per row, shape (n,)
+        (design 2.3); ``step`` and ``landmark_ids`` name them in errors."""
+        cells, mask = candidate_blocks(self.map_grid, xy, self.config.candidate_halfwidth,
+                                       step=step, landmark_ids=landmark_ids)
+        order = np.argsort(~mask, axis=1, kind="stable")  # valid cells first
+        return np.take_along_axis(cells, order, axis=1), mask.sum(axis=1)
+
     def _models(self, t: int, mu: NDArray[np.float64], P: NDArray[np.float64],
                 cand: NDArray[np.int64], R: NDArray[np.float64]) -> ObservationModels:
         """``A^(k)`` (eq. 8) of the components with candidates ``cand`` (n, D) and noise
@@ -460,9 +467,7 @@ class DiscreteFrontEnd:
         """
         g = self.map_grid
         centre = np.array([[0.5 * (g.x_min + g.x_max), 0.5 * (g.y_min + g.y_max)]])
-        cells, mask = candidate_blocks(g, centre, self.config.candidate_halfwidth)
-        order = np.argsort(~mask, axis=1, kind="stable")
-        cand = np.take_along_axis(cells, order, axis=1)
+        cand, _ = self._candidate_rows(centre)
         mu = np.array([centre[0, 0] - g.cell_size[0], centre[0, 1], 0.0])
         P = np.array(self.info.initial_cov, dtype=float) + 1e-6 * np.eye(3)
         R = np.diag([0.1 ** 2, math.radians(1.0) ** 2])[None]

@@ -126,3 +126,19 @@ def victoria_prefix_reference(n_steps: int):
     ds = victoria_park().truncated(n_steps)
     traj, ids, pos = batch_reference(ds)
     return ds, traj, ids, pos
+
+
+def errors_against_prefix_reference(mapper, n_steps: int):
+    """Run ``mapper`` (constructed on :func:`victoria_prefix_reference`'s dataset) over it;
+    the landmark errors (map and anchors, every reference tree, in id order) and the
+    per-step position errors against the batch reference, shapes (n,) and (T,)."""
+    ds, traj, ids, pos = victoria_prefix_reference(n_steps)
+    poses = []
+    for step in ds.steps():
+        mapper.step(step)
+        poses.append(mapper.pose().mean)
+    est = mapper.landmarks().merged(mapper.anchors())  # the default trees are anchors
+    np.testing.assert_array_equal(est.ids, ids)
+    d = np.hypot(*(est.mean - pos).T)
+    pe = np.hypot(*(np.asarray(poses)[:, :2] - traj[1:, :2]).T)
+    return d, pe

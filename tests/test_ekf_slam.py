@@ -584,19 +584,12 @@ class TestRangeOnly:
 def test_victoria_park_prefix_against_batch():
     """1000 steps; landmarks against batch LM (no ground truth). Measured: landmark RMSE
     1.10 m (max 2.65 m), pose RMSE 2.45 m."""
-    from tests._simdata import victoria_prefix_reference
+    from tests._simdata import errors_against_prefix_reference, victoria_prefix_reference
 
-    ds, traj, ids, pos = victoria_prefix_reference(1000)
+    ds = victoria_prefix_reference(1000)[0]
     f = EKFSLAM(ds.info)
-    poses = []
-    for step in ds.steps():
-        f.step(step)
-        poses.append(f.pose().mean)
-    est = f.landmarks().merged(f.anchors())  # the beacons / default trees are anchors
-    np.testing.assert_array_equal(est.ids, ids)
-    d = np.hypot(*(est.mean - pos).T)
+    d, pe = errors_against_prefix_reference(f, 1000)
     assert np.sqrt(np.mean(d ** 2)) < 2.5, d
-    pe = np.hypot(*(np.asarray(poses)[:, :2] - traj[1:, :2]).T)
     assert np.sqrt(np.mean(pe ** 2)) < 4.0
     P = f.full_covariance()
     assert np.linalg.eigvalsh(P)[0] > -1e-9 * np.abs(P).max()

@@ -464,22 +464,15 @@ def test_victoria_park_prefix_against_batch():
     single-draw bound 6 m was 2.3 sd away), pose RMSE 2.8 +/- 0.5 m (max 4.0 m). Means of
     5 draws: 3.5 +/- 0.48 and 2.8 +/- 0.24, the bounds are 5.2 and 9 sd away.
     """
-    from tests._simdata import victoria_prefix_reference
+    from tests._simdata import errors_against_prefix_reference, victoria_prefix_reference
 
-    ds, traj, ids, pos = victoria_prefix_reference(1000)
+    ds = victoria_prefix_reference(1000)[0]
     lm_rmse, pose_rmse = [], []
     for seed in range(5):
         f = FastSLAM(ds.info, FastSLAMConfig(odometry_cov_scale=10.0),
                      rng=np.random.default_rng(seed))
-        poses = []
-        for step in ds.steps():
-            f.step(step)
-            poses.append(f.pose().mean)
-        est = f.landmarks().merged(f.anchors())  # the beacons / default trees are anchors
-        np.testing.assert_array_equal(est.ids, ids)
-        d = np.hypot(*(est.mean - pos).T)
+        d, pe = errors_against_prefix_reference(f, 1000)
         lm_rmse.append(np.sqrt(np.mean(d ** 2)))
-        pe = np.hypot(*(np.asarray(poses)[:, :2] - traj[1:, :2]).T)
         pose_rmse.append(np.sqrt(np.mean(pe ** 2)))
     assert np.mean(lm_rmse) < 6.0, lm_rmse
     assert np.mean(pose_rmse) < 5.0, pose_rmse
