@@ -18,8 +18,14 @@ from __future__ import annotations
 
 from hypothesis import settings
 
-settings.register_profile("ci", derandomize=True, database=None, print_blob=True,
-                          deadline=None)
-settings.register_profile("dev", deadline=None)
-settings.register_profile("explore", max_examples=1000, deadline=None)
+# Every profile derives from hypothesis's own "default", not from whatever is loaded
+# when this file runs: with a ``CI`` variable in the environment hypothesis loads its
+# built-in derandomized "ci" profile first, and a profile registered without a parent
+# would inherit that (the dev profile was derandomized on the CI runner).
+_DEFAULT = settings.get_profile("default")
+settings.register_profile("ci", parent=_DEFAULT, derandomize=True, database=None,
+                          print_blob=True, deadline=None)
+settings.register_profile("dev", parent=_DEFAULT, derandomize=False, deadline=None)
+settings.register_profile("explore", parent=_DEFAULT, derandomize=False,
+                          max_examples=1000, deadline=None)
 settings.load_profile("dev")
