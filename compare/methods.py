@@ -12,6 +12,7 @@ from hybrid.contract import Mapper
 #: command-line name -> "module:Class"
 METHODS: dict[str, str] = {
     "hybrid": "hybrid.mapper:HybridMapper",
+    "hybrid_online": "hybrid.mapper:HybridOnlineMapper",
     "ekf_slam": "baselines.ekf_slam:EKFSLAM",
     "isam2": "baselines.gtsam_smoothers:ISAM2Mapper",
     "batch": "baselines.gtsam_smoothers:BatchMapper",

@@ -171,6 +171,29 @@ class DiscretisationConfig:
         half of at least this many observations is reported
         (:class:`ReliableSensorWarning`, once per run); ``a1_failing_landmarks`` counts
         those in that state at the time of asking.
+    relative_pose : bool
+        Extension beyond the paper (design 2.12). The observation models and the gate use
+        the pose covariance conditioned on the jointly estimated anchors near the vehicle
+        (:meth:`hybrid.localization.AnchorEKF.relative_pose_cov`: at most
+        ``relative_max_anchors`` within ``relative_radius`` sensor ranges) instead of the
+        absolute marginal, which also holds the common drift of the whole anchor map: the
+        map is built in the frame of the anchors around it. Off (the paper): the marginal.
+    relative_radius : float
+        Radius of the anchors conditioned on, in sensor ranges (``sensor_range``).
+    relative_max_anchors : int
+        At most this many (nearest) anchors are conditioned on.
+    online_anchor_spacing : float or None
+        Extension beyond the paper ("online anchors", design 2.12): a landmark seen for the
+        first time whose first sighting projects farther than this many sensor ranges from
+        every anchor (known or placed) joins the Bayesian part as a jointly estimated
+        anchor instead of becoming a map component; within one step the sightings are
+        taken in id order, each new anchor counting for the next. The number of anchors
+        then grows with the explored area at a density set by the spacing: the dial
+        between Bayesian and frequentist mapping. None (the paper): the dataset's anchors
+        only.
+    sensor_range : float or None
+        The range ``R`` the two options above are measured in (world units); None: the
+        dataset's ``max_range`` (an error if that is infinite and an option needs it).
     """
 
     map_refine: int = param(1, integer=True, interval="[1, inf)")
@@ -185,6 +208,11 @@ class DiscretisationConfig:
     auto_diagonal: float = param(0.6, interval="(0.5, 1)")
     near_field_margin: bool = True
     a1_warn_after: int = param(10, integer=True, interval="[1, inf)")
+    relative_pose: bool = False
+    relative_radius: float = param(2.0, interval="(0, inf)")
+    relative_max_anchors: int = param(6, integer=True, interval="[1, inf)")
+    online_anchor_spacing: float | None = param(None, interval="(0, inf)", optional=True)
+    sensor_range: float | None = param(None, interval="(0, inf)", optional=True)
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -272,6 +300,21 @@ class DiscreteFrontEnd:
         self._a1_dsum = np.zeros(0)
         self._a1_flag = np.zeros(0, dtype=bool)
         self._warned_a1 = False
+        # extensions beyond the paper (design 2.12), in world units
+        c = self.config
+        self.n_online_anchors = 0
+        need_range = c.relative_pose or c.online_anchor_spacing is not None
+        rng_ = c.sensor_range if c.sensor_range is not None else info.max_range
+        if need_range and not math.isfinite(rng_):
+            raise ValueError("relative_pose and online_anchor_spacing are in units of the "
+                             "sensor range, and the dataset's max_range is infinite: give "
+                             "DiscretisationConfig.sensor_range")
+        self._relative_radius = c.relative_radius * rng_ if c.relative_pose else None
+        self._online_spacing = (c.online_anchor_spacing * rng_
+                                if c.online_anchor_spacing is not None else None)
+        if self._online_spacing is not None and info.sensor is not SensorKind.RANGE_BEARING:
+            raise ValueError("online anchors are initialised from one range-bearing sighting; "
+                             "range-only data has only anchors")
 
     # ------------------------------------------------------------------ access
     @property
@@ -321,22 +364,65 @@ class DiscreteFrontEnd:
             dup = mapped[np.flatnonzero(np.diff(mapped) == 0)[0]]
             raise DataError("landmark measured twice in one step", step=t, landmark=int(dup))
         ekf_backup = self.ekf.snapshot()
+        online = np.zeros(len(ids), dtype=bool)
         try:
             # Bayesian part (eq. 3): predict, then anchor measurements only
             self.ekf.predict(np.asarray(step.odometry, float), np.asarray(step.odometry_cov))
             if anchor.any():
                 self.ekf.update(t, ids[anchor], step.z[anchor], step.z_cov[anchor])
+            if self._online_spacing is not None and not anchor.all():
+                online = self._online_anchors(ids, pos, anchor, step.z)
+                if online.any():  # joint anchors from this first sighting (design 2.12)
+                    self.ekf.add_anchors(ids[online])
+                    self.ekf.update(t, ids[online], step.z[online], step.z_cov[online])
+                    anchor = anchor | online
             obs = self._observations(t, ids[~anchor], pos[~anchor], step.z[~anchor],
                                      step.z_cov[~anchor])
         except Exception:
             self.ekf.restore(ekf_backup)
             raise
+        if online.any():
+            self._is_anchor[pos[online]] = True
+            self.n_online_anchors += int(online.sum())
         self.n_anchor_measurements += int(anchor.sum())
         return obs
 
+    def _online_anchors(self, ids: NDArray[np.int64], pos: NDArray[np.intp],
+                        anchor: NDArray[np.bool_], z: NDArray[np.float64]) -> NDArray[np.bool_]:
+        """Which of this step's measurements start an online anchor (shape (n,)): landmarks
+        never seen before whose sighting projects farther than the spacing from every
+        anchor and from the online anchors chosen before them in this step."""
+        cand = np.flatnonzero(~anchor & (self._comp_of[pos] < 0))
+        out = np.zeros(len(ids), dtype=bool)
+        if not len(cand):
+            return out
+        xy = inverse_range_bearing(self.ekf.pose_mean, z[cand])
+        assert self._online_spacing is not None
+        r = self._online_spacing
+        far = ~self.ekf.anchors_within(xy, r)
+        cand, xy = cand[far], xy[far]
+        if len(cand) > 1:  # greedy among this step's (a handful of) new sightings
+            keep = np.ones(len(cand), dtype=bool)
+            for i in range(len(cand)):
+                if keep[i]:
+                    near = ((xy[i + 1:] - xy[i]) ** 2).sum(axis=1) <= r * r
+                    keep[i + 1:] &= ~near
+            cand = cand[keep]
+        out[cand] = True
+        return out
+
+    def pose_for_models(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The pose mean (3,) and covariance (3, 3) the observation models and the gate
+        use: the EKF's, the covariance conditioned on the nearby anchors when
+        ``relative_pose`` is on (:class:`DiscretisationConfig`)."""
+        if self._relative_radius is None:
+            return self.ekf.pose_mean, self.ekf.pose_cov
+        return self.ekf.pose_mean, self.ekf.relative_pose_cov(
+            self._relative_radius, self.config.relative_max_anchors)
+
     def _observations(self, t: int, ids: NDArray[np.int64], pos: NDArray[np.intp],
                       z: NDArray[np.float64], R: NDArray[np.float64]) -> StepObservations:
-        mu, P = self.ekf.pose_mean, self.ekf.pose_cov
+        mu, P = self.pose_for_models()
         D = self.D
         if self._grid_pending and len(ids):
             self._resolve_auto_grid(z, R, P)

@@ -54,6 +54,11 @@ class ConsistencyWarning(UserWarning):
 
 _TWO_PI = 2.0 * math.pi
 
+#: Largest state (pose plus 2 per jointly estimated anchor) updated as a whole; larger
+#: states are updated on their measured part and the rest follows exactly
+#: (:meth:`AnchorEKF._iterated_update`). The paper's set-ups (K <= 3) stay below it.
+DENSE_MAX = 32
+
 
 def _wrap_scalar(a: float) -> float:
     """:func:`hybrid.models.wrap_angle` of one float, without array overhead.
@@ -150,6 +155,9 @@ class AnchorEKF:
         self.x = np.array(info.initial_pose, dtype=float)
         self.P = check_covariance(info.initial_cov, "initial pose covariance").copy()
         self.slot: dict[int, int] = {}  # anchor id -> state offset (joint mode)
+        self._slots_np: tuple | None = None  # cache of _slot_arrays
+        self._pos_cache: tuple | None = None  # known anchors as arrays
+        self.online_ids: set[int] = set()  # anchors declared by add_anchors
         self._pending: dict[int, list[tuple[NDArray, NDArray, float, float]]] = {}
         self._seen_at: dict[int, int] = {}  # anchor id -> last step it was measured
         # the (at most 3) most recently measured distinct anchors -> step, oldest first: all
@@ -186,15 +194,97 @@ class AnchorEKF:
     def anchor_estimates(self) -> tuple[NDArray[np.int64], NDArray[np.float64],
                                         NDArray[np.float64]]:
         """Ids (n,), positions (n, 2) and covariances (n, 2, 2) of the anchors placed so far."""
-        if not self.joint:
-            ids = np.array(sorted(self.known_positions), dtype=np.int64)
-            pos = np.array([self.known_positions[int(i)] for i in ids]).reshape(-1, 2)
-            return ids, pos, np.zeros((len(ids), 2, 2))
-        ids = np.array(sorted(self.slot), dtype=np.int64)
-        pos = np.array([self.x[self.slot[int(i)]:self.slot[int(i)] + 2] for i in ids])
-        cov = np.array([self.P[self.slot[int(i)]:self.slot[int(i)] + 2,
-                               self.slot[int(i)]:self.slot[int(i)] + 2] for i in ids])
-        return ids, pos.reshape(-1, 2), cov.reshape(-1, 2, 2)
+        k_ids = np.array(sorted(self.known_positions), dtype=np.int64)
+        k_pos = np.array([self.known_positions[int(i)] for i in k_ids]).reshape(-1, 2)
+        j_ids = np.array(sorted(self.slot), dtype=np.int64)
+        j_pos = np.array([self.x[self.slot[int(i)]:self.slot[int(i)] + 2] for i in j_ids])
+        j_cov = np.array([self.P[self.slot[int(i)]:self.slot[int(i)] + 2,
+                                 self.slot[int(i)]:self.slot[int(i)] + 2] for i in j_ids])
+        if not len(j_ids):
+            return k_ids, k_pos, np.zeros((len(k_ids), 2, 2))
+        ids = np.concatenate([k_ids, j_ids])
+        order = np.argsort(ids, kind="stable")
+        pos = np.concatenate([k_pos, j_pos.reshape(-1, 2)])[order]
+        cov = np.concatenate([np.zeros((len(k_ids), 2, 2)), j_cov.reshape(-1, 2, 2)])[order]
+        return ids[order], pos, cov
+
+    def anchor_positions(self) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+        """Ids (n,) and current positions (n, 2) of every anchor known or placed so far
+        (unsorted: known first, then in the order they were placed). O(n), vectorised."""
+        if self._pos_cache is None:
+            k_ids = np.fromiter(self.known_positions, dtype=np.int64,
+                                count=len(self.known_positions))
+            k_pos = (np.array(list(self.known_positions.values())).reshape(-1, 2))
+            self._pos_cache = (k_ids, k_pos)
+        k_ids, k_pos = self._pos_cache
+        if not self.slot:
+            return k_ids, k_pos
+        j_ids, slots = self._slot_arrays()
+        return (np.concatenate([k_ids, j_ids]),
+                np.concatenate([k_pos, self.x[slots[:, None] + np.arange(2)]]))
+
+    def _slot_arrays(self) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        """Ids and state offsets of the anchors in the state, in the order placed (cached;
+        rebuilt when the slot table changed)."""
+        if self._slots_np is None or self._slots_np[2] is not self.slot \
+                or len(self._slots_np[0]) != len(self.slot):
+            ids = np.fromiter(self.slot.keys(), dtype=np.int64, count=len(self.slot))
+            off = np.fromiter(self.slot.values(), dtype=np.int64, count=len(self.slot))
+            self._slots_np = (ids, off, self.slot)
+        return self._slots_np[0], self._slots_np[1]
+
+    def add_anchors(self, ids: NDArray[np.int64]) -> None:
+        """Declare landmark ``ids`` (n,) anchors from now on ("online anchors", an extension
+        beyond the paper): jointly estimated, initialised from their next measurement given
+        to :meth:`update` (in known-anchor mode too: only the dataset's anchors are known)."""
+        new = np.setdiff1d(np.asarray(ids, dtype=np.int64), self.anchor_ids)
+        if len(new):
+            self.anchor_ids = np.concatenate([self.anchor_ids, new])
+            self.online_ids.update(int(a) for a in new)
+
+    def relative_pose_cov(self, radius: float, max_anchors: int = 6) -> NDArray[np.float64]:
+        """Pose covariance (3, 3) conditioned on the nearby jointly estimated anchors.
+
+        ``Sigma_pp - Sigma_pa Sigma_aa^-1 Sigma_ap`` over the (at most ``max_anchors``
+        nearest) placed anchors in the state whose estimate lies within ``radius`` (world
+        units) of the pose estimate: how well the pose is known *relative to* the map
+        around it, without the common drift of the whole anchor map that the absolute
+        marginal carries (design 2.12). The absolute marginal when there is no such anchor
+        (known anchors are exact and already condition it). O(k^3 + K) for k anchors near
+        and K in the state.
+        """
+        if not self.slot:
+            return self.pose_cov
+        _, slots = self._slot_arrays()
+        pos = self.x[slots[:, None] + np.arange(2)]
+        d2 = ((pos - self.x[:2]) ** 2).sum(axis=1)
+        near = np.flatnonzero(d2 <= radius * radius)
+        if not len(near):
+            return self.pose_cov
+        if len(near) > max_anchors:
+            near = near[np.argsort(d2[near], kind="stable")[:max_anchors]]
+        cols = (slots[near][:, None] + np.arange(2)).ravel()
+        P = self.P
+        S_pa = P[:3][:, cols]
+        S_aa = P[np.ix_(cols, cols)]
+        try:
+            cond = P[:3, :3] - S_pa @ np.linalg.solve(S_aa, S_pa.T)
+        except np.linalg.LinAlgError:
+            return self.pose_cov
+        cond = symmetric_part(cond)
+        ev = np.linalg.eigvalsh(cond)
+        if not ev[0] > 0:  # round-off on a nearly singular conditional: keep it PSD
+            cond = cond + (max(-ev[0], 0.0) + 1e-12 * max(ev[-1], 1e-300)) * np.eye(3)
+        return cond
+
+    def anchors_within(self, xy: NDArray[np.float64], radius: float) -> NDArray[np.bool_]:
+        """Whether some anchor (known or placed) lies within ``radius`` of each point
+        ``xy`` (n, 2), shape (n,)."""
+        _, pos = self.anchor_positions()
+        if not len(pos) or not len(xy):
+            return np.zeros(len(xy), dtype=bool)
+        d2 = ((np.asarray(xy)[:, None, :] - pos[None]) ** 2).sum(axis=2)
+        return (d2 <= radius * radius).any(axis=1)
 
     def diagnostics(self, step: int) -> dict[str, float]:
         """Observability diagnostic (design 2.10).
@@ -223,15 +313,20 @@ class AnchorEKF:
                 "anchor_updates": float(self.n_checked)}
 
     def snapshot(self) -> tuple:
-        """The filter's mutable state, for :meth:`restore`: O(n^2) for the state of size n
+        """The filter's mutable state, for :meth:`restore`: O(n) for the state of size n
         (the pose, plus the anchors in joint mode), independent of the anchors measured
-        so far (their last-seen steps are restored from an undo log)."""
+        so far (their last-seen steps are restored from an undo log).
+
+        Only :meth:`predict` writes into the covariance matrix in place, and only its pose
+        rows and columns; every update and every new anchor makes a new matrix. So the
+        snapshot holds the matrix itself with a copy of its pose rows."""
         self._seen_undo = []
         self._n_snapshots += 1
-        return (self._n_snapshots, self.x.copy(), self.P.copy(), dict(self.slot),
+        return (self._n_snapshots, self.x.copy(), (self.P, self.P[:3].copy()), dict(self.slot),
                 {k: list(v) for k, v in self._pending.items()}, self._seen_undo,
                 dict(self._recent), self.n_updates, self._warned, self._min_trace,
-                self.n_inconsistent, self._warned_consistency, self.n_checked)
+                self.n_inconsistent, self._warned_consistency, self.n_checked,
+                self.anchor_ids, set(self.online_ids))
 
     def restore(self, snap: tuple) -> None:
         """Return to the state taken by the most recent :meth:`snapshot`.
@@ -241,10 +336,14 @@ class AnchorEKF:
         ValueError
             ``snap`` is not the most recent snapshot.
         """
-        (k, x, P, slot, pending, undo, recent, n, warned, lo, n_inc, warned_c, n_chk) = snap
+        (k, x, (P, P_rows), slot, pending, undo, recent, n, warned, lo, n_inc, warned_c, n_chk,
+         anchor_ids, online) = snap
         if k != self._n_snapshots:
             raise ValueError("restore() takes the most recent snapshot()")
-        self.x, self.P, self.slot, self._pending = x.copy(), P.copy(), dict(slot), dict(pending)
+        P[:3] = P_rows
+        P[:, :3] = P_rows.T
+        self.x, self.P, self.slot, self._pending = x.copy(), P, dict(slot), dict(pending)
+        self.anchor_ids, self.online_ids = anchor_ids, set(online)
         for a, old in reversed(undo):
             if old is None:
                 del self._seen_at[a]
@@ -316,7 +415,8 @@ class AnchorEKF:
             If an innovation covariance is singular; the filter state is then
             left as it was before the call.
         """
-        x0, P0, slot0 = self.x.copy(), self.P.copy(), dict(self.slot)
+        # no copy of P: nothing below writes into it (updates and new anchors make new ones)
+        x0, P0, slot0 = self.x.copy(), self.P, dict(self.slot)
         pending0 = {k: list(v) for k, v in self._pending.items()}
         ids = np.asarray(ids, dtype=np.int64)
         placed = np.array([self._landmark(int(a))[0] is not None for a in ids], dtype=bool)
@@ -371,8 +471,9 @@ class AnchorEKF:
             self._warned = True
 
     def _landmark(self, a: int) -> tuple[NDArray[np.float64] | None, int | None]:
-        if not self.joint:
-            return self.known_positions[a], None
+        known = self.known_positions.get(a)
+        if known is not None:
+            return known, None
         s = self.slot.get(a)
         return (None, None) if s is None else (self.x[s:s + 2], s)
 
@@ -418,10 +519,18 @@ class AnchorEKF:
 
     def _iterated_update(self, step: int, ids: NDArray[np.int64], z: NDArray[np.float64],
                          R: NDArray[np.float64]) -> None:
-        """Gauss-Newton MAP update of :meth:`update` for placed anchors (mutates x, P)."""
-        m, d = z.shape
-        x0, P0 = self.x, self.P
-        n = x0.shape[0]
+        """Gauss-Newton MAP update of :meth:`update` for placed anchors (sets x, P).
+
+        Up to :data:`DENSE_MAX` state entries the update runs on the whole state. Beyond,
+        it runs on the measured part ``s`` (the pose and the measured anchors, its
+        marginal prior ``P0_ss``) and is carried to the rest exactly as the linear update
+        does: ``x_r = x0_r + P0_rs P0_ss^-1 (x_s - x0_s)``, ``P = P0 - G (P0_ss - P_ss)
+        G^T`` with ``G = P0_:s P0_ss^-1`` (the measurements depend on ``s`` only, so the
+        MAP problem over the whole state is the one over ``s`` plus this conditional
+        shift): O(n^2 |s|) instead of the dense O(n^3).
+        """
+        m, _ = z.shape
+        n = self.x.shape[0]
         lm_known = np.zeros((m, 2))
         slots = np.full(m, -1, dtype=np.int64)
         for i, a in enumerate(ids):
@@ -430,6 +539,35 @@ class AnchorEKF:
                 lm_known[i] = lm
             else:
                 slots[i] = s
+        if n <= DENSE_MAX:
+            self.x, self.P = self._solve_update(step, ids, z, R, lm_known, slots, self.x,
+                                                self.P)
+            return
+        uniq = np.unique(slots[slots >= 0])
+        sub = np.concatenate([np.arange(3), (uniq[:, None] + np.arange(2)).ravel()])
+        slots_s = np.where(slots >= 0, 3 + 2 * np.searchsorted(uniq, slots), -1)
+        x0, P0 = self.x, self.P
+        x0s, P0ss = x0[sub], P0[np.ix_(sub, sub)]
+        xs, Pss = self._solve_update(step, ids, z, R, lm_known, slots_s, x0s, P0ss)
+        dxs = xs - x0s
+        dxs[2] = _wrap_scalar(float(xs[2]) - float(x0s[2]))
+        G = np.linalg.solve(P0ss, P0[sub]).T                       # (n, |s|)
+        x = x0 + G @ dxs
+        x[sub] = xs
+        P = P0 - G @ (P0ss - Pss) @ G.T
+        P[np.ix_(sub, sub)] = Pss
+        self.x, self.P = x, symmetric_part(P)
+
+    def _solve_update(self, step: int, ids: NDArray[np.int64], z: NDArray[np.float64],
+                      R: NDArray[np.float64], lm_known: NDArray[np.float64],
+                      slots: NDArray[np.int64], x0: NDArray[np.float64],
+                      P0: NDArray[np.float64]
+                      ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The iterated update of :meth:`update` on the state ``x0`` (n,), ``P0`` (n, n)
+        whose anchor offsets are ``slots`` (m,) (-1: known at ``lm_known``); returns the
+        posterior mean and covariance (counts the consistency test)."""
+        m, d = z.shape
+        n = x0.shape[0]
         joint_at = self._joint_index(slots, d)
         # block diagonal R and its inverse, inverted per block (the off-block entries
         # of the LU inverse of Rb are exact zeros, so this is the same matrix)
@@ -534,8 +672,7 @@ class AnchorEKF:
         x = x.copy()
         x[2] = _wrap_scalar(float(x[2]))
         IKH = np.eye(n) - K @ H
-        self.x = x
-        self.P = symmetric_part(IKH @ P0 @ IKH.T + K @ Rb @ K.T)  # Joseph form
+        P_post = symmetric_part(IKH @ P0 @ IKH.T + K @ Rb @ K.T)  # Joseph form
         # consistency: the posterior cost is ~ chi-square(m d) when the prior and the
         # sensor model are right (a linear-Gaussian identity)
         self.n_checked += 1
@@ -550,8 +687,9 @@ class AnchorEKF:
                 f"{q:.3g}; {self.n_inconsistent} of {self.n_checked} anchor updates so far, "
                 f"{self.config.consistency_prob:g} expected): the filter is overconfident "
                 f"(odometry noise understated, see odometry_cov_scale) or the measurements "
-                f"are outliers; counted, not rejected", ConsistencyWarning, stacklevel=4)
+                f"are outliers; counted, not rejected", ConsistencyWarning, stacklevel=5)
             self._warned_consistency = True
+        return x, P_post
 
     def _grow(self, lm: NDArray[np.float64], P_ll: NDArray[np.float64],
               P_lx: NDArray[np.float64], a: int) -> None:

@@ -20,12 +20,15 @@ from typing import ClassVar
 import numpy as np
 from numpy.typing import NDArray
 
+from hybrid.bivariate import bvn_cdf
+from hybrid.cells import candidate_blocks
 from hybrid.contract import CellDistribution, LandmarkEstimates, Mapper, PoseEstimate
 from hybrid.data import DatasetInfo, Grid, Step
 from hybrid.estimators import DiscreteComponentEstimator, EstimatorConfig
 from hybrid.frontend import DiscreteFrontEnd, DiscretisationConfig
 
-__all__ = ["HybridConfig", "HybridMapper", "cell_distribution_estimates"]
+__all__ = ["HybridConfig", "HybridMapper", "HybridOnlineConfig", "HybridOnlineMapper",
+           "cell_distribution_estimates", "gaussian_cell_estimates"]
 
 
 @dataclass(frozen=True)
@@ -189,4 +192,145 @@ class HybridMapper(Mapper):
         out.update(f.a1_summary())
         out.update({f"observability_{k}": v
                     for k, v in f.ekf.diagnostics(max(self._last_step, 0)).items()})
+        return out
+
+
+def gaussian_cell_estimates(ids: NDArray[np.int64], mean: NDArray[np.float64],
+                            cov: NDArray[np.float64], grid: Grid, halfwidth: int = 1
+                            ) -> LandmarkEstimates:
+    """Gaussian landmark estimates with their mass on the map cells around them.
+
+    Parameters
+    ----------
+    ids : ndarray of int64, shape (n,)
+    mean : ndarray, shape (n, 2)
+    cov : ndarray, shape (n, 2, 2)
+    grid : Grid
+    halfwidth : int
+        The distribution covers the ``(2 w + 1)^2`` block around the cell of the mean.
+
+    Returns
+    -------
+    LandmarkEstimates
+        ``mean`` and ``cov`` as given, ``argmax`` the centre of the most probable cell,
+        ``cells`` each Gaussian's probability of every cell of its block (bivariate normal
+        rectangle probabilities), renormalised over the block.
+    """
+    order = np.argsort(ids, kind="stable")
+    ids, mean, cov = ids[order], mean[order], cov[order]
+    n = len(ids)
+    inside = grid.contains(mean) if n else np.zeros(0, dtype=bool)
+    xy = np.where(inside[:, None], mean, np.clip(mean, [grid.x_min, grid.y_min],
+                                                 [grid.x_max - 1e-9, grid.y_max - 1e-9]))
+    cells, mask = candidate_blocks(grid, xy, halfwidth)
+    D = cells.shape[1] if n else (2 * halfwidth + 1) ** 2
+    cells = cells.reshape(n, D)
+    mask = mask.reshape(n, D)
+    c = np.where(mask, cells, 0)
+    lo = np.stack([grid.x_min + (c % grid.nx) * grid.cell_size[0],
+                   grid.y_min + (c // grid.nx) * grid.cell_size[1]], axis=-1)
+    hi = lo + np.asarray(grid.cell_size)
+    # per-landmark standardisation, then rectangle probabilities by inclusion-exclusion
+    sx = np.sqrt(np.maximum(cov[:, 0, 0], 1e-300))[:, None]
+    sy = np.sqrt(np.maximum(cov[:, 1, 1], 1e-300))[:, None]
+    rho = np.clip(cov[:, 0, 1][:, None] / (sx * sy), -1 + 1e-12, 1 - 1e-12)
+    rho = np.broadcast_to(rho, lo[..., 0].shape)
+    mx, my = mean[:, :1], mean[:, 1:]
+    h0, h1 = (lo[..., 0] - mx) / sx, (hi[..., 0] - mx) / sx
+    k0, k1 = (lo[..., 1] - my) / sy, (hi[..., 1] - my) / sy
+    p = (bvn_cdf(h1, k1, rho) - bvn_cdf(h0, k1, rho) - bvn_cdf(h1, k0, rho)
+         + bvn_cdf(h0, k0, rho))
+    p = np.where(mask, np.maximum(p, 0.0), 0.0)
+    tot = p.sum(axis=1, keepdims=True)
+    p = np.where(tot > 0, p / np.where(tot > 0, tot, 1.0), mask / mask.sum(axis=1, keepdims=True))
+    order2 = np.argsort(~mask, axis=1, kind="stable")
+    cells = np.take_along_axis(np.where(mask, cells, -1), order2, axis=1)
+    p = np.take_along_axis(p, order2, axis=1)
+    nv = mask.sum(axis=1)
+    best = np.argmax(p, axis=1)
+    argmax = grid.centres(cells[np.arange(n), best]) if n else np.zeros((0, 2))
+    valid = cells >= 0
+    offsets = np.concatenate([[0], np.cumsum(nv)]).astype(np.int64)
+    dist = CellDistribution(grid=grid, offsets=offsets, cells=cells[valid], probs=p[valid])
+    return LandmarkEstimates(ids=ids.astype(np.int64), mean=mean, cov=cov,
+                             argmax=np.asarray(argmax).reshape(n, 2), cells=dist)
+
+
+def _merge_with_cells(a: LandmarkEstimates, b: LandmarkEstimates) -> LandmarkEstimates:
+    """The union of two disjoint estimate sets that both have covariances, argmax and cell
+    distributions, sorted by id."""
+    if not len(b):
+        return a
+    if not len(a):
+        return b
+    assert a.cells is not None and b.cells is not None
+    assert a.cov is not None and b.cov is not None
+    assert a.argmax is not None and b.argmax is not None
+    ids = np.concatenate([a.ids, b.ids])
+    order = np.argsort(ids, kind="stable")
+    na, nb = np.diff(a.cells.offsets), np.diff(b.cells.offsets)
+    counts = np.concatenate([na, nb])[order]
+    starts = np.concatenate([a.cells.offsets[:-1], b.cells.offsets[:-1] + len(a.cells.cells)])
+    flat_cells = np.concatenate([a.cells.cells, b.cells.cells])
+    flat_probs = np.concatenate([a.cells.probs, b.cells.probs])
+    st = starts[order]
+    idx = np.repeat(st - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts) + \
+        np.arange(int(counts.sum()))
+    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    dist = CellDistribution(grid=a.cells.grid, offsets=offsets, cells=flat_cells[idx],
+                            probs=flat_probs[idx])
+    return LandmarkEstimates(ids=ids[order], mean=np.concatenate([a.mean, b.mean])[order],
+                             cov=np.concatenate([a.cov, b.cov])[order],
+                             argmax=np.concatenate([a.argmax, b.argmax])[order], cells=dist)
+
+
+def _online_discretisation() -> DiscretisationConfig:
+    return DiscretisationConfig(relative_pose=True, online_anchor_spacing=1.0)
+
+
+@dataclass(frozen=True)
+class HybridOnlineConfig(HybridConfig):
+    """:class:`HybridConfig` with the extensions of design 2.12 on (the comparison
+    defaults of ``hybrid_online``): the relative pose covariance in the mapping step and
+    the gate, and online anchors one sensor range apart."""
+
+    discretisation: DiscretisationConfig = field(default_factory=_online_discretisation)
+
+
+class HybridOnlineMapper(HybridMapper):
+    """The hybrid mapper with the extensions beyond the paper that make it work with a few
+    jointly estimated anchors (design 2.12): online anchors and the relative pose
+    covariance (:class:`hybrid.frontend.DiscretisationConfig`).
+
+    The map it reports holds every landmark that is not one of the dataset's anchors: its
+    frequentist components (cell distributions) and its online anchors (the EKF's
+    Gaussian estimate, with that Gaussian's mass on the map cells around it as the cell
+    distribution, :func:`gaussian_cell_estimates`).
+    """
+
+    name: ClassVar[str] = "hybrid_online"
+    config_class: ClassVar[type] = HybridOnlineConfig
+
+    def landmarks(self) -> LandmarkEstimates:
+        """Frequentist components and online anchors, sorted by id (see the class)."""
+        comps = super().landmarks()
+        ids, pos, cov = self.front.ekf.anchor_estimates()
+        online = np.isin(ids, np.fromiter(self.front.ekf.online_ids, dtype=np.int64,
+                                          count=len(self.front.ekf.online_ids)))
+        if not online.any():
+            return comps
+        anch = gaussian_cell_estimates(ids[online], pos[online], cov[online],
+                                       self.front.map_grid)
+        return _merge_with_cells(comps, anch)
+
+    def anchors(self) -> LandmarkEstimates:
+        """The dataset's anchors placed so far (online anchors are in :meth:`landmarks`)."""
+        return super().anchors().subset(np.asarray(self.info.anchor_ids, dtype=np.int64))
+
+    def stats(self) -> dict[str, float]:
+        """:meth:`HybridMapper.stats` and ``online_anchors`` (anchors it added) and
+        ``anchors_in_state`` (jointly estimated anchors in the EKF)."""
+        out = super().stats()
+        out["online_anchors"] = float(self.front.n_online_anchors)
+        out["anchors_in_state"] = float(len(self.front.ekf.slot))
         return out
