@@ -247,6 +247,13 @@ class StepObservations:
         Stated bound on ``A``'s near-field excess error per observation
         (:func:`hybrid.obsmodel.near_field_excess`; zeros when ``near_field_margin``
         is off): the reliable-sensor gate's extra margin.
+    z, z_cov : ndarray, shapes (n, 2), (n, 2, 2)
+        The measurements of ``components`` and their noise.
+    pose_mean, pose_cov : ndarray, shapes (3,), (3, 3)
+        The pose the symbols were projected from and the covariance the models used
+        (:meth:`DiscreteFrontEnd.pose_for_models`).
+    new_xy : ndarray, shape (m, 2)
+        Where the first sightings of ``new`` project.
     """
 
     components: NDArray[np.intp]
@@ -254,6 +261,11 @@ class StepObservations:
     A: NDArray[np.float64]
     symbols: NDArray[np.int64]
     model_error: NDArray[np.float64] | None = None
+    z: NDArray[np.float64] | None = None
+    z_cov: NDArray[np.float64] | None = None
+    pose_mean: NDArray[np.float64] | None = None
+    pose_cov: NDArray[np.float64] | None = None
+    new_xy: NDArray[np.float64] | None = None
 
 
 class DiscreteFrontEnd:
@@ -431,6 +443,7 @@ class DiscreteFrontEnd:
         # design 2.3: candidate block around the cell the first observation points to
         new_cand = np.zeros((0, D), dtype=np.int64)
         new_n = np.zeros(0, dtype=np.int64)
+        new_xy = np.zeros((0, 2))
         n_out = 0
         if fresh.any():
             xy = inverse_range_bearing(mu, z[fresh])  # world_t_landmark, design 2.4
@@ -441,6 +454,7 @@ class DiscreteFrontEnd:
             fresh[keep] = True
             new_cand, new_n = self._candidate_rows(xy[inside], step=t,
                                                    landmark_ids=ids[keep])
+            new_xy = xy[inside]
         m0 = self.n_components
         comp = comp.copy()
         comp[fresh] = m0 + np.arange(int(fresh.sum()))
@@ -515,7 +529,8 @@ class DiscreteFrontEnd:
                     self._warned_pose_outside = True
         return StepObservations(components=comps.astype(np.intp),
                                 new=np.arange(m0, m0 + n_new, dtype=np.intp), A=A, symbols=sym,
-                                model_error=err)
+                                model_error=err, z=zs, z_cov=Rs, pose_mean=mu, pose_cov=P,
+                                new_xy=new_xy)
 
     def _candidate_rows(self, xy: NDArray[np.float64], step: int | None = None,
                         landmark_ids: NDArray[np.int64] | None = None

@@ -23,12 +23,13 @@ from numpy.typing import NDArray
 from hybrid.bivariate import bvn_cdf
 from hybrid.cells import candidate_blocks
 from hybrid.contract import CellDistribution, LandmarkEstimates, Mapper, PoseEstimate
-from hybrid.data import DatasetInfo, Grid, Step
+from hybrid.data import DatasetInfo, Grid, Step, symmetric_part
 from hybrid.estimators import DiscreteComponentEstimator, EstimatorConfig
 from hybrid.frontend import DiscreteFrontEnd, DiscretisationConfig
+from hybrid.models import inverse_range_bearing_jacobians
 
 __all__ = ["HybridConfig", "HybridMapper", "HybridOnlineConfig", "HybridOnlineMapper",
-           "cell_distribution_estimates", "gaussian_cell_estimates"]
+           "SubCellEstimate", "cell_distribution_estimates", "gaussian_cell_estimates"]
 
 
 @dataclass(frozen=True)
@@ -295,6 +296,45 @@ class HybridOnlineConfig(HybridConfig):
     the gate, and online anchors one sensor range apart."""
 
     discretisation: DiscretisationConfig = field(default_factory=_online_discretisation)
+    subcell: bool = True
+
+
+class SubCellEstimate:
+    """Anchor-relative sub-cell position of each component (an extension beyond the paper).
+
+    For every accepted observation whose sighting projects into the component's block,
+    the projected point is stored as an offset from the component's reference anchor (the
+    anchor nearest its first sighting; none: the world frame) at that anchor's estimate of
+    the time. The estimate is the reference anchor's *current* position plus the mean
+    offset, so that a component follows its anchor when the Bayesian part moves it. Its
+    covariance is the mean projected pose covariance (``G_x P G_x^T``, correlated between
+    sightings, not averaged down) plus the mean projected sensor noise over the number of
+    sightings (``G_z R G_z^T / n``, independent) plus the anchor's own covariance. The cell
+    probabilities and the paper's estimators are not touched.
+    """
+
+    def __init__(self) -> None:
+        self.ref = np.zeros(0, dtype=np.int64)      # index into anchor_positions() order
+        self.n = np.zeros(0)
+        self.s1 = np.zeros((0, 2))
+        self.pose_part = np.zeros((0, 2, 2))
+        self.noise_part = np.zeros((0, 2, 2))
+
+    def grow(self, m: int) -> None:
+        """Room for ``m`` components."""
+        k = len(self.n)
+        if m <= k:
+            return
+        new = max(m, 2 * k, 16)
+        for name, shape in (("n", ()), ("s1", (2,)), ("pose_part", (2, 2)),
+                            ("noise_part", (2, 2))):
+            old = getattr(self, name)
+            arr = np.zeros((new,) + shape)
+            arr[:k] = old
+            setattr(self, name, arr)
+        ref = np.full(new, -1, dtype=np.int64)
+        ref[:k] = self.ref
+        self.ref = ref
 
 
 class HybridOnlineMapper(HybridMapper):
@@ -311,9 +351,88 @@ class HybridOnlineMapper(HybridMapper):
     name: ClassVar[str] = "hybrid_online"
     config_class: ClassVar[type] = HybridOnlineConfig
 
+    def __init__(self, info: DatasetInfo, config: HybridOnlineConfig | None = None, *,
+                 rng: np.random.Generator | None = None) -> None:
+        super().__init__(info, config, rng=rng)
+        self.subcell = SubCellEstimate() if self.config.subcell else None
+
+    def _update(self, step: Step) -> None:
+        obs = self.front.process(step)
+        if len(obs.new):
+            self.estimator.add_components(self.front.n_states[obs.new],
+                                          np.full(len(obs.new), self.front.D + 1))
+        status = self.estimator.update(obs.components, obs.A, obs.symbols, step=step.index,
+                                       gate_margin=obs.model_error, check_input=False)
+        self._last_step = step.index
+        sc = self.subcell
+        if sc is None:
+            return
+        ekf = self.front.ekf
+        _, apos = ekf.anchor_positions()
+        if len(obs.new):
+            sc.grow(int(obs.new[-1]) + 1)
+            if len(apos) and obs.new_xy is not None:
+                d2 = ((obs.new_xy[:, None, :] - apos[None]) ** 2).sum(axis=2)
+                sc.ref[obs.new] = np.argmin(d2, axis=1)
+        ok = (status == 0) & (obs.symbols < self.front.D)   # accepted, inside the block
+        if not ok.any():
+            return
+        assert obs.z is not None and obs.z_cov is not None and obs.pose_cov is not None
+        k = obs.components[ok]
+        xy, G_x, G_z = inverse_range_bearing_jacobians(obs.pose_mean, obs.z[ok])
+        ref = sc.ref[k]
+        origin = np.where(ref[:, None] >= 0, apos[np.maximum(ref, 0)] if len(apos)
+                          else 0.0, 0.0)
+        sc.n[k] += 1.0
+        sc.s1[k] += xy - origin
+        sc.pose_part[k] += G_x @ obs.pose_cov @ np.swapaxes(G_x, 1, 2)
+        sc.noise_part[k] += G_z @ obs.z_cov[ok] @ np.swapaxes(G_z, 1, 2)
+
+    def _subcell(self, comps: LandmarkEstimates) -> LandmarkEstimates:
+        """The components' estimates with the sub-cell mean and covariance where a
+        component has accepted sightings (the cell-centre estimate elsewhere)."""
+        sc = self.subcell
+        f = self.front
+        if sc is None or not len(comps):
+            return comps
+        sc.grow(f.n_components)
+        # comps is sorted by id; the front end's components by index
+        idx = np.argsort(f.component_ids, kind="stable")
+        n = sc.n[idx]
+        has = n > 0
+        if not has.any():
+            return comps
+        ids, apos, acov = self._anchor_arrays()
+        ref = sc.ref[idx]
+        use_ref = has & (ref >= 0)
+        origin = np.zeros((len(idx), 2))
+        ocov = np.zeros((len(idx), 2, 2))
+        origin[use_ref] = apos[ref[use_ref]]
+        ocov[use_ref] = acov[ref[use_ref]]
+        nn = np.maximum(n, 1.0)
+        mean = comps.mean.copy()
+        cov = comps.cov.copy() if comps.cov is not None else np.zeros((len(idx), 2, 2))
+        mean[has] = origin[has] + sc.s1[idx][has] / nn[has, None]
+        cov[has] = (sc.pose_part[idx][has] / nn[has, None, None]
+                    + sc.noise_part[idx][has] / (nn[has, None, None] ** 2) + ocov[has])
+        return LandmarkEstimates(comps.ids, mean, symmetric_part(cov), comps.argmax,
+                                 comps.cells)
+
+    def _anchor_arrays(self) -> tuple[NDArray[np.int64], NDArray[np.float64],
+                                      NDArray[np.float64]]:
+        """Ids, positions and covariances of the anchors in ``anchor_positions()`` order."""
+        ekf = self.front.ekf
+        ids, pos = ekf.anchor_positions()
+        s_ids, _, s_cov = ekf.anchor_estimates()
+        cov = np.zeros((len(ids), 2, 2))
+        if len(s_ids):
+            j = np.searchsorted(s_ids, ids)
+            cov = s_cov[j]
+        return ids, pos, cov
+
     def landmarks(self) -> LandmarkEstimates:
         """Frequentist components and online anchors, sorted by id (see the class)."""
-        comps = super().landmarks()
+        comps = self._subcell(super().landmarks())
         ids, pos, cov = self.front.ekf.anchor_estimates()
         online = np.isin(ids, np.fromiter(self.front.ekf.online_ids, dtype=np.int64,
                                           count=len(self.front.ekf.online_ids)))
