@@ -33,10 +33,12 @@ from compare.record import (
     STATUS_SKIPPED,
     STATUS_TIMEOUT,
     CheckpointSeries,
+    DatasetSummary,
     RunRecord,
     Timings,
 )
 from hybrid.contract import LandmarkEstimates
+from hybrid.data import Grid
 
 __all__ = [
     "CURVE_CAP", "TAIL_FRACTION", "CheckpointTracker", "checkpoint_interval",
@@ -44,6 +46,7 @@ __all__ = [
     "choose_references", "add_reference_metrics", "consistency",
     "summary_table", "scaling_fits", "per_size_table", "by_dataset_method", "dataset_group",
     "pose_errors", "pose_nees", "REFERENCE_METHOD", "full_map_window", "solution_map",
+    "aligned_map_metrics", "joint_anchors", "within_radius", "MIN_ALIGN_POINTS",
 ]
 
 #: Per-landmark curves are kept for at most this many landmarks.
@@ -217,12 +220,14 @@ def _stat_metrics(stats: Mapping[str, Any]) -> dict[str, float]:
 #: Metrics that describe the machine and the clocks rather than the estimates.
 _MACHINE_KEYS = frozenset({"cpu_threaded", "cpu_count", "load_start", "load_end"})
 _TIMING_SUFFIXES = ("_s", "_us", "_mb", "_frac")
+#: Results whose names end like a timing key.
+_RESULT_KEYS = frozenset({"lm_within_aligned_frac"})
 
 
 def is_timing_key(key: str) -> bool:
     """Whether a metric is a timing, memory or machine figure (differs between repeated
     runs of the same spec) rather than a result (bit for bit the same)."""
-    return key.endswith(_TIMING_SUFFIXES) or key in _MACHINE_KEYS
+    return (key.endswith(_TIMING_SUFFIXES) or key in _MACHINE_KEYS) and key not in _RESULT_KEYS
 
 
 def time_key(name: str, clock: str = "cpu") -> str:
@@ -291,7 +296,9 @@ def evaluate(rec: RunRecord) -> dict[str, float]:
     metrics of :func:`compare.metrics.landmark_accuracy` (``lm_*``, ``p_true_cell_*``;
     anchors excluded), ``anchor_rmse`` (estimated anchors), ``ate_rmse`` (final
     trajectory: smoothed for smoothers), ``ate_max``, ``ate_rmse_se2``, ``heading_rmse``,
-    ``online_ate_rmse`` (pose after each step; not for offline smoothers),
+    ``online_ate_rmse`` (pose after each step; not for offline smoothers), the map after one
+    SE(2) alignment onto the truth (:func:`aligned_map_metrics`: ``lm_rmse_aligned``,
+    ``lm_within_aligned_frac``, ``anchor_rmse_aligned`` ...),
     ``pose_nees_mean`` (at the checkpoints), convergence ``conv_*`` / ``conv_p_*``; the
     counters of :data:`STAT_METRICS` where the mapper reports them.
     """
@@ -324,6 +331,7 @@ def evaluate(rec: RunRecord) -> dict[str, float]:
         acc = M.landmark_accuracy(final, ds.truth_ids[mapped], ds.truth_xy[mapped])
         acc.pop("per_landmark")
         out.update(acc)
+        out.update(aligned_map_metrics(ds, final, rec.anchors))
         anc = rec.anchors
         if anc is not None and len(ds.anchor_ids) and not ds.anchors_known and \
                 bool(np.isin(ds.anchor_ids, anc.ids).any()):
@@ -351,6 +359,89 @@ def evaluate(rec: RunRecord) -> dict[str, float]:
         pn = pose_nees(rec)
         if pn is not None and np.isfinite(pn).any():
             out["pose_nees_mean"] = float(np.nanmean(pn[1:] if len(pn) > 1 else pn))
+    return out
+
+
+#: Fewest mapped points (landmarks and estimated anchors with a true position) that one
+#: SE(2) alignment of a map is estimated from.
+MIN_ALIGN_POINTS = 2
+
+
+def joint_anchors(ds: DatasetSummary | None) -> bool:
+    """Whether the dataset's anchors are estimated jointly: it has anchors and none is known
+    a priori, so no anchor fixes the frame (every method's map may drift rigidly)."""
+    return ds is not None and not ds.anchors_known and len(ds.anchor_ids) > 0
+
+
+def within_radius(grid: Grid) -> float:
+    """Radius (m) of ``lm_within_aligned_frac``: half the smaller side of a domain-grid cell
+    (0.25 m on the 0.5 m cells of the scaling families)."""
+    return 0.5 * float(min(grid.cell_size))
+
+
+def aligned_map_metrics(ds: DatasetSummary, final: LandmarkEstimates,
+                        anchors: LandmarkEstimates | None) -> dict[str, float]:
+    """The map's errors after one least-squares SE(2) alignment onto the truth.
+
+    The run's whole estimated map (its final non-anchor landmarks and, where the dataset's
+    anchors are not known a priori, its estimated anchors) is aligned onto the true
+    positions by one rigid transform (:func:`compare.metrics.align_se2`, equal weights,
+    every mapped point with a true position); the landmark error is then taken on the
+    non-anchor landmarks (the set ``lm_rmse`` uses). Design section 5, "Aligned map error".
+
+    Parameters
+    ----------
+    ds : DatasetSummary
+        With ``truth_ids`` (L,) and ``truth_xy`` (L, 2) (m).
+    final : LandmarkEstimates
+        The final map, ``n`` landmarks (anchor ids in it are ignored).
+    anchors : LandmarkEstimates or None
+        The estimated anchors (ignored when the anchors are known).
+
+    Returns
+    -------
+    dict
+        ``lm_within_radius`` (m, :func:`within_radius`) always; with at least
+        :data:`MIN_ALIGN_POINTS` finite mapped points ``lm_rmse_aligned``,
+        ``lm_median_aligned``, ``lm_max_aligned`` (m), ``lm_n_aligned``,
+        ``lm_within_aligned_frac`` (true non-anchor landmarks whose aligned estimate lies
+        within the radius, over all of them: a missing estimate is not within),
+        ``map_align_theta`` (rad), ``map_align_tx``, ``map_align_ty`` (m), ``map_align_n``
+        (points aligned) and, with estimated anchors, ``anchor_rmse_aligned`` (m).
+    """
+    out: dict[str, float] = {"lm_within_radius": within_radius(ds.grid)}
+    if ds.truth_ids is None or ds.truth_xy is None:
+        return out
+    tid = np.asarray(ds.truth_ids, dtype=np.int64)
+    txy = np.asarray(ds.truth_xy, dtype=float)
+    is_anchor = np.isin(tid, ds.anchor_ids)
+    finite = np.isfinite(txy).all(1)
+    lm_ids, lm_xy = tid[~is_anchor & finite], txy[~is_anchor & finite]
+    i, j = M.match_ids(final.ids, lm_ids)
+    src, dst = [final.mean[i]], [lm_xy[j]]
+    an_est, an_true = np.zeros((0, 2)), np.zeros((0, 2))  # estimated anchors, matched
+    if anchors is not None and len(anchors) and not ds.anchors_known:
+        an = is_anchor & finite
+        ia, ja = M.match_ids(anchors.ids, tid[an])
+        an_est, an_true = anchors.mean[ia], txy[an][ja]
+        src.append(an_est)
+        dst.append(an_true)
+    s, d = np.concatenate(src), np.concatenate(dst)
+    n_pts = int(np.count_nonzero(np.isfinite(s).all(1)))
+    if n_pts < MIN_ALIGN_POINTS:
+        return out
+    theta, t = M.align_se2(s, d)
+    err = M.landmark_errors(M.apply_se2(theta, t, final.mean[i]), lm_xy[j])
+    e = M.summarize_errors(err)
+    out.update(lm_rmse_aligned=e.rmse, lm_median_aligned=e.median, lm_max_aligned=e.max,
+               lm_n_aligned=float(e.n),
+               lm_within_aligned_frac=float(np.count_nonzero(err <= out["lm_within_radius"])
+                                            / len(lm_ids)) if len(lm_ids) else math.nan,
+               map_align_theta=theta, map_align_tx=float(t[0]), map_align_ty=float(t[1]),
+               map_align_n=float(n_pts))
+    if len(an_est):
+        out["anchor_rmse_aligned"] = M.summarize_errors(M.landmark_errors(
+            M.apply_se2(theta, t, an_est), an_true)).rmse
     return out
 
 
@@ -404,10 +495,14 @@ class Reference:
         The converged reference run.
     reason : str
         Which run it is and how it converged, or why no reference is used.
+    with_truth : bool
+        The dataset has ground truth (simulation): the reference is then a second yardstick
+        (pose error against the converged batch solution), not the only one.
     """
 
     record: RunRecord | None
     reason: str
+    with_truth: bool = False
 
     @property
     def usable(self) -> bool:
@@ -421,23 +516,26 @@ def _batch_init(rec: RunRecord) -> str:
 
 
 def choose_references(records: Sequence[RunRecord]) -> dict[tuple[str, int], Reference]:
-    """The reference of every dataset without ground truth, by (group, dataset seed).
+    """The reference of every dataset without ground truth, and of every dataset with it
+    that has a converged reference run, by (group, dataset seed).
 
     The reference is an ``ok`` run of :data:`REFERENCE_METHOD` whose optimiser reported
     convergence (``lm_converged`` = 1 in its stats); runs initialised from iSAM2 are
-    preferred. A batch run that did not converge is never used: the entry then has no
-    record and says why.
+    preferred. A batch run that did not converge is never used: on data without ground
+    truth the entry then has no record and says why; data with ground truth (simulation)
+    get an entry (``with_truth``) only when a converged reference exists.
     """
     cands: dict[tuple[str, int], list[RunRecord]] = defaultdict(list)
     need: set[tuple[str, int]] = set()
+    truth: set[tuple[str, int]] = set()
     for r in records:
         key = (dataset_group(r), r.spec.dataset.seed)
-        if r.dataset is not None and not r.dataset.has_truth:
-            need.add(key)
+        if r.dataset is not None:
+            (truth if r.dataset.has_truth else need).add(key)
         if r.spec.method == REFERENCE_METHOD:
             cands[key].append(r)
     out: dict[tuple[str, int], Reference] = {}
-    for key in need:
+    for key in need | truth:
         rs = cands.get(key, [])
         good = [r for r in rs if r.ok and r.stats.get("lm_converged") == 1.0]
         good.sort(key=lambda r: (_batch_init(r) != "isam2", r.spec.display))
@@ -448,7 +546,9 @@ def choose_references(records: Sequence[RunRecord]) -> dict[tuple[str, int], Ref
                 f"`{r.spec.display}` (batch Levenberg-Marquardt from {_batch_init(r)}, converged "
                 f"in {st.get('lm_iterations', math.nan):.0f} iterations, error "
                 f"{st.get('lm_initial_error', math.nan):.6g} -> "
-                f"{st.get('lm_final_error', math.nan):.6g})"))
+                f"{st.get('lm_final_error', math.nan):.6g})"), with_truth=key not in need)
+        elif key not in need:
+            continue  # simulation: the truth is the yardstick, no entry without a reference
         elif rs:
             bad = [r for r in rs if r.ok]
             if bad:
@@ -469,13 +569,15 @@ def choose_references(records: Sequence[RunRecord]) -> dict[tuple[str, int], Ref
 
 def add_reference_metrics(records: Sequence[RunRecord], reference: RunRecord | None = None
                           ) -> dict[tuple[str, int], Reference]:
-    """``ref_*`` metrics of every run on data without ground truth, in place.
+    """``ref_*`` metrics of every run whose dataset has a converged reference, in place.
 
-    Against the converged reference of :func:`choose_references`: landmark errors on
-    common ids (anchors excluded) after an SE(2) alignment of the run's trajectory onto
-    the reference trajectory (the same rotation and translation applied to the
-    landmarks), the aligned ATE and heading RMSE. Runs whose dataset has no usable
-    reference get no ``ref_*`` metrics. Returns the references.
+    Against the converged reference of :func:`choose_references` (data without ground
+    truth, and simulated data with a converged batch run on the same dataset): landmark
+    errors on common ids (anchors excluded) after an SE(2) alignment of the run's
+    trajectory onto the reference trajectory (the same rotation and translation applied to
+    the landmarks), the aligned ATE and heading RMSE (``ref_ate_rmse_se2``,
+    ``ref_heading_rmse_se2``). Runs whose dataset has no usable reference get no ``ref_*``
+    metrics. Returns the references.
 
     ``reference`` (a converged reference run, e.g. on the same data with other anchors)
     is used for every run instead of choosing one per dataset.
@@ -561,7 +663,8 @@ def by_dataset_method(records: Sequence[RunRecord]) -> dict[str, dict[str, list[
 
 
 def summary_table(records: Sequence[RunRecord]) -> list[dict[str, Any]]:
-    """Mean and standard deviation over seeds of every metric, per dataset and method."""
+    """Mean and standard deviation over seeds of every metric, per dataset and method
+    (``has_truth``; ``joint_anchors``: the anchors are estimated jointly, :func:`joint_anchors`)."""
     rows = []
     for dkey, by_m in by_dataset_method(records).items():
         for meth, rs in by_m.items():
@@ -578,6 +681,7 @@ def summary_table(records: Sequence[RunRecord]) -> list[dict[str, Any]]:
                 row[k] = m
                 row[f"{k}_std"] = s
             row["has_truth"] = any(r.dataset is not None and r.dataset.has_truth for r in ok)
+            row["joint_anchors"] = any(joint_anchors(r.dataset) for r in rs)
             row.update(consistency(rs))
             rows.append(row)
     return rows
@@ -661,7 +765,7 @@ def scaling_fits(records: Sequence[RunRecord], clock: str = "cpu"
 def per_size_table(records: Sequence[RunRecord], family: str, clock: str = "cpu"
                    ) -> list[dict[str, Any]]:
     """Mean and std over seeds per (method, size) of one scaling family (per-step times on
-    ``clock``)."""
+    ``clock``); ``joint_anchors``: some run's dataset estimates its anchors jointly."""
     groups: dict[tuple[str, int], list[RunRecord]] = defaultdict(list)
     for r in records:
         if r.spec.dataset.family == family and r.spec.dataset.size is not None:
@@ -671,9 +775,10 @@ def per_size_table(records: Sequence[RunRecord], family: str, clock: str = "cpu"
         ok = _ok(rs)
         row: dict[str, Any] = {"method": m, "size": size, "runs": len(rs), "ok": len(ok),
                                "statuses": sorted({r.status for r in rs})}
+        row["joint_anchors"] = any(joint_anchors(r.dataset) for r in rs)
         for k in ("step_median_full_us", "step_median_us", "lm_rmse", "p_true_cell_mean",
                   "ate_rmse", "peak_rss_mb", "wall_s", "harness_frac", "n_in_map_final",
-                  "n_seen_mean", "method_s"):
+                  "n_seen_mean", "method_s", "lm_rmse_aligned", "lm_within_aligned_frac"):
             row[k], row[f"{k}_std"], _ = _mean_std([_metric(r, k, clock) for r in ok])
         rows.append(row)
     return rows
