@@ -44,7 +44,8 @@ from compare.runner import environment
 
 __all__ = ["flat_row", "write_aggregates", "write_report", "paper_sections", "md_table",
            "fmt_value", "budget_stops",
-           "anchor_sweep_section", "LEAD_COLUMNS",
+           "anchor_sweep_section", "LEAD_COLUMNS", "ALIGNED_TABLE", "truth_table",
+           "FREE_FRAME_NOTE",
            "SCHEMA_VERSION", "FIGURE_KINDS", "PAPER_LABELS"]
 
 #: Version of ``results.json`` and of the run records (:data:`compare.record.SCHEMA_VERSION`).
@@ -81,6 +82,7 @@ TABLE = [
     ("lm_argmax_rmse", "argmax RMSE (m)", ".3g"), ("p_true_cell_mean", "P(true cell)", ".2f"),
     ("anchor_rmse", "anchor RMSE (m)", ".3g"),
     ("ate_rmse", "ATE RMSE (m)", ".3g"), ("ate_rmse_se2", "ATE SE(2)-aligned (m)", ".3g"),
+    ("ref_ate_rmse_se2", "ATE vs batch reference, SE(2) (m)", ".3g"),
     ("heading_rmse", "heading RMSE (rad)", ".3g"),
     ("conv_step_median", "conv. step (median)", "conv"), ("conv_frac", "converged (fraction)",
                                                           ".2f"),
@@ -103,6 +105,31 @@ REF_TABLE = [
     ("peak_rss_mb", "peak RSS (MB)", ".4g"),
 ]
 _REF_KEYS = {k for k, _, _ in REF_TABLE if k.startswith("ref_")}
+#: The map and pose errors after one SE(2) alignment: on a dataset whose anchors are
+#: estimated jointly (no anchor fixes the frame) these lead its table; elsewhere they are
+#: not shown (the absolute errors are the measure there).
+ALIGNED_TABLE = [
+    ("lm_rmse_aligned", "lm RMSE, aligned map (m)", ".3g"),
+    ("lm_median_aligned", "lm median, aligned (m)", ".3g"),
+    ("lm_max_aligned", "lm max, aligned (m)", ".3g"),
+    ("lm_within_aligned_frac", "within half a cell, aligned (fraction)", ".2f"),
+    ("anchor_rmse_aligned", "anchor RMSE, aligned (m)", ".3g"),
+    ("ate_rmse_se2", "ATE SE(2)-aligned (m)", ".3g"),
+    ("ref_ate_rmse_se2", "ATE vs batch reference, SE(2) (m)", ".3g"),
+]
+_ALIGNED_KEYS = {k for k, _, _ in ALIGNED_TABLE}
+#: Why a dataset's table leads with the aligned figures.
+FREE_FRAME_NOTE = ("Anchors estimated jointly: no anchor fixes the frame, so every method's "
+                   "map and trajectory may drift rigidly; maps are compared after one SE(2) "
+                   "alignment (the aligned columns first, the absolute errors after them).")
+
+
+def truth_table(joint_anchors: bool) -> list[tuple[str, str, str]]:
+    """The head-to-head columns on data with ground truth: :data:`TABLE`, led by
+    :data:`ALIGNED_TABLE` where the anchors are estimated jointly."""
+    if not joint_anchors:
+        return list(TABLE)
+    return ALIGNED_TABLE + [c for c in TABLE if c[0] not in _ALIGNED_KEYS]
 
 
 # ============================================================================ rows
@@ -167,7 +194,8 @@ def _strict_json(x: Any) -> Any:
 
 def _references_json(refs: Mapping[tuple[str, int], E.Reference]) -> list[dict[str, Any]]:
     return [{"dataset_key": k[0], "dataset_seed": k[1], "usable": v.usable,
-             "run_id": v.record.run_id if v.record is not None else None, "reason": v.reason}
+             "run_id": v.record.run_id if v.record is not None else None, "reason": v.reason,
+             "with_truth": v.with_truth}
             for k, v in sorted(refs.items())]
 
 
@@ -578,6 +606,7 @@ def _scaling_figures(out: Path, results: Sequence[RunRecord], colours, clock: st
 
 
 def _reference_lines(refs: Mapping[tuple[str, int], E.Reference]) -> list[str]:
+    refs = {k: v for k, v in refs.items() if not v.with_truth}  # simulation: in its section
     if not refs:
         return []
     lines = ["**Reference on data without ground truth.**", ""]
@@ -652,8 +681,15 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
         lines += [f"## {label}", "", f"Seeds: {', '.join(map(str, seeds))} (mean ± standard "
                   f"deviation over seeds where more than one)."]
         has_truth = any(s.get("has_truth", 0) for s in rows)
-        table = time_columns(TABLE if has_truth else REF_TABLE, clock)
+        joint = has_truth and any(s.get("joint_anchors", False) for s in rows)
+        table = time_columns(truth_table(joint) if has_truth else REF_TABLE, clock)
         dref = [ref for (k, _), ref in refs.items() if k == dkey]
+        if joint:
+            lines.append(FREE_FRAME_NOTE)
+        if has_truth and dref and all(ref.usable for ref in dref):
+            lines.append(f"Poses are also compared with the converged batch reference "
+                         f"({dref[0].reason}) after an SE(2) alignment of each trajectory onto "
+                         f"it (`ATE vs batch reference`).")
         if not has_truth:
             if dref and all(ref.usable for ref in dref):
                 lines.append("No ground truth: compared with the reference "
@@ -664,7 +700,7 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
                 lines.append(f"No ground truth and {why}: the 'vs reference' columns are "
                              f"empty.")
         lines.append("")
-        cols = [c for c in table if c[0] in _REF_KEYS or
+        cols = [c for c in table if (c[0] in _REF_KEYS and not has_truth) or
                 any(math.isfinite(s.get(c[0], float("nan"))) for s in rows)]
         header = ["method", "ok/runs"] + [h for _, h, _ in cols]
         body = [[s["method"], f"{s['ok']}/{s['runs']}"] + [_cell(s, k, f) for k, _, f in cols]
@@ -734,10 +770,15 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
                                 "budget: skipped at", "failed sizes"], body))
         rows = E.per_size_table(results, fam, clock)
         window = _full_windows(results, fam)
+        joint = any(r["joint_anchors"] for r in rows)
+        if joint:
+            lines += [FREE_FRAME_NOTE, ""]
         body = [[r["method"], str(r["size"]), f"{r['ok']}/{r['runs']}",
                  _fmt(r["n_in_map_final"], ".0f"), _fmt(r["n_seen_mean"], ".3g"),
                  window.get((r["method"], r["size"]), "-"),
                  _fmt(r["step_median_full_us"], ".4g", r["step_median_full_us_std"]),
+                 *([_fmt(r["lm_rmse_aligned"], ".3g", r["lm_rmse_aligned_std"]),
+                    _fmt(r["lm_within_aligned_frac"], ".2f")] if joint else []),
                  _fmt(r["lm_rmse"], ".3g", r["lm_rmse_std"]),
                  _fmt(r["p_true_cell_mean"], ".2f"), _fmt(r["ate_rmse"], ".3g"),
                  _fmt(r["peak_rss_mb"], ".4g"), _fmt(r["wall_s"], ".3g"),
@@ -747,6 +788,8 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
         lines.append(md_table(["method", "M", "ok/runs", "in map (end)", "seen per step",
                                 "map-full window (steps)",
                                 f"step median, map full, {_CLOCK_NAMES[clock]} (us)",
+                                *(["lm RMSE, aligned map (m)",
+                                   "within half a cell, aligned (fraction)"] if joint else []),
                                 "lm RMSE (m)", "P(true cell)", "ATE (m)", "peak RSS (MB)",
                                 "run wall (s)",
                                 "harness / method time", "other statuses"], body))
@@ -780,6 +823,9 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
     mem = next((r.memory.method for r in _ok(results) if r.memory.method), None)
     any_truth = any(r.dataset is not None and r.dataset.has_truth for r in _ok(results))
     any_ref = any(r.dataset is not None and not r.dataset.has_truth for r in _ok(results))
+    any_joint = any_truth and any(E.joint_anchors(r.dataset) for r in _ok(results)
+                                  if r.dataset is not None and r.dataset.has_truth)
+    any_sim_ref = any(ref.usable and ref.with_truth for ref in refs.values())
     against = " or ".join(w for w, on in (("its simulated position", any_truth),
                                           ("the reference's estimate", any_ref)) if on) \
         or "its reference position"
@@ -793,6 +839,18 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
               "smoothers, else the pose after each step), no alignment in simulation, an SE(2) "
               "alignment onto the reference trajectory on data without ground truth; heading "
               "RMSE (rad) of the wrapped heading error.",
+              *(["- Aligned map (simulation, shown where the anchors are estimated "
+                 "jointly): the run's whole map, its landmarks and its estimated anchors, is "
+                 "aligned onto their simulated positions by one least-squares rigid SE(2) "
+                 "transform over every mapped point; `lm RMSE, aligned map` (median, max) is "
+                 "then the landmark error of the non-anchor landmarks, `anchor RMSE, aligned` "
+                 "that of the anchors, and `within half a cell, aligned` the fraction of the "
+                 "simulated non-anchor landmarks whose aligned estimate lies within half the "
+                 "smaller side of a domain-grid cell of its simulated position (a landmark "
+                 "without an estimate is not within)."] if any_joint else []),
+              *(["- ATE vs batch reference (simulation, where a converged batch run exists "
+                 "on the same dataset): the ATE after an SE(2) alignment of the trajectory "
+                 "onto the batch solution's."] if any_sim_ref else []),
               *(["- Convergence step (simulation): first checkpoint after which the "
                  "landmark's error stays below the threshold (half the smaller side of a "
                  "domain-grid cell); `converged` is the fraction of seen landmarks that did; for "
