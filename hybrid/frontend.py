@@ -423,6 +423,16 @@ class DiscreteFrontEnd:
         out[cand] = True
         return out
 
+    def promote(self, ids: NDArray[np.int64], xy: NDArray[np.float64],
+                cov: NDArray[np.float64]) -> None:
+        """Make mapped landmarks ``ids`` (n,) fixed pseudo-anchors at ``xy`` (n, 2) with
+        position covariance ``cov`` (n, 2, 2): their later measurements go to the anchor
+        EKF (:meth:`hybrid.localization.AnchorEKF.add_known_anchors`), not to the back end.
+        """
+        pos = np.searchsorted(self._lids, ids)
+        self.ekf.add_known_anchors(ids, xy, cov)
+        self._is_anchor[pos] = True
+
     def pose_for_models(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """The pose mean (3,) and covariance (3, 3) the observation models and the gate
         use: the EKF's, the covariance conditioned on the nearby anchors when

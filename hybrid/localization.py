@@ -158,6 +158,7 @@ class AnchorEKF:
         self._slots_np: tuple | None = None  # cache of _slot_arrays
         self._pos_cache: tuple | None = None  # known anchors as arrays
         self.online_ids: set[int] = set()  # anchors declared by add_anchors
+        self.known_cov: dict[int, NDArray[np.float64]] = {}  # pseudo-anchors' covariance
         self._pending: dict[int, list[tuple[NDArray, NDArray, float, float]]] = {}
         self._seen_at: dict[int, int] = {}  # anchor id -> last step it was measured
         # the (at most 3) most recently measured distinct anchors -> step, oldest first: all
@@ -241,6 +242,33 @@ class AnchorEKF:
         if len(new):
             self.anchor_ids = np.concatenate([self.anchor_ids, new])
             self.online_ids.update(int(a) for a in new)
+
+    def add_known_anchors(self, ids: NDArray[np.int64], xy: NDArray[np.float64],
+                          cov: NDArray[np.float64]) -> None:
+        """Fixed pseudo-anchors (promotion, known-anchor mode only): landmarks ``ids`` (n,)
+        at ``xy`` (n, 2), not in the state; the position covariance ``cov`` (n, 2, 2) is
+        added to the noise of their measurements (``R + H_l cov H_l^T``, ``H_l`` at the
+        prior mean).
+
+        Raises
+        ------
+        ValueError
+            In joint mode (the position would be counted twice), or for an id that is
+            already an anchor.
+        """
+        if self.joint:
+            raise ValueError("fixed pseudo-anchors need anchors known a priori (joint mode "
+                             "would count their positions twice)")
+        ids = np.asarray(ids, dtype=np.int64)
+        clash = np.isin(ids, self.anchor_ids)
+        if clash.any():
+            raise ValueError(f"landmark {int(ids[clash][0])} is already an anchor")
+        for a, p, c in zip(ids.tolist(), np.asarray(xy, float), np.asarray(cov, float),
+                           strict=True):
+            self.known_positions[a] = p.copy()
+            self.known_cov[a] = c.copy()
+        self.anchor_ids = np.concatenate([self.anchor_ids, ids])
+        self._pos_cache = None
 
     def relative_pose_cov(self, radius: float, max_anchors: int = 6) -> NDArray[np.float64]:
         """Pose covariance (3, 3) conditioned on the nearby jointly estimated anchors.
@@ -326,7 +354,8 @@ class AnchorEKF:
                 {k: list(v) for k, v in self._pending.items()}, self._seen_undo,
                 dict(self._recent), self.n_updates, self._warned, self._min_trace,
                 self.n_inconsistent, self._warned_consistency, self.n_checked,
-                self.anchor_ids, set(self.online_ids))
+                self.anchor_ids, set(self.online_ids), dict(self.known_positions),
+                dict(self.known_cov))
 
     def restore(self, snap: tuple) -> None:
         """Return to the state taken by the most recent :meth:`snapshot`.
@@ -337,13 +366,16 @@ class AnchorEKF:
             ``snap`` is not the most recent snapshot.
         """
         (k, x, (P, P_rows), slot, pending, undo, recent, n, warned, lo, n_inc, warned_c, n_chk,
-         anchor_ids, online) = snap
+         anchor_ids, online, known, known_cov) = snap
         if k != self._n_snapshots:
             raise ValueError("restore() takes the most recent snapshot()")
         P[:3] = P_rows
         P[:, :3] = P_rows.T
         self.x, self.P, self.slot, self._pending = x.copy(), P, dict(slot), dict(pending)
         self.anchor_ids, self.online_ids = anchor_ids, set(online)
+        if len(known) != len(self.known_positions):
+            self.known_positions, self.known_cov = dict(known), dict(known_cov)
+            self._pos_cache = None
         for a, old in reversed(undo):
             if old is None:
                 del self._seen_at[a]
@@ -539,6 +571,8 @@ class AnchorEKF:
                 lm_known[i] = lm
             else:
                 slots[i] = s
+        if self.known_cov:
+            R = self._pseudo_anchor_noise(ids, lm_known, slots, z, R)
         if n <= DENSE_MAX:
             self.x, self.P = self._solve_update(step, ids, z, R, lm_known, slots, self.x,
                                                 self.P)
@@ -557,6 +591,23 @@ class AnchorEKF:
         P = P0 - G @ (P0ss - Pss) @ G.T
         P[np.ix_(sub, sub)] = Pss
         self.x, self.P = x, symmetric_part(P)
+
+    def _pseudo_anchor_noise(self, ids: NDArray[np.int64], lm_known: NDArray[np.float64],
+                             slots: NDArray[np.int64], z: NDArray[np.float64],
+                             R: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``R + H_l cov H_l^T`` for the rows of fixed pseudo-anchors (m, d, d)."""
+        rows = [i for i, a in enumerate(ids.tolist()) if a in self.known_cov]
+        if not rows:
+            return R
+        R = np.array(R, dtype=float)
+        lm = lm_known[rows]
+        if self.sensor is SensorKind.RANGE_BEARING:
+            _, _, H_l = models.range_bearing_jacobians(self.x[:3], lm)
+        else:
+            _, _, H_l = models.range_only_jacobians(self.x[:3], lm)
+        C = np.array([self.known_cov[int(ids[i])] for i in rows])
+        R[rows] += H_l @ C @ np.swapaxes(H_l, 1, 2)
+        return R
 
     def _solve_update(self, step: int, ids: NDArray[np.int64], z: NDArray[np.float64],
                       R: NDArray[np.float64], lm_known: NDArray[np.float64],

@@ -25,8 +25,9 @@ from hybrid.cells import candidate_blocks
 from hybrid.contract import CellDistribution, LandmarkEstimates, Mapper, PoseEstimate
 from hybrid.data import DatasetInfo, Grid, Step, symmetric_part
 from hybrid.estimators import DiscreteComponentEstimator, EstimatorConfig
-from hybrid.frontend import DiscreteFrontEnd, DiscretisationConfig
+from hybrid.frontend import DiscreteFrontEnd, DiscretisationConfig, StepObservations
 from hybrid.models import inverse_range_bearing_jacobians
+from hybrid.validation import check_fields, param
 
 __all__ = ["HybridConfig", "HybridMapper", "HybridOnlineConfig", "HybridOnlineMapper",
            "SubCellEstimate", "cell_distribution_estimates", "gaussian_cell_estimates"]
@@ -293,10 +294,32 @@ def _online_discretisation() -> DiscretisationConfig:
 class HybridOnlineConfig(HybridConfig):
     """:class:`HybridConfig` with the extensions of design 2.12 on (the comparison
     defaults of ``hybrid_online``): the relative pose covariance in the mapping step and
-    the gate, and online anchors one sensor range apart."""
+    the gate, and online anchors one sensor range apart.
+
+    Attributes
+    ----------
+    subcell : bool
+        Report the anchor-relative sub-cell position (:class:`SubCellEstimate`) as each
+        component's point estimate (default); False: the paper's cell-centre mean.
+    promote_after : int or None
+        Promotion (known anchors only; off by default): a component whose most probable
+        cell exceeds ``promote_prob`` after at least this many accepted updates becomes a
+        fixed pseudo-anchor of the Bayesian part at its point estimate, its position
+        covariance added to the noise of its measurements, and leaves the frequentist
+        estimator (its distribution is frozen). With jointly estimated anchors (or online
+        anchors) the component's sightings were projected from poses that the same anchor
+        measurements then correct: its position would be counted twice, so it is refused.
+    promote_prob : float
+        Threshold on the most probable cell for promotion.
+    """
 
     discretisation: DiscretisationConfig = field(default_factory=_online_discretisation)
     subcell: bool = True
+    promote_after: int | None = param(None, integer=True, interval="[1, inf)", optional=True)
+    promote_prob: float = param(0.95, interval="(0.5, 1)")
+
+    def __post_init__(self) -> None:
+        check_fields(self)
 
 
 class SubCellEstimate:
@@ -311,6 +334,12 @@ class SubCellEstimate:
     sightings, not averaged down) plus the mean projected sensor noise over the number of
     sightings (``G_z R G_z^T / n``, independent) plus the anchor's own covariance. The cell
     probabilities and the paper's estimators are not touched.
+
+    Consistency (coverage, M = 100, 4 seeds): with jointly estimated anchors the NEES
+    against the truth averages 1.8-2.0 (2 expected); with known anchors 0.7-0.9
+    (conservative: the pose errors of sightings far apart in time are less correlated
+    than "fully"). Treating them as independent instead gave 2.9-3.0 with known anchors
+    and 48-63 with joint ones.
     """
 
     def __init__(self) -> None:
@@ -355,6 +384,17 @@ class HybridOnlineMapper(HybridMapper):
                  rng: np.random.Generator | None = None) -> None:
         super().__init__(info, config, rng=rng)
         self.subcell = SubCellEstimate() if self.config.subcell else None
+        self.n_promoted = 0
+        if self.config.promote_after is not None:
+            d = self.config.discretisation
+            if self.front.ekf.joint or d.online_anchor_spacing is not None:
+                raise ValueError(
+                    "promotion (promote_after) needs anchors known a priori and no online "
+                    "anchors: with jointly estimated anchors a promoted landmark's position, "
+                    "projected from poses those anchors correct, would be counted twice "
+                    "(design 2.12: NEES up to 2,776); set "
+                    "discretisation.localization.joint_anchors=False on data with known "
+                    "anchors and discretisation.online_anchor_spacing=None")
 
     def _update(self, step: Step) -> None:
         obs = self.front.process(step)
@@ -364,6 +404,8 @@ class HybridOnlineMapper(HybridMapper):
         status = self.estimator.update(obs.components, obs.A, obs.symbols, step=step.index,
                                        gate_margin=obs.model_error, check_input=False)
         self._last_step = step.index
+        if self.config.promote_after is not None:
+            self._promote(obs, status)
         sc = self.subcell
         if sc is None:
             return
@@ -378,15 +420,42 @@ class HybridOnlineMapper(HybridMapper):
         if not ok.any():
             return
         assert obs.z is not None and obs.z_cov is not None and obs.pose_cov is not None
+        assert obs.pose_mean is not None
         k = obs.components[ok]
         xy, G_x, G_z = inverse_range_bearing_jacobians(obs.pose_mean, obs.z[ok])
         ref = sc.ref[k]
         origin = np.where(ref[:, None] >= 0, apos[np.maximum(ref, 0)] if len(apos)
                           else 0.0, 0.0)
         sc.n[k] += 1.0
-        sc.s1[k] += xy - origin
+        off = xy - origin
+        sc.s1[k] += off
         sc.pose_part[k] += G_x @ obs.pose_cov @ np.swapaxes(G_x, 1, 2)
         sc.noise_part[k] += G_z @ obs.z_cov[ok] @ np.swapaxes(G_z, 1, 2)
+
+    def _promote(self, obs: StepObservations, status: NDArray[np.int8]) -> None:
+        """Promotion (see :class:`HybridOnlineConfig`) of this step's accepted components."""
+        cfg = self.config
+        k = obs.components[status == 0]
+        if not len(k):
+            return
+        k = k[self.estimator.counters(k).accepted >= cfg.promote_after]
+        if not len(k):
+            return
+        P = self.estimator.estimate(k)
+        k = k[P.max(axis=1) > cfg.promote_prob]
+        if not len(k):
+            return
+        est = self._subcell(self._component_estimates(k))
+        assert est.cov is not None
+        self.front.promote(est.ids, est.mean, est.cov)
+        self.n_promoted += len(k)
+
+    def _component_estimates(self, k: NDArray[np.intp]) -> LandmarkEstimates:
+        """Cell-distribution estimates of the front-end components ``k`` (sorted by id)."""
+        f = self.front
+        P = self.estimator.estimate(k)
+        return cell_distribution_estimates(f._comp_lid[k], P, f._cand[k], f._ncand[k],
+                                           f.map_grid)
 
     def _subcell(self, comps: LandmarkEstimates) -> LandmarkEstimates:
         """The components' estimates with the sub-cell mean and covariance where a
@@ -397,7 +466,8 @@ class HybridOnlineMapper(HybridMapper):
             return comps
         sc.grow(f.n_components)
         # comps is sorted by id; the front end's components by index
-        idx = np.argsort(f.component_ids, kind="stable")
+        order = np.argsort(f.component_ids, kind="stable")
+        idx = order[np.searchsorted(f.component_ids[order], comps.ids)]
         n = sc.n[idx]
         has = n > 0
         if not has.any():
@@ -451,5 +521,6 @@ class HybridOnlineMapper(HybridMapper):
         ``anchors_in_state`` (jointly estimated anchors in the EKF)."""
         out = super().stats()
         out["online_anchors"] = float(self.front.n_online_anchors)
+        out["promoted"] = float(self.n_promoted)
         out["anchors_in_state"] = float(len(self.front.ekf.slot))
         return out

@@ -123,9 +123,9 @@ def test_snapshot_restore_after_anchor_growth(coverage_joint):
     assert ekf.slot == slot and not ekf.online_ids
 
 
-def _online(ds, spacing, relative=True):
+def _online(ds, spacing, relative=True, subcell=True):
     cfg = HybridOnlineConfig(discretisation=DiscretisationConfig(
-        relative_pose=relative, online_anchor_spacing=spacing))
+        relative_pose=relative, online_anchor_spacing=spacing), subcell=subcell)
     m = HybridOnlineMapper(ds.info, cfg)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -205,3 +205,92 @@ def test_paper_hybrid_is_unchanged_by_the_new_options_being_off(coverage_joint):
     """The default ``hybrid`` has both options off: no online anchors, absolute pose."""
     m = HybridMapper(coverage_joint.info)
     assert m.front._online_spacing is None and m.front._relative_radius is None
+
+
+# ----------------------------------------------------------------------------- sub-cell
+def _coverage(seed, known, n=100):
+    cfg = scaling_family("coverage", n, anchors_known=known)
+    return scaling_scenario(cfg, rng=np.random.default_rng(seed))
+
+
+def _component_errors(m, ds, align=False):
+    """Errors (n, 2) and covariances of the components; with ``align`` the map is first
+    fitted onto the truth by one rigid SE(2) transform (the frame is free)."""
+    from compare.metrics import align_se2, apply_se2
+    est = m.landmarks()
+    comp = np.isin(est.ids, m.front.component_ids)
+    truth = ds.true_landmarks[np.searchsorted(ds.landmark_ids, est.ids)]
+    mean = est.mean
+    if align:
+        mean = apply_se2(*align_se2(mean, truth), mean)
+    return mean[comp] - truth[comp], est.cov[comp]
+
+
+@pytest.mark.parametrize("known", [True, False])
+def test_subcell_estimate_is_below_the_cell_floor_and_not_overconfident(known):
+    """Two seeds of the coverage family (M = 100): the anchor-relative sub-cell mean beats
+    the cell-centre mean (whose floor on 0.5 m cells is about 0.12 m) by more than 2x
+    (after one SE(2) alignment of the map with jointly estimated anchors), and
+    its NEES against the truth is not above its expectation (2) beyond the spread
+    measured over seeds (known 0.7-0.9, joint 1.8-2.0)."""
+    from compare.metrics import nees
+    rmse_sub, rmse_cell, ne = [], [], []
+    for seed in (0, 1):
+        ds = _coverage(seed, known)
+        spacing = None if known else 1.0
+        sub = _online(ds, spacing) if spacing else _online_known(ds, subcell=True)
+        cell = _online_known(ds, subcell=False) if known else _online(ds, spacing,
+                                                                         subcell=False)
+        e, c = _component_errors(sub, ds)
+        rmse_sub.append(np.sqrt(np.mean(np.sum(e ** 2, axis=1))))
+        ne.append(np.mean(nees(e, c)))
+        e, _ = _component_errors(sub, ds, align=not known)
+        rmse_sub[-1] = np.sqrt(np.mean(np.sum(e ** 2, axis=1)))
+        e2, _ = _component_errors(cell, ds, align=not known)
+        rmse_cell.append(np.sqrt(np.mean(np.sum(e2 ** 2, axis=1))))
+    assert np.mean(rmse_sub) < 0.5 * np.mean(rmse_cell), (rmse_sub, rmse_cell)
+    assert 0.3 < np.mean(ne) < 4.0, ne
+
+
+def _online_known(ds, subcell=True, promote_after=None):
+    cfg = HybridOnlineConfig(discretisation=DiscretisationConfig(relative_pose=True),
+                             subcell=subcell, promote_after=promote_after)
+    m = HybridOnlineMapper(ds.info, cfg)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for st in ds.steps():
+            m.step(st)
+    return m
+
+
+# ----------------------------------------------------------------------------- promotion
+def test_promotion_is_refused_with_jointly_estimated_anchors():
+    ds = _coverage(0, known=False).truncated(5)
+    with pytest.raises(ValueError, match="anchors known a priori"):
+        HybridOnlineMapper(ds.info, HybridOnlineConfig(promote_after=10))
+    known = _coverage(0, known=True).truncated(5)
+    with pytest.raises(ValueError, match="online anchors"):  # known, but online anchors on
+        HybridOnlineMapper(known.info, HybridOnlineConfig(promote_after=10))
+    ekf = AnchorEKF(ds.info, LocalizationConfig(joint_anchors=True))
+    with pytest.raises(ValueError, match="counted twice|known a priori"):
+        ekf.add_known_anchors(np.array([500]), np.zeros((1, 2)), np.eye(2)[None])
+
+
+def test_promotion_hands_converged_landmarks_to_the_bayesian_part():
+    ds = _coverage(0, known=True)
+    plain = _online_known(ds)
+    prom = _online_known(ds, promote_after=10)
+    st = prom.stats()
+    assert st["promoted"] > 0.5 * st["components"]
+    assert st["anchor_measurements"] > plain.stats()["anchor_measurements"]
+    ekf = prom.front.ekf
+    promoted = np.setdiff1d(ekf.anchor_ids, ds.anchor_ids)
+    assert len(promoted) == st["promoted"]
+    # the promoted ones stay in the map, at the position they were promoted at
+    est = prom.landmarks()
+    i = np.searchsorted(est.ids, promoted)
+    np.testing.assert_array_equal(est.ids[i], promoted)
+    pos = np.array([ekf.known_positions[int(a)] for a in promoted])
+    err = np.linalg.norm(pos - ds.true_landmarks[np.searchsorted(ds.landmark_ids, promoted)],
+                         axis=1)
+    assert np.sqrt(np.mean(err ** 2)) < 0.15
