@@ -9,6 +9,11 @@ observed symbol and renormalised:
 
     post_k(j) <- post_k(j) * A^(k)[qhat, j] / sum_j' post_k(j') A^(k)[qhat, j'].
 
+With ``DiscretisationConfig.block_moves`` (off by default) a landmark whose candidate
+block moves restarts from the uniform prior over its new block, as the hybrid's
+estimator restarts (the old posterior was formed against the old block); the
+posterior is the mass that criterion (a) of the moves inspects.
+
 This treats successive observations as conditionally independent given the
 cell, which they are not (they share the pose error): the comparison with the
 hybrid isolates frequentist versus Bayesian mapping on identical inputs.
@@ -65,6 +70,8 @@ class DiscreteBayesMapper(Mapper):
         self._post = np.zeros((0, self.front.D))
         self.n_updates = 0
         self.n_impossible = 0  # observations with zero likelihood under every candidate
+        if config.discretisation.block_moves:  # criterion (a): the posterior's border mass
+            self.front.block_mass = lambda idx: self._post[idx]
 
     def _update(self, step: Step) -> None:
         """Consume one step: EKF on the anchors, Bayes update of the observed landmarks."""
@@ -78,6 +85,10 @@ class DiscreteBayesMapper(Mapper):
             n = self.front.n_states[obs.new]
             valid = np.arange(self.front.D) < n[:, None]
             self._post[obs.new] = np.where(valid, 1.0 / n[:, None], 0.0)  # uniform prior
+        if len(obs.moved):  # a moved block restarts from the uniform prior
+            n = obs.moved_n_states
+            valid = np.arange(self.front.D) < n[:, None]
+            self._post[obs.moved] = np.where(valid, 1.0 / n[:, None], 0.0)
         if len(obs.components) == 0:
             return
         k = obs.components
@@ -109,10 +120,12 @@ class DiscreteBayesMapper(Mapper):
         """Update counters and the shared front end's A1 and domain diagnostics.
 
         ``a1_violated_frac`` is the fraction of this mapper's updates made with a model
-        violating A1 (it has no gate); see :meth:`hybrid.mapper.HybridMapper.stats`.
+        violating A1 (it has no gate); ``block_moves`` counts candidate blocks moved
+        (``DiscretisationConfig.block_moves``); see :meth:`hybrid.mapper.HybridMapper.stats`.
         """
         return {**self.front.a1_summary(), "components": float(self.front.n_components),
                 "updates": float(self.n_updates),
                 "impossible_observations": float(self.n_impossible),
                 "first_sightings_outside_domain": float(self.front.n_outside),
-                "steps_pose_outside_domain": float(self.front.n_steps_pose_outside)}
+                "steps_pose_outside_domain": float(self.front.n_steps_pose_outside),
+                "block_moves": float(self.front.n_block_moves)}

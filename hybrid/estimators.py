@@ -171,7 +171,9 @@ class EstimatorConfig:
 class ComponentCounters:
     """Per-component update counts (arrays of shape (n,), int64).
 
-    ``accepted`` is also the step-size index: the next accepted update uses ``g_{accepted+1}``.
+    ``accepted`` is also the step-size index: the next accepted update uses ``g_{accepted+1}``;
+    it counts since the component's last :meth:`DiscreteComponentEstimator.reset_components`
+    (the updates a reset discarded: :meth:`DiscreteComponentEstimator.reset_counts`).
     """
 
     accepted: NDArray[np.int64]
@@ -276,6 +278,8 @@ class DiscreteComponentEstimator:
         self._accepted = np.zeros(cap, dtype=np.int64)
         self._rejected = np.zeros(cap, dtype=np.int64)
         self._degenerate = np.zeros(cap, dtype=np.int64)
+        self._resets = np.zeros(cap, dtype=np.int64)  # reset_components calls per component
+        self._discarded = np.zeros(cap, dtype=np.int64)  # accepted updates they discarded
         if self._is_e1:
             self._A = np.zeros((cap, s, d))
             self._b = np.zeros((cap, s))
@@ -336,6 +340,74 @@ class DiscreteComponentEstimator:
         idx = np.arange(self._m, self._m + n, dtype=np.intp)
         self._m += n
         return idx
+
+    def reset_components(self, indices: ArrayLike, n_states: ArrayLike,
+                         n_symbols: ArrayLike | None = None) -> None:
+        """Restart components on a new state space (a candidate block that moved).
+
+        Used by ``DiscretisationConfig.block_moves`` (a deviation from the paper): a
+        component whose candidate block moves is restarted as if newly activated,
+        because its history was accumulated against the old block. Its states now mean
+        other cells, and its "other" symbol counts reports that may fall in the new
+        block, so neither E1's running averages nor E2's estimate can be carried over
+        exactly. Concretely: the accepted count (the step-size index) restarts at 0, so
+        the next accepted update has ``g_1`` (1 for the harmonic schedule); E1's
+        ``A_k`` and ``b_k`` are zeroed and its cached solve dropped; the estimate is
+        uniform over the new ``D_k`` states. The gate-rejected and degenerate counts are
+        kept (whole-run counts); the discarded accepted updates are counted
+        (:meth:`reset_counts`).
+
+        Parameters
+        ----------
+        indices : array_like of int, shape (n,)
+            Distinct active components.
+        n_states : array_like of int, shape (n,)
+            New ``D_k`` in ``1 .. max_states``.
+        n_symbols : array_like of int, shape (n,), optional
+            New ``S_k`` in ``D_k .. max_symbols``; default: unchanged (it must be
+            ``>= D_k``).
+
+        Raises
+        ------
+        DataError
+            Inactive or repeated indices, or sizes out of range; nothing changes.
+        """
+        idx = self._indices(indices, None, unique=True)
+        d = np.asarray(n_states)
+        if d.shape != idx.shape or (d.size and not np.issubdtype(d.dtype, np.integer)):
+            raise DataError(f"n_states must be integers of shape {idx.shape}, got {d.dtype} "
+                            f"{d.shape}")
+        s = self._n_symbols[idx] if n_symbols is None else np.asarray(n_symbols)
+        if s.shape != idx.shape or (s.size and not np.issubdtype(s.dtype, np.integer)):
+            raise DataError(f"n_symbols must be integers of shape {idx.shape}, got {s.dtype} "
+                            f"{s.shape}")
+        bad = np.flatnonzero((d < 1) | (d > self.max_states) | (s < d) | (s > self.max_symbols))
+        if bad.size:
+            i = int(bad[0])
+            raise DataError(f"component {int(idx[i])}: need 1 <= n_states <= {self.max_states} "
+                            f"and n_states <= n_symbols <= {self.max_symbols}, got "
+                            f"n_states={int(d[i])}, n_symbols={int(s[i])}")
+        if idx.size == 0:
+            return
+        self._n_states[idx] = d
+        self._n_symbols[idx] = s
+        self._P[idx] = np.where(self._arange_states < d[:, None], 1.0 / d[:, None], 0.0)
+        self._discarded[idx] += self._accepted[idx]
+        self._resets[idx] += 1
+        self._accepted[idx] = 0
+        if self._is_e1:
+            self._A[idx] = 0.0
+            self._b[idx] = 0.0
+            self._dirty[idx] = False
+            self._solved_ok[idx] = True
+
+    def reset_counts(self, indices: ArrayLike | None = None
+                     ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        """Per component: how many times :meth:`reset_components` restarted it, and the
+        accepted updates those restarts discarded (not in :meth:`counters`' ``accepted``).
+        """
+        idx = self._indices(indices, None, unique=False)
+        return self._resets[idx].copy(), self._discarded[idx].copy()
 
     # ------------------------------------------------------------------ checks
     def _indices(self, indices: ArrayLike | None, step: int | None, *, unique: bool

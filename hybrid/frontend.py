@@ -27,7 +27,9 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -171,6 +173,27 @@ class DiscretisationConfig:
         half of at least this many observations is reported
         (:class:`ReliableSensorWarning`, once per run); ``a1_failing_landmarks`` counts
         those in that state at the time of asking.
+    block_moves : bool
+        Let candidate sets move (a deviation from the paper, whose ``C_k`` is fixed at
+        the first sighting; off by default, and off the run is bit-identical to the
+        paper's method). Every ``block_move_after`` sightings of a component (a window;
+        the sighting that registered it is not one) its block is re-centred when (b)
+        at least ``block_other_frac`` of the window's symbols were "other": on the cell
+        of the mean of the window's projected sightings; else when (a) the back end's
+        estimate (:attr:`DiscreteFrontEnd.block_mass`) has its most probable cell on
+        the block's border (a side not at the grid's edge) with mass above
+        ``block_border_mass``: on that cell. The new block is clipped to the grid as at
+        registration; a "move" to the same block is none. The sighting that moves a
+        block is not an observation of it (as at registration), and the back end
+        restarts the component (:attr:`StepObservations.moved`;
+        :meth:`hybrid.estimators.DiscreteComponentEstimator.reset_components`).
+    block_move_after : int
+        Sightings per move window (see ``block_moves``).
+    block_other_frac : float
+        Fraction of "other" symbols in a window that moves the block, in (0, 1].
+    block_border_mass : float
+        Estimated mass on a border cell that moves the block, in (0, 1): keep it above
+        ``1 / D`` so that a uniform (restarted) estimate never moves.
     """
 
     map_refine: int = param(1, integer=True, interval="[1, inf)")
@@ -185,6 +208,10 @@ class DiscretisationConfig:
     auto_diagonal: float = param(0.6, interval="(0.5, 1)")
     near_field_margin: bool = True
     a1_warn_after: int = param(10, integer=True, interval="[1, inf)")
+    block_moves: bool = param(False, boolean=True)
+    block_move_after: int = param(10, integer=True, interval="[1, inf)")
+    block_other_frac: float = param(0.5, interval="(0, 1]")
+    block_border_mass: float = param(0.5, interval="(0, 1)")
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -219,6 +246,13 @@ class StepObservations:
         Stated bound on ``A``'s near-field excess error per observation
         (:func:`hybrid.obsmodel.near_field_excess`; zeros when ``near_field_margin``
         is off): the reliable-sensor gate's extra margin.
+    moved : ndarray of intp, shape (r,)
+        Components whose candidate block moved at this step
+        (``DiscretisationConfig.block_moves``; empty when off). Their sighting is not
+        among ``components`` (it moved the block, as a first sighting registers one);
+        the back end restarts them on their new block.
+    moved_n_states : ndarray of int64, shape (r,)
+        ``D_k`` of the moved components' new blocks.
     """
 
     components: NDArray[np.intp]
@@ -226,6 +260,9 @@ class StepObservations:
     A: NDArray[np.float64]
     symbols: NDArray[np.int64]
     model_error: NDArray[np.float64] | None = None
+    moved: NDArray[np.intp] = field(default_factory=lambda: np.zeros(0, dtype=np.intp))
+    moved_n_states: NDArray[np.int64] = field(
+        default_factory=lambda: np.zeros(0, dtype=np.int64))
 
 
 class DiscreteFrontEnd:
@@ -272,6 +309,7 @@ class DiscreteFrontEnd:
         self._a1_dsum = np.zeros(0)
         self._a1_flag = np.zeros(0, dtype=bool)
         self._warned_a1 = False
+        self._init_block_moves()
 
     # ------------------------------------------------------------------ access
     @property
@@ -366,6 +404,10 @@ class DiscreteFrontEnd:
         comps = comp[sel]
         cand = self._cand[comps]
         zs, Rs = z[sel], R[sel]
+        moves = self._plan_moves(mu, comps, zs, cand) if self.config.block_moves else None
+        if moves is not None and len(moves.moved):  # a moved block's sighting is no update
+            st = moves.stay
+            sel, comps, cand, zs, Rs = sel[st], comps[st], cand[st], zs[st], Rs[st]
         if len(ids):
             # design 2.2: the belief's mass outside the domain is reported, never dropped.
             # A pose estimate outside the domain is valid data: the models below do not
@@ -407,6 +449,8 @@ class DiscreteFrontEnd:
             self._comp_of[pos[fresh]] = comp[fresh]
             self.n_components += n_new
         self.n_outside += n_out
+        if moves is not None:
+            self._commit_moves(moves)
         if len(sel):
             self._a1_record(t, comps, dmin, zs, Rs, P)
         if n_out and not self._warned_first_outside:
@@ -429,7 +473,7 @@ class DiscreteFrontEnd:
                     self._warned_pose_outside = True
         return StepObservations(components=comps.astype(np.intp),
                                 new=np.arange(m0, m0 + n_new, dtype=np.intp), A=A, symbols=sym,
-                                model_error=err)
+                                model_error=err, **self._moved_fields(moves))
 
     def _candidate_rows(self, xy: NDArray[np.float64], step: int | None = None,
                         landmark_ids: NDArray[np.int64] | None = None
@@ -581,3 +625,124 @@ class DiscreteFrontEnd:
             arr[:cap] = old
             setattr(self, name, arr)
 
+
+    # ------------------------------------------------------------------ moving blocks
+    def _init_block_moves(self) -> None:
+        """State of ``DiscretisationConfig.block_moves`` (a deviation from the paper).
+
+        Per component, over the current move window (sightings since the last window
+        closed, the registering sighting excluded): the number of sightings, how many
+        were "other", and the sum of their projected points (world units). The arrays
+        grow with the component arrays (:meth:`_commit_moves`); new slots are zero.
+        """
+        self.block_mass: Callable[[NDArray[np.intp]], NDArray[np.float64]] | None = None
+        """The back end's current estimate ``P_k`` (n, D) of components ``indices``
+        (criterion (a) of ``block_moves``); None: criterion (a) is off."""
+        self.n_block_moves = 0
+        self._mv_n = np.zeros(0, dtype=np.int64)
+        self._mv_other = np.zeros(0, dtype=np.int64)
+        self._mv_sum = np.zeros((0, 2))
+        self._mv_count = np.zeros(0, dtype=np.int64)  # moves per component
+
+    @property
+    def block_move_counts(self) -> NDArray[np.int64]:
+        """Number of times each component's block moved, shape (M,)."""
+        self._grow_moves()
+        return self._mv_count[:self.n_components].copy()
+
+    def _grow_moves(self) -> None:
+        cap, old = len(self._ncand), len(self._mv_n)
+        if cap <= old:
+            return
+        for name in ("_mv_n", "_mv_other", "_mv_sum", "_mv_count"):
+            arr = getattr(self, name)
+            grown = np.zeros((cap,) + arr.shape[1:], dtype=arr.dtype)
+            grown[:old] = arr
+            setattr(self, name, grown)
+
+    def _plan_moves(self, mu: NDArray[np.float64], comps: NDArray[np.intp],
+                    z: NDArray[np.float64], cand: NDArray[np.int64]) -> _BlockMovePlan:
+        """Which of the observed components ``comps`` (their measurements ``z`` (n, 2),
+        blocks ``cand`` (n, D)) move their block at this step, and where to.
+
+        Changes no state (:meth:`_commit_moves` does); vectorised over ``comps``.
+        """
+        cfg, g = self.config, self.map_grid
+        self._grow_moves()
+        n_obs = len(comps)
+        xy = inverse_range_bearing(mu, z)                                  # (n, 2)
+        cell = g.cell_index(xy)
+        other = ~((cand == cell[:, None]) & (cand >= 0)).any(axis=1)
+        n = self._mv_n[comps] + 1
+        n_other = self._mv_other[comps] + other
+        xy_sum = self._mv_sum[comps] + xy
+        due = n >= cfg.block_move_after
+        # (b) the window's sightings mostly project outside the block: its mean cell
+        by_other = due & (n_other >= cfg.block_other_frac * n)
+        centre = xy_sum / n[:, None]
+        go = by_other.copy()
+        check = np.flatnonzero(due & ~by_other)
+        if len(check) and self.block_mass is not None:
+            # (a) the estimate piles on a border cell: that cell
+            P = np.asarray(self.block_mass(comps[check]), dtype=float)[:, :self.D]
+            cc = cand[check]
+            valid = cc >= 0
+            r = np.arange(len(check))
+            best = np.argmax(np.where(valid, P, -np.inf), axis=1)
+            bcell = cc[r, best]
+            ix, iy = cell_coords(g, cc, check_input=False)
+            bx, by = ix[r, best], iy[r, best]
+            lox = np.where(valid, ix, _INT64_MAX).min(axis=1)
+            loy = np.where(valid, iy, _INT64_MAX).min(axis=1)
+            hix, hiy = np.where(valid, ix, -1).max(axis=1), np.where(valid, iy, -1).max(axis=1)
+            border = (((bx == lox) & (lox > 0)) | ((bx == hix) & (hix < g.nx - 1))
+                      | ((by == loy) & (loy > 0)) | ((by == hiy) & (hiy < g.ny - 1)))
+            hit = border & (P[r, best] > cfg.block_border_mass)
+            go[check[hit]] = True
+            centre[check[hit]] = g.centres(bcell[hit])
+        gi = np.flatnonzero(go)
+        new_cand, new_n = self._candidate_rows(centre[gi])
+        same = (new_cand == cand[gi]).all(axis=1)
+        gi, new_cand, new_n = gi[~same], new_cand[~same], new_n[~same]
+        stay = np.ones(n_obs, dtype=bool)
+        stay[gi] = False
+        return _BlockMovePlan(comps=comps, n=np.where(due, 0, n),
+                              n_other=np.where(due, 0, n_other),
+                              xy_sum=np.where(due[:, None], 0.0, xy_sum), stay=stay,
+                              moved=comps[gi], cand=new_cand, n_states=new_n)
+
+    def _commit_moves(self, plan: _BlockMovePlan) -> None:
+        """Apply :meth:`_plan_moves`'s result (the step succeeded)."""
+        self._grow_moves()
+        k = plan.comps
+        self._mv_n[k] = plan.n
+        self._mv_other[k] = plan.n_other
+        self._mv_sum[k] = plan.xy_sum
+        if len(plan.moved):
+            self._cand[plan.moved] = plan.cand
+            self._ncand[plan.moved] = plan.n_states
+            self._mv_count[plan.moved] += 1
+            self.n_block_moves += len(plan.moved)
+
+    @staticmethod
+    def _moved_fields(plan: _BlockMovePlan | None) -> dict[str, NDArray[Any]]:
+        """:class:`StepObservations`' ``moved`` fields of a step (empty without a plan)."""
+        if plan is None:
+            return {}
+        return {"moved": plan.moved.astype(np.intp), "moved_n_states": plan.n_states}
+
+
+@dataclass(frozen=True, eq=False)
+class _BlockMovePlan:
+    """One step's block moves (:meth:`DiscreteFrontEnd._plan_moves`): the observed
+    components' new window counters, which sightings stay observations, and the moved
+    components with their new blocks (valid first, ``-1`` padding) and sizes."""
+
+    comps: NDArray[np.intp]
+    n: NDArray[np.int64]
+    n_other: NDArray[np.int64]
+    xy_sum: NDArray[np.float64]
+    stay: NDArray[np.bool_]
+    moved: NDArray[np.intp]
+    cand: NDArray[np.int64]
+    n_states: NDArray[np.int64]

@@ -114,6 +114,8 @@ class HybridMapper(Mapper):
         D = self.front.D
         # states 0..D_k-1, symbols 0..D with D "other" (hybrid.frontend, "Layout")
         self.estimator = DiscreteComponentEstimator(D, D + 1, config.estimator)
+        if config.discretisation.block_moves:  # criterion (a): the estimate's border mass
+            self.front.block_mass = self.estimator.estimate
         self._last_step = -1
 
     # ------------------------------------------------------------------ contract
@@ -128,6 +130,8 @@ class HybridMapper(Mapper):
         if len(obs.new):  # the front end's new components, in its index order
             self.estimator.add_components(self.front.n_states[obs.new],
                                           np.full(len(obs.new), self.front.D + 1))
+        if len(obs.moved):  # blocks that moved: restart (estimators.reset_components)
+            self.estimator.reset_components(obs.moved, obs.moved_n_states)
         self.estimator.update(obs.components, obs.A, obs.symbols, step=step.index,
                               gate_margin=obs.model_error, check_input=False)
         self._last_step = step.index
@@ -169,13 +173,18 @@ class HybridMapper(Mapper):
         reported by :class:`hybrid.frontend.ReliableSensorWarning`), ``map_cell`` (map
         cell side); ``first_sightings_outside_domain``, ``steps_pose_outside_domain``,
         ``belief_outside_mass_last`` / ``_max``; ``anchor_measurements``;
-        ``observability_*`` (:meth:`hybrid.localization.AnchorEKF.diagnostics`).
+        ``observability_*`` (:meth:`hybrid.localization.AnchorEKF.diagnostics`);
+        ``block_moves`` (candidate blocks moved, ``DiscretisationConfig.block_moves``) and
+        ``updates_discarded_by_moves`` (accepted updates the moved components' restarts
+        discarded; they are still counted in ``updates_accepted``, which counts every
+        accepted update of the run).
         """
         f = self.front
         c = self.estimator.counters() if f.n_components else None
+        discarded = int(self.estimator.reset_counts()[1].sum()) if c else 0
         out = {
             "components": float(f.n_components),
-            "updates_accepted": float(c.accepted.sum()) if c else 0.0,
+            "updates_accepted": float(c.accepted.sum() + discarded) if c else 0.0,
             "updates_rejected_gate": float(c.rejected.sum()) if c else 0.0,
             "updates_degenerate": float(c.degenerate.sum()) if c else 0.0,
             "first_sightings_outside_domain": float(f.n_outside),
@@ -186,6 +195,8 @@ class HybridMapper(Mapper):
         }
         tried = out["updates_accepted"] + out["updates_rejected_gate"]
         out["gate_rejected_frac"] = out["updates_rejected_gate"] / tried if tried else 0.0
+        out["block_moves"] = float(f.n_block_moves)
+        out["updates_discarded_by_moves"] = float(discarded)
         out.update(f.a1_summary())
         out.update({f"observability_{k}": v
                     for k, v in f.ekf.diagnostics(max(self._last_step, 0)).items()})
