@@ -182,11 +182,15 @@ class DiscretisationConfig:
         of the mean of the window's projected sightings; else when (a) the back end's
         estimate (:attr:`DiscreteFrontEnd.block_mass`) has its most probable cell on
         the block's border (a side not at the grid's edge) with mass above
-        ``block_border_mass``: on that cell. The new block is clipped to the grid as at
-        registration; a "move" to the same block is none. The sighting that moves a
-        block is not an observation of it (as at registration), and the back end
-        restarts the component (:attr:`StepObservations.moved`;
+        ``block_border_mass``: on that cell (asked only when the window's mean
+        projection is not in the block's interior, which spares most E1 solves). The
+        window's counters restart whenever it closes, moved or not. The new block is
+        clipped to the grid as at registration; a "move" to the same block is none. The
+        sighting that moves a block is not an observation of it (as at registration),
+        and the back end restarts the component (:attr:`StepObservations.moved`;
         :meth:`hybrid.estimators.DiscreteComponentEstimator.reset_components`).
+        Default ``block_move_after=10``, ``block_other_frac=0.5``,
+        ``block_border_mass=0.5``.
     block_move_after : int
         Sightings per move window (see ``block_moves``).
     block_other_frac : float
@@ -682,28 +686,40 @@ class DiscreteFrontEnd:
         centre = xy_sum / n[:, None]
         go = by_other.copy()
         check = np.flatnonzero(due & ~by_other)
-        if len(check) and self.block_mass is not None:
-            # (a) the estimate piles on a border cell: that cell
-            P = np.asarray(self.block_mass(comps[check]), dtype=float)[:, :self.D]
+        if len(check) and self.block_mass is not None and self.D > 1:
+            # (a) the estimate piles on a border cell: that cell. The back end's estimate
+            # (an E1 solve) is asked for only where the window's mean projection is not
+            # inside the block's interior (a free pre-filter).
             cc = cand[check]
             valid = cc >= 0
-            r = np.arange(len(check))
-            best = np.argmax(np.where(valid, P, -np.inf), axis=1)
-            bcell = cc[r, best]
             ix, iy = cell_coords(g, cc, check_input=False)
-            bx, by = ix[r, best], iy[r, best]
-            lox = np.where(valid, ix, _INT64_MAX).min(axis=1)
-            loy = np.where(valid, iy, _INT64_MAX).min(axis=1)
-            hix, hiy = np.where(valid, ix, -1).max(axis=1), np.where(valid, iy, -1).max(axis=1)
-            border = (((bx == lox) & (lox > 0)) | ((bx == hix) & (hix < g.nx - 1))
-                      | ((by == loy) & (loy > 0)) | ((by == hiy) & (hiy < g.ny - 1)))
-            hit = border & (P[r, best] > cfg.block_border_mass)
-            go[check[hit]] = True
-            centre[check[hit]] = g.centres(bcell[hit])
+            lo = (np.where(valid, ix, _INT64_MAX).min(axis=1),
+                  np.where(valid, iy, _INT64_MAX).min(axis=1))
+            hi = np.where(valid, ix, -1).max(axis=1), np.where(valid, iy, -1).max(axis=1)
+            mx, my = g.cell_ij(centre[check])
+            inner = ((mx >= 0) & ((mx > lo[0]) | (lo[0] == 0))
+                     & ((mx < hi[0]) | (hi[0] == g.nx - 1))
+                     & ((my > lo[1]) | (lo[1] == 0)) & ((my < hi[1]) | (hi[1] == g.ny - 1)))
+            sub = np.flatnonzero(~inner)
+            if len(sub):
+                P = np.asarray(self.block_mass(comps[check[sub]]), dtype=float)[:, :self.D]
+                r = np.arange(len(sub))
+                best = np.argmax(np.where(valid[sub], P, -np.inf), axis=1)
+                bcell = cc[sub, best]
+                bx, by = ix[sub, best], iy[sub, best]
+                lx, ly, hx, hy = lo[0][sub], lo[1][sub], hi[0][sub], hi[1][sub]
+                border = (((bx == lx) & (lx > 0)) | ((bx == hx) & (hx < g.nx - 1))
+                          | ((by == ly) & (ly > 0)) | ((by == hy) & (hy < g.ny - 1)))
+                hit = border & (P[r, best] > cfg.block_border_mass)
+                go[check[sub[hit]]] = True
+                centre[check[sub[hit]]] = g.centres(bcell[hit])
         gi = np.flatnonzero(go)
-        new_cand, new_n = self._candidate_rows(centre[gi])
-        same = (new_cand == cand[gi]).all(axis=1)
-        gi, new_cand, new_n = gi[~same], new_cand[~same], new_n[~same]
+        if len(gi):
+            new_cand, new_n = self._candidate_rows(centre[gi])
+            same = (new_cand == cand[gi]).all(axis=1)
+            gi, new_cand, new_n = gi[~same], new_cand[~same], new_n[~same]
+        else:
+            new_cand, new_n = np.zeros((0, self.D), dtype=np.int64), np.zeros(0, dtype=np.int64)
         stay = np.ones(n_obs, dtype=bool)
         stay[gi] = False
         return _BlockMovePlan(comps=comps, n=np.where(due, 0, n),
