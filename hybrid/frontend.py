@@ -190,14 +190,18 @@ class DiscretisationConfig:
         and the back end restarts the component (:attr:`StepObservations.moved`;
         :meth:`hybrid.estimators.DiscreteComponentEstimator.reset_components`).
         Default ``block_move_after=10``, ``block_other_frac=0.5``,
-        ``block_border_mass=0.5``.
+        ``block_border_mass=1.0`` (criterion (a) off, see below).
     block_move_after : int
         Sightings per move window (see ``block_moves``).
     block_other_frac : float
         Fraction of "other" symbols in a window that moves the block, in (0, 1].
     block_border_mass : float
-        Estimated mass on a border cell that moves the block, in (0, 1): keep it above
-        ``1 / D`` so that a uniform (restarted) estimate never moves.
+        Estimated mass on a border cell that moves the block (criterion (a)), in
+        (0, 1]; keep it above ``1 / D`` so that a uniform (restarted) estimate never
+        moves. 1.0 (default) switches (a) off: the true cell is then in the block
+        already, and the restart costs the history (measured on ``coverage`` M = 300,
+        known anchors: 145 moves, mean P(true cell) 0.766 -> 0.720 with 0.5; 56 moves,
+        0.723 with 0.9; criterion (b) alone moved nothing there, 0.766).
     """
 
     map_refine: int = param(1, integer=True, interval="[1, inf)")
@@ -215,7 +219,7 @@ class DiscretisationConfig:
     block_moves: bool = param(False, boolean=True)
     block_move_after: int = param(10, integer=True, interval="[1, inf)")
     block_other_frac: float = param(0.5, interval="(0, 1]")
-    block_border_mass: float = param(0.5, interval="(0, 1)")
+    block_border_mass: float = param(1.0, interval="(0, 1]")
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -686,7 +690,8 @@ class DiscreteFrontEnd:
         centre = xy_sum / n[:, None]
         go = by_other.copy()
         check = np.flatnonzero(due & ~by_other)
-        if len(check) and self.block_mass is not None and self.D > 1:
+        if (len(check) and self.block_mass is not None and self.D > 1
+                and cfg.block_border_mass < 1.0):
             # (a) the estimate piles on a border cell: that cell. The back end's estimate
             # (an E1 solve) is asked for only where the window's mean projection is not
             # inside the block's interior (a free pre-filter).

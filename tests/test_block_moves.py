@@ -55,6 +55,8 @@ def _stream(landmark, bias, *, n_steps=60, seed=0, sigma_r=0.01, sigma_b=0.002):
 
 
 def _config(moves, estimator="E1", **kw):
+    if moves:
+        kw.setdefault("block_border_mass", 0.5)  # criterion (a) on (off by default)
     return HybridConfig(discretisation=DiscretisationConfig(block_moves=moves, **kw),
                         estimator=EstimatorConfig(estimator=estimator))
 
@@ -121,12 +123,15 @@ def test_estimate_on_a_border_cell_moves_the_block_there():
     assert on.stats()["block_moves"] == 1.0
     assert _block_centre(est) == true_cell[0]   # centred on it now
     assert est.cells.prob_of_cell(true_cell)[0] > 0.95
-    # criterion (a) off (no mass provider): nothing moves, exactly the fixed-block result
-    quiet = HybridMapper(ds.info, _config(True))
-    quiet.front.block_mass = None
-    est_q, _ = _run(ds, quiet)
-    assert quiet.stats()["block_moves"] == 0.0
-    np.testing.assert_array_equal(est_q.cells.probs, est_off.cells.probs)
+    # criterion (a) off (its default, or no mass provider): nothing moves, exactly the
+    # fixed-block result
+    for quiet in (HybridMapper(ds.info, _config(True, block_border_mass=1.0)),
+                  HybridMapper(ds.info, _config(True))):
+        if quiet.config.discretisation.block_border_mass < 1.0:
+            quiet.front.block_mass = None
+        est_q, _ = _run(ds, quiet)
+        assert quiet.stats()["block_moves"] == 0.0
+        np.testing.assert_array_equal(est_q.cells.probs, est_off.cells.probs)
 
 
 def test_discrete_bayes_restarts_moved_posteriors():
@@ -232,4 +237,5 @@ def test_block_move_config_rules():
     with pytest.raises(ValueError, match=r"DiscretisationConfig\.block_move_after"):
         DiscretisationConfig(block_move_after=0)
     with pytest.raises(ValueError, match=r"DiscretisationConfig\.block_border_mass"):
-        DiscretisationConfig(block_border_mass=1.0)
+        DiscretisationConfig(block_border_mass=0.0)
+    assert DiscretisationConfig().block_border_mass == 1.0  # criterion (a) off by default
