@@ -27,7 +27,9 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -194,6 +196,35 @@ class DiscretisationConfig:
     sensor_range : float or None
         The range ``R`` the two options above are measured in (world units); None: the
         dataset's ``max_range`` (an error if that is infinite and an option needs it).
+    block_moves : bool
+        Let candidate sets move (a deviation from the paper, whose ``C_k`` is fixed at
+        the first sighting; off by default, and off the run is bit-identical to the
+        paper's method). Every ``block_move_after`` sightings of a component (a window;
+        the sighting that registered it is not one) its block is re-centred when (b)
+        at least ``block_other_frac`` of the window's symbols were "other": on the cell
+        of the mean of the window's projected sightings; else when (a) the back end's
+        estimate (:attr:`DiscreteFrontEnd.block_mass`) has its most probable cell on
+        the block's border (a side not at the grid's edge) with mass above
+        ``block_border_mass``: on that cell (asked only when the window's mean
+        projection is not in the block's interior, which spares most E1 solves). The
+        window's counters restart whenever it closes, moved or not. The new block is
+        clipped to the grid as at registration; a "move" to the same block is none. The
+        sighting that moves a block is not an observation of it (as at registration),
+        and the back end restarts the component (:attr:`StepObservations.moved`;
+        :meth:`hybrid.estimators.DiscreteComponentEstimator.reset_components`).
+        Default ``block_move_after=10``, ``block_other_frac=0.5``,
+        ``block_border_mass=1.0`` (criterion (a) off, see below).
+    block_move_after : int
+        Sightings per move window (see ``block_moves``).
+    block_other_frac : float
+        Fraction of "other" symbols in a window that moves the block, in (0, 1].
+    block_border_mass : float
+        Estimated mass on a border cell that moves the block (criterion (a)), in
+        (0, 1]; keep it above ``1 / D`` so that a uniform (restarted) estimate never
+        moves. 1.0 (default) switches (a) off: the true cell is then in the block
+        already, and the restart costs the history (measured on ``coverage`` M = 300,
+        known anchors: 145 moves, mean P(true cell) 0.766 -> 0.720 with 0.5; 56 moves,
+        0.723 with 0.9; criterion (b) alone moved nothing there, 0.766).
     """
 
     map_refine: int = param(1, integer=True, interval="[1, inf)")
@@ -213,6 +244,10 @@ class DiscretisationConfig:
     relative_max_anchors: int = param(6, integer=True, interval="[1, inf)")
     online_anchor_spacing: float | None = param(None, interval="(0, inf)", optional=True)
     sensor_range: float | None = param(None, interval="(0, inf)", optional=True)
+    block_moves: bool = param(False, boolean=True)
+    block_move_after: int = param(10, integer=True, interval="[1, inf)")
+    block_other_frac: float = param(0.5, interval="(0, 1]")
+    block_border_mass: float = param(1.0, interval="(0, 1]")
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -254,6 +289,13 @@ class StepObservations:
         (:meth:`DiscreteFrontEnd.pose_for_models`).
     new_xy : ndarray, shape (m, 2)
         Where the first sightings of ``new`` project.
+    moved : ndarray of intp, shape (r,)
+        Components whose candidate block moved at this step
+        (``DiscretisationConfig.block_moves``; empty when off). Their sighting is not
+        among ``components`` (it moved the block, as a first sighting registers one);
+        the back end restarts them on their new block.
+    moved_n_states : ndarray of int64, shape (r,)
+        ``D_k`` of the moved components' new blocks.
     """
 
     components: NDArray[np.intp]
@@ -266,6 +308,9 @@ class StepObservations:
     pose_mean: NDArray[np.float64] | None = None
     pose_cov: NDArray[np.float64] | None = None
     new_xy: NDArray[np.float64] | None = None
+    moved: NDArray[np.intp] = field(default_factory=lambda: np.zeros(0, dtype=np.intp))
+    moved_n_states: NDArray[np.int64] = field(
+        default_factory=lambda: np.zeros(0, dtype=np.int64))
 
 
 class DiscreteFrontEnd:
@@ -327,6 +372,7 @@ class DiscreteFrontEnd:
         if self._online_spacing is not None and info.sensor is not SensorKind.RANGE_BEARING:
             raise ValueError("online anchors are initialised from one range-bearing sighting; "
                              "range-only data has only anchors")
+        self._init_block_moves()
 
     # ------------------------------------------------------------------ access
     @property
@@ -476,6 +522,10 @@ class DiscreteFrontEnd:
         comps = comp[sel]
         cand = self._cand[comps]
         zs, Rs = z[sel], R[sel]
+        moves = self._plan_moves(mu, comps, zs, cand) if self.config.block_moves else None
+        if moves is not None and len(moves.moved):  # a moved block's sighting is no update
+            st = moves.stay
+            sel, comps, cand, zs, Rs = sel[st], comps[st], cand[st], zs[st], Rs[st]
         if len(ids):
             # design 2.2: the belief's mass outside the domain is reported, never dropped.
             # A pose estimate outside the domain is valid data: the models below do not
@@ -517,6 +567,8 @@ class DiscreteFrontEnd:
             self._comp_of[pos[fresh]] = comp[fresh]
             self.n_components += n_new
         self.n_outside += n_out
+        if moves is not None:
+            self._commit_moves(moves)
         if len(sel):
             self._a1_record(t, comps, dmin, zs, Rs, P)
         if n_out and not self._warned_first_outside:
@@ -540,7 +592,7 @@ class DiscreteFrontEnd:
         return StepObservations(components=comps.astype(np.intp),
                                 new=np.arange(m0, m0 + n_new, dtype=np.intp), A=A, symbols=sym,
                                 model_error=err, z=zs, z_cov=Rs, pose_mean=mu, pose_cov=P,
-                                new_xy=new_xy)
+                                new_xy=new_xy, **self._moved_fields(moves))
 
     def _candidate_rows(self, xy: NDArray[np.float64], step: int | None = None,
                         landmark_ids: NDArray[np.int64] | None = None
@@ -692,3 +744,137 @@ class DiscreteFrontEnd:
             arr[:cap] = old
             setattr(self, name, arr)
 
+
+    # ------------------------------------------------------------------ moving blocks
+    def _init_block_moves(self) -> None:
+        """State of ``DiscretisationConfig.block_moves`` (a deviation from the paper).
+
+        Per component, over the current move window (sightings since the last window
+        closed, the registering sighting excluded): the number of sightings, how many
+        were "other", and the sum of their projected points (world units). The arrays
+        grow with the component arrays (:meth:`_commit_moves`); new slots are zero.
+        """
+        self.block_mass: Callable[[NDArray[np.intp]], NDArray[np.float64]] | None = None
+        """The back end's current estimate ``P_k`` (n, D) of components ``indices``
+        (criterion (a) of ``block_moves``); None: criterion (a) is off."""
+        self.n_block_moves = 0
+        self._mv_n = np.zeros(0, dtype=np.int64)
+        self._mv_other = np.zeros(0, dtype=np.int64)
+        self._mv_sum = np.zeros((0, 2))
+        self._mv_count = np.zeros(0, dtype=np.int64)  # moves per component
+
+    @property
+    def block_move_counts(self) -> NDArray[np.int64]:
+        """Number of times each component's block moved, shape (M,)."""
+        self._grow_moves()
+        return self._mv_count[:self.n_components].copy()
+
+    def _grow_moves(self) -> None:
+        cap, old = len(self._ncand), len(self._mv_n)
+        if cap <= old:
+            return
+        for name in ("_mv_n", "_mv_other", "_mv_sum", "_mv_count"):
+            arr = getattr(self, name)
+            grown = np.zeros((cap,) + arr.shape[1:], dtype=arr.dtype)
+            grown[:old] = arr
+            setattr(self, name, grown)
+
+    def _plan_moves(self, mu: NDArray[np.float64], comps: NDArray[np.intp],
+                    z: NDArray[np.float64], cand: NDArray[np.int64]) -> _BlockMovePlan:
+        """Which of the observed components ``comps`` (their measurements ``z`` (n, 2),
+        blocks ``cand`` (n, D)) move their block at this step, and where to.
+
+        Changes no state (:meth:`_commit_moves` does); vectorised over ``comps``.
+        """
+        cfg, g = self.config, self.map_grid
+        self._grow_moves()
+        n_obs = len(comps)
+        xy = inverse_range_bearing(mu, z)                                  # (n, 2)
+        cell = g.cell_index(xy)
+        other = ~((cand == cell[:, None]) & (cand >= 0)).any(axis=1)
+        n = self._mv_n[comps] + 1
+        n_other = self._mv_other[comps] + other
+        xy_sum = self._mv_sum[comps] + xy
+        due = n >= cfg.block_move_after
+        # (b) the window's sightings mostly project outside the block: its mean cell
+        by_other = due & (n_other >= cfg.block_other_frac * n)
+        centre = xy_sum / n[:, None]
+        go = by_other.copy()
+        check = np.flatnonzero(due & ~by_other)
+        if (len(check) and self.block_mass is not None and self.D > 1
+                and cfg.block_border_mass < 1.0):
+            # (a) the estimate piles on a border cell: that cell. The back end's estimate
+            # (an E1 solve) is asked for only where the window's mean projection is not
+            # inside the block's interior (a free pre-filter).
+            cc = cand[check]
+            valid = cc >= 0
+            ix, iy = cell_coords(g, cc, check_input=False)
+            lo = (np.where(valid, ix, _INT64_MAX).min(axis=1),
+                  np.where(valid, iy, _INT64_MAX).min(axis=1))
+            hi = np.where(valid, ix, -1).max(axis=1), np.where(valid, iy, -1).max(axis=1)
+            mx, my = g.cell_ij(centre[check])
+            inner = ((mx >= 0) & ((mx > lo[0]) | (lo[0] == 0))
+                     & ((mx < hi[0]) | (hi[0] == g.nx - 1))
+                     & ((my > lo[1]) | (lo[1] == 0)) & ((my < hi[1]) | (hi[1] == g.ny - 1)))
+            sub = np.flatnonzero(~inner)
+            if len(sub):
+                P = np.asarray(self.block_mass(comps[check[sub]]), dtype=float)[:, :self.D]
+                r = np.arange(len(sub))
+                best = np.argmax(np.where(valid[sub], P, -np.inf), axis=1)
+                bcell = cc[sub, best]
+                bx, by = ix[sub, best], iy[sub, best]
+                lx, ly, hx, hy = lo[0][sub], lo[1][sub], hi[0][sub], hi[1][sub]
+                border = (((bx == lx) & (lx > 0)) | ((bx == hx) & (hx < g.nx - 1))
+                          | ((by == ly) & (ly > 0)) | ((by == hy) & (hy < g.ny - 1)))
+                hit = border & (P[r, best] > cfg.block_border_mass)
+                go[check[sub[hit]]] = True
+                centre[check[sub[hit]]] = g.centres(bcell[hit])
+        gi = np.flatnonzero(go)
+        if len(gi):
+            new_cand, new_n = self._candidate_rows(centre[gi])
+            same = (new_cand == cand[gi]).all(axis=1)
+            gi, new_cand, new_n = gi[~same], new_cand[~same], new_n[~same]
+        else:
+            new_cand, new_n = np.zeros((0, self.D), dtype=np.int64), np.zeros(0, dtype=np.int64)
+        stay = np.ones(n_obs, dtype=bool)
+        stay[gi] = False
+        return _BlockMovePlan(comps=comps, n=np.where(due, 0, n),
+                              n_other=np.where(due, 0, n_other),
+                              xy_sum=np.where(due[:, None], 0.0, xy_sum), stay=stay,
+                              moved=comps[gi], cand=new_cand, n_states=new_n)
+
+    def _commit_moves(self, plan: _BlockMovePlan) -> None:
+        """Apply :meth:`_plan_moves`'s result (the step succeeded)."""
+        self._grow_moves()
+        k = plan.comps
+        self._mv_n[k] = plan.n
+        self._mv_other[k] = plan.n_other
+        self._mv_sum[k] = plan.xy_sum
+        if len(plan.moved):
+            self._cand[plan.moved] = plan.cand
+            self._ncand[plan.moved] = plan.n_states
+            self._mv_count[plan.moved] += 1
+            self.n_block_moves += len(plan.moved)
+
+    @staticmethod
+    def _moved_fields(plan: _BlockMovePlan | None) -> dict[str, NDArray[Any]]:
+        """:class:`StepObservations`' ``moved`` fields of a step (empty without a plan)."""
+        if plan is None:
+            return {}
+        return {"moved": plan.moved.astype(np.intp), "moved_n_states": plan.n_states}
+
+
+@dataclass(frozen=True, eq=False)
+class _BlockMovePlan:
+    """One step's block moves (:meth:`DiscreteFrontEnd._plan_moves`): the observed
+    components' new window counters, which sightings stay observations, and the moved
+    components with their new blocks (valid first, ``-1`` padding) and sizes."""
+
+    comps: NDArray[np.intp]
+    n: NDArray[np.int64]
+    n_other: NDArray[np.int64]
+    xy_sum: NDArray[np.float64]
+    stay: NDArray[np.bool_]
+    moved: NDArray[np.intp]
+    cand: NDArray[np.int64]
+    n_states: NDArray[np.int64]
