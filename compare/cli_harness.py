@@ -922,7 +922,7 @@ def cmd_main(args: argparse.Namespace) -> int:
                          resume_cmd, budget=part.budget,
                          method_budgets=part.method_budgets, budget_stops_ok=planned)
         status = max(status, exit_status(results, budget_stops_ok=planned))
-    print(f"main job done: {base / 'compare' / 'report.md'} and {base / 'scale' / 'report.md'}")
+    print("main job done: " + ", ".join(str(base / p.name / "report.md") for p in parts))
     return status
 
 

@@ -20,8 +20,8 @@ from compare.scenarios import SCENARIOS, resolve_source
 
 __all__ = ["compare_specs", "paper_specs", "scaling_specs", "MainPart", "main_parts",
            "MAIN_COMPARE", "MAIN_SCALE", "MAIN_QUICK", "PAPER_ESTIMATORS", "reference_spec",
-           "REFERENCE_LABEL", "ANCHOR_METHODS", "ANCHOR_COUNTS", "AnchorSet", "anchor_sets",
-           "anchor_sweep_specs"]
+           "MAIN_SCALE_JOINT", "REFERENCE_LABEL", "ANCHOR_METHODS", "ANCHOR_COUNTS", "AnchorSet",
+           "anchor_sets", "anchor_sweep_specs"]
 
 #: The hybrid estimators ``splam paper --estimator`` offers.
 PAPER_ESTIMATORS = ("E1", "E2", "E2_printed", "E2_lsq")
@@ -160,6 +160,17 @@ MAIN_SCALE: dict[str, Any] = {"family": "coverage", "sizes": [100, 300, 1000, 30
                               "seeds": 1, "steps": None, "budget": 90.0,
                               "method_budgets": {"hybrid": 600.0},
                               "methods": ["hybrid", "ekf_slam", "isam2", "fastslam"]}
+#: The main job's joint-anchor sweep (design 2.12): the same coverage family with its
+#: anchors estimated jointly with the pose (the paper's own setting: no landmark known a
+#: priori), where maps are compared after one SE(2) alignment. The paper's hybrid beside
+#: ``hybrid_online`` (online anchors, relative pose covariance) and the full-Bayesian
+#: online mappers; M = 100 to 1,000.
+MAIN_SCALE_JOINT: dict[str, Any] = {"family": "coverage", "sizes": [100, 300, 1000],
+                                    "seeds": 1, "steps": None, "budget": 90.0,
+                                    "method_budgets": {},
+                                    "params": {"anchors_known": False},
+                                    "methods": ["hybrid", "hybrid_online", "ekf_slam",
+                                                "isam2"]}
 #: ``splam main --quick``: a much smaller configuration (smoke test).
 MAIN_QUICK: dict[str, Any] = {"compare_steps": 150, "anchors": [3], "seeds": 1,
                               "sizes": [50, 100], "scale_steps": 60, "budget": 20.0,
@@ -210,7 +221,7 @@ def main_parts(methods: Sequence[str], *, quick: bool = False,
     Returns
     -------
     list of MainPart
-        ``compare`` then ``scale``.
+        ``compare``, ``scale`` and ``scale_joint`` (:data:`MAIN_SCALE_JOINT`).
     """
     methods = list(methods)
     q = MAIN_QUICK if quick else None
@@ -233,13 +244,25 @@ def main_parts(methods: Sequence[str], *, quick: bool = False,
     parts.append(MainPart("scale", f"splam main: scaling family {sc['family']}", specs,
                           {"part": "scale", **sc}, budget=sc["budget"],
                           method_budgets=budgets))
+    sj = dict(MAIN_SCALE_JOINT)
+    # the methods given (``--methods``), else those of MAIN_SCALE_JOINT that are available
+    sj["methods"] = (list(methods) if scale_methods is None
+                     else [m for m in MAIN_SCALE_JOINT["methods"] if m in methods])
+    if q:
+        sj.update(sizes=q["sizes"], seeds=q["seeds"], steps=q["scale_steps"],
+                  budget=q["budget"])
+    specs = scaling_specs(sj["methods"], sj["family"], sj["sizes"], list(range(sj["seeds"])),
+                          steps=sj["steps"], overrides=dict(sj["params"]))
+    parts.append(MainPart("scale_joint", f"splam main: scaling family {sj['family']}, "
+                          "anchors estimated jointly", specs, {"part": "scale_joint", **sj},
+                          budget=sj["budget"], method_budgets={}))
     return parts
 
 
 # ============================================================================ anchor sweep
 #: Methods of ``splam anchors`` by default: the hybrid beside the full-Bayesian filter and
 #: smoother, all given the same a-priori anchors.
-ANCHOR_METHODS: tuple[str, ...] = ("hybrid", "ekf_slam", "isam2")
+ANCHOR_METHODS: tuple[str, ...] = ("hybrid", "hybrid_online", "ekf_slam", "isam2")
 #: Numbers of anchors of ``splam anchors`` by default.
 ANCHOR_COUNTS: tuple[int, ...] = (4, 8, 16, 32)
 
@@ -258,7 +281,11 @@ class AnchorSet:
     n_candidates : int
         Landmarks of the reference map that could be chosen (sighted often enough).
     dataset : DatasetSpec
-        The base recipe with these anchors known a priori at their reference positions.
+        The base recipe with these anchors known a priori at their reference positions
+        (``known``), or the base recipe itself, whose own anchors are estimated jointly.
+    known : bool
+        Whether the anchors are known a priori (False: the dataset's own anchors, estimated
+        jointly with the pose, the paper's setting; design 2.12).
     """
 
     n_anchors: int
@@ -266,10 +293,16 @@ class AnchorSet:
     min_spacing: float
     n_candidates: int
     dataset: DatasetSpec
+    known: bool = True
+
+    @property
+    def label(self) -> str:
+        """``"8"`` for 8 known anchors, ``"4 joint"`` for 4 jointly estimated."""
+        return f"{self.n_anchors}" if self.known else f"{self.n_anchors} joint"
 
 
 def anchor_sets(base: DatasetSpec, reference: Any, counts: Sequence[int], *,
-                min_sightings: int = 5) -> list[AnchorSet]:
+                min_sightings: int = 5, joint: bool = True) -> list[AnchorSet]:
     """A-priori anchor sets of increasing size chosen from a converged reference map.
 
     Anchors are the reference solution's landmarks (its map and its anchors,
@@ -288,6 +321,10 @@ def anchor_sets(base: DatasetSpec, reference: Any, counts: Sequence[int], *,
         Numbers of anchors K.
     min_sightings : int
         Candidates are sighted at least this often.
+    joint : bool
+        Put first the base recipe itself, its own anchors estimated jointly (the paper's
+        setting; on Victoria Park the 4 trees the loader picks), when it has anchors and
+        does not give their positions.
 
     Raises
     ------
@@ -299,7 +336,8 @@ def anchor_sets(base: DatasetSpec, reference: Any, counts: Sequence[int], *,
     ref = solution_map(reference)
     if ref is None or not len(ref):
         raise ValueError("the reference run has no landmark estimates")
-    ids, cnt = sighting_counts(base.build())
+    built = base.build()
+    ids, cnt = sighting_counts(built)
     ref_ids, ref_xy = ref.ids, ref.mean
     pos = np.minimum(np.searchsorted(ids, ref_ids), max(len(ids) - 1, 0))
     hit = (len(ids) > 0) & (ids[pos] == ref_ids)
@@ -308,6 +346,15 @@ def anchor_sets(base: DatasetSpec, reference: Any, counts: Sequence[int], *,
     params = {k: v for k, v in base.param_dict.items() if k not in ("anchor_ids",
                                                                     "anchor_positions")}
     out = []
+    if joint and len(built.anchor_ids) and built.anchor_positions is None:
+        a_ids = np.asarray(built.anchor_ids, dtype=np.int64)
+        j = np.searchsorted(ref_ids, a_ids)
+        ok = (j < len(ref_ids)) & (ref_ids[np.minimum(j, len(ref_ids) - 1)] == a_ids)
+        a_xy = ref_xy[j[ok]]
+        d = np.hypot(*(a_xy[:, None, :] - a_xy[None, :, :]).transpose(2, 0, 1))
+        spacing = float(d[~np.eye(len(a_xy), dtype=bool)].min()) if len(a_xy) > 1 else np.inf
+        out.append(AnchorSet(len(a_ids), tuple(int(i) for i in a_ids), spacing, n_cand, base,
+                             known=False))
     for k in sorted({int(c) for c in counts}):
         a_ids, a_xy = choose_anchors(ref_ids, ref_xy, sightings, n_anchors=k,
                                      min_sightings=min_sightings)

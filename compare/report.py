@@ -1038,20 +1038,25 @@ def anchor_sweep_section(out_dir: str | Path, results: Sequence[RunRecord], sets
              f"to every method as beacons known a priori at their reference positions. "
              f"Errors are against the reference after an SE(2) alignment of each trajectory "
              f"onto it; anchors are excluded from the landmark errors.", ""]
-    by: dict[tuple[int, str], RunRecord] = {}
+    if any(not a.known for a in sets):
+        lines += ["Rows \"K joint\" are the dataset's own anchors estimated jointly with the "
+                  "pose (the paper's setting, no tree known a priori): every method starts "
+                  "from the same few anchors and the frame is fixed only by the prior on the "
+                  "first pose.", ""]
+    by: dict[tuple[str, str], RunRecord] = {}
     for a in sets:
         for r in results:
             if r.spec.dataset == a.dataset:
-                by[(a.n_anchors, r.spec.display)] = r
+                by[(a.label, r.spec.display)] = r
     methods = list(dict.fromkeys(r.spec.display for r in results))
     body = []
     for a in sets:
         for m in methods:
-            r = by.get((a.n_anchors, m))
+            r = by.get((a.label, m))
             if r is None:
                 continue
             mt = r.metrics
-            body.append([str(a.n_anchors), _fmt(a.min_spacing, ".0f"),
+            body.append([a.label, _fmt(a.min_spacing, ".0f"),
                          _fmt(a.n_anchors / n_ref if n_ref else math.nan, ".2f"), m, r.status,
                          _fmt(mt.get("ref_lm_rmse"), ".3g"), _fmt(mt.get("ref_lm_median"),
                                                                     ".3g"),
@@ -1066,9 +1071,10 @@ def anchor_sweep_section(out_dir: str | Path, results: Sequence[RunRecord], sets
         fig, axes = plots.new_figure(1, 2, width=5.6, height=4.2)
         for ax, key, lab in ((axes[0, 0], "ref_lm_rmse", "landmark RMSE vs reference (m)"),
                              (axes[0, 1], "ref_ate_rmse_se2", "ATE vs reference (m)")):
-            data = {m: (np.array([a.n_anchors for a in sets if (a.n_anchors, m) in by]),
-                        np.array([by[(a.n_anchors, m)].metrics.get(key, np.nan)
-                                  for a in sets if (a.n_anchors, m) in by]))
+            data = {m: (np.array([a.n_anchors for a in sets
+                                  if a.known and (a.label, m) in by]),
+                        np.array([by[(a.label, m)].metrics.get(key, np.nan)
+                                  for a in sets if a.known and (a.label, m) in by]))
                     for m in methods}
             plots.plot_anchor_sweep(ax, data, ylabel=lab, logy=True)
         plots.set_title(axes[0, 0], "Landmarks")

@@ -746,7 +746,7 @@ def test_method_budget_validation(item, match):
 
 def test_main_scale_part_spans_100_to_10000_with_the_four_methods(monkeypatch, tmp_path,
                                                                   capsys):
-    from compare.experiments import MAIN_SCALE
+    from compare.experiments import MAIN_SCALE, MAIN_SCALE_JOINT
 
     calls: list = []
 
@@ -758,7 +758,12 @@ def test_main_scale_part_spans_100_to_10000_with_the_four_methods(monkeypatch, t
     monkeypatch.setattr("compare.report.write_report", lambda *a, **k: None)
     rc, _, err = _run(["main", "--out", tmp_path / "m", "--quiet"], capsys)
     assert rc == 0, err
-    (cmp_specs, _), (scale_specs, kw) = calls
+    (cmp_specs, _), (scale_specs, kw), (joint_specs, kw_joint) = calls
+    # the joint-anchor part: the coverage family with the anchors estimated jointly
+    assert {s.method for s in joint_specs} == set(MAIN_SCALE_JOINT["methods"])
+    assert {dict(s.dataset.params).get("anchors_known") for s in joint_specs} == {False}
+    assert {s.dataset.family for s in joint_specs} == {"coverage"}
+    assert kw_joint["budget"] == MAIN_SCALE_JOINT["budget"]
     sizes = sorted({s.dataset.size for s in scale_specs})
     assert sizes[0] == 100 and sizes[-1] >= 10_000
     assert {s.dataset.family for s in scale_specs} == {"coverage"}
@@ -774,6 +779,7 @@ def test_main_scale_part_spans_100_to_10000_with_the_four_methods(monkeypatch, t
                        tmp_path / "q", "--quiet"], capsys)
     assert rc == 0, err
     assert {s.method for s in calls[1][0]} == {"dead_reckoning"}
+    assert {s.method for s in calls[2][0]} == {"dead_reckoning"}
     assert calls[1][1]["method_budgets"] == {}
 
 
