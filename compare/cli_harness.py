@@ -42,6 +42,7 @@ from compare.experiments import (  # noqa: F401 - re-exported for old imports
     anchor_sets,
     anchor_sweep_specs,
     compare_specs,
+    dial_specs,
     main_parts,
     paper_specs,
     reference_spec,
@@ -98,7 +99,7 @@ IDENTITY = {
     "compare": ("scenario", "anchors", "methods", "method_config", "param", "seeds",
                 "seed_base", "steps", "record_every"),
     "scale": ("family", "sizes", "methods", "method_config", "param", "seeds", "seed_base",
-              "steps"),
+              "steps", "dial"),
     "paper": ("anchors", "estimator", "baselines", "seeds", "seed_base", "steps",
               "record_every"),
     "main": ("methods", "quick"),
@@ -278,6 +279,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    metavar="METHOD=SECONDS",
                    help="per-run CPU-time budget of one method in place of --budget "
                         "(repeatable), e.g. hybrid=1800")
+    s.add_argument("--dial", type=positive_float, nargs="+", default=None, metavar="S",
+                   help="also run hybrid_online with online anchors S sensor ranges apart "
+                        "(labelled 'hybrid_online SR'; needs hybrid_online among --methods): "
+                        "the dial between Bayesian and frequentist mapping, e.g. 0.5 2 4")
     _sweep_options(s, "scale")
     s.set_defaults(func=cmd_scale, _parser=s)
 
@@ -874,6 +879,11 @@ def cmd_scale(args: argparse.Namespace) -> int:
     specs = scaling_specs(methods, args.family, args.sizes, _seeds(args), steps=args.steps,
                           overrides=overrides)
     specs = [dataclasses.replace(s, config=mc.get(s.method, {})) for s in specs]
+    if args.dial:
+        if "hybrid_online" not in methods:
+            raise ValueError("--dial varies hybrid_online's online-anchor spacing: add "
+                             "hybrid_online to --methods")
+        specs += dial_specs(specs, args.dial)
     budgets = method_budgets(args.method_budget, methods)
     config = _config(args, "scale", methods=methods, method_config=mc, param=overrides,
                      method_budget=budgets or None)

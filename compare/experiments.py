@@ -21,7 +21,7 @@ from compare.scenarios import SCENARIOS, resolve_source
 __all__ = ["compare_specs", "paper_specs", "scaling_specs", "MainPart", "main_parts",
            "MAIN_COMPARE", "MAIN_SCALE", "MAIN_QUICK", "PAPER_ESTIMATORS", "reference_spec",
            "MAIN_SCALE_JOINT", "REFERENCE_LABEL", "ANCHOR_METHODS", "ANCHOR_COUNTS", "AnchorSet",
-           "anchor_sets", "anchor_sweep_specs"]
+           "anchor_sets", "anchor_sweep_specs", "dial_label", "dial_specs"]
 
 #: The hybrid estimators ``splam paper --estimator`` offers.
 PAPER_ESTIMATORS = ("E1", "E2", "E2_printed", "E2_lsq")
@@ -170,7 +170,29 @@ MAIN_SCALE_JOINT: dict[str, Any] = {"family": "coverage", "sizes": [100, 300, 10
                                     "method_budgets": {},
                                     "params": {"anchors_known": False},
                                     "methods": ["hybrid", "hybrid_online", "ekf_slam",
-                                                "isam2"]}
+                                                "isam2"],
+                                    "dial": [0.5, 2.0, 4.0]}
+def dial_label(spacing: float) -> str:
+    """``"hybrid_online 0.5R"`` for online anchors half a sensor range apart (the label of a
+    dial variant; the default spacing, 1 R, is the plain ``hybrid_online`` rows)."""
+    return f"hybrid_online {spacing:g}R"
+
+
+def dial_specs(base: Sequence[RunSpec], spacings: Sequence[float]) -> list[RunSpec]:
+    """The dial (design 2.12): ``hybrid_online`` at each online-anchor spacing (sensor
+    ranges) on the datasets of ``base``'s ``hybrid_online`` runs, labelled by
+    :func:`dial_label`: how much of the map is Bayesian against accuracy and cost."""
+    out = []
+    for r in base:
+        if r.method != "hybrid_online":
+            continue
+        for sp in spacings:
+            cfg = {**dict(r.config), "discretisation": {
+                **dict(dict(r.config).get("discretisation", {})),
+                "online_anchor_spacing": float(sp)}}
+            out.append(RunSpec(method=r.method, dataset=r.dataset, seed=r.seed, config=cfg,
+                               label=dial_label(sp)))
+    return out
 #: ``splam main --quick``: a much smaller configuration (smoke test).
 MAIN_QUICK: dict[str, Any] = {"compare_steps": 150, "anchors": [3], "seeds": 1,
                               "sizes": [50, 100], "scale_steps": 60, "budget": 20.0,
@@ -253,6 +275,7 @@ def main_parts(methods: Sequence[str], *, quick: bool = False,
                   budget=q["budget"])
     specs = scaling_specs(sj["methods"], sj["family"], sj["sizes"], list(range(sj["seeds"])),
                           steps=sj["steps"], overrides=dict(sj["params"]))
+    specs += dial_specs(specs, [] if q else sj["dial"])
     parts.append(MainPart("scale_joint", f"splam main: scaling family {sj['family']}, "
                           "anchors estimated jointly", specs, {"part": "scale_joint", **sj},
                           budget=sj["budget"], method_budgets={}))
