@@ -588,9 +588,14 @@ class AnchorEKF:
         G = np.linalg.solve(P0ss, P0[sub]).T                       # (n, |s|)
         x = x0 + G @ dxs
         x[sub] = xs
-        P = P0 - G @ (P0ss - Pss) @ G.T
+        # P0 - G D G^T with D = P0_ss - P_ss (PSD: the update only removes uncertainty)
+        # written (G C)(G C)^T, D = C C^T: a product numpy evaluates as a symmetric rank-|s|
+        # update, so the result is symmetric to the bit without a symmetrising pass
+        lam, V = np.linalg.eigh(symmetric_part(P0ss - Pss))
+        GC = G @ (V * np.sqrt(np.maximum(lam, 0.0)))
+        P = P0 - GC @ GC.T
         P[np.ix_(sub, sub)] = Pss
-        self.x, self.P = x, symmetric_part(P)
+        self.x, self.P = x, P
 
     def _pseudo_anchor_noise(self, ids: NDArray[np.int64], lm_known: NDArray[np.float64],
                              slots: NDArray[np.int64], z: NDArray[np.float64],
