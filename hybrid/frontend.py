@@ -360,18 +360,18 @@ class DiscreteFrontEnd:
         # extensions beyond the paper (design 2.12), in world units
         c = self.config
         self.n_online_anchors = 0
-        need_range = c.relative_pose or c.online_anchor_spacing is not None
+        # with every landmark an anchor (range-only data) there is no map: nothing to do
+        mapping = not self._is_anchor.all()
+        need_range = mapping and (c.relative_pose or c.online_anchor_spacing is not None)
         rng_ = c.sensor_range if c.sensor_range is not None else info.max_range
         if need_range and not math.isfinite(rng_):
             raise ValueError("relative_pose and online_anchor_spacing are in units of the "
                              "sensor range, and the dataset's max_range is infinite: give "
                              "DiscretisationConfig.sensor_range")
-        self._relative_radius = c.relative_radius * rng_ if c.relative_pose else None
+        self._relative_radius = (c.relative_radius * rng_ if c.relative_pose and mapping
+                                 else None)
         self._online_spacing = (c.online_anchor_spacing * rng_
-                                if c.online_anchor_spacing is not None else None)
-        if self._online_spacing is not None and info.sensor is not SensorKind.RANGE_BEARING:
-            raise ValueError("online anchors are initialised from one range-bearing sighting; "
-                             "range-only data has only anchors")
+                                if c.online_anchor_spacing is not None and mapping else None)
         self._init_block_moves()
 
     # ------------------------------------------------------------------ access
