@@ -39,7 +39,9 @@ Relinearisation policy
 delta exceeds 0.01 (in exploration: the newest poses and the anchors just measured, so the
 relinearised set stays small). That is tighter than the baseline's gtsam defaults (0.1, 10)
 because the front end reads the pose estimate at every step. After a commit, while the
-newest pose's estimate is more than the threshold away from its linearisation point (a
+newest pose's estimate is more than ``iterate_threshold`` (default 0.1: one Gauss-Newton
+step from a linearisation point off by delta errs by O(delta^2 / range), negligible below
+that) away from its linearisation point (a
 re-sighting after a long stretch without anchors: the EKF iterates there too, see
 ``AnchorEKF.update``), empty ``ISAM2.update()`` calls (one Gauss-Newton iteration each,
 relinearising what moved) are made, at most ``max_extra_updates`` (default 4). The EKF's
@@ -187,6 +189,9 @@ class ISAM2Core:
         ``ISAM2Params.relinearizeSkip`` (default 1).
     max_extra_updates : int
         Empty ``ISAM2.update()`` calls allowed after a commit (module docstring).
+    iterate_threshold : float
+        ... made while the newest pose's estimate is farther than this (max-abs tangent
+        units) from its linearisation point (default 0.1).
     anchor_std : float
         Prior standard deviation on a priori known anchors.
     cov_floor_rel, cov_floor_abs : float
@@ -197,7 +202,8 @@ class ISAM2Core:
 
     def __init__(self, info: DatasetInfo, config: LocalizationConfig | None = None, *,
                  relinearize_threshold: float = 0.01, relinearize_skip: int = 1,
-                 max_extra_updates: int = 4, anchor_std: float = ANCHOR_STD,
+                 max_extra_updates: int = 4, iterate_threshold: float = 0.1,
+                 anchor_std: float = ANCHOR_STD,
                  cov_floor_rel: float = 1e-6, cov_floor_abs: float = 1e-10,
                  consistency_check: bool = True) -> None:
         self.config = config or LocalizationConfig()
@@ -221,6 +227,7 @@ class ISAM2Core:
         self._params.setRelinearizeThreshold(self._thr)
         self._params.relinearizeSkip = int(relinearize_skip)
         self._max_extra = int(max_extra_updates)
+        self._iterate = float(iterate_threshold)
         self._anchor_std = float(anchor_std)
         self._floor = (float(cov_floor_rel), float(cov_floor_abs))
         self._consistency = bool(consistency_check)
@@ -242,6 +249,7 @@ class ISAM2Core:
         self._c = 0        # newest committed pose index
         self._queue: list[_Odo] = []
         self._J = np.eye(3)  # d(newest pose) / d(X(c)), world frame
+        self._Qacc = np.zeros((3, 3))  # the queued odometry's covariance at the newest pose
         self.x = x0
         self.P = P0
         self._committed_phi = float(x0[2])  # heading of X(c)'s estimate
@@ -314,18 +322,32 @@ class ISAM2Core:
         self._log.append((g, v))
 
     def _rebuild(self, n_commits: int) -> None:
-        """A fresh iSAM2 from the first ``n_commits`` logged commits (error path)."""
+        """A fresh iSAM2 from the first ``n_commits`` logged commits (error path).
+
+        Linearised where the old iSAM2 was (its linearisation point restricted to the kept
+        variables: the covariances are then the old ones up to round-off, unless the
+        discarded commit relinearised some), or, if the old iSAM2 cannot say, at the logged
+        initial values after batch Levenberg-Marquardt.
+        """
         g = gtsam.NonlinearFactorGraph()
-        v = gtsam.Values()
+        logged = gtsam.Values()
         for gi, vi in self._log[:n_commits]:
             g.push_back(gi)
-            v.insert(vi)
+            logged.insert(vi)
         del self._log[n_commits:]
-        if n_commits:
+        try:
+            lin = self._isam.getLinearizationPoint()
+            v = gtsam.Values()
+            for k in logged.keys():
+                if gtsam.Symbol(k).chr() == ord("x"):
+                    v.insert(k, lin.atPose2(k))
+                else:
+                    v.insert(k, lin.atPoint2(k))
+        except RuntimeError:
             params = gtsam.LevenbergMarquardtParams()
             params.setRelativeErrorTol(1e-12)
             params.setAbsoluteErrorTol(1e-12)
-            v = gtsam.LevenbergMarquardtOptimizer(g, v, params).optimize()
+            v = gtsam.LevenbergMarquardtOptimizer(g, logged, params).optimize()
         self._isam = gtsam.ISAM2(self._params)
         self._isam.update(g, v)
         self.n_rebuilds += 1
@@ -342,15 +364,17 @@ class ISAM2Core:
     def _joint_world(self, anchor_keys: list[int]) -> tuple[Array, Array, Array]:
         """Joint marginal of (newest pose, anchors), world frame, through the queue.
 
-        Returns the pose block (3, 3) (``self.P``), the cross block (3, 2n) and the anchor
-        block (2n, 2n).
+        Returns the pose block (3, 3), the cross block (3, 2n) and the anchor block (2n, 2n).
         """
         keys = [pose_key(self._c), *anchor_keys]
         jm = self._isam.jointMarginalCovariance(gtsam.KeyVector(keys)).fullMatrix()
         S = np.asarray(jm)
-        G = _rot_block(float(self._committed_phi))
-        S_pa = self._J @ G @ S[:3, 3:]
-        return self.P, S_pa, symmetric_part(S[3:, 3:])
+        JG = self._J @ _rot_block(float(self._committed_phi))
+        S_pa = JG @ S[:3, 3:]
+        # the pose block from the same joint marginal (not self.P): the conditional is a
+        # small difference of large terms, so its blocks must come from one factorisation
+        S_pp = symmetric_part(JG @ S[:3, :3] @ JG.T + self._Qacc)
+        return S_pp, S_pa, symmetric_part(S[3:, 3:])
 
     # ---------------------------------------------------------------- access
     @property
@@ -476,9 +500,9 @@ class ISAM2Core:
         self._seen_undo = []
         self._n_snapshots += 1
         return (self._n_snapshots, self.n_commits, self._t, self._c, list(self._queue),
-                self._J.copy(), self.x.copy(), self.P.copy(), dict(self._index),
-                self._ids.copy(), self._pos.copy(), {k: list(v) for k, v in
-                                                      self._pending.items()},
+                (self._J.copy(), self._Qacc.copy()), self.x.copy(), self.P.copy(),
+                dict(self._index), self._ids.copy(), self._pos.copy(),
+                {k: list(v) for k, v in self._pending.items()},
                 self._seen_undo, dict(self._recent), self.n_updates, self._warned,
                 self._min_trace, self.n_inconsistent, self._warned_consistency,
                 self.n_checked, set(self._online), self.anchor_ids.copy(),
@@ -500,7 +524,8 @@ class ISAM2Core:
         if n_commits != self.n_commits or len(self._log) != n_commits + 1:
             self._rebuild(n_commits + 1)  # the log also holds the prior's commit
             self.n_commits = n_commits
-        self._t, self._c, self._queue, self._J = t, c, list(queue), J.copy()
+        self._t, self._c, self._queue = t, c, list(queue)
+        self._J, self._Qacc = J[0].copy(), J[1].copy()
         self.x, self.P = x.copy(), P.copy()
         self._index, self._ids, self._pos, self._order = dict(index), ids.copy(), pos.copy(), None
         self._isjoint = isjoint.copy()
@@ -524,7 +549,9 @@ class ISAM2Core:
         Q = np.asarray(Q, dtype=float) * self.config.odometry_cov_scale
         new, J_x, J_u = models.compose_jacobians(self.x, u)
         noise = gtsam.noiseModel.Gaussian.Covariance(self._pose_noise(Q, float(u[2])))
-        self.P = symmetric_part(J_x @ self.P @ J_x.T + J_u @ Q @ J_u.T)
+        JQJ = J_u @ Q @ J_u.T
+        self.P = symmetric_part(J_x @ self.P @ J_x.T + JQJ)
+        self._Qacc = J_x @ self._Qacc @ J_x.T + JQJ
         self._J = J_x @ self._J
         self.x = np.array(new, dtype=float)
         self._t += 1
@@ -701,12 +728,12 @@ class ISAM2Core:
             S[:3, :3], S[:3, 3:], S[3:, :3], S[3:, 3:] = P, S_pa, S_pa.T, S_aa
         else:
             S = self.P
-        H = np.zeros((m, d, S.shape[0]))
-        H[:, :, :3] = H_x
+        H3 = np.zeros((m, d, S.shape[0]))
+        H3[:, :, :3] = H_x
         for i, a in enumerate(ids.tolist()):
             if a in col:
-                H[i, :, col[a]:col[a] + 2] = H_l[i]
-        H = H.reshape(m * d, -1)
+                H3[i, :, col[a]:col[a] + 2] = H_l[i]
+        H = H3.reshape(m * d, -1)
         Rb = np.zeros((m * d, m * d))
         for i in range(m):
             Rb[i * d:(i + 1) * d, i * d:(i + 1) * d] = R[i]
@@ -742,7 +769,7 @@ class ISAM2Core:
             est = self._isam.calculateEstimatePose2(xk)
             for _ in range(self._max_extra):
                 d = gtsam.Pose2(*lin).localCoordinates(est)
-                if float(np.abs(d).max()) <= self._thr:
+                if float(np.abs(d).max()) <= self._iterate:
                     break
                 self._isam.update()
                 self.n_extra_updates += 1
@@ -759,6 +786,7 @@ class ISAM2Core:
         self._c = t
         self._queue = []
         self._J = np.eye(3)
+        self._Qacc = np.zeros((3, 3))
         self.x, self.P, self._committed_phi = x, P, float(x[2])
         fresh = [a for a in touched if a not in self._index]
         if fresh:
