@@ -35,18 +35,22 @@ measured (``calculateEstimatePoint2``), never ``calculateEstimate()``.
 Relinearisation policy
 ----------------------
 ``ISAM2Params.relinearizeThreshold = 0.01`` (tangent units: m and rad) and
-``relinearizeSkip = 1``: every commit checks the deltas and relinearises the variables whose
-delta exceeds 0.01 (in exploration: the newest poses and the anchors just measured, so the
-relinearised set stays small). That is tighter than the baseline's gtsam defaults (0.1, 10)
-because the front end reads the pose estimate at every step. After a commit, while the
-newest pose's estimate is more than ``iterate_threshold`` (default 0.1: one Gauss-Newton
-step from a linearisation point off by delta errs by O(delta^2 / range), negligible below
-that) away from its linearisation point (a
-re-sighting after a long stretch without anchors: the EKF iterates there too, see
-``AnchorEKF.update``), empty ``ISAM2.update()`` calls (one Gauss-Newton iteration each,
-relinearising what moved) are made, at most ``max_extra_updates`` (default 4). The EKF's
-fallback start (the pose implied by the first anchor when the iterations end inconsistent)
-is not mirrored.
+``relinearizeSkip = 10``: every tenth commit checks the deltas and relinearises the
+variables whose delta exceeds 0.01; between checks iSAM2 keeps the linearisation and
+solves for the delta (the estimate is the linearisation point plus the delta, so the
+estimate itself is always current). Measured on the coverage family with joint anchors
+(K = 200, see ``tests/benchmarks/test_bench_isam_core.py``): with ``relinearizeSkip = 1`` a
+step relinearised 85 variables on average (lawnmower loop closures move a lane of poses by
+more than a centimetre) and ``update`` cost 4.0 ms; with 10, 10 variables and 1.6 ms; the
+threshold 0.1 instead of 0.01 changed little. The price is in the covariances: they are
+iSAM2's at its linearisation point (see ``relative_pose_cov`` below). After a commit, while
+the newest pose's estimate is more than ``iterate_threshold`` (default 0.1: one
+Gauss-Newton step from a linearisation point off by delta errs by O(delta^2 / range),
+negligible below that) away from its linearisation point (a re-sighting after a long
+stretch without anchors: the EKF iterates there too, see ``AnchorEKF.update``), empty
+``ISAM2.update()`` calls (one Gauss-Newton iteration each, relinearising what moved) are
+made, at most ``max_extra_updates`` (default 4). The EKF's fallback start (the pose implied
+by the first anchor when the iterations end inconsistent) is not mirrored.
 
 Differences from the EKF
 ------------------------
@@ -67,11 +71,25 @@ chi-square quantile (the EKF's posterior cost; equal for a linear-Gaussian model
 ``relative_pose_cov``
 ---------------------
 The conditional pose covariance given nearby anchors is computed exactly (to the iSAM2
-linearisation) from ``ISAM2.jointMarginalCovariance([X(c), L(a1), ...])`` (gtsam >= 4.3: a
-joint marginal on the Bayes tree through the cliques' cached shortcuts and separator
-marginals, not a batch factorisation), rotated to world coordinates, propagated through the
-queued odometry (``Sigma_pa -> J Sigma_pa``) and conditioned:
-``Sigma_pp - Sigma_pa Sigma_aa^-1 Sigma_ap``.
+linearisation) from one ``ISAM2.jointMarginalCovariance([X(c), L(a1), ...])`` (gtsam >= 4.3:
+the joint marginal on the Bayes tree from the cliques of those keys and their shortcuts to
+the root, not a batch factorisation of the graph), rotated to world coordinates at the
+pose estimate's heading, propagated through the queued odometry (``Sigma_pa -> J
+Sigma_pa``, ``Sigma_pp -> J Sigma_pp J^T + Q_queued``) and conditioned:
+``Sigma_pp - Sigma_pa Sigma_aa^-1 Sigma_ap``. Every block comes from the same joint
+marginal: the conditional is a small difference of large terms (the absolute covariance
+holds the map's common drift; measured: conditional trace 0.2% of the absolute), so mixing
+blocks from different factorisations (e.g. the cached absolute marginal after a rebuild)
+amplifies their disagreement several hundred fold.
+
+Measured (``tests/test_isam_core.py`` problem: 80 poses, 10 joint anchors, 3 conditioned
+on): against ``gtsam.Marginals(...).jointMarginalCovariance`` on the whole graph at
+iSAM2's linearisation point, relative error 2e-12, 0.17 ms against 3.0 ms for the batch;
+against the batch at the current estimate (the linearisation point plus one Gauss-Newton
+step), 3% (2.2-3.2% for relinearisation thresholds 0.1 to 0), and 4e-11 once iSAM2 is
+iterated to convergence: the gap is the one Gauss-Newton step, amplified by the
+cancellation above. On the coverage family the call costs 1-2.4 ms (K = 50 to 800), with
+no visible trend in K: it depends on how deep the anchors' cliques sit.
 
 Cost of the queries
 -------------------
@@ -186,7 +204,7 @@ class ISAM2Core:
     relinearize_threshold : float
         ``ISAM2Params.setRelinearizeThreshold`` (default 0.01).
     relinearize_skip : int
-        ``ISAM2Params.relinearizeSkip`` (default 1).
+        ``ISAM2Params.relinearizeSkip`` (default 10).
     max_extra_updates : int
         Empty ``ISAM2.update()`` calls allowed after a commit (module docstring).
     iterate_threshold : float
@@ -201,7 +219,7 @@ class ISAM2Core:
     """
 
     def __init__(self, info: DatasetInfo, config: LocalizationConfig | None = None, *,
-                 relinearize_threshold: float = 0.01, relinearize_skip: int = 1,
+                 relinearize_threshold: float = 0.01, relinearize_skip: int = 10,
                  max_extra_updates: int = 4, iterate_threshold: float = 0.1,
                  anchor_std: float = ANCHOR_STD,
                  cov_floor_rel: float = 1e-6, cov_floor_abs: float = 1e-10,
@@ -241,6 +259,7 @@ class ISAM2Core:
         g.add(gtsam.PriorFactorPose2(pose_key(0), gtsam.Pose2(*x0), noise))
         v.insert(pose_key(0), gtsam.Pose2(*x0))
         self._log: list[tuple[gtsam.NonlinearFactorGraph, gtsam.Values]] = []
+        self.n_relinearized = 0  # variables relinearised by iSAM2, summed over updates
         self._isam = gtsam.ISAM2(self._params)
         self._commit_raw(g, v, None)
         self._broken = False
@@ -313,13 +332,14 @@ class ISAM2Core:
                     step: int | None) -> None:
         """One ``ISAM2.update``; logged; a gtsam failure rebuilds and raises."""
         try:
-            self._isam.update(g, v)
+            res = self._isam.update(g, v)
         except RuntimeError as err:
             self._rebuild(len(self._log))
             raise EstimationError(f"gtsam failed in ISAM2.update: "
                                   f"{str(err).strip().splitlines()[0] if str(err) else err}",
                                   step=step) from err
         self._log.append((g, v))
+        self.n_relinearized += int(res.getVariablesRelinearized())
 
     def _rebuild(self, n_commits: int) -> None:
         """A fresh iSAM2 from the first ``n_commits`` logged commits (error path).
@@ -771,7 +791,7 @@ class ISAM2Core:
                 d = gtsam.Pose2(*lin).localCoordinates(est)
                 if float(np.abs(d).max()) <= self._iterate:
                     break
-                self._isam.update()
+                self.n_relinearized += int(self._isam.update().getVariablesRelinearized())
                 self.n_extra_updates += 1
                 lin = np.array([est.x(), est.y(), est.theta()])
                 est = self._isam.calculateEstimatePose2(xk)

@@ -25,7 +25,8 @@ from hybrid.localization import AnchorEKF, LocalizationConfig, ObservabilityWarn
 from hybrid.models import inverse_range_bearing
 from tests._simdata import circle_dataset
 
-EXACT = {"relinearize_threshold": 0.0, "cov_floor_abs": 1e-30, "anchor_std": 1e-9}
+EXACT = {"relinearize_threshold": 0.0, "relinearize_skip": 1, "cov_floor_abs": 1e-30,
+         "anchor_std": 1e-9}
 
 
 def _small(noise: float, *, n_steps: int = 60, seed: int = 1, joint: bool = True,
@@ -130,7 +131,8 @@ def test_relative_pose_cov_through_queued_odometry():
     linearisation point: relinearising everything and iterating to convergence first
     makes the two points the same."""
     ds, info = _small(0.02, n_steps=40, seed=3, n_landmarks=10, n_anchors=10)
-    core = ISAM2Core(info, LocalizationConfig(joint_anchors=True), relinearize_threshold=0.0)
+    core = ISAM2Core(info, LocalizationConfig(joint_anchors=True), relinearize_threshold=0.0,
+                     relinearize_skip=1)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ObservabilityWarning)
         _feed([core], ds)
@@ -278,8 +280,10 @@ def test_restore_after_a_commit_rebuilds():
             f.predict(np.asarray(st.odometry), np.asarray(st.odometry_cov))
             if len(st.landmark_ids):
                 f.update(t, st.landmark_ids, st.z, st.z_cov)
-    # the rebuilt iSAM2 starts from the batch optimum instead of iSAM2's own point
-    _assert_same(_state(a)[:4], _state(b)[:4], rtol=1e-4)
+    # the rebuilt iSAM2 is linearised where the discarded commit left the old one, and
+    # relinearises (every 10th update) on its own schedule: first-order differences only
+    # (measured 5.8e-4)
+    _assert_same(_state(a)[:4], _state(b)[:4], rtol=3e-3)
 
 
 def test_range_only_joint_anchors_are_placed():

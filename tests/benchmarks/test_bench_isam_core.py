@@ -51,10 +51,13 @@ def dataset_for(K: int) -> Dataset:
 class Runner:
     """Feeds a core the anchor measurements of a dataset, one step per call."""
 
-    def __init__(self, ds: Dataset, core: str = "isam2") -> None:
+    def __init__(self, ds: Dataset, core: str = "isam2", **kwargs: object) -> None:
         self.ds = ds
         cfg = LocalizationConfig(joint_anchors=True)
-        self.core = ISAM2Core(ds.info, cfg) if core == "isam2" else AnchorEKF(ds.info, cfg)
+        self.core: ISAM2Core | AnchorEKF = (ISAM2Core(ds.info, cfg, **kwargs)  # type: ignore[arg-type]
+                                            if core == "isam2" else AnchorEKF(ds.info, cfg))
+        self.cpu = {"predict": 0.0, "update": 0.0, "pose_cov": 0.0, "relative": 0.0,
+                    "positions": 0.0}
         self.anchors = np.asarray(ds.info.anchor_ids)
         self.radius = 2.0 * float(ds.info.max_range)
         self.steps = ds.steps()
@@ -67,14 +70,25 @@ class Runner:
     def step(self) -> None:
         s = next(self.steps)
         c = self.core
+        clock, cpu = time.process_time, self.cpu
+        t0 = clock()
         c.predict(np.asarray(s.odometry, float), np.asarray(s.odometry_cov, float))
+        t1 = clock()
         a = np.isin(s.landmark_ids, self.anchors)
         if a.any():
             c.update(s.index, s.landmark_ids[a], s.z[a], s.z_cov[a])
+        t2 = clock()
         _ = c.pose_cov
+        t3 = clock()
+        cpu["predict"] += t1 - t0
+        cpu["update"] += t2 - t1
+        cpu["pose_cov"] += t3 - t2
         if isinstance(c, ISAM2Core):
             c.relative_pose_cov(self.radius)
+            t4 = clock()
             c.anchor_positions()
+            cpu["relative"] += t4 - t3
+            cpu["positions"] += clock() - t4
         self.t += 1
 
     def run_to(self, K: int) -> None:
@@ -101,12 +115,15 @@ def test_bench_isam_core_step(benchmark, K):
     _bench(benchmark, K)
 
 
-def measure(K: int, core: str = "isam2", rounds: int = 200) -> dict[str, float]:
-    """Wall and CPU time per step (mean and median over ``rounds`` steps) at K anchors."""
-    r = Runner(dataset_for(K), core)
+def measure(K: int, core: str = "isam2", rounds: int = 200,
+            **kwargs: object) -> dict[str, float]:
+    """Wall and CPU time per step (mean and median over ``rounds`` steps) at K anchors,
+    and the CPU time per step of each call (ms)."""
+    r = Runner(dataset_for(K), core, **kwargs)
     w0 = time.perf_counter()
     r.run_to(K)
     warm = time.perf_counter() - w0
+    r.cpu = dict.fromkeys(r.cpu, 0.0)
     wall, cpu = [], []
     for _ in range(rounds):
         a, b = time.perf_counter(), time.process_time()
@@ -116,12 +133,15 @@ def measure(K: int, core: str = "isam2", rounds: int = 200) -> dict[str, float]:
     return {"K": K, "placed": r.n_placed(), "from_step": r.t - rounds,
             "wall_mean_ms": 1e3 * float(np.mean(wall)), "wall_median_ms": 1e3 * float(
                 np.median(wall)), "cpu_mean_ms": 1e3 * float(np.mean(cpu)),
-            "warmup_s": warm, "load1": os.getloadavg()[0]}
+            "warmup_s": warm, "load1": os.getloadavg()[0],
+            **{f"cpu_{k}_ms": 1e3 * v / rounds for k, v in r.cpu.items()}}
 
 
 if __name__ == "__main__":
     args = [a for a in sys.argv[1:] if not a.startswith("--")]
-    cores = ["isam2", "ekf"] if "--ekf" in sys.argv else ["isam2"]
+    cores = ["ekf"] if "--ekf" in sys.argv else ["isam2"]
+    extra = {"consistency_check": False} if "--no-consistency" in sys.argv else {}
     for k in [int(a) for a in args] or [50, 200, 800]:
         for c in cores:
-            print(c, measure(k, c), flush=True)
+            print(c, extra, {k: round(v, 3) if isinstance(v, float) else v
+                             for k, v in measure(k, c, **extra).items()}, flush=True)
