@@ -100,6 +100,20 @@ anchors slightly; the cache is for selecting nearby anchors). It costs an O(K) c
 :meth:`~ISAM2Core.anchor_estimates` calls ``calculateEstimate()`` and one
 ``jointMarginalCovariance`` per chunk of anchors: O(K) and more, once per run.
 
+Measured per-step cost
+----------------------
+``tests/benchmarks/test_bench_isam_core.py`` on the coverage family with joint anchors
+(``predict``, ``update``, ``pose_cov``, ``relative_pose_cov(2 R)``, ``anchor_positions``
+per step, one thread, load average 2-5), CPU time per step over 200 steps once K anchors
+are placed: 3.3 ms at K = 50, 2.8 ms at K = 200, 4.8 ms at K = 800 (median wall 2.6 ms; of
+the 4.8: update 2.6, relative_pose_cov 2.0); the dense EKF with K anchors in its state
+(2 measured per step): 0.9, 16 and 820 ms. Over a whole K = 920 run (11,448 steps,
+1,000-step blocks) the exploration blocks average 2-10 ms with the lane pattern and no
+trend in K; the final fifth of the run (the lawnmower's second pass over the start:
+loop closures) costs 14-56 ms per step, relinearising 50-470 variables per step
+(threshold 0.1: 14-34 ms). The estimate's accuracy is iSAM2's (one Gauss-Newton step per
+update).
+
 Failures and snapshots
 ----------------------
 iSAM2 cannot undo an update. Every check that can fail (covariances, noise models, the

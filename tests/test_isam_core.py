@@ -302,3 +302,27 @@ def test_range_only_joint_anchors_are_placed():
     assert len(ic) >= 3
     assert np.all(np.linalg.eigvalsh(cc) > 0)
     assert np.abs(core.pose_mean[:2] - ds.true_poses[-1][:2]).max() < 0.5
+
+
+def test_drop_in_for_the_front_end():
+    """The front end runs on the iSAM2 core as on the EKF (same calls, close results)."""
+    from hybrid.frontend import DiscreteFrontEnd
+
+    ds = circle_dataset(rng=np.random.default_rng(6), n_steps=80, n_landmarks=10,
+                        n_anchors=4)
+    info = dataclasses.replace(ds.info, anchor_positions=None)
+    runs = []
+    for core in ("ekf", "isam2"):
+        front = DiscreteFrontEnd(info)
+        if core == "isam2":
+            front.ekf = ISAM2Core(info, front.config.localization)  # type: ignore[assignment]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ObservabilityWarning)
+            obs = [front.process(s) for s in ds.steps()]
+        runs.append((front.ekf.pose_mean, front.ekf.pose_cov, front.n_components, len(obs)))
+    (m0, c0, n0, k0), (m1, c1, n1, k1) = runs
+    assert (n0, k0) == (n1, k1)
+    # measured: 4.3e-3 apart (each 0.06-0.07 from the truth), covariances 2.6% of the
+    # largest entry apart (noise 0.01-0.05: first-order filter/smoother differences)
+    np.testing.assert_allclose(m1, m0, atol=0.02)
+    np.testing.assert_allclose(c1, c0, rtol=0, atol=0.1 * np.abs(c0).max())
