@@ -48,7 +48,8 @@ the newest pose's estimate is more than ``iterate_threshold`` (default 0.1: one
 Gauss-Newton step from a linearisation point off by delta errs by O(delta^2 / range),
 negligible below that) away from its linearisation point (a re-sighting after a long
 stretch without anchors: the EKF iterates there too, see ``AnchorEKF.update``), empty
-``ISAM2.update()`` calls (one Gauss-Newton iteration each, relinearising what moved) are
+``ISAM2.update`` calls with ``force_relinearize`` (one Gauss-Newton iteration each,
+relinearising every variable past the threshold whatever ``relinearizeSkip`` says) are
 made, at most ``max_extra_updates`` (default 4). The EKF's fallback start (the pose implied
 by the first anchor when the iterations end inconsistent) is not mirrored.
 
@@ -805,7 +806,10 @@ class ISAM2Core:
                 d = gtsam.Pose2(*lin).localCoordinates(est)
                 if float(np.abs(d).max()) <= self._iterate:
                     break
-                self.n_relinearized += int(self._isam.update().getVariablesRelinearized())
+                up = gtsam.ISAM2UpdateParams()
+                up.force_relinearize = True  # whatever relinearizeSkip says
+                self.n_relinearized += int(self._isam.update(
+                    gtsam.NonlinearFactorGraph(), gtsam.Values(), up).getVariablesRelinearized())
                 self.n_extra_updates += 1
                 lin = np.array([est.x(), est.y(), est.theta()])
                 est = self._isam.calculateEstimatePose2(xk)
