@@ -39,7 +39,7 @@ from hybrid.bivariate import TAIL as BVN_TAIL
 from hybrid.cells import candidate_blocks, cell_coords
 from hybrid.data import DatasetInfo, Grid, SensorKind, Step
 from hybrid.errors import DataError
-from hybrid.localization import AnchorEKF, LocalizationConfig
+from hybrid.localization import AnchorEKF, LocalizationConfig, make_core
 from hybrid.models import inverse_range_bearing
 from hybrid.obsmodel import (
     ObservationModels,
@@ -325,7 +325,7 @@ class DiscreteFrontEnd:
     def __init__(self, info: DatasetInfo, config: DiscretisationConfig | None = None) -> None:
         self.info = info
         self.config = config or DiscretisationConfig()
-        self.ekf = AnchorEKF(info, self.config.localization)
+        self.ekf = make_core(info, self.config.localization)
         mc = self.config.map_cell
         self.map_grid: Grid = (info.domain.refine(self.config.map_refine) if mc in (None, "auto")
                                else grid_with_cell(info.domain, float(mc)))
@@ -476,6 +476,8 @@ class DiscreteFrontEnd:
         EKF (:meth:`hybrid.localization.AnchorEKF.add_known_anchors`), not to the back end.
         """
         pos = np.searchsorted(self._lids, ids)
+        if not isinstance(self.ekf, AnchorEKF):
+            raise ValueError("promotion needs the EKF core (localization.core='ekf')")
         self.ekf.add_known_anchors(ids, xy, cov)
         self._is_anchor[pos] = True
 

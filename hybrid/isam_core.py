@@ -514,6 +514,33 @@ class ISAM2Core:
                 "inconsistent_updates": float(self.n_inconsistent),
                 "anchor_updates": float(self.n_checked)}
 
+    def positions_of(self, ids: NDArray[np.int64]) -> Array:
+        """Current (cached) positions (n, 2) of the placed or known anchors ``ids`` (n,)."""
+        out = np.empty((len(ids), 2))
+        for i, a in enumerate(np.asarray(ids, dtype=np.int64).tolist()):
+            j = self._index.get(a)
+            out[i] = self._pos[j] if j is not None else self.known_positions[a]
+        return out
+
+    def anchors_within(self, xy: Array, radius: float) -> NDArray[np.bool_]:
+        """Whether some anchor (known or placed) lies within ``radius`` of each point
+        ``xy`` (n, 2), shape (n,)."""
+        _, pos = self.anchor_positions()
+        if not len(pos) or not len(xy):
+            return np.zeros(len(xy), dtype=bool)
+        d2 = ((np.asarray(xy)[:, None, :] - pos[None]) ** 2).sum(axis=2)
+        return (d2 <= radius * radius).any(axis=1)
+
+    @property
+    def n_joint_anchors(self) -> int:
+        """Jointly estimated anchors in the smoother."""
+        return int(self._isjoint.sum())
+
+    @property
+    def online_ids(self) -> set[int]:
+        """Anchors declared by :meth:`add_anchors`."""
+        return set(self._online)
+
     # ---------------------------------------------------------------- online anchors
     def add_anchors(self, ids: NDArray[np.int64]) -> None:
         """Declare landmark ids as jointly estimated anchors from now on ("online anchors").

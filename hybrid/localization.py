@@ -30,6 +30,7 @@ import functools
 import math
 import warnings
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -41,7 +42,11 @@ from hybrid.errors import EstimationError
 from hybrid.ranging import RangingConfig, admit, fix_from_ranges, most_redundant, require_config
 from hybrid.validation import check_fields, param
 
-__all__ = ["LocalizationConfig", "AnchorEKF", "ObservabilityWarning", "ConsistencyWarning"]
+if TYPE_CHECKING:
+    from hybrid.isam_core import ISAM2Core
+
+__all__ = ["LocalizationConfig", "AnchorEKF", "CORES", "make_core", "ObservabilityWarning",
+           "ConsistencyWarning"]
 
 
 class ObservabilityWarning(UserWarning):
@@ -53,6 +58,9 @@ class ConsistencyWarning(UserWarning):
 
 
 _TWO_PI = 2.0 * math.pi
+
+#: Bayesian parts :func:`make_core` builds.
+CORES = ("ekf", "isam2")
 
 #: Largest state (pose plus 2 per jointly estimated anchor) updated as a whole; larger
 #: states are updated on their measured part and the rest follows exactly
@@ -108,6 +116,10 @@ class LocalizationConfig:
         Factor applied to every odometry covariance before the prediction (1: the
         data's own). For real data whose stated odometry noise is too optimistic
         (Victoria Park, see ``tests/test_hybrid_real.py``).
+    core : {"ekf", "isam2"}
+        The Bayesian part (:func:`make_core`): the EKF of eq. 3 (default, the paper), or
+        the pose chain and the anchors in gtsam iSAM2 (:class:`hybrid.isam_core.ISAM2Core`;
+        per-step cost near constant in the number of anchors while exploring).
     consistency_prob : float
         Tail probability of the chi-square test on each anchor update's
         posterior cost (:meth:`AnchorEKF.update`): a failure is counted
@@ -120,10 +132,23 @@ class LocalizationConfig:
     max_iterations: int = param(20, integer=True, interval="[1, inf)")
     odometry_cov_scale: float = param(1.0, interval="(0, inf)")
     consistency_prob: float = param(1e-3, interval="(0, 1)")
+    core: str = param("ekf", one_of=CORES)
 
     def __post_init__(self) -> None:
         check_fields(self)
         require_config(self.range_only)
+
+
+def make_core(info: DatasetInfo, config: LocalizationConfig | None = None
+              ) -> AnchorEKF | ISAM2Core:
+    """The Bayesian part ``config.core`` selects: :class:`AnchorEKF` (``"ekf"``, eq. 3 as
+    the paper) or :class:`hybrid.isam_core.ISAM2Core` (``"isam2"``: the pose chain and the
+    anchors in iSAM2, incremental and sparse, for many jointly estimated anchors)."""
+    config = config or LocalizationConfig()
+    if config.core == "isam2":
+        from hybrid.isam_core import ISAM2Core
+        return ISAM2Core(info, config)
+    return AnchorEKF(info, config)
 
 
 class AnchorEKF:
@@ -304,6 +329,18 @@ class AnchorEKF:
         if not ev[0] > 0:  # round-off on a nearly singular conditional: keep it PSD
             cond = cond + (max(-ev[0], 0.0) + 1e-12 * max(ev[-1], 1e-300)) * np.eye(3)
         return cond
+
+    def positions_of(self, ids: NDArray[np.int64]) -> NDArray[np.float64]:
+        """Current positions (n, 2) of the known or placed anchors ``ids`` (n,)."""
+        out = np.empty((len(ids), 2))
+        for i, a in enumerate(np.asarray(ids, dtype=np.int64).tolist()):
+            out[i] = self._landmark(a)[0]
+        return out
+
+    @property
+    def n_joint_anchors(self) -> int:
+        """Jointly estimated anchors in the state."""
+        return len(self.slot)
 
     def anchors_within(self, xy: NDArray[np.float64], radius: float) -> NDArray[np.bool_]:
         """Whether some anchor (known or placed) lies within ``radius`` of each point

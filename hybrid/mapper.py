@@ -368,7 +368,7 @@ class SubCellEstimate:
     """
 
     def __init__(self) -> None:
-        self.ref = np.zeros(0, dtype=np.int64)      # index into anchor_positions() order
+        self.ref = np.zeros(0, dtype=np.int64)      # reference anchor id, -1: world frame
         self.n = np.zeros(0)
         self.s1 = np.zeros((0, 2))
         self.pose_part = np.zeros((0, 2, 2))
@@ -412,6 +412,9 @@ class HybridOnlineMapper(HybridMapper):
         self.n_promoted = 0
         if self.config.promote_after is not None:
             d = self.config.discretisation
+            if d.localization.core != "ekf":
+                raise ValueError("promotion (promote_after) is implemented for the EKF core "
+                                 "(discretisation.localization.core='ekf')")
             if self.front.ekf.joint or d.online_anchor_spacing is not None:
                 raise ValueError(
                     "promotion (promote_after) needs anchors known a priori and no online "
@@ -430,12 +433,12 @@ class HybridOnlineMapper(HybridMapper):
         if sc is None:
             return
         ekf = self.front.ekf
-        _, apos = ekf.anchor_positions()
         if len(obs.new):
             sc.grow(int(obs.new[-1]) + 1)
+            aids, apos = ekf.anchor_positions()
             if len(apos) and obs.new_xy is not None:
                 d2 = ((obs.new_xy[:, None, :] - apos[None]) ** 2).sum(axis=2)
-                sc.ref[obs.new] = np.argmin(d2, axis=1)
+                sc.ref[obs.new] = aids[np.argmin(d2, axis=1)]
         if self.config.subcell_sightings == "all":
             ok = np.ones(len(status), dtype=bool)
         else:
@@ -447,8 +450,10 @@ class HybridOnlineMapper(HybridMapper):
         k = obs.components[ok]
         xy, G_x, G_z = inverse_range_bearing_jacobians(obs.pose_mean, obs.z[ok])
         ref = sc.ref[k]
-        origin = np.where(ref[:, None] >= 0, apos[np.maximum(ref, 0)] if len(apos)
-                          else 0.0, 0.0)
+        origin = np.zeros((len(k), 2))
+        has_ref = ref >= 0
+        if has_ref.any():
+            origin[has_ref] = ekf.positions_of(ref[has_ref])
         sc.n[k] += 1.0
         off = xy - origin
         sc.s1[k] += off
@@ -500,8 +505,9 @@ class HybridOnlineMapper(HybridMapper):
         use_ref = has & (ref >= 0)
         origin = np.zeros((len(idx), 2))
         ocov = np.zeros((len(idx), 2, 2))
-        origin[use_ref] = apos[ref[use_ref]]
-        ocov[use_ref] = acov[ref[use_ref]]
+        j = np.searchsorted(ids, ref[use_ref])
+        origin[use_ref] = apos[j]
+        ocov[use_ref] = acov[j]
         nn = np.maximum(n, 1.0)
         mean = comps.mean.copy()
         cov = comps.cov.copy() if comps.cov is not None else np.zeros((len(idx), 2, 2))
@@ -513,15 +519,9 @@ class HybridOnlineMapper(HybridMapper):
 
     def _anchor_arrays(self) -> tuple[NDArray[np.int64], NDArray[np.float64],
                                       NDArray[np.float64]]:
-        """Ids, positions and covariances of the anchors in ``anchor_positions()`` order."""
-        ekf = self.front.ekf
-        ids, pos = ekf.anchor_positions()
-        s_ids, _, s_cov = ekf.anchor_estimates()
-        cov = np.zeros((len(ids), 2, 2))
-        if len(s_ids):
-            j = np.searchsorted(s_ids, ids)
-            cov = s_cov[j]
-        return ids, pos, cov
+        """Ids (sorted), current positions and covariances of every anchor, known or
+        placed (:meth:`hybrid.localization.AnchorEKF.anchor_estimates`)."""
+        return self.front.ekf.anchor_estimates()
 
     def landmarks(self) -> LandmarkEstimates:
         """Frequentist components and online anchors, sorted by id (see the class)."""
@@ -545,5 +545,5 @@ class HybridOnlineMapper(HybridMapper):
         out = super().stats()
         out["online_anchors"] = float(self.front.n_online_anchors)
         out["promoted"] = float(self.n_promoted)
-        out["anchors_in_state"] = float(len(self.front.ekf.slot))
+        out["anchors_in_state"] = float(self.front.ekf.n_joint_anchors)
         return out
