@@ -294,3 +294,36 @@ def test_promotion_hands_converged_landmarks_to_the_bayesian_part():
     err = np.linalg.norm(pos - ds.true_landmarks[np.searchsorted(ds.landmark_ids, promoted)],
                          axis=1)
     assert np.sqrt(np.mean(err ** 2)) < 0.15
+
+
+# ----------------------------------------------------------------------------- cores
+def test_the_isam2_core_gives_the_ekf_cores_map(coverage_joint):
+    """hybrid_online on its two Bayesian parts (LocalizationConfig.core): the same online
+    anchors and components, maps within a few centimetres of each other."""
+    from hybrid.localization import LocalizationConfig as LC
+    maps = {}
+    for core in ("ekf", "isam2"):
+        cfg = HybridOnlineConfig(discretisation=DiscretisationConfig(
+            relative_pose=True, online_anchor_spacing=1.0, localization=LC(core=core)))
+        m = HybridOnlineMapper(coverage_joint.info, cfg)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            for st in coverage_joint.steps():
+                m.step(st)
+        maps[core] = m
+    a, b = maps["ekf"].landmarks(), maps["isam2"].landmarks()
+    np.testing.assert_array_equal(a.ids, b.ids)
+    assert maps["ekf"].front.ekf.online_ids == maps["isam2"].front.ekf.online_ids
+    d = np.linalg.norm(a.mean - b.mean, axis=1)
+    assert np.sqrt(np.mean(d ** 2)) < 0.03, np.sqrt(np.mean(d ** 2))
+    # the smoother relinearises past poses, the filter does not: centimetres apart
+    np.testing.assert_allclose(maps["ekf"].pose().mean, maps["isam2"].pose().mean, atol=0.05)
+
+
+def test_promotion_needs_the_ekf_core():
+    from hybrid.localization import LocalizationConfig as LC
+    ds = _coverage(0, known=True).truncated(5)
+    cfg = HybridOnlineConfig(discretisation=DiscretisationConfig(
+        relative_pose=True, localization=LC(core="isam2")), promote_after=10)
+    with pytest.raises(ValueError, match="EKF core"):
+        HybridOnlineMapper(ds.info, cfg)
