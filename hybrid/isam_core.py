@@ -515,11 +515,18 @@ class ISAM2Core:
                 "anchor_updates": float(self.n_checked)}
 
     def positions_of(self, ids: NDArray[np.int64]) -> Array:
-        """Current (cached) positions (n, 2) of the placed or known anchors ``ids`` (n,)."""
+        """Current positions (n, 2) of the placed or known anchors ``ids`` (n,): the
+        smoother's estimate now (``calculateEstimatePoint2`` per key, a back-substitution
+        of the few cliques that hold it), not the cache of :meth:`anchor_positions`, which
+        is an anchor's estimate after its last measurement and goes stale when smoothing
+        moves it."""
         out = np.empty((len(ids), 2))
         for i, a in enumerate(np.asarray(ids, dtype=np.int64).tolist()):
-            j = self._index.get(a)
-            out[i] = self._pos[j] if j is not None else self.known_positions[a]
+            if self._is_known(a) or a not in self._index:
+                out[i] = self.known_positions[a]
+            else:
+                out[i] = np.asarray(self._isam.calculateEstimatePoint2(landmark_key(a)),
+                                    dtype=float)
         return out
 
     def anchors_within(self, xy: Array, radius: float) -> NDArray[np.bool_]:

@@ -325,6 +325,16 @@ class HybridOnlineConfig(HybridConfig):
         "accepted" leaves most components at their first sighting (landmark RMSE against
         the reference 9.3 m, "all" 7.0 m); on ``coverage`` with joint anchors both give
         the same map (M = 300, aligned RMSE 0.070 m).
+    subcell_frame : {"anchor", "world"}
+        Where the sub-cell estimate keeps its sightings: as offsets from the component's
+        reference anchor, re-projected from that anchor's current estimate so that the
+        component follows it when the Bayesian part moves it (default), or in the world
+        frame of the time (to measure what following the anchors is worth). Victoria Park
+        from its 4 anchors, landmark RMSE against the converged reference: EKF core 7.0 m
+        (anchor) against 8.7 m (world); iSAM2 core 9.1 m against 7.7 m: with the
+        smoother, which moves the anchors and the past poses together, the reference
+        anchors (up to one spacing away, about 20 m there) add their own rotation error
+        over that lever arm.
     promote_after : int or None
         Promotion (known anchors only; off by default): a component whose most probable
         cell exceeds ``promote_prob`` after at least this many accepted updates becomes a
@@ -340,6 +350,7 @@ class HybridOnlineConfig(HybridConfig):
     discretisation: DiscretisationConfig = field(default_factory=_online_discretisation)
     subcell: bool = True
     subcell_sightings: str = param("all", one_of=("accepted", "all"))
+    subcell_frame: str = param("anchor", one_of=("anchor", "world"))
     promote_after: int | None = param(None, integer=True, interval="[1, inf)", optional=True)
     promote_prob: float = param(0.95, interval="(0.5, 1)")
 
@@ -436,7 +447,7 @@ class HybridOnlineMapper(HybridMapper):
         if len(obs.new):
             sc.grow(int(obs.new[-1]) + 1)
             aids, apos = ekf.anchor_positions()
-            if len(apos) and obs.new_xy is not None:
+            if len(apos) and obs.new_xy is not None and self.config.subcell_frame == "anchor":
                 d2 = ((obs.new_xy[:, None, :] - apos[None]) ** 2).sum(axis=2)
                 sc.ref[obs.new] = aids[np.argmin(d2, axis=1)]
         if self.config.subcell_sightings == "all":
