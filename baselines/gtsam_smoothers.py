@@ -79,6 +79,7 @@ from numpy.typing import NDArray
 from hybrid.contract import LandmarkEstimates, Mapper, PoseEstimate
 from hybrid.data import Dataset, DatasetInfo, SensorKind, Step
 from hybrid.errors import DataError, EstimationError
+from hybrid.isam_core import MAX_INDEX, floored_cov, landmark_key, pose_key, rot_block
 from hybrid.models import (
     compose_with_covariance,
     inverse_range_bearing,
@@ -109,18 +110,7 @@ __all__ = [
 
 Array = NDArray[np.float64]
 
-#: ``symbol`` indices must fit in the low 56 bits of a key
-_MAX_INDEX = (1 << 56) - 1
-
-
-def pose_key(t: int) -> int:
-    """gtsam key of pose ``t``: ``gtsam.symbol('x', t)``."""
-    return gtsam.symbol("x", int(t))
-
-
-def landmark_key(landmark_id: int) -> int:
-    """gtsam key of a landmark: ``gtsam.symbol('l', id)``."""
-    return gtsam.symbol("l", int(landmark_id))
+_MAX_INDEX = MAX_INDEX
 
 
 def format_key(key: int) -> str:
@@ -250,23 +240,6 @@ class BatchConfig(GraphConfig):
 
 
 # --------------------------------------------------------------------------- helpers
-def _rot_block(angle: float) -> Array:
-    """``blkdiag(R(angle), 1)``, shape (3, 3)."""
-    c, s = np.cos(angle), np.sin(angle)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def _floored(cov: Array, rel: float, absolute: float) -> Array:
-    """Symmetrise ``cov`` and raise its eigenvalues to the floor (module notes)."""
-    c = 0.5 * (cov + cov.T)
-    w, V = np.linalg.eigh(c)
-    floor = max(absolute, rel * float(w[-1]))
-    if w[0] >= floor:
-        return c
-    w = np.maximum(w, floor)
-    return (V * w) @ V.T
-
-
 def pose_noise_cov(cov: Array, angle: float, cfg: GraphConfig) -> Array:
     """Covariance of a ``Pose2`` factor's error from ours (module notes), shape (3, 3).
 
@@ -278,14 +251,14 @@ def pose_noise_cov(cov: Array, angle: float, cfg: GraphConfig) -> Array:
     angle : float
         Rotation from our frame to gtsam's error frame, radians.
     """
-    J = _rot_block(-angle)
-    return _floored(J @ np.asarray(cov, dtype=float) @ J.T, cfg.cov_floor_rel,
+    J = rot_block(-angle)
+    return floored_cov(J @ np.asarray(cov, dtype=float) @ J.T, cfg.cov_floor_rel,
                     cfg.cov_floor_abs)
 
 
 def pose_cov_to_world(cov_body: Array, phi: float) -> Array:
     """Rotate a ``Pose2`` marginal (body-frame tangent space) to world ``(x, y, phi)``."""
-    G = _rot_block(phi)
+    G = rot_block(phi)
     out = G @ cov_body @ G.T
     return 0.5 * (out + out.T)
 

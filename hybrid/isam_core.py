@@ -141,19 +141,19 @@ from hybrid import models
 from hybrid.data import DatasetInfo, SensorKind, check_covariance, symmetric_part
 from hybrid.errors import EstimationError
 from hybrid.localization import (
+    AnchorBookkeeping,
     ConsistencyWarning,
     LocalizationConfig,
-    ObservabilityWarning,
     _chi2_quantile,
 )
 from hybrid.ranging import ANCHOR_STD, admit, fix_from_ranges, most_redundant
 
-__all__ = ["ISAM2Core", "pose_key", "landmark_key"]
+__all__ = ["ISAM2Core", "pose_key", "landmark_key", "rot_block", "floored_cov", "MAX_INDEX"]
 
 Array = NDArray[np.float64]
 
 #: ``symbol`` indices must fit in the low 56 bits of a key
-_MAX_INDEX = (1 << 56) - 1
+MAX_INDEX = (1 << 56) - 1
 #: Keys per ``jointMarginalCovariance`` call in :meth:`ISAM2Core.anchor_estimates`
 _CHUNK = 256
 
@@ -168,13 +168,16 @@ def landmark_key(landmark_id: int) -> int:
     return gtsam.symbol("l", int(landmark_id))
 
 
-def _rot_block(angle: float) -> Array:
+def rot_block(angle: float) -> Array:
+    """``blkdiag(R(angle), 1)``, shape (3, 3): a pose covariance between the body and the
+    world frame (gtsam's ``Pose2`` covariances are in the body frame)."""
     c, s = math.cos(angle), math.sin(angle)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def _floored(cov: Array, rel: float, absolute: float) -> Array:
-    """Symmetrise and raise the eigenvalues to ``max(absolute, rel * largest)``."""
+def floored_cov(cov: Array, rel: float, absolute: float) -> Array:
+    """Symmetrise and raise the eigenvalues to ``max(absolute, rel * largest)``, so that a
+    rank-deficient covariance can be a gtsam noise model."""
     c = 0.5 * (cov + cov.T)
     w, V = np.linalg.eigh(c)
     floor = max(absolute, rel * float(w[-1]))
@@ -203,7 +206,7 @@ class _Range:
     var: float
 
 
-class ISAM2Core:
+class ISAM2Core(AnchorBookkeeping):
     """The anchor filter of :class:`hybrid.localization.AnchorEKF` as an iSAM2 smoother.
 
     Same interface and semantics (see the module docstring for the differences), plus
@@ -319,13 +322,13 @@ class ISAM2Core:
     # ---------------------------------------------------------------- helpers
     @staticmethod
     def _check_ids(ids: NDArray[np.int64]) -> None:
-        if ids.size and (ids.min() < 0 or ids.max() > _MAX_INDEX):
+        if ids.size and (ids.min() < 0 or ids.max() > MAX_INDEX):
             raise ValueError(f"anchor ids must be in [0, 2^56) to be gtsam symbols, got "
                              f"[{ids.min()}, {ids.max()}]")
 
     def _pose_noise(self, cov: Array, angle: float) -> Array:
-        J = _rot_block(-angle)
-        return _floored(J @ np.asarray(cov, dtype=float) @ J.T, *self._floor)
+        J = rot_block(-angle)
+        return floored_cov(J @ np.asarray(cov, dtype=float) @ J.T, *self._floor)
 
     def _meas_noise(self, cov: Array) -> gtsam.noiseModel.Base:
         key = cov.tobytes()
@@ -387,13 +390,8 @@ class ISAM2Core:
         self._isam.update(g, v)
         self.n_rebuilds += 1
 
-    def _warn(self, msg: str) -> None:
-        if not self._warned:
-            warnings.warn(msg, ObservabilityWarning, stacklevel=3)
-            self._warned = True
-
     def _world_pose_cov(self, key: int, phi: float) -> Array:
-        G = _rot_block(phi)
+        G = rot_block(phi)
         return symmetric_part(G @ np.asarray(self._isam.marginalCovariance(key)) @ G.T)
 
     def _joint_world(self, anchor_keys: list[int]) -> tuple[Array, Array, Array]:
@@ -404,7 +402,7 @@ class ISAM2Core:
         keys = [pose_key(self._c), *anchor_keys]
         jm = self._isam.jointMarginalCovariance(gtsam.KeyVector(keys)).fullMatrix()
         S = np.asarray(jm)
-        JG = self._J @ _rot_block(float(self._committed_phi))
+        JG = self._J @ rot_block(float(self._committed_phi))
         S_pa = JG @ S[:3, 3:]
         # the pose block from the same joint marginal (not self.P): the conditional is a
         # small difference of large terms, so its blocks must come from one factorisation
@@ -667,26 +665,7 @@ class ISAM2Core:
         self._pending = pending
         if chi2 is not None:
             self._consistency_record(step, ids, *chi2)
-        for a in ids.tolist():
-            if self._seen_undo is not None:
-                self._seen_undo.append((a, self._seen_at.get(a)))
-            self._seen_at[a] = step
-            self._recent.pop(a, None)
-            self._recent[a] = step
-        while len(self._recent) > 3:
-            del self._recent[next(iter(self._recent))]
-        self.n_updates += used
-        tr = float(np.trace(self.P[:2, :2]))
-        self._min_trace = min(self._min_trace, tr)
-        needed = 2 if self.sensor is SensorKind.RANGE_BEARING else 3
-        w = self.config.observability_window
-        if (step >= w and not self._warned
-                and sum(1 for t in self._recent.values() if step - t < w) < needed):
-            diag = self.diagnostics(step)
-            self._warn(f"step {step}: only {int(diag['anchors_recent'])} anchor(s) measured in "
-                       f"the last {self.config.observability_window} steps; the pose is not "
-                       f"fully observable (position covariance trace {tr:.3g}, "
-                       f"{diag['pose_cov_growth']:.3g}x its minimum)")
+        self._record_seen(step, ids, used)
         return used
 
     def _build(self, step: int, ids: NDArray[np.int64], z: Array, R: Array) -> tuple:

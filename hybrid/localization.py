@@ -151,7 +151,56 @@ def make_core(info: DatasetInfo, config: LocalizationConfig | None = None
     return AnchorEKF(info, config)
 
 
-class AnchorEKF:
+class AnchorBookkeeping:
+    """What both Bayesian parts (:class:`AnchorEKF`, :class:`hybrid.isam_core.ISAM2Core`)
+    record after an anchor update: the steps each anchor was last measured at, the three
+    most recent, the update count, the smallest position-covariance trace and the
+    observability warning (design 2.10). Expects the attributes ``_seen_at``,
+    ``_seen_undo``, ``_recent``, ``n_updates``, ``P``, ``_min_trace``, ``_warned``,
+    ``sensor``, ``config`` and a ``diagnostics(step)`` method."""
+
+    _seen_at: dict[int, int]
+    _seen_undo: list[tuple[int, int | None]] | None
+    _recent: dict[int, int]
+    n_updates: int
+    P: NDArray[np.float64]
+    _min_trace: float
+    _warned: bool
+    sensor: SensorKind
+    config: LocalizationConfig
+
+    def diagnostics(self, step: int) -> dict[str, float]:
+        raise NotImplementedError
+
+    def _record_seen(self, step: int, ids: NDArray[np.int64], used: int) -> None:
+        for a in ids.tolist():
+            if self._seen_undo is not None:
+                self._seen_undo.append((a, self._seen_at.get(a)))
+            self._seen_at[a] = step
+            self._recent.pop(a, None)
+            self._recent[a] = step  # newest last
+        while len(self._recent) > 3:
+            del self._recent[next(iter(self._recent))]
+        self.n_updates += used
+        tr = float(np.trace(self.P[:2, :2]))
+        self._min_trace = min(self._min_trace, tr)
+        needed = 2 if self.sensor is SensorKind.RANGE_BEARING else 3
+        w = self.config.observability_window
+        if (step >= w and not self._warned
+                and sum(1 for t in self._recent.values() if step - t < w) < needed):
+            diag = self.diagnostics(step)
+            self._warn(f"step {step}: only {int(diag['anchors_recent'])} anchor(s) measured in "
+                       f"the last {self.config.observability_window} steps; the pose is not "
+                       f"fully observable (position covariance trace {tr:.3g}, "
+                       f"{diag['pose_cov_growth']:.3g}x its minimum)")
+
+    def _warn(self, msg: str) -> None:
+        if not self._warned:
+            warnings.warn(msg, ObservabilityWarning, stacklevel=3)
+            self._warned = True
+
+
+class AnchorEKF(AnchorBookkeeping):
     """EKF over ``(x, y, phi)`` and the anchors (eq. 3), Joseph-form updates.
 
     Parameters
@@ -512,32 +561,8 @@ class AnchorEKF:
                 where = "anchor " + ", ".join(str(int(a)) for a in ids[placed][:3])
             raise EstimationError(f"anchor update failed: {exc}", step=step,
                                   key=where) from exc
-        for a in ids.tolist():
-            if self._seen_undo is not None:
-                self._seen_undo.append((a, self._seen_at.get(a)))
-            self._seen_at[a] = step
-            self._recent.pop(a, None)
-            self._recent[a] = step  # newest last
-        while len(self._recent) > 3:
-            del self._recent[next(iter(self._recent))]
-        self.n_updates += used
-        tr = float(np.trace(self.P[:2, :2]))
-        self._min_trace = min(self._min_trace, tr)
-        needed = 2 if self.sensor is SensorKind.RANGE_BEARING else 3
-        w = self.config.observability_window
-        if (step >= w and not self._warned
-                and sum(1 for t in self._recent.values() if step - t < w) < needed):
-            diag = self.diagnostics(step)
-            self._warn(f"step {step}: only {int(diag['anchors_recent'])} anchor(s) measured in "
-                       f"the last {self.config.observability_window} steps; the pose is not "
-                       f"fully observable (position covariance trace {tr:.3g}, "
-                       f"{diag['pose_cov_growth']:.3g}x its minimum)")
+        self._record_seen(step, ids, used)
         return used
-
-    def _warn(self, msg: str) -> None:
-        if not self._warned:
-            warnings.warn(msg, ObservabilityWarning, stacklevel=3)
-            self._warned = True
 
     def _landmark(self, a: int) -> tuple[NDArray[np.float64] | None, int | None]:
         known = self.known_positions.get(a)
