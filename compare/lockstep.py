@@ -107,6 +107,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int, default=None)
     a = p.parse_args(argv)
+    import warnings
+    warnings.simplefilter("ignore")  # the methods' diagnostics belong to the harness's reports
     params = _params(a, "scaling", reserved={"family": "--family", "size": "--size"},
                      fixed={"family": a.family, "size": a.size})
     ds = DatasetSpec.make("scaling", seed=a.seed, family=a.family, size=a.size,
