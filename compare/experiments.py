@@ -160,15 +160,18 @@ MAIN_SCALE: dict[str, Any] = {"family": "coverage", "sizes": [100, 300, 1000, 30
                               "seeds": 1, "steps": None, "budget": 90.0,
                               "method_budgets": {"hybrid": 600.0},
                               "methods": ["hybrid", "ekf_slam", "isam2", "fastslam"]}
-#: The main job's joint-anchor sweep (design 2.12): the same coverage family with its
-#: anchors estimated jointly with the pose (the paper's own setting: no landmark known a
-#: priori), where maps are compared after one SE(2) alignment. The paper's hybrid beside
-#: ``hybrid_online`` (online anchors, relative pose covariance) and the full-Bayesian
-#: online mappers; M = 100 to 1,000.
+#: The main job's joint-anchor sweep (design 2.12): the coverage family with a few anchors
+#: (a lattice at 24 m = 4 sensor ranges, K/M about 4%) estimated jointly with the pose (the
+#: paper's own setting: no landmark known a priori), where maps are compared after one
+#: SE(2) alignment. The paper's hybrid beside ``hybrid_online`` (online anchors, relative
+#: pose covariance) at four online-anchor spacings (the dial: 0.5, 1, 2 and 4 sensor
+#: ranges; at 4 it adds almost none to the lattice) and the full-Bayesian online mappers
+#: (for which the dataset's anchors are landmarks like the others); M = 100 to 1,000.
 MAIN_SCALE_JOINT: dict[str, Any] = {"family": "coverage", "sizes": [100, 300, 1000],
                                     "seeds": 1, "steps": None, "budget": 90.0,
                                     "method_budgets": {},
-                                    "params": {"anchors_known": False},
+                                    "params": {"anchors_known": False,
+                                               "anchor_spacing": 24.0},
                                     "methods": ["hybrid", "hybrid_online", "ekf_slam",
                                                 "isam2"],
                                     "dial": [0.5, 2.0, 4.0]}
