@@ -294,7 +294,19 @@ def config_type(cls: type) -> type | None:
     return explicit if isinstance(explicit, type) else None
 
 
-def _build_dataclass(target: type, values: Mapping[str, Any]) -> Any:
+def _field_default(target: type, name: str) -> Any:
+    """The default value of field ``name`` of dataclass ``target`` (None without one)."""
+    f = next(f for f in dataclasses.fields(target) if f.name == name)
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return None if f.default is dataclasses.MISSING else f.default
+
+
+def _build_dataclass(target: type, values: Mapping[str, Any], base: Any = None) -> Any:
+    """``target`` with the fields in ``values`` set; a dict given for a nested dataclass
+    field overrides that field's *default* (the parent's ``default_factory``, e.g.
+    ``HybridOnlineConfig.discretisation``, not the nested class's own defaults), and
+    ``base`` (an instance) is the value overridden when given."""
     names = {f.name for f in dataclasses.fields(target)}
     unknown = set(values) - names
     if unknown:
@@ -308,8 +320,12 @@ def _build_dataclass(target: type, values: Mapping[str, Any]) -> Any:
     for k, v in values.items():
         sub = next((t for t in (hints.get(k), *typing.get_args(hints.get(k)))
                     if isinstance(t, type) and dataclasses.is_dataclass(t)), None)
-        kw[k] = _build_dataclass(sub, v) if sub is not None and isinstance(v, Mapping) else v
-    return target(**kw)
+        if sub is not None and isinstance(v, Mapping):
+            sub_base = getattr(base, k) if base is not None else _field_default(target, k)
+            kw[k] = _build_dataclass(sub, v, sub_base if isinstance(sub_base, sub) else None)
+        else:
+            kw[k] = v
+    return dataclasses.replace(base, **kw) if base is not None else target(**kw)
 
 
 def build_config(cls: type[Mapper], config: Any) -> Any:

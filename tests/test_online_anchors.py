@@ -327,3 +327,17 @@ def test_promotion_needs_the_ekf_core():
         relative_pose=True, localization=LC(core="isam2")), promote_after=10)
     with pytest.raises(ValueError, match="EKF core"):
         HybridOnlineMapper(ds.info, cfg)
+
+
+def test_a_nested_override_keeps_the_variants_other_defaults():
+    """``--method-config hybrid_online:discretisation.online_anchor_spacing=2`` changes the
+    spacing and keeps hybrid_online's relative pose covariance (its default_factory), not
+    DiscretisationConfig's own defaults (the dial's variants ran without it once)."""
+    from compare.specs import build_config
+    c = build_config(HybridOnlineMapper, {"discretisation": {"online_anchor_spacing": 2.0,
+                                                             "localization": {"core": "isam2"}}})
+    assert c.discretisation.relative_pose and c.discretisation.online_anchor_spacing == 2.0
+    assert c.discretisation.localization.core == "isam2"
+    assert c.discretisation.localization.max_iterations == 20  # untouched default
+    p = build_config(HybridMapper, {"discretisation": {"map_refine": 2}})
+    assert p.discretisation.map_refine == 2 and not p.discretisation.relative_pose
