@@ -170,6 +170,14 @@ def test_online_map_holds_components_and_online_anchors(coverage_joint):
     c = est.cells
     np.testing.assert_allclose(np.add.reduceat(c.probs, c.offsets[:-1]), 1.0, atol=1e-12)
     assert len(c.offsets) == len(est) + 1
+    # every component keeps its own cell distribution through the merge
+    comps = HybridMapper.landmarks(m)
+    for k in range(0, len(comps), 7):
+        j = int(np.searchsorted(est.ids, comps.ids[k]))
+        sl_a = slice(comps.cells.offsets[k], comps.cells.offsets[k + 1])
+        sl_b = slice(c.offsets[j], c.offsets[j + 1])
+        np.testing.assert_array_equal(c.cells[sl_b], comps.cells.cells[sl_a])
+        np.testing.assert_array_equal(c.probs[sl_b], comps.cells.probs[sl_a])
     np.testing.assert_array_equal(m.anchors().ids,
                                   np.intersect1d(m.anchors().ids, coverage_joint.anchor_ids))
 
