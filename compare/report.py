@@ -561,11 +561,15 @@ def _scaling_figures(out: Path, results: Sequence[RunRecord], colours, clock: st
         if not rs and not stopped:
             continue
         meths = list(dict.fromkeys(r.spec.display for r in rs))
+        # no anchor fixes the frame: every map drifts rigidly, compare after one alignment
+        joint = any(E.joint_anchors(r.dataset) for r in rs)
+        acc_key, acc_lab = (("lm_rmse_aligned", "landmark RMSE, SE(2)-aligned map (m)")
+                            if joint else ("lm_rmse", "landmark RMSE (m)"))
         fig, axes = plots.new_figure(1, 3, width=5.2, height=4.2)
         step_key = E.time_key("step_median_full_us", clock)
         for ax, key, lab in ((axes[0, 0], step_key,
                               f"median {_CLOCK_NAMES[clock]} time per step, map full (us)"),
-                             (axes[0, 1], "lm_rmse", "landmark RMSE (m)"),
+                             (axes[0, 1], acc_key, acc_lab),
                              (axes[0, 2], "mapper_rss_mb", "mapper peak RSS above baseline (MB)")):
             data = {m: ([r.metrics.get("n_in_map_final", r.spec.dataset.size) for r in rs
                          if r.spec.display == m],
@@ -587,16 +591,17 @@ def _scaling_figures(out: Path, results: Sequence[RunRecord], colours, clock: st
         fig, axes = plots.new_figure(1, 1, width=6.5, height=4.8)
         data = {m: (np.array([r.metrics.get(step_key, np.nan) for r in rs
                               if r.spec.display == m]),
-                    np.array([r.metrics.get("lm_rmse", np.nan) for r in rs
+                    np.array([r.metrics.get(acc_key, np.nan) for r in rs
                               if r.spec.display == m]),
                     np.array([r.spec.dataset.size for r in rs if r.spec.display == m]))
                 for m in meths}
-        plots.plot_accuracy_vs_cost(axes[0, 0], data, colours=colours,
+        plots.plot_accuracy_vs_cost(axes[0, 0], data, colours=colours, ylabel=acc_lab,
                                     xlabel=f"median {_CLOCK_NAMES[clock]} time per step, map "
                                            f"full (us)")
         plots.set_title(axes[0, 0], f"Accuracy against cost, family '{fam}'")
         plots.save_figure(fig, out / "figures" / f"accuracy_vs_cost__{fam}")
-        figs.append((f"Accuracy against cost, family '{fam}': landmark RMSE against the median "
+        figs.append((f"Accuracy against cost, family '{fam}': landmark RMSE"
+                     f"{' of the SE(2)-aligned map' if joint else ''} against the median "
                      f"per-step {_CLOCK_NAMES[clock]} time once the map is full, one point per "
                      f"method and size M "
                      f"(down and to the left is better; sizes a method was stopped at by the "

@@ -142,3 +142,18 @@ def test_reference_pose_error_on_simulated_data(tmp_path: Path):
                                                           n_landmarks=5))
     text = write_report(tmp_path / "known", [known], figures=False).read_text()
     assert FREE_FRAME_NOTE not in text and "aligned map" not in text
+
+
+def test_scaling_figures_use_the_aligned_map_where_the_anchors_are_joint(tmp_path: Path):
+    """The accuracy panels and the accuracy-against-cost figure plot the SE(2)-aligned map
+    error on a family whose anchors are estimated jointly (the absolute error there is the
+    common drift), the plain error elsewhere."""
+    from compare.report import _scaling_figures
+    joint = run_method("dead_reckoning", DatasetSpec.make(TINY, seed=0, n_steps=12, size=5,
+                                                          family="tinyfam"))
+    caption = _scaling_figures(tmp_path / "j", [joint], None)[-1][0]
+    assert "SE(2)-aligned map" in caption
+    known = run_method("dead_reckoning", DatasetSpec.make(KNOWN, seed=0, n_steps=12, size=5,
+                                                          family="tinyfam"))
+    caption = _scaling_figures(tmp_path / "k", [known], None)[-1][0]
+    assert "aligned" not in caption
