@@ -79,7 +79,14 @@ from numpy.typing import NDArray
 from hybrid.contract import LandmarkEstimates, Mapper, PoseEstimate
 from hybrid.data import Dataset, DatasetInfo, SensorKind, Step
 from hybrid.errors import DataError, EstimationError
-from hybrid.isam_core import MAX_INDEX, floored_cov, landmark_key, pose_key, rot_block
+from hybrid.isam_core import (
+    MAX_INDEX,
+    floored_cov,
+    landmark_key,
+    measurement_noise,
+    pose_key,
+    rot_block,
+)
 from hybrid.models import (
     compose_with_covariance,
     inverse_range_bearing,
@@ -323,16 +330,7 @@ class _GraphBuilder:
 
     # ------------------------------------------------------------------ noise models
     def _meas_noise(self, cov: Array) -> gtsam.noiseModel.Base:
-        key = cov.tobytes()
-        model = self._noise_cache.get(key)
-        if model is None:
-            if self.range_only:
-                model = gtsam.noiseModel.Isotropic.Sigma(1, float(np.sqrt(cov[0, 0])))
-            else:  # ours (range, bearing) -> gtsam's (bearing, range)
-                model = gtsam.noiseModel.Gaussian.Covariance(cov[::-1, ::-1].copy())
-            if len(self._noise_cache) < 4096:
-                self._noise_cache[key] = model
-        return model
+        return measurement_noise(cov, self.range_only, self._noise_cache)
 
     def prior(self) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
         """Prior factor and initial value of ``X(0)``."""

@@ -148,7 +148,8 @@ from hybrid.localization import (
 )
 from hybrid.ranging import ANCHOR_STD, admit, fix_from_ranges, most_redundant
 
-__all__ = ["ISAM2Core", "pose_key", "landmark_key", "rot_block", "floored_cov", "MAX_INDEX"]
+__all__ = ["ISAM2Core", "pose_key", "landmark_key", "rot_block", "floored_cov",
+           "measurement_noise", "MAX_INDEX"]
 
 Array = NDArray[np.float64]
 
@@ -173,6 +174,23 @@ def rot_block(angle: float) -> Array:
     world frame (gtsam's ``Pose2`` covariances are in the body frame)."""
     c, s = math.cos(angle), math.sin(angle)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def measurement_noise(cov: Array, range_only: bool,
+                      cache: dict[bytes, gtsam.noiseModel.Base]) -> gtsam.noiseModel.Base:
+    """The gtsam noise model of one measurement covariance (1, 1) or (2, 2), from and into
+    ``cache`` (keyed by its bytes, at most 4,096 entries): range-only an isotropic sigma,
+    range-bearing a Gaussian in gtsam's (bearing, range) order (ours is (range, bearing))."""
+    key = cov.tobytes()
+    model = cache.get(key)
+    if model is None:
+        if range_only:
+            model = gtsam.noiseModel.Isotropic.Sigma(1, float(np.sqrt(cov[0, 0])))
+        else:
+            model = gtsam.noiseModel.Gaussian.Covariance(cov[::-1, ::-1].copy())
+        if len(cache) < 4096:
+            cache[key] = model
+    return model
 
 
 def floored_cov(cov: Array, rel: float, absolute: float) -> Array:
@@ -331,17 +349,9 @@ class ISAM2Core(AnchorBookkeeping):
         return floored_cov(J @ np.asarray(cov, dtype=float) @ J.T, *self._floor)
 
     def _meas_noise(self, cov: Array) -> gtsam.noiseModel.Base:
-        key = cov.tobytes()
-        model = self._noise_cache.get(key)
-        if model is None:
+        if cov.tobytes() not in self._noise_cache:
             np.linalg.cholesky(cov)  # LinAlgError unless positive definite
-            if self.sensor is SensorKind.RANGE_ONLY:
-                model = gtsam.noiseModel.Isotropic.Sigma(1, float(np.sqrt(cov[0, 0])))
-            else:  # ours (range, bearing) -> gtsam's (bearing, range)
-                model = gtsam.noiseModel.Gaussian.Covariance(cov[::-1, ::-1].copy())
-            if len(self._noise_cache) < 4096:
-                self._noise_cache[key] = model
-        return model
+        return measurement_noise(cov, self.sensor is SensorKind.RANGE_ONLY, self._noise_cache)
 
     def _is_known(self, a: int) -> bool:
         return a in self.known_positions  # online anchors are never known a priori
@@ -498,19 +508,6 @@ class ISAM2Core(AnchorBookkeeping):
                 out = symmetric_part(P - K @ S_pa.T)
         self._rel_cache = (key, out)
         return out.copy()
-
-    def diagnostics(self, step: int) -> dict[str, float]:
-        """Observability diagnostic (design 2.10): the keys of ``AnchorEKF.diagnostics``."""
-        w = self.config.observability_window
-        recent = sum(1 for t in self._seen_at.values() if step - t < w)
-        tr = float(np.trace(self.P[:2, :2]))
-        lo = self._min_trace
-        last = max(self._seen_at.values(), default=-1)
-        return {"anchors_recent": float(recent), "pose_cov_trace": tr,
-                "pose_cov_growth": tr / lo if 0 < lo < float("inf") else 1.0,
-                "steps_since_anchor": float(step - last),
-                "inconsistent_updates": float(self.n_inconsistent),
-                "anchor_updates": float(self.n_checked)}
 
     def positions_of(self, ids: NDArray[np.int64]) -> Array:
         """Current positions (n, 2) of the placed or known anchors ``ids`` (n,): the

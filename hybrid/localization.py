@@ -157,7 +157,7 @@ class AnchorBookkeeping:
     most recent, the update count, the smallest position-covariance trace and the
     observability warning (design 2.10). Expects the attributes ``_seen_at``,
     ``_seen_undo``, ``_recent``, ``n_updates``, ``P``, ``_min_trace``, ``_warned``,
-    ``sensor``, ``config`` and a ``diagnostics(step)`` method."""
+    ``sensor``, ``config``, ``n_inconsistent`` and ``n_checked``."""
 
     _seen_at: dict[int, int]
     _seen_undo: list[tuple[int, int | None]] | None
@@ -168,9 +168,34 @@ class AnchorBookkeeping:
     _warned: bool
     sensor: SensorKind
     config: LocalizationConfig
+    n_inconsistent: int
+    n_checked: int
 
     def diagnostics(self, step: int) -> dict[str, float]:
-        raise NotImplementedError
+        """Observability diagnostic (design 2.10).
+
+        Returns
+        -------
+        dict
+            ``anchors_recent``: distinct anchors measured in the last
+            ``observability_window`` steps; ``pose_cov_trace``: trace of the
+            position covariance; ``pose_cov_growth``: ratio of the current trace
+            to the smallest trace seen so far (growth of the pose covariance);
+            ``steps_since_anchor``: steps since the last anchor measurement (the step
+            count itself before the first); ``inconsistent_updates``: anchor updates
+            whose posterior cost failed the chi-square test (:meth:`update`);
+            ``anchor_updates``: anchor updates tested.
+        """
+        w = self.config.observability_window
+        recent = sum(1 for t in self._seen_at.values() if step - t < w)
+        tr = float(np.trace(self.P[:2, :2]))
+        lo = self._min_trace
+        last = max(self._seen_at.values(), default=-1)
+        return {"anchors_recent": float(recent), "pose_cov_trace": tr,
+                "pose_cov_growth": tr / lo if 0 < lo < float("inf") else 1.0,
+                "steps_since_anchor": float(step - last),
+                "inconsistent_updates": float(self.n_inconsistent),
+                "anchor_updates": float(self.n_checked)}
 
     def _record_seen(self, step: int, ids: NDArray[np.int64], used: int) -> None:
         for a in ids.tolist():
@@ -399,32 +424,6 @@ class AnchorEKF(AnchorBookkeeping):
             return np.zeros(len(xy), dtype=bool)
         d2 = ((np.asarray(xy)[:, None, :] - pos[None]) ** 2).sum(axis=2)
         return (d2 <= radius * radius).any(axis=1)
-
-    def diagnostics(self, step: int) -> dict[str, float]:
-        """Observability diagnostic (design 2.10).
-
-        Returns
-        -------
-        dict
-            ``anchors_recent``: distinct anchors measured in the last
-            ``observability_window`` steps; ``pose_cov_trace``: trace of the
-            position covariance; ``pose_cov_growth``: ratio of the current trace
-            to the smallest trace seen so far (growth of the pose covariance);
-            ``steps_since_anchor``: steps since the last anchor measurement (the step
-            count itself before the first); ``inconsistent_updates``: anchor updates
-            whose posterior cost failed the chi-square test (:meth:`update`);
-            ``anchor_updates``: anchor updates tested.
-        """
-        w = self.config.observability_window
-        recent = sum(1 for t in self._seen_at.values() if step - t < w)
-        tr = float(np.trace(self.P[:2, :2]))
-        lo = self._min_trace
-        last = max(self._seen_at.values(), default=-1)
-        return {"anchors_recent": float(recent), "pose_cov_trace": tr,
-                "pose_cov_growth": tr / lo if 0 < lo < float("inf") else 1.0,
-                "steps_since_anchor": float(step - last),
-                "inconsistent_updates": float(self.n_inconsistent),
-                "anchor_updates": float(self.n_checked)}
 
     def snapshot(self) -> tuple:
         """The filter's mutable state, for :meth:`restore`: O(n) for the state of size n
