@@ -130,7 +130,6 @@ the snapshot's exactly; the rebuilt iSAM2's linearisation point is the batch opt
 from __future__ import annotations
 
 import math
-import warnings
 from dataclasses import dataclass
 
 import gtsam
@@ -142,9 +141,7 @@ from hybrid.data import DatasetInfo, SensorKind, check_covariance, symmetric_par
 from hybrid.errors import EstimationError
 from hybrid.localization import (
     AnchorBookkeeping,
-    ConsistencyWarning,
     LocalizationConfig,
-    _chi2_quantile,
 )
 from hybrid.ranging import ANCHOR_STD, admit, fix_from_ranges, most_redundant
 
@@ -787,21 +784,7 @@ class ISAM2Core(AnchorBookkeeping):
 
     def _consistency_record(self, step: int, ids: NDArray[np.int64], J: float,
                             dof: int) -> None:
-        q = _chi2_quantile(dof, self.config.consistency_prob)
-        self.n_checked += 1
-        if J > q:
-            self.n_inconsistent += 1
-        if (J > q and not self._warned_consistency and self.n_inconsistent >= 5
-                and self.n_inconsistent > 10 * self.config.consistency_prob * self.n_checked):
-            warnings.warn(
-                f"step {step}: anchor measurement(s) of {ids.tolist()} disagree with the pose "
-                f"prior beyond chance (normalised innovation {J:.3g} > chi-square({dof}) "
-                f"quantile {q:.3g}; {self.n_inconsistent} of {self.n_checked} anchor updates "
-                f"so far, {self.config.consistency_prob:g} expected): the smoother is "
-                f"overconfident (odometry noise understated, see odometry_cov_scale) or the "
-                f"measurements are outliers; counted, not rejected", ConsistencyWarning,
-                stacklevel=4)
-            self._warned_consistency = True
+        self._record_consistency(step, ids, J, dof, "normalised innovation", "smoother")
 
     def _commit(self, step: int, g: gtsam.NonlinearFactorGraph, v: gtsam.Values,
                 new_anchors: dict[int, Array], touched: list[int]) -> None:

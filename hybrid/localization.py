@@ -170,6 +170,7 @@ class AnchorBookkeeping:
     config: LocalizationConfig
     n_inconsistent: int
     n_checked: int
+    _warned_consistency: bool
 
     def diagnostics(self, step: int) -> dict[str, float]:
         """Observability diagnostic (design 2.10).
@@ -218,6 +219,27 @@ class AnchorBookkeeping:
                        f"the last {self.config.observability_window} steps; the pose is not "
                        f"fully observable (position covariance trace {tr:.3g}, "
                        f"{diag['pose_cov_growth']:.3g}x its minimum)")
+
+    def _record_consistency(self, step: int, ids: NDArray[np.int64], J: float, dof: int,
+                            statistic: str, who: str) -> None:
+        """Count one anchor update's chi-square test (``J`` against the ``consistency_prob``
+        quantile of chi-square(``dof``)); warn once when the failures are clearly more
+        frequent than chance (5 or more, and 10x the nominal rate). Counted, never
+        rejected."""
+        q = _chi2_quantile(dof, self.config.consistency_prob)
+        self.n_checked += 1
+        if J > q:
+            self.n_inconsistent += 1
+        if (J > q and not self._warned_consistency and self.n_inconsistent >= 5
+                and self.n_inconsistent > 10 * self.config.consistency_prob * self.n_checked):
+            warnings.warn(
+                f"step {step}: anchor measurement(s) of {ids.tolist()} disagree with the pose "
+                f"prior beyond chance ({statistic} {J:.3g} > chi-square({dof}) quantile "
+                f"{q:.3g}; {self.n_inconsistent} of {self.n_checked} anchor updates so far, "
+                f"{self.config.consistency_prob:g} expected): the {who} is overconfident "
+                f"(odometry noise understated, see odometry_cov_scale) or the measurements "
+                f"are outliers; counted, not rejected", ConsistencyWarning, stacklevel=6)
+            self._warned_consistency = True
 
     def _warn(self, msg: str) -> None:
         if not self._warned:
@@ -792,20 +814,7 @@ class AnchorEKF(AnchorBookkeeping):
         P_post = symmetric_part(IKH @ P0 @ IKH.T + K @ Rb @ K.T)  # Joseph form
         # consistency: the posterior cost is ~ chi-square(m d) when the prior and the
         # sensor model are right (a linear-Gaussian identity)
-        self.n_checked += 1
-        if J > q:
-            self.n_inconsistent += 1
-        # warn once the failures are clearly more frequent than chance (10x the nominal rate)
-        if (J > q and not self._warned_consistency and self.n_inconsistent >= 5
-                and self.n_inconsistent > 10 * self.config.consistency_prob * self.n_checked):
-            warnings.warn(
-                f"step {step}: anchor measurement(s) of {ids.tolist()} disagree with the pose "
-                f"prior beyond chance (posterior cost {J:.3g} > chi-square({m * d}) quantile "
-                f"{q:.3g}; {self.n_inconsistent} of {self.n_checked} anchor updates so far, "
-                f"{self.config.consistency_prob:g} expected): the filter is overconfident "
-                f"(odometry noise understated, see odometry_cov_scale) or the measurements "
-                f"are outliers; counted, not rejected", ConsistencyWarning, stacklevel=5)
-            self._warned_consistency = True
+        self._record_consistency(step, ids, J, m * d, "posterior cost", "filter")
         return x, P_post
 
     def _grow(self, lm: NDArray[np.float64], P_ll: NDArray[np.float64],

@@ -349,3 +349,23 @@ def test_a_nested_override_keeps_the_variants_other_defaults():
     assert c.discretisation.localization.max_iterations == 20  # untouched default
     p = build_config(HybridMapper, {"discretisation": {"map_refine": 2}})
     assert p.discretisation.map_refine == 2 and not p.discretisation.relative_pose
+
+
+@pytest.mark.parametrize("core", ["ekf", "isam2"])
+def test_inconsistent_anchor_measurements_are_counted_and_warned_about_once(core):
+    """Both Bayesian parts share the consistency test (AnchorBookkeeping): ranges 1 m off
+    with a 1 cm noise fail it at every update; counted, one warning."""
+    ds = circle_dataset(rng=np.random.default_rng(3), n_steps=40, n_anchors=3,
+                        sigma_r=0.01, sigma_b=0.001)
+    c = localization.make_core(ds.info, LocalizationConfig(joint_anchors=False, core=core))
+    anchors = np.asarray(ds.anchor_ids)
+    with pytest.warns(localization.ConsistencyWarning, match="counted, not rejected") as rec:
+        for st in ds.steps():
+            c.predict(st.odometry, st.odometry_cov)
+            a = np.isin(st.landmark_ids, anchors)
+            if a.any():
+                z = st.z[a].copy()
+                z[:, 0] += 1.0
+                c.update(st.index, st.landmark_ids[a], z, st.z_cov[a])
+    assert sum(issubclass(w.category, localization.ConsistencyWarning) for w in rec) == 1
+    assert c.n_inconsistent >= 5 and c.diagnostics(39)["inconsistent_updates"] == c.n_inconsistent
