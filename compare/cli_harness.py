@@ -699,14 +699,17 @@ def print_summary(results, out: Path, *, stream=None, budget_stops_ok: bool = Fa
 
 
 def _finished(exc: BaseException | None, specs: Sequence[RunSpec], out: Path) -> list:
-    results = getattr(exc, "results", None)
-    if results is not None:
-        return list(results)
-    try:  # a plain KeyboardInterrupt: what the harness wrote before it
-        recorded = harness.load_results(out)
-    except Exception:  # noqa: BLE001 - nothing readable: nothing finished
-        return []
-    return [recorded[s.run_id] for s in specs if s.run_id in recorded]
+    """The runs of ``specs`` that finished: those the sweep collected before it stopped and
+    those saved under ``<out>/runs`` (a worker saves its run before the parent collects it:
+    under load a signal can fall in between, and a saved run is kept all the same)."""
+    results = list(getattr(exc, "results", None) or [])
+    try:  # what the workers wrote (a plain KeyboardInterrupt: all there is)
+        recorded = harness.load_results(out, on_corrupt=lambda path, err: None)
+    except Exception:  # noqa: BLE001 - nothing readable: only what was collected
+        recorded = {}
+    have = {r.spec.run_id for r in results}
+    return results + [recorded[s.run_id] for s in specs
+                      if s.run_id in recorded and s.run_id not in have]
 
 
 def _partial_report(out: Path, done: Sequence[Any], config: Mapping[str, Any],
