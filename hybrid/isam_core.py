@@ -558,15 +558,12 @@ class ISAM2Core(AnchorBookkeeping):
     # ---------------------------------------------------------------- snapshots
     def snapshot(self) -> tuple:
         """The core's mutable state, for :meth:`restore` (O(K) copies of the cache)."""
-        self._seen_undo = []
         self._n_snapshots += 1
         return (self._n_snapshots, self.n_commits, self._t, self._c, list(self._queue),
                 (self._J.copy(), self._Qacc.copy()), self.x.copy(), self.P.copy(),
                 dict(self._index), self._ids.copy(), self._pos.copy(),
                 {k: list(v) for k, v in self._pending.items()},
-                self._seen_undo, dict(self._recent), self.n_updates, self._warned,
-                self._min_trace, self.n_inconsistent, self._warned_consistency,
-                self.n_checked, set(self._online), self.anchor_ids.copy(),
+                self._book_snapshot(), set(self._online), self.anchor_ids.copy(),
                 self._committed_phi, self._isjoint.copy())
 
     def restore(self, snap: tuple) -> None:
@@ -578,8 +575,8 @@ class ISAM2Core(AnchorBookkeeping):
         ValueError
             ``snap`` is not the most recent snapshot.
         """
-        (k, n_commits, t, c, queue, J, x, P, index, ids, pos, pending, undo, recent, n,
-         warned, lo, n_inc, warned_c, n_chk, online, anchor_ids, phi, isjoint) = snap
+        (k, n_commits, t, c, queue, J, x, P, index, ids, pos, pending, book, online,
+         anchor_ids, phi, isjoint) = snap
         if k != self._n_snapshots:
             raise ValueError("restore() takes the most recent snapshot()")
         if n_commits != self.n_commits or len(self._log) != n_commits + 1:
@@ -591,14 +588,7 @@ class ISAM2Core(AnchorBookkeeping):
         self._index, self._ids, self._pos, self._order = dict(index), ids.copy(), pos.copy(), None
         self._isjoint = isjoint.copy()
         self._pending = {a: list(v) for a, v in pending.items()}
-        for a, old in reversed(undo):
-            if old is None:
-                del self._seen_at[a]
-            else:
-                self._seen_at[a] = old
-        undo.clear()
-        self._recent, self.n_updates, self._warned, self._min_trace = dict(recent), n, warned, lo
-        self.n_inconsistent, self._warned_consistency, self.n_checked = n_inc, warned_c, n_chk
+        self._book_restore(book)
         self._online, self.anchor_ids, self._committed_phi = set(online), anchor_ids.copy(), phi
         self._rel_cache = None
 

@@ -220,6 +220,24 @@ class AnchorBookkeeping:
                        f"fully observable (position covariance trace {tr:.3g}, "
                        f"{diag['pose_cov_growth']:.3g}x its minimum)")
 
+    def _book_snapshot(self) -> tuple:
+        """The bookkeeping part of a snapshot (starts the undo log of last-seen steps)."""
+        self._seen_undo = []
+        return (self._seen_undo, dict(self._recent), self.n_updates, self._warned,
+                self._min_trace, self.n_inconsistent, self._warned_consistency, self.n_checked)
+
+    def _book_restore(self, book: tuple) -> None:
+        """Undo the bookkeeping since :meth:`_book_snapshot` returned ``book``."""
+        undo, recent, n, warned, lo, n_inc, warned_c, n_chk = book
+        for a, old in reversed(undo):
+            if old is None:
+                del self._seen_at[a]
+            else:
+                self._seen_at[a] = old
+        undo.clear()
+        self._recent, self.n_updates, self._warned, self._min_trace = dict(recent), n, warned, lo
+        self.n_inconsistent, self._warned_consistency, self.n_checked = n_inc, warned_c, n_chk
+
     def _record_consistency(self, step: int, ids: NDArray[np.int64], J: float, dof: int,
                             statistic: str, who: str) -> None:
         """Count one anchor update's chi-square test (``J`` against the ``consistency_prob``
@@ -455,12 +473,9 @@ class AnchorEKF(AnchorBookkeeping):
         Only :meth:`predict` writes into the covariance matrix in place, and only its pose
         rows and columns; every update and every new anchor makes a new matrix. So the
         snapshot holds the matrix itself with a copy of its pose rows."""
-        self._seen_undo = []
         self._n_snapshots += 1
         return (self._n_snapshots, self.x.copy(), (self.P, self.P[:3].copy()), dict(self.slot),
-                {k: list(v) for k, v in self._pending.items()}, self._seen_undo,
-                dict(self._recent), self.n_updates, self._warned, self._min_trace,
-                self.n_inconsistent, self._warned_consistency, self.n_checked,
+                {k: list(v) for k, v in self._pending.items()}, self._book_snapshot(),
                 self.anchor_ids, set(self.online_ids), dict(self.known_positions),
                 dict(self.known_cov))
 
@@ -472,8 +487,7 @@ class AnchorEKF(AnchorBookkeeping):
         ValueError
             ``snap`` is not the most recent snapshot.
         """
-        (k, x, (P, P_rows), slot, pending, undo, recent, n, warned, lo, n_inc, warned_c, n_chk,
-         anchor_ids, online, known, known_cov) = snap
+        (k, x, (P, P_rows), slot, pending, book, anchor_ids, online, known, known_cov) = snap
         if k != self._n_snapshots:
             raise ValueError("restore() takes the most recent snapshot()")
         P[:3] = P_rows
@@ -483,14 +497,7 @@ class AnchorEKF(AnchorBookkeeping):
         if len(known) != len(self.known_positions):
             self.known_positions, self.known_cov = dict(known), dict(known_cov)
             self._pos_cache = None
-        for a, old in reversed(undo):
-            if old is None:
-                del self._seen_at[a]
-            else:
-                self._seen_at[a] = old
-        undo.clear()
-        self._recent, self.n_updates, self._warned, self._min_trace = dict(recent), n, warned, lo
-        self.n_inconsistent, self._warned_consistency, self.n_checked = n_inc, warned_c, n_chk
+        self._book_restore(book)
 
     # ---------------------------------------------------------------- filter
     def predict(self, u: NDArray[np.float64], Q: NDArray[np.float64]) -> None:
