@@ -193,8 +193,16 @@ class DiscretisationConfig:
         then grows with the explored area at a density set by the spacing: the dial
         between Bayesian and frequentist mapping. None (the paper): the dataset's anchors
         only.
+    active_radius : float or None
+        Extension beyond the paper (design 2.12): with many jointly estimated anchors the
+        EKF core updates only the anchors within this many sensor ranges of the vehicle
+        and keeps the others frozen, consistently (the Schmidt-Kalman update,
+        :meth:`hybrid.localization.AnchorEKF.set_active_radius`): per-step cost linear,
+        not quadratic, in the anchors. At least ``relative_radius``. The EKF core's
+        option: the iSAM2 core, whose updates are sparse already, has no window and
+        ignores it. None (the paper): every anchor is updated.
     sensor_range : float or None
-        The range ``R`` the two options above are measured in (world units); None: the
+        The range ``R`` the options above are measured in (world units); None: the
         dataset's ``max_range`` (an error if that is infinite and an option needs it).
     block_moves : bool
         Let candidate sets move (a deviation from the paper, whose ``C_k`` is fixed at
@@ -243,6 +251,7 @@ class DiscretisationConfig:
     relative_radius: float = param(2.0, interval="(0, inf)")
     relative_max_anchors: int = param(6, integer=True, interval="[1, inf)")
     online_anchor_spacing: float | None = param(None, interval="(0, inf)", optional=True)
+    active_radius: float | None = param(None, interval="(0, inf)", optional=True)
     sensor_range: float | None = param(None, interval="(0, inf)", optional=True)
     block_moves: bool = param(False, boolean=True)
     block_move_after: int = param(10, integer=True, interval="[1, inf)")
@@ -362,7 +371,8 @@ class DiscreteFrontEnd:
         self.n_online_anchors = 0
         # with every landmark an anchor (range-only data) there is no map: nothing to do
         mapping = not self._is_anchor.all()
-        need_range = mapping and (c.relative_pose or c.online_anchor_spacing is not None)
+        need_range = mapping and (c.relative_pose or c.online_anchor_spacing is not None
+                                  or c.active_radius is not None)
         rng_ = c.sensor_range if c.sensor_range is not None else info.max_range
         if need_range and not math.isfinite(rng_):
             raise ValueError("relative_pose and online_anchor_spacing are in units of the "
@@ -372,6 +382,12 @@ class DiscreteFrontEnd:
                                  else None)
         self._online_spacing = (c.online_anchor_spacing * rng_
                                 if c.online_anchor_spacing is not None and mapping else None)
+        if c.active_radius is not None and mapping and isinstance(self.ekf, AnchorEKF):
+            if c.relative_pose and c.active_radius < c.relative_radius:
+                raise ValueError(f"active_radius ({c.active_radius}) must be at least "
+                                 f"relative_radius ({c.relative_radius}): the anchors the "
+                                 "pose is conditioned on must be active")
+            self.ekf.set_active_radius(c.active_radius * rng_)
         self._init_block_moves()
 
     # ------------------------------------------------------------------ access

@@ -120,6 +120,12 @@ class LocalizationConfig:
         The Bayesian part (:func:`make_core`): the EKF of eq. 3 (default, the paper), or
         the pose chain and the anchors in gtsam iSAM2 (:class:`hybrid.isam_core.ISAM2Core`;
         per-step cost near constant in the number of anchors while exploring).
+    step_tol : float
+        The iterated update stops when a Gauss-Newton step is below ``step_tol (1 +
+        max |x|)`` on every entry (default 1e-12: to round-off). Near convergence each
+        step is about the square of the one before, so 1e-8 stops one or two
+        linearisations earlier and moves the result by about ``1e-8 (1 + max |x|)``
+        at most (``hybrid_online``'s comparison default).
     consistency_prob : float
         Tail probability of the chi-square test on each anchor update's
         posterior cost (:meth:`AnchorEKF.update`): a failure is counted
@@ -132,6 +138,7 @@ class LocalizationConfig:
     max_iterations: int = param(20, integer=True, interval="[1, inf)")
     odometry_cov_scale: float = param(1.0, interval="(0, inf)")
     consistency_prob: float = param(1e-3, interval="(0, 1)")
+    step_tol: float = param(1e-12, interval="(0, 1e-3]")
     core: str = param("ekf", one_of=CORES)
 
     def __post_init__(self) -> None:
@@ -312,6 +319,15 @@ class AnchorEKF(AnchorBookkeeping):
         self.n_checked = 0  # anchor updates tested
         self._warned_consistency = False
         self._min_trace = float("inf")  # smallest position-covariance trace after an update
+        # the active window (set_active_radius; None: every anchor active, the plain EKF)
+        self._active_r: float | None = None
+        self._act: NDArray[np.bool_] | None = None  # per state entry: its row is current
+        self._buf: NDArray[np.float64] | None = None  # capacity buffer P is a view of
+        self._undo: list[tuple] = []  # in-place writes since the live snapshot
+        self._snap_live = False
+        self.n_activations = 0  # frozen anchors made active again
+        self._refreshed_at: NDArray[np.float64] | None = None  # pose at the last refresh
+        self._refreshed_n = 0  # state size then
         min_needed = 2 if self.sensor is SensorKind.RANGE_BEARING else 3
         if len(self.anchor_ids) < min_needed:
             self._warn(f"only {len(self.anchor_ids)} anchor(s) for {self.sensor.value} sensing: "
@@ -433,7 +449,7 @@ class AnchorEKF(AnchorBookkeeping):
         cols = (slots[near][:, None] + np.arange(2)).ravel()
         P = self.P
         S_pa = P[:3][:, cols]
-        S_aa = P[np.ix_(cols, cols)]
+        S_aa = self._block(cols)
         try:
             cond = P[:3, :3] - S_pa @ np.linalg.solve(S_aa, S_pa.T)
         except np.linalg.LinAlgError:
@@ -465,6 +481,139 @@ class AnchorEKF(AnchorBookkeeping):
         d2 = ((np.asarray(xy)[:, None, :] - pos[None]) ** 2).sum(axis=2)
         return (d2 <= radius * radius).any(axis=1)
 
+    # ---------------------------------------------------------------- active window
+    def set_active_radius(self, radius: float | None) -> None:
+        """Update only the anchors within ``radius`` (world units) of the pose estimate.
+
+        An extension beyond the paper (design 2.12, docs/method.md deviation 17), akin to
+        the Schmidt-Kalman ("consider") filter. Beyond :data:`DENSE_MAX` state entries,
+        an update moves every mean as the full EKF does (the gain ``P_:s S^-1`` needs the
+        measured rows only) but changes the covariance rows of the *active* part ``a``
+        only (the pose, the anchors within ``radius``, every anchor measured): ``P_aa``
+        and ``P_ab`` are those of the full update, and the frozen block ``P_bb`` is not
+        reduced. The stored covariance is then the full update's plus the PSD term
+        ``K_b S K_b^T`` it leaves out: an upper bound on the estimate's error covariance
+        (the filter stays conservative), giving up only the certainty the frozen anchors
+        would have gained while away. Cost per update O(n_a |s| n) for n_a active and n
+        state entries, instead of O(n^2 |s|).
+
+        Storage keeps every active row current; a frozen row is current in its frozen
+        columns only (its entries against the active part are read from the active
+        rows): :meth:`covariance` assembles the symmetric matrix. An anchor is frozen
+        beyond ``1.25 radius`` (hysteresis) and made active again within ``radius``.
+        ``None`` (default): every anchor active, the plain EKF.
+
+        Raises
+        ------
+        ValueError
+            For a radius that is not positive, or a call once anchors are frozen.
+        """
+        if radius is not None and not (radius > 0 and math.isfinite(radius)):
+            raise ValueError(f"active radius must be positive and finite, got {radius!r}")
+        if self._act is not None and not self._act.all():
+            raise ValueError("set_active_radius before any anchor is frozen")
+        self._active_r = None if radius is None else float(radius)
+        self._act = None if radius is None else np.ones(self.x.shape[0], dtype=bool)
+
+    @property
+    def n_active_anchors(self) -> int:
+        """Jointly estimated anchors whose rows are updated (all without a window)."""
+        if self._act is None:
+            return len(self.slot)
+        return int(self._act[3:].sum()) // 2
+
+    def covariance(self) -> NDArray[np.float64]:
+        """The whole state covariance (n, n), symmetric (assembled from the current rows
+        when an active window freezes some anchors; see :meth:`set_active_radius`)."""
+        P = np.array(self.P)
+        if self._act is not None and not self._act.all():
+            act, fr = np.flatnonzero(self._act), np.flatnonzero(~self._act)
+            P[np.ix_(fr, act)] = P[np.ix_(act, fr)].T
+        return P
+
+    def _block(self, idx: NDArray[np.intp]) -> NDArray[np.float64]:
+        """The covariance block ``P[idx, idx]`` (k, k), taken from current rows."""
+        B = self.P[np.ix_(idx, idx)]
+        if self._act is not None:
+            fr = ~self._act[idx]
+            if fr.any() and not fr.all():
+                B[np.ix_(fr, ~fr)] = B[np.ix_(~fr, fr)].T
+        return B
+
+    def _windowed(self) -> bool:
+        return self._act is not None and self.x.shape[0] > DENSE_MAX
+
+    def _log(self, rows: NDArray[np.intp], cols: NDArray[np.intp] | None) -> None:
+        """Keep the entries about to be written in place (``cols`` None: whole rows)."""
+        if cols is None:
+            self._undo.append((rows, None, self.P[rows]))  # a copy (fancy index)
+        else:
+            self._undo.append((rows, cols, self.P[np.ix_(rows, cols)]))
+
+    def _roll_back(self, mark: int) -> None:
+        """Undo the in-place writes logged after ``mark``."""
+        P = self.P if self._buf is None else self._buf
+        while len(self._undo) > mark:
+            rows, cols, old = self._undo.pop()
+            if cols is None:
+                P[rows, :old.shape[1]] = old
+            else:
+                P[np.ix_(rows, cols)] = old
+
+    def _rolled_back(self, P0: NDArray[np.float64], n0: int) -> NDArray[np.float64]:
+        """The matrix to return to after :meth:`_roll_back`: a view of the current buffer
+        when ``P0`` was one of a buffer (it may have been reallocated since, and the log
+        is undone on the current one), else ``P0`` itself (never written in place)."""
+        if self._buf is not None and P0.base is not None:
+            return self._buf[:n0, :n0]
+        return P0
+
+    def _refresh_active(self, measured: NDArray[np.int64]) -> None:
+        """Freeze the anchors beyond 1.25 radius, activate those within it and the
+        ``measured`` ones (see :meth:`set_active_radius`)."""
+        assert self._act is not None and self._active_r is not None
+        act = self._act
+        r = self._active_r
+        moved = self._refreshed_at is None or float(np.hypot(
+            *(self.x[:2] - self._refreshed_at))) > 0.1 * r or len(act) != self._refreshed_n
+        if not moved:  # the window as it was: only the measured anchors, if frozen
+            ms = np.fromiter((self.slot.get(int(a), -1) for a in measured), dtype=np.int64,
+                             count=len(measured))
+            ms = ms[ms >= 0]
+            if not len(ms) or act[ms].all():
+                return
+            slots = np.unique(ms)
+            cur = act[slots]
+            want = np.ones(len(slots), dtype=bool)
+        else:
+            _, slots = self._slot_arrays()
+            pos = self.x[slots[:, None] + np.arange(2)]
+            d2 = ((pos - self.x[:2]) ** 2).sum(axis=1)
+            cur = act[slots]
+            # frozen beyond 1.25 r, thawed within r; the pose moves < 0.1 r between
+            # refreshes, so every anchor within 1.15 r of it stays active meanwhile
+            want = np.where(cur, d2 <= 1.5625 * r * r, d2 <= r * r)
+            if len(measured):
+                ms = np.fromiter((self.slot.get(int(a), -1) for a in measured),
+                                 dtype=np.int64, count=len(measured))
+                want[np.isin(slots, ms[ms >= 0])] = True
+            self._refreshed_at, self._refreshed_n = self.x[:2].copy(), len(act)
+        off = slots[cur & ~want]
+        if len(off):  # frozen from now on: their columns in the frozen rows become current
+            idx = (off[:, None] + np.arange(2)).ravel()
+            act[idx] = False
+            fr = np.flatnonzero(~act)
+            self._log(fr, idx)
+            self.P[np.ix_(fr, idx)] = self.P[np.ix_(idx, fr)].T
+        on = slots[~cur & want]
+        if len(on):  # active again: their rows against the active part from those rows
+            idx = (on[:, None] + np.arange(2)).ravel()
+            a_idx = np.flatnonzero(act)
+            self._log(idx, a_idx)
+            self.P[np.ix_(idx, a_idx)] = self.P[np.ix_(a_idx, idx)].T
+            act[idx] = True
+            self.n_activations += len(on)
+
     def snapshot(self) -> tuple:
         """The filter's mutable state, for :meth:`restore`: O(n) for the state of size n
         (the pose, plus the anchors in joint mode), independent of the anchors measured
@@ -474,7 +623,10 @@ class AnchorEKF(AnchorBookkeeping):
         rows and columns; every update and every new anchor makes a new matrix. So the
         snapshot holds the matrix itself with a copy of its pose rows."""
         self._n_snapshots += 1
-        return (self._n_snapshots, self.x.copy(), (self.P, self.P[:3].copy()), dict(self.slot),
+        self._undo, self._snap_live = [], self._act is not None
+        act = None if self._act is None else self._act.copy()
+        return (self._n_snapshots, self.x.copy(), (self.P, self.P[:3].copy(), act),
+                dict(self.slot),
                 {k: list(v) for k, v in self._pending.items()}, self._book_snapshot(),
                 self.anchor_ids, set(self.online_ids), dict(self.known_positions),
                 dict(self.known_cov))
@@ -487,9 +639,14 @@ class AnchorEKF(AnchorBookkeeping):
         ValueError
             ``snap`` is not the most recent snapshot.
         """
-        (k, x, (P, P_rows), slot, pending, book, anchor_ids, online, known, known_cov) = snap
+        (k, x, (P, P_rows, act), slot, pending, book, anchor_ids, online, known,
+         known_cov) = snap
         if k != self._n_snapshots:
             raise ValueError("restore() takes the most recent snapshot()")
+        if act is not None:  # active window: writes in place, undone from the log
+            self._roll_back(0)
+            P, self._act = self._rolled_back(P, len(x)), act
+        self._snap_live = False
         P[:3] = P_rows
         P[:, :3] = P_rows.T
         self.x, self.P, self.slot, self._pending = x.copy(), P, dict(slot), dict(pending)
@@ -561,14 +718,18 @@ class AnchorEKF(AnchorBookkeeping):
             If an innovation covariance is singular; the filter state is then
             left as it was before the call.
         """
-        # no copy of P: nothing below writes into it (updates and new anchors make new ones)
+        # no copy of P: nothing below writes into it (updates and new anchors make new
+        # ones) except with an active window, whose in-place writes are logged
         x0, P0, slot0 = self.x.copy(), self.P, dict(self.slot)
+        mark, act0 = len(self._undo), None if self._act is None else self._act.copy()
         pending0 = {k: list(v) for k, v in self._pending.items()}
         ids = np.asarray(ids, dtype=np.int64)
         placed = np.array([self._landmark(int(a))[0] is not None for a in ids], dtype=bool)
         used = int(placed.sum())
         where = None  # the anchor(s) named if the update fails
         try:
+            if self._windowed():
+                self._refresh_active(ids[placed])
             if used == len(ids):  # the usual case: every anchor already placed
                 self._iterated_update(step, ids, np.asarray(z, float), np.asarray(R, float))
             elif used:
@@ -584,11 +745,16 @@ class AnchorEKF(AnchorBookkeeping):
                 else:
                     self._initialise(step, a, z[i], R[i])
         except (np.linalg.LinAlgError, EstimationError, ValueError) as exc:
+            if act0 is not None:
+                self._roll_back(mark)
+                P0, self._act = self._rolled_back(P0, len(x0)), act0
             self.x, self.P, self.slot, self._pending = x0, P0, slot0, pending0
             if where is None:
                 where = "anchor " + ", ".join(str(int(a)) for a in ids[placed][:3])
             raise EstimationError(f"anchor update failed: {exc}", step=step,
                                   key=where) from exc
+        if not self._snap_live:
+            del self._undo[mark:]
         self._record_seen(step, ids, used)
         return used
 
@@ -675,6 +841,9 @@ class AnchorEKF(AnchorBookkeeping):
         xs, Pss = self._solve_update(step, ids, z, R, lm_known, slots_s, x0s, P0ss)
         dxs = xs - x0s
         dxs[2] = _wrap_scalar(float(xs[2]) - float(x0s[2]))
+        if self._act is not None:
+            self._schmidt_shift(sub, xs, Pss, dxs)
+            return
         G = np.linalg.solve(P0ss, P0[sub]).T                       # (n, |s|)
         x = x0 + G @ dxs
         x[sub] = xs
@@ -686,6 +855,26 @@ class AnchorEKF(AnchorBookkeeping):
         P = P0 - GC @ GC.T
         P[np.ix_(sub, sub)] = Pss
         self.x, self.P = x, P
+
+    def _schmidt_shift(self, sub: NDArray[np.intp], xs: NDArray[np.float64],
+                       Pss: NDArray[np.float64], dxs: NDArray[np.float64]) -> None:
+        """Carry the update of the measured part ``sub`` to the rest, in place
+        (:meth:`set_active_radius`): ``x += Y^T dxs`` (every mean, as the full update),
+        ``P_a: -= G_a D Y`` (the active rows) with ``Y = P0_ss^-1 P0_s:``, ``G_a = Y_:a^T``,
+        ``D = P0_ss - P_ss``; ``P_bb`` is not reduced."""
+        assert self._act is not None
+        P = self.P
+        act = np.flatnonzero(self._act)
+        Y = np.linalg.solve(P[np.ix_(sub, sub)], P[sub])           # (|s|, n), current rows
+        Ga = Y[:, act].T                                           # (n_a, |s|)
+        x = self.x + Y.T @ dxs  # every mean as the full update moves it: O(n |s|)
+        x[sub] = xs
+        self._log(act, None)
+        rows = P[act] - (Ga @ (P[np.ix_(sub, sub)] - Pss)) @ Y
+        rows[:, act] = symmetric_part(rows[:, act])
+        P[act] = rows
+        P[np.ix_(sub, sub)] = Pss
+        self.x = x
 
     def _pseudo_anchor_noise(self, ids: NDArray[np.int64], lm_known: NDArray[np.float64],
                              slots: NDArray[np.int64], z: NDArray[np.float64],
@@ -729,6 +918,7 @@ class AnchorEKF(AnchorBookkeeping):
             Pinv = np.linalg.pinv(P0, hermitian=True)
 
         x0_2 = float(x0[2])
+        step_tol = self.config.step_tol
 
         def dev(x):
             e = x - x0
@@ -750,7 +940,7 @@ class AnchorEKF(AnchorBookkeeping):
                 x_new = x0 + K @ (res + H @ e)
                 x_new[2] = _wrap_scalar(float(x_new[2]))
                 step_ = dev(x_new) - e
-                tol = 1e-12 * (1.0 + float(np.abs(x).max()))
+                tol = step_tol * (1.0 + float(np.abs(x).max()))
                 if float(np.abs(step_).max()) <= tol:
                     # converged: a step this small changes the cost by round-off only, so
                     # the decrease test below would halve it for nothing
@@ -830,6 +1020,24 @@ class AnchorEKF(AnchorBookkeeping):
         x = np.empty(n + 2)
         x[:n] = self.x
         x[n:] = lm
+        if self._act is not None:  # active window: a buffer with room, O(n) per anchor
+            old = self._buf
+            viewed = self.P.base is self._buf  # P a view of the buffer (not made anew)
+            if old is not None and viewed and old.shape[0] >= n + 2:
+                buf = old
+            else:  # a new buffer: the first, a full one, or P made anew (dense update)
+                cap = old.shape[0] if old is not None and old.shape[0] >= n + 2 \
+                    else max(64, 2 * (n + 2))
+                buf = np.empty((cap, cap))
+                buf[:n, :n] = self.P
+                self._buf = buf
+            buf[n:n + 2, :n] = P_lx
+            buf[:n, n:n + 2] = P_lx.T
+            buf[n:n + 2, n:n + 2] = symmetric_part(P_ll)
+            self.x, self.P = x, buf[:n + 2, :n + 2]
+            self._act = np.concatenate([self._act, [True, True]])
+            self.slot[a] = n
+            return
         P = np.zeros((n + 2, n + 2))
         P[:n, :n] = self.P
         P[n:, :n] = P_lx

@@ -26,6 +26,7 @@ from hybrid.contract import CellDistribution, LandmarkEstimates, Mapper, PoseEst
 from hybrid.data import DatasetInfo, Grid, Step, symmetric_part
 from hybrid.estimators import DiscreteComponentEstimator, EstimatorConfig
 from hybrid.frontend import DiscreteFrontEnd, DiscretisationConfig, StepObservations
+from hybrid.localization import LocalizationConfig
 from hybrid.models import inverse_range_bearing_jacobians
 from hybrid.validation import check_fields, param
 
@@ -303,14 +304,18 @@ def _merge_with_cells(a: LandmarkEstimates, b: LandmarkEstimates) -> LandmarkEst
 
 
 def _online_discretisation() -> DiscretisationConfig:
-    return DiscretisationConfig(relative_pose=True, online_anchor_spacing=1.0)
+    return DiscretisationConfig(relative_pose=True, online_anchor_spacing=1.0,
+                                active_radius=3.0,
+                                localization=LocalizationConfig(step_tol=1e-8))
 
 
 @dataclass(frozen=True)
 class HybridOnlineConfig(HybridConfig):
     """:class:`HybridConfig` with the extensions of design 2.12 on (the comparison
     defaults of ``hybrid_online``): the relative pose covariance in the mapping step and
-    the gate, and online anchors one sensor range apart.
+    the gate, online anchors one sensor range apart, the EKF core's active window at 3
+    sensor ranges (:meth:`hybrid.localization.AnchorEKF.set_active_radius`) and its
+    Gauss-Newton stop at ``step_tol=1e-8``.
 
     Attributes
     ----------
