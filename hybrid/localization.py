@@ -327,7 +327,6 @@ class AnchorEKF(AnchorBookkeeping):
         self._snap_live = False
         self.n_activations = 0  # frozen anchors made active again
         self._refreshed_at: NDArray[np.float64] | None = None  # pose at the last refresh
-        self._refreshed_n = 0  # state size then
         min_needed = 2 if self.sensor is SensorKind.RANGE_BEARING else 3
         if len(self.anchor_ids) < min_needed:
             self._warn(f"only {len(self.anchor_ids)} anchor(s) for {self.sensor.value} sensing: "
@@ -439,6 +438,11 @@ class AnchorEKF(AnchorBookkeeping):
         if not self.slot:
             return self.pose_cov
         _, slots = self._slot_arrays()
+        if self._act is not None and self._active_r is not None \
+                and radius <= 0.9 * self._active_r and self._windowed():
+            # every anchor within 0.9 r is active: thawed within r at the last refresh,
+            # when the pose was less than 0.1 r from here (_refresh_active)
+            slots = slots[self._act[slots]]
         pos = self.x[slots[:, None] + np.arange(2)]
         d2 = ((pos - self.x[:2]) ** 2).sum(axis=1)
         near = np.flatnonzero(d2 <= radius * radius)
@@ -575,7 +579,7 @@ class AnchorEKF(AnchorBookkeeping):
         act = self._act
         r = self._active_r
         moved = self._refreshed_at is None or float(np.hypot(
-            *(self.x[:2] - self._refreshed_at))) > 0.1 * r or len(act) != self._refreshed_n
+            *(self.x[:2] - self._refreshed_at))) > 0.1 * r
         if not moved:  # the window as it was: only the measured anchors, if frozen
             ms = np.fromiter((self.slot.get(int(a), -1) for a in measured), dtype=np.int64,
                              count=len(measured))
@@ -597,7 +601,7 @@ class AnchorEKF(AnchorBookkeeping):
                 ms = np.fromiter((self.slot.get(int(a), -1) for a in measured),
                                  dtype=np.int64, count=len(measured))
                 want[np.isin(slots, ms[ms >= 0])] = True
-            self._refreshed_at, self._refreshed_n = self.x[:2].copy(), len(act)
+            self._refreshed_at = self.x[:2].copy()
         off = slots[cur & ~want]
         if len(off):  # frozen from now on: their columns in the frozen rows become current
             idx = (off[:, None] + np.arange(2)).ravel()
@@ -869,8 +873,9 @@ class AnchorEKF(AnchorBookkeeping):
         Ga = Y[:, act].T                                           # (n_a, |s|)
         x = self.x + Y.T @ dxs  # every mean as the full update moves it: O(n |s|)
         x[sub] = xs
-        self._log(act, None)
-        rows = P[act] - (Ga @ (P[np.ix_(sub, sub)] - Pss)) @ Y
+        old = P[act]  # a copy (fancy index): kept for restore
+        self._undo.append((act, None, old))
+        rows = old - (Ga @ (P[np.ix_(sub, sub)] - Pss)) @ Y
         rows[:, act] = symmetric_part(rows[:, act])
         P[act] = rows
         P[np.ix_(sub, sub)] = Pss

@@ -184,3 +184,26 @@ def test_step_tol_stops_earlier_and_moves_the_result_little(coverage_joint, monk
             dev = max(dev, float(np.abs(loose.x - tight.x).max()) / tol)
     assert dev <= 2.0  # measured 1.14: the step not taken, on its largest entry
     assert n_loose < 0.8 * n_tight
+
+
+def test_relative_pose_cov_is_the_same_with_the_window(coverage_joint, monkeypatch):
+    """The conditional over the nearby anchors, searched among the active ones only,
+    against the same search over every anchor, at every step."""
+    monkeypatch.setattr(localization, "DENSE_MAX", 3)
+    win = _filter(coverage_joint, 4.0)
+    n = 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for st, a in _steps(coverage_joint):
+            win.predict(st.odometry, st.odometry_cov)
+            if a.any():
+                win.update(st.index, st.landmark_ids[a], st.z[a], st.z_cov[a])
+            if len(win.slot) < 3:
+                continue
+            got = win.relative_pose_cov(3.6, 6)
+            r, win._active_r = win._active_r, None  # the search over every anchor
+            want = win.relative_pose_cov(3.6, 6)
+            win._active_r = r
+            np.testing.assert_array_equal(got, want)
+            n += not np.array_equal(got, win.pose_cov)
+    assert n > 50
