@@ -121,7 +121,7 @@ def victoria_prefix_reference(n_steps: int):
     dataset, trajectory (T + 1, 3), landmark ids (n,), landmark positions (n, 2)
     """
     from baselines.gtsam_smoothers import batch_reference
-    from compare.datasets import victoria_park
+    from compare.data.datasets import victoria_park
 
     ds = victoria_park().truncated(n_steps)
     traj, ids, pos = batch_reference(ds)

@@ -1,7 +1,7 @@
 """Test-only fixtures for the harness and the dead-reckoning baseline.
 
 ``tiny_dataset`` is a small, fully specified generative model (independent of
-``compare.simulate``) so that the harness tests and the Monte Carlo checks of
+``compare.data.simulate``) so that the harness tests and the Monte Carlo checks of
 the dead-reckoning covariances do not depend on another module's choices.
 """
 

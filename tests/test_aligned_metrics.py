@@ -11,11 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from compare import evaluate as E
-from compare import metrics as M
-from compare.harness import DatasetSpec, RunSpec, run_method
-from compare.record import DatasetSummary, RunRecord
-from compare.report import FREE_FRAME_NOTE, write_report
+from compare.core import evaluate as E
+from compare.core import metrics as M
+from compare.core.record import DatasetSummary, RunRecord
+from compare.core.specs import DatasetSpec, RunSpec
+from compare.report.report import FREE_FRAME_NOTE, write_report
+from compare.run.runner import run_method
 from hybrid.contract import LandmarkEstimates
 from hybrid.data import Grid
 from tests.harness_fixtures import tiny_dataset
@@ -148,7 +149,7 @@ def test_scaling_figures_use_the_aligned_map_where_the_anchors_are_joint(tmp_pat
     """The accuracy panels and the accuracy-against-cost figure plot the SE(2)-aligned map
     error on a family whose anchors are estimated jointly (the absolute error there is the
     common drift), the plain error elsewhere."""
-    from compare.report import _scaling_figures
+    from compare.report.report import _scaling_figures
     joint = run_method("dead_reckoning", DatasetSpec.make(TINY, seed=0, n_steps=12, size=5,
                                                           family="tinyfam"))
     caption = _scaling_figures(tmp_path / "j", [joint], None)[-1][0]

@@ -1,4 +1,4 @@
-"""``python -m compare.burn``: burners run beside the command, stop after it, never outlive
+"""``python -m compare.run.burn``: burners run beside the command, stop after it, never outlive
 the wrapper, and the command's exit status is passed on."""
 
 from __future__ import annotations
@@ -61,7 +61,7 @@ pytestmark = pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="ne
 
 def test_burners_run_beside_the_command_and_stop_after_it():
     before = set(_all_burners())
-    proc = subprocess.run([sys.executable, "-m", "compare.burn", "--procs", "2", "--",
+    proc = subprocess.run([sys.executable, "-m", "compare.run.burn", "--procs", "2", "--",
                            sys.executable, "-c", COUNT], cwd=ROOT, capture_output=True,
                           text=True, timeout=120)
     assert proc.returncode == 3, proc.stderr  # the command's status
@@ -72,7 +72,7 @@ def test_burners_run_beside_the_command_and_stop_after_it():
 
 def test_burners_exit_when_the_wrapper_is_killed():
     before = set(_all_burners())
-    wrapper = subprocess.Popen([sys.executable, "-m", "compare.burn", "--procs", "2", "--",
+    wrapper = subprocess.Popen([sys.executable, "-m", "compare.run.burn", "--procs", "2", "--",
                                 sys.executable, "-c", "import time; time.sleep(60)"],
                                cwd=ROOT, stderr=subprocess.PIPE, text=True)
     try:
@@ -95,10 +95,10 @@ def test_burners_exit_when_the_wrapper_is_killed():
 
 
 def test_usage_errors():
-    proc = subprocess.run([sys.executable, "-m", "compare.burn", "--procs", "1"], cwd=ROOT,
+    proc = subprocess.run([sys.executable, "-m", "compare.run.burn", "--procs", "1"], cwd=ROOT,
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "no command given" in proc.stderr
-    proc = subprocess.run([sys.executable, "-m", "compare.burn", "--procs", "0", "--",
+    proc = subprocess.run([sys.executable, "-m", "compare.run.burn", "--procs", "0", "--",
                            "no-such-command-xyz"], cwd=ROOT, capture_output=True, text=True,
                           timeout=60)
     assert proc.returncode == 127 and "command not found" in proc.stderr
@@ -109,9 +109,9 @@ def test_loadcheck_compares_two_sweeps(tmp_path, capsys):
     """The same folder against itself agrees; a run whose CPU time doubled is named."""
     import shutil
 
-    from compare.cli import main as splam
-    from compare.loadcheck import main as loadcheck
-    from compare.record import load_record, save_record
+    from compare.cli.main import main as splam
+    from compare.core.record import load_record, save_record
+    from compare.report.loadcheck import main as loadcheck
 
     ref = tmp_path / "idle"
     assert splam(["scale", "--family", "coverage", "--sizes", "20", "30", "40", "--methods",

@@ -21,16 +21,22 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from compare import cli_harness, harness, scenarios
-from compare.cli import main
-from compare.configs import (
+from compare.cli import harness as cli_harness
+from compare.cli import options as cli_options
+from compare.cli.main import main
+from compare.core.methods import build_config
+from compare.core.record import RunRecord
+from compare.core.specs import DatasetSpec
+from compare.data import scenarios
+from compare.data.configs import (
     coerce_config,
     coerce_value,
     config_keys,
     parse_method_configs,
     split_method_config,
 )
-from compare.scenarios import Scenario, build_dataset, check_dataset
+from compare.data.scenarios import Scenario, build_dataset, check_dataset
+from compare.run.sweep import SweepInterrupted, run_sweep
 from hybrid.mapper import HybridConfig, HybridMapper
 from hybrid.models import compose
 from tests.failing_mapper import FailingMapper
@@ -98,11 +104,11 @@ def captured(monkeypatch):
 
     def fake(specs, out, **kw):
         seen.extend(specs)
-        return [harness.RunResult(spec=s, status="ok") for s in specs]
+        return [RunRecord(spec=s, status="ok") for s in specs]
 
     monkeypatch.setattr(cli_harness, "run_sweep", fake)
-    monkeypatch.setattr("compare.report.write_report", lambda *a, **k: None)
-    monkeypatch.setattr("compare.report.paper_sections", lambda *a, **k: [])
+    monkeypatch.setattr("compare.cli.harness.write_report", lambda *a, **k: None)
+    monkeypatch.setattr("compare.cli.harness.paper_sections", lambda *a, **k: [])
     return seen
 
 
@@ -133,7 +139,7 @@ def test_dotted_keys_reach_nested_dataclasses():
     cfg = coerce_config(HybridMapper, raw["hybrid"])
     assert cfg == {"estimator": {"gate": False, "estimator": "E2"},
                    "discretisation": {"map_refine": 2, "localization": {"joint_anchors": None}}}
-    built = harness.build_config(HybridMapper, cfg)
+    built = build_config(HybridMapper, cfg)
     assert isinstance(built, HybridConfig)
     assert built.estimator.gate is False and built.estimator.estimator == "E2"
     assert built.discretisation.map_refine == 2
@@ -221,7 +227,8 @@ def test_registry_holds_every_dataset_and_builds_like_the_spec():
         a = build_dataset(src, 4, params, steps=None)
         b = build_dataset(src, 4, params, steps=None)
         np.testing.assert_array_equal(a.meas_z, b.meas_z)
-        ref = harness.DatasetSpec.make(src, seed=4, **params).build()
+        spec = DatasetSpec.make(src, seed=4, **params)
+        ref = build_dataset(spec.source, spec.seed, spec.param_dict, spec.steps)
         np.testing.assert_array_equal(a.meas_z, ref.meas_z)
         np.testing.assert_array_equal(a.true_poses, ref.true_poses)
     assert build_dataset("paper", 0, {}, steps=7).n_steps == 7
@@ -252,15 +259,12 @@ def test_check_dataset_names_the_bad_key(source, params, steps, match):
 
 
 def test_check_dataset_builds_no_data(monkeypatch):
-    import compare.datasets
-    import compare.simulate
-
     def never(*a, **k):
         raise AssertionError("check_dataset built data")
 
-    for mod, name in ((compare.simulate, "paper_scenario"), (compare.simulate, "scaling_scenario"),
-                      (compare.datasets, "victoria_park"), (compare.datasets, "plaza")):
-        monkeypatch.setattr(mod, name, never)
+    # the builders as compare.data.scenarios calls them
+    for name in ("paper_scenario", "scaling_scenario", "victoria_park", "plaza"):
+        monkeypatch.setattr(scenarios, name, never)
     check_dataset("paper", {"n_anchors": 3}, 10)
     check_dataset("scaling", {"family": "density", "size": 100000, "n_steps": 10})
     check_dataset("victoria", {"n_anchors": 4})
@@ -303,7 +307,7 @@ def test_help_documents_the_exit_status(command, capsys):
 
 def test_exit_status_from_run_statuses():
     def rs(*statuses):
-        return [harness.RunResult(spec=None, status=s) for s in statuses]  # type: ignore[arg-type]
+        return [RunRecord(spec=None, status=s) for s in statuses]  # type: ignore[arg-type]
 
     assert cli_harness.exit_status(rs("ok", "ok")) == 0
     assert cli_harness.exit_status([]) == 0
@@ -438,7 +442,7 @@ def test_method_config_reaches_the_specs(tmp_path, capsys, captured):
     assert by_method["hybrid"] == {"estimator": {"gate": False, "estimator": "E2"},
                                    "discretisation": {"map_refine": 2}}
     assert by_method["dead_reckoning"] == {}
-    built = harness.build_config(ConfMapper, by_method[CONF])
+    built = build_config(ConfMapper, by_method[CONF])
     assert built == ConfConfig(label="a:b", weights={"x:y": 1.5}, pair=(1.0, 2.0),
                                inner=Inner(on=False))
 
@@ -455,9 +459,9 @@ def test_scale_and_paper_specs(tmp_path, capsys, captured):
     rc, _, err = _run(["paper", "--steps", 9, "--anchors", 3, "--out", tmp_path / "p"], capsys)
     assert rc == 0, err
     assert [dict(s.config)["estimator"]["gate"] for s in captured] == [False, True]
-    # the definitions live in compare.experiments; the old import path still works
-    from compare import experiments
-    from compare.cli_harness import compare_specs, paper_specs
+    # the definitions live in compare.experiments.comparison; the old import path still works
+    from compare.experiments import comparison as experiments
+    from compare.experiments.comparison import compare_specs, paper_specs
 
     assert compare_specs is experiments.compare_specs and paper_specs is experiments.paper_specs
 
@@ -556,7 +560,7 @@ def test_resume_with_different_arguments_says_what_differs(tmp_path, capsys, mon
 
 
 def test_resume_of_another_command_or_an_old_folder_is_refused(tmp_path, capsys, no_sweep):
-    from compare.report import SCHEMA_VERSION
+    from compare.core.record import SCHEMA_VERSION
 
     # results of an older splam: runs as JSON files and an older (or no) schema version
     for name, meta in (("old", {"schema_version": SCHEMA_VERSION - 1, "config": {}}),
@@ -588,13 +592,13 @@ def test_resume_of_another_command_or_an_old_folder_is_refused(tmp_path, capsys,
 @pytest.mark.parametrize("plain", [False, True])
 def test_interrupt_keeps_finished_runs_writes_the_report_and_prints_resume(
         tmp_path, capsys, monkeypatch, plain):
-    real = harness.run_sweep
+    real = run_sweep
 
     def interrupted(specs, out, **kw):
         done = real(specs[:1], out, **kw)  # the first run finishes, then Ctrl-C
         if plain:
             raise KeyboardInterrupt
-        raise harness.SweepInterrupted(done, Path(out))
+        raise SweepInterrupted(done, Path(out))
 
     monkeypatch.setattr(cli_harness, "run_sweep", interrupted)
     out = tmp_path / "o"
@@ -653,7 +657,7 @@ def test_ctrl_c_on_the_console_script(tmp_path):
 def test_reference_run_added_on_data_without_ground_truth():
     """Victoria Park has no ground truth: a comparison without batch gets a reference run
     (batch LM from iSAM2); with batch among the methods nothing is added."""
-    from compare.experiments import REFERENCE_LABEL, compare_specs
+    from compare.experiments.comparison import REFERENCE_LABEL, compare_specs
 
     specs = compare_specs("victoria", ["isam2", "hybrid"], [0])
     refs = [s for s in specs if s.method == "batch"]
@@ -667,8 +671,9 @@ def test_reference_run_added_on_data_without_ground_truth():
 def test_summary_table_never_cuts_labels():
     import io
 
-    from compare.cli_harness import print_summary
-    from compare.harness import DatasetSpec, RunRecord, RunSpec
+    from compare.cli.harness import print_summary
+    from compare.core.record import RunRecord
+    from compare.core.specs import DatasetSpec, RunSpec
 
     label = "a rather long method label that used to be cut at 22 characters"
     ds = DatasetSpec.make("scaling", family="coverage", size=1000, n_anchors=4,
@@ -739,23 +744,23 @@ def test_method_budget_stops_one_method_and_the_report_says_so(tmp_path, capsys)
     ("hybrid=inf", "a finite number > 0")])
 def test_method_budget_validation(item, match):
     with pytest.raises(ValueError, match=match):
-        cli_harness.method_budgets([item], ["hybrid", "dead_reckoning"])
+        cli_options.method_budgets([item], ["hybrid", "dead_reckoning"])
     with pytest.raises(ValueError, match="more than once"):
-        cli_harness.method_budgets(["hybrid=1", "hybrid=2"], ["hybrid"])
+        cli_options.method_budgets(["hybrid=1", "hybrid=2"], ["hybrid"])
 
 
 def test_main_scale_part_spans_100_to_10000_with_the_four_methods(monkeypatch, tmp_path,
                                                                   capsys):
-    from compare.experiments import MAIN_SCALE, MAIN_SCALE_JOINT
+    from compare.experiments.comparison import MAIN_SCALE, MAIN_SCALE_JOINT
 
     calls: list = []
 
     def fake(specs, out, **kw):
         calls.append((list(specs), kw))
-        return [harness.RunResult(spec=s, status="ok") for s in specs]
+        return [RunRecord(spec=s, status="ok") for s in specs]
 
     monkeypatch.setattr(cli_harness, "run_sweep", fake)
-    monkeypatch.setattr("compare.report.write_report", lambda *a, **k: None)
+    monkeypatch.setattr("compare.cli.harness.write_report", lambda *a, **k: None)
     rc, _, err = _run(["main", "--out", tmp_path / "m", "--quiet"], capsys)
     assert rc == 0, err
     (cmp_specs, _), (scale_specs, kw), (joint_specs, kw_joint) = calls
@@ -790,11 +795,11 @@ def test_main_job_plans_for_its_budget_stops_but_not_for_failures(monkeypatch, t
     # baselines at the sizes they cannot reach; a failed run still makes the exit status 1
     def fake(specs, out, **kw):
         status = scale_status if kw.get("budget") is not None else "ok"
-        return [harness.RunResult(spec=s, status=status if s.method != "hybrid" else "ok")
+        return [RunRecord(spec=s, status=status if s.method != "hybrid" else "ok")
                 for s in specs]
 
     monkeypatch.setattr(cli_harness, "run_sweep", fake)
-    monkeypatch.setattr("compare.report.write_report", lambda *a, **k: None)
+    monkeypatch.setattr("compare.cli.harness.write_report", lambda *a, **k: None)
     rc, out, err = _run(["main", "--out", tmp_path / "m", "--quiet"], capsys)
     assert rc == expect, (out, err)
     if expect == 0:

@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from compare import simulate as sim
-from compare.cli import main
-from compare.datasets import describe
-from compare.io import load_dataset
+from compare.cli.main import main
+from compare.data import simulate as sim
+from compare.data.datasets import describe
+from compare.data.io import load_dataset
 from hybrid.data import Dataset
 
 SPLAM = Path(sys.executable).parent / "splam"
@@ -129,8 +129,8 @@ def test_unknown_scenario_is_a_usage_error(tmp_path, capsys):
 # ----------------------------------------------------------------------------- dataset info
 @pytest.fixture(scope="module")
 def real_info() -> dict[str, dict[str, str]]:
-    from compare.cli_data import format_info
-    from compare.datasets import load_named
+    from compare.cli.data import format_info
+    from compare.data.datasets import load_named
 
     return {name: _parse(format_info(describe(load_named(name)))) for name in REAL}
 
@@ -149,7 +149,7 @@ def test_dataset_info_real(name, capsys, real_info):
 
 def test_dataset_info_of_saved_file(tmp_path, capsys):
     ds = sim.paper_scenario(sim.PaperScenarioConfig(n_laps=0.5), rng=np.random.default_rng(1))
-    from compare.io import save_dataset
+    from compare.data.io import save_dataset
 
     path = save_dataset(ds, tmp_path / "half.npz")
     rc, text, _ = _run(["dataset", "info", path], capsys)

@@ -11,9 +11,9 @@ from baselines.dead_reckoning import DeadReckoningConfig
 from baselines.ekf_slam import EKFSLAMConfig
 from baselines.fastslam import FastSLAMConfig
 from baselines.gtsam_smoothers import BatchConfig, GraphConfig, ISAM2Config
-from compare.policies import VehicleLimits
-from compare.simulate import PaperScenarioConfig, ScalingConfig
-from compare.stochastic import OccupancyMapperConfig, OccupancySensor
+from compare.data.policies import VehicleLimits
+from compare.data.simulate import PaperScenarioConfig, ScalingConfig
+from compare.experiments.stochastic import OccupancyMapperConfig, OccupancySensor
 from hybrid.estimators import EstimatorConfig
 from hybrid.frontend import DiscretisationConfig
 from hybrid.localization import LocalizationConfig

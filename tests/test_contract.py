@@ -12,8 +12,7 @@ import warnings
 import numpy as np
 import pytest
 
-from compare.methods import COMPARISON_DEFAULTS, METHODS, get_method
-from compare.specs import build_config
+from compare.core.methods import COMPARISON_DEFAULTS, METHODS, build_config, get_method
 from hybrid import checks
 from hybrid.checks import ContractViolation, check_mapper, parametrize_with_checks
 from hybrid.contract import LandmarkEstimates
@@ -63,7 +62,7 @@ REGISTERED = _registered()
 def dataset(request) -> Dataset:
     """A tiny paper scenario (3 anchors, known a priori or estimated jointly) plus a
     landmark never measured."""
-    from compare.simulate import PaperScenarioConfig, paper_scenario
+    from compare.data.simulate import PaperScenarioConfig, paper_scenario
 
     known = request.param == "known_anchors"
     ds = paper_scenario(PaperScenarioConfig(n_anchors=3, anchors_known=known),
@@ -85,7 +84,7 @@ def test_registered_mappers_meet_the_contract(mapper_class, check, dataset):
 def test_registered_mappers_meet_the_contract_with_comparison_defaults(mapper_class, check,
                                                                         dataset):
     """The mappers the harness configures differently in a comparison
-    (:data:`compare.methods.COMPARISON_DEFAULTS`), with that configuration."""
+    (:data:`compare.core.methods.COMPARISON_DEFAULTS`), with that configuration."""
     name = REGISTERED[mapper_class]
     check(mapper_class, dataset, build_config(mapper_class, COMPARISON_DEFAULTS[name]))
 
@@ -238,8 +237,8 @@ LONG_PREFIX = {
 
 @pytest.fixture(scope="module")
 def long_datasets():
-    from compare.datasets import victoria_park
-    from compare.simulate import ScalingConfig, scaling_scenario
+    from compare.data.datasets import victoria_park
+    from compare.data.simulate import ScalingConfig, scaling_scenario
     return {
         "victoria": victoria_park(),
         # 0.1 landmarks per m^2, 9 lattice anchors, one lawnmower pass truncated after

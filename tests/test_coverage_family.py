@@ -16,7 +16,7 @@ import math
 import numpy as np
 import pytest
 
-from compare.simulate import (
+from compare.data.simulate import (
     ANCHOR_SPACING_FACTOR,
     COVERAGE_DENSITY,
     COVERAGE_PASSES,
@@ -236,7 +236,7 @@ class TestMapGrowth:
 # ---------------------------------------------------------------- accuracy
 def test_hybrid_maps_a_small_member_well():
     """Issue 6/9 section 3 at small M: P(true cell) >= 0.9, RMSE <= half a cell."""
-    from compare.harness import run_method
+    from compare.run.runner import run_method
 
     cfg = scaling_family("coverage", 300)
     ds = scaling_scenario(cfg, rng=np.random.default_rng(1))
@@ -249,7 +249,7 @@ def test_hybrid_maps_a_small_member_well():
 @pytest.mark.slow
 def test_hybrid_pose_within_twice_ekf_slam():
     """Issue 6/9 section 3: the hybrid's ATE within 2x of EKF-SLAM's (known anchors)."""
-    from compare.harness import run_method
+    from compare.run.runner import run_method
 
     ds = scaling_scenario(scaling_family("coverage", 300), rng=np.random.default_rng(1))
     hyb = run_method("hybrid", ds, record_every=None).metrics

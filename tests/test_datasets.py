@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import scipy.io
 
-from compare.datasets import (
+from compare.data.datasets import (
     VICTORIA_DEFAULT_ANCHORS,
     bounding_grid,
     choose_anchors,
@@ -479,7 +479,7 @@ def test_load_named_real(victoria, plazas):
 
 
 def test_load_named_saved_file(tmp_path, plazas):
-    from compare.io import save_dataset
+    from compare.data.io import save_dataset
 
     p = save_dataset(plazas[2], tmp_path / "p2.npz")
     back = load_named(str(p))
@@ -665,7 +665,7 @@ def test_victoria_domain_holds_any_rotation_of_the_dead_reckoned_path():
     """The default domain is the square about the start that holds the dead-reckoned path
     and the projected sightings under any rotation about the start (the odometry's drift is
     mostly a rotation); the bounding box does not."""
-    from compare.datasets import victoria_park
+    from compare.data.datasets import victoria_park
 
     ds = victoria_park()
     box = victoria_park(domain="box")

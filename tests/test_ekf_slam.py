@@ -599,7 +599,7 @@ def test_victoria_park_prefix_against_batch():
 def test_plaza1_prefix_against_ground_truth():
     """1000 steps of range-only data. Measured: all 4 beacons, errors 4.1 / 2.5 / 3.6 /
     2.5 m (raw ranges are 7 % long), pose RMSE 1.05 m, every clone marginalised."""
-    from compare.datasets import plaza
+    from compare.data.datasets import plaza
 
     ds = plaza(1).truncated(1000)
     f = EKFSLAM(ds.info)

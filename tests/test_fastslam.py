@@ -387,7 +387,7 @@ class TestRangeOnly:
 
 # ----------------------------------------------------------------- paper scenario
 def _paper(seed, n_steps=None):
-    from compare.simulate import PaperScenarioConfig, paper_scenario
+    from compare.data.simulate import PaperScenarioConfig, paper_scenario
 
     ds = paper_scenario(PaperScenarioConfig(n_anchors=3), rng=np.random.default_rng(seed))
     return ds if n_steps is None else ds.truncated(n_steps)
@@ -481,10 +481,10 @@ def test_victoria_park_prefix_against_batch():
 @pytest.mark.slow
 def test_plaza1_prefix_against_ground_truth():
     """1000 steps of range-only data. Measured: all 4 beacons, errors 4.2 / 2.5 / 3.5 /
-    2.4 m (raw ranges are 7 % long, see compare.datasets.plaza), pose RMSE 1.1 m. Over
+    2.4 m (raw ranges are 7 % long, see compare.data.datasets.plaza), pose RMSE 1.1 m. Over
     particle seeds 0-19: largest beacon error 4.20 +/- 0.13 m (max 4.43; the bound 6 m is
     14 sd away), pose RMSE 1.11 +/- 0.04 m (bound 2 m: 21 sd)."""
-    from compare.datasets import plaza
+    from compare.data.datasets import plaza
 
     ds = plaza(1).truncated(1000)
     f = FastSLAM(ds.info, FastSLAMConfig(n_particles=100), rng=np.random.default_rng(0))

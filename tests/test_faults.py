@@ -1,7 +1,7 @@
 """Faults of a sweep end in the right state: signals, worker processes, full disks, an
 unreachable scheduler, bad scenario files, absurd sizes, corrupt run files, budgets.
 
-Each test reproduces a fault as users met it: a real ``python -m compare.cli compare
+Each test reproduces a fault as users met it: a real ``python -m compare.cli.main compare
 --jobs 2`` killed with SIGTERM or SIGKILL (the surviving processes found by scanning
 ``/proc`` for a marker in their environment, which every worker and the resource tracker
 inherit), a disk that fills up (the writer raising ``ENOSPC`` after N writes, half of the
@@ -27,10 +27,12 @@ from pathlib import Path
 
 import pytest
 
-from compare import cli_harness, harness, sweep
-from compare.cli import main
-from compare.harness import DatasetSpec, RunSpec, run_sweep
-from compare.record import load_record
+from compare.cli import harness as cli_harness
+from compare.cli.main import main
+from compare.core.record import RunRecord, load_record
+from compare.core.specs import DatasetSpec, RunSpec
+from compare.run import sweep
+from compare.run.sweep import SchedulerUnreachable, SweepWriteError, run_sweep
 
 ROOT = Path(__file__).parents[1]
 TINY = "tests.harness_fixtures:tiny_dataset"
@@ -102,7 +104,7 @@ class _Sweep:
 
     def __init__(self, tmp: Path, mark: str, *, sleep: float, seeds: int = 3) -> None:
         self.out = tmp / "o"
-        argv = [sys.executable, "-m", "compare.cli", "compare", "--scenario", TINY,
+        argv = [sys.executable, "-m", "compare.cli.main", "compare", "--scenario", TINY,
                 "--steps", "12", "--param", "n_landmarks=4", "--methods", SLOW,
                 "dead_reckoning", "--seeds", str(seeds), "--jobs", "2", "--no-figures",
                 "--out", str(self.out)]
@@ -304,7 +306,7 @@ def test_disk_full_while_writing_figures_leaves_no_truncated_file(tmp_path, caps
 
 def test_disk_full_while_writing_the_report_exits_1(tmp_path, capsys, monkeypatch):
     """report.md itself cannot be written: exit 1, nothing truncated, --resume redoes it."""
-    from compare import report
+    from compare.report import report
 
     real = report.atomic_write_text
 
@@ -332,7 +334,7 @@ def test_interrupt_while_figures_are_drawn(tmp_path, capsys, monkeypatch, sig, s
     a report of them written, the resume command printed."""
     from matplotlib.figure import Figure
 
-    from compare import interrupts
+    from compare.run import interrupts
 
     # the signal must not be ignored by how pytest was started (a background job of a
     # non-interactive shell starts with SIGINT ignored), nor held back by another test
@@ -403,7 +405,7 @@ def test_unreachable_scheduler_is_found_before_anything_is_written(tmp_path, cap
 def test_run_sweep_checks_the_scheduler_before_creating_the_folder(tmp_path):
     addr = f"tcp://127.0.0.1:{_closed_port()}"
     spec = RunSpec("dead_reckoning", DatasetSpec.make(TINY, n_steps=5))
-    with pytest.raises(harness.SchedulerUnreachable, match=re.escape(addr)):
+    with pytest.raises(SchedulerUnreachable, match=re.escape(addr)):
         run_sweep([spec], tmp_path / "a" / "b", scheduler=addr, quiet=True)
     assert not (tmp_path / "a").exists()
 
@@ -441,15 +443,15 @@ def test_a_truncated_scenario_file_is_refused_before_any_run(tmp_path, capsys, n
 
 
 def test_a_scenario_file_is_loaded_once_for_every_run(tmp_path, capsys, monkeypatch):
-    from compare import io as cio
+    from compare.data import scenarios
 
     path = _saved(tmp_path)
     loads: list = []
-    real = cio.load_dataset
-    monkeypatch.setattr(cio, "load_dataset", lambda p: loads.append(p) or real(p))
+    real = scenarios.load_dataset
+    monkeypatch.setattr(scenarios, "load_dataset", lambda p: loads.append(p) or real(p))
     monkeypatch.setattr(cli_harness, "run_sweep", lambda specs, out, **kw: [
-        harness.RunResult(spec=s, status="ok") for s in specs])
-    monkeypatch.setattr("compare.report.write_report", lambda *a, **k: None)
+        RunRecord(spec=s, status="ok") for s in specs])
+    monkeypatch.setattr("compare.cli.harness.write_report", lambda *a, **k: None)
     rc, _, err = _run(["compare", "--scenario", path, "--methods", "dead_reckoning",
                        "ekf_slam", "--seeds", 3, "--quiet", "--out", tmp_path / "o"], capsys)
     assert rc == 0, err
@@ -553,7 +555,7 @@ def test_a_timeout_without_its_budget_uses_the_sweep_budget_recorded(tmp_path, c
                                                                      monkeypatch):
     """A record written before runs carried their budget: the budget of the sweep recorded in
     results.json decides (kept under the same budget, run again under a larger one)."""
-    from compare.record import save_record
+    from compare.core.record import save_record
 
     monkeypatch.setenv("SPLAM_TEST_BURN", "0.05")
     specs = [RunSpec(BURN, DatasetSpec.make(TINY, seed=0, n_steps=30))]
@@ -585,12 +587,12 @@ def test_an_error_in_a_later_part_of_a_job_is_exit_1(tmp_path, capsys, monkeypat
     cannot be created): runs did run, so exit 1 with the resume command, not 2."""
     def fake(specs, out, **kw):
         if kw.get("budget") is not None:  # the scaling part
-            raise harness.SweepWriteError(errno.ENOSPC, f"cannot create the results folder "
+            raise SweepWriteError(errno.ENOSPC, f"cannot create the results folder "
                                                         f"{out}: No space left on device")
-        return [harness.RunResult(spec=s, status="ok") for s in specs]
+        return [RunRecord(spec=s, status="ok") for s in specs]
 
     monkeypatch.setattr(cli_harness, "run_sweep", fake)
-    monkeypatch.setattr("compare.report.write_report", lambda *a, **k: None)
+    monkeypatch.setattr("compare.cli.harness.write_report", lambda *a, **k: None)
     base = tmp_path / "m"
     rc, _, err = _run(["main", "--out", base, "--quiet"], capsys)
     assert rc == 1, err

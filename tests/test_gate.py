@@ -10,9 +10,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from compare import gate as G
-from compare.cli import main
-from compare.harness import run_sweep
+from compare.cli.main import main
+from compare.experiments import gate as G
+from compare.run.sweep import run_sweep
 
 
 # ============================================================================ grid

@@ -29,8 +29,8 @@ from hybrid.data import Dataset, Grid, SensorKind, Step
 from hybrid.errors import DataError, EstimationError
 from tests._hyp import examples
 
-HAVE_DATASETS = importlib.util.find_spec("compare.datasets") is not None
-HAVE_SIMULATE = importlib.util.find_spec("compare.simulate") is not None
+HAVE_DATASETS = importlib.util.find_spec("compare.data.datasets") is not None
+HAVE_SIMULATE = importlib.util.find_spec("compare.data.simulate") is not None
 
 
 # --------------------------------------------------------------------------- tiny simulator
@@ -247,9 +247,9 @@ def test_isam2_without_finish_is_close_but_finish_tightens(small_rb):
     assert before < 0.05  # incremental estimate is already close (threshold 0.01)
 
 
-@pytest.mark.skipif(not HAVE_SIMULATE, reason="compare.simulate not available yet")
+@pytest.mark.skipif(not HAVE_SIMULATE, reason="compare.data.simulate not available yet")
 def test_isam2_matches_batch_on_paper_scenario_k3():
-    from compare.simulate import PaperScenarioConfig, paper_scenario
+    from compare.data.simulate import PaperScenarioConfig, paper_scenario
     ds = paper_scenario(PaperScenarioConfig(n_anchors=3, n_steps=300),
                         rng=np.random.default_rng(0))
     dpos, dphi, dlm, _, _ = _agreement(ds)
@@ -461,15 +461,15 @@ def test_range_only_delayed_initialisation():
 # --------------------------------------------------------------------------- real data
 def _victoria() -> Dataset:
     if HAVE_DATASETS:
-        from compare.datasets import victoria_park
+        from compare.data.datasets import victoria_park
         return victoria_park()
-    pytest.skip("compare.datasets not available yet")
+    pytest.skip("compare.data.datasets not available yet")
 
 
-@pytest.mark.skipif(not HAVE_DATASETS, reason="compare.datasets not available yet")
+@pytest.mark.skipif(not HAVE_DATASETS, reason="compare.data.datasets not available yet")
 def test_real_data_prefixes_isam2_equals_batch():
     """Shortened prefixes for CI: Victoria Park (300 steps) and Plaza1 (600 steps)."""
-    from compare.datasets import plaza, victoria_park
+    from compare.data.datasets import plaza, victoria_park
     for ds in (victoria_park().truncated(300), plaza(1, calibrate_ranges=True).truncated(600)):
         isam = run(ISAM2Mapper(ds.info), ds)
         batch = run(BatchMapper(ds.info, BatchConfig(landmark_covariance=False)), ds)
@@ -508,7 +508,7 @@ def test_victoria_park_batch_full_and_isam2_prefix():
     # the graph is the one gtsam.load2D builds from the file: same error at the optimum
     import gtsam
 
-    from compare.datasets import example_data_file
+    from compare.data.datasets import example_data_file
     g, _ = gtsam.load2D(str(example_data_file("victoria_park.txt")))
     v = gtsam.Values()
     for t, pid in enumerate(ds.pose_ids):
@@ -534,12 +534,12 @@ def test_victoria_park_batch_full_and_isam2_prefix():
 @pytest.mark.slow
 def test_plaza1_range_only_against_ground_truth():
     """Plaza1 with RangeFactor2D. With the raw ranges (7 % scale error, see
-    compare.datasets.plaza) the smoother can only do a little better than dead reckoning;
+    compare.data.datasets.plaza) the smoother can only do a little better than dead reckoning;
     with the scale-calibrated ranges it must be clearly better, and iSAM2 on a prefix must
     agree with batch LM on that prefix."""
     if not HAVE_DATASETS:
-        pytest.skip("compare.datasets not available yet")
-    from compare.datasets import plaza
+        pytest.skip("compare.data.datasets not available yet")
+    from compare.data.datasets import plaza
     from hybrid.models import compose_chain as dead_reckoning
 
     def ate(traj, truth):

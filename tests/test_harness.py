@@ -18,24 +18,27 @@ import numpy as np
 import pytest
 
 from baselines.dead_reckoning import DeadReckoning, DeadReckoningConfig
-from compare.evaluate import is_timing_key
-from compare.harness import (
-    DatasetSpec,
+from compare.core.evaluate import is_timing_key
+from compare.core.methods import build_config, resolve_method
+from compare.core.record import (
     RecordSchemaError,
-    RunSpec,
+    load_record,
+    record_from_bytes,
+    record_to_bytes,
+    save_record,
+)
+from compare.core.specs import DatasetSpec, RunSpec
+from compare.data.io import to_tum
+from compare.data.scenarios import build_dataset
+from compare.report.report import write_report
+from compare.run.runner import execute, run_method
+from compare.run.sweep import (
     SweepInterrupted,
     SweepWriteError,
-    build_config,
-    execute,
     load_results,
     project_time,
-    resolve_method,
-    run_method,
     run_sweep,
-    to_tum,
 )
-from compare.record import load_record, record_from_bytes, record_to_bytes, save_record
-from compare.report import write_report
 from hybrid.contract import Mapper
 from tests.harness_fixtures import tiny_dataset
 
@@ -145,9 +148,9 @@ def test_failing_method_is_recorded_and_others_complete(compare_out):
 
 
 def test_convergence_bookkeeping_matches_metrics(compare_out):
-    """The harness's O(L) convergence tracking equals compare.metrics.convergence_step
+    """The harness's O(L) convergence tracking equals compare.core.metrics.convergence_step
     applied to the stored per-landmark curves."""
-    from compare.metrics import convergence_step
+    from compare.core.metrics import convergence_step
 
     for r in load_results(compare_out).values():
         if r.status != "ok":
@@ -307,7 +310,7 @@ def test_project_time_hand_values():
 def test_paper_figures_and_summary(tmp_path):
     """The paper sections on a short run: Figs. 1 and 2 for K = 1 and K = 3, the
     per-landmark summary table and the observability diagnostic."""
-    from compare.report import PAPER_LABELS, paper_sections
+    from compare.experiments.comparison import PAPER_LABELS, paper_sections
 
     out = tmp_path / "paper"
     specs = []
@@ -344,7 +347,7 @@ def test_specs_round_trip_and_ids():
     assert other.run_id != spec.run_id
     assert dataclasses.replace(spec, seed=4).run_id != spec.run_id
     assert re.fullmatch(r"[A-Za-z0-9_.=-]+", spec.run_id)
-    built = ds.build()
+    built = build_dataset(ds.source, ds.seed, ds.param_dict, ds.steps)
     assert built.n_steps == 7  # generated 20, cut to 7
     with pytest.raises(ValueError, match="family"):
         DatasetSpec.make("scaling", size=10)
@@ -407,7 +410,7 @@ def test_smoother_checkpoint_after_finish():
     per-step values are initial values, so its per-step metrics are not applicable and its
     trajectory is the optimum."""
     pytest.importorskip("gtsam")
-    from compare import metrics as M
+    from compare.core import metrics as M
 
     ds = tiny_dataset(np.random.default_rng(2), n_steps=12)
     r = run_method("isam2", ds, record_every=4)
@@ -500,7 +503,7 @@ def test_files_follow_the_umask(compare_out, tmp_path):
     try:
         out = tmp_path / "perm"
         run_sweep(_compare_specs(["dead_reckoning"], [0], n_steps=5), out, jobs=0, quiet=True)
-        from compare.io import save_dataset
+        from compare.data.io import save_dataset
 
         save_dataset(tiny_dataset(np.random.default_rng(0), n_steps=3), tmp_path / "d.npz")
     finally:
@@ -521,7 +524,7 @@ def test_unwritable_folder_names_the_folder(tmp_path):
 
 
 def test_write_error_after_some_runs_lists_what_is_saved(tmp_path, monkeypatch):
-    from compare import sweep
+    from compare.run import sweep
 
     calls = []
     real = sweep.save_record
@@ -661,7 +664,7 @@ def test_progress_names_the_run_and_counts_its_steps(tmp_path, capsys, monkeypat
     """On a terminal the sweep's bar names each running run and shows the steps done inside
     it (read from the worker's progress file, written once a second: the run lasts about
     3 s)."""
-    from compare import sweep
+    from compare.run import sweep
 
     monkeypatch.setattr(sweep, "_is_terminal", lambda stream: True)
     monkeypatch.setenv("SPLAM_TEST_SLEEP", "0.02")
@@ -691,7 +694,7 @@ def test_progress_on_a_non_terminal_has_a_heartbeat_for_long_runs(tmp_path, caps
                                                                    monkeypatch):
     """While a long run is in flight a line at most every HEARTBEAT_S seconds (0.5 s here, 30 s
     by default) names it and its step."""
-    from compare import sweep
+    from compare.run import sweep
 
     monkeypatch.setattr(sweep, "HEARTBEAT_S", 0.5)
     monkeypatch.setenv("SPLAM_TEST_SLEEP", "0.02")
@@ -764,7 +767,7 @@ def test_nothing_is_called_truth_on_data_without_it(tmp_path):
 
 
 def test_full_map_window():
-    from compare.evaluate import full_map_window
+    from compare.core.evaluate import full_map_window
 
     grow = np.r_[np.arange(1, 81), np.full(20, 80)]  # full after step 80 of 100
     assert full_map_window(grow, 100) == 80
@@ -774,7 +777,7 @@ def test_full_map_window():
 
 
 def test_no_slope_against_a_nearly_constant_abscissa():
-    from compare.evaluate import _slope_if_spread
+    from compare.core.evaluate import _slope_if_spread
 
     y = np.array([1.0, 2.0, 4.0])
     assert math.isnan(_slope_if_spread(np.array([10.4, 10.8, 11.1]), y))

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from baselines.discrete_bayes import DiscreteBayesMapper
-from compare.simulate import PaperScenarioConfig, paper_scenario
+from compare.data.simulate import PaperScenarioConfig, paper_scenario
 from hybrid.data import Grid
 from hybrid.frontend import DiscretisationConfig, ReliableSensorWarning, grid_with_cell
 from hybrid.mapper import HybridConfig, HybridMapper

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from baselines.discrete_bayes import DiscreteBayesMapper
-from compare.simulate import PaperScenarioConfig, paper_scenario
+from compare.data.simulate import PaperScenarioConfig, paper_scenario
 from hybrid.data import Step
 from hybrid.errors import DataError
 from hybrid.estimators import EstimatorConfig
@@ -135,12 +135,12 @@ def test_gate_on_and_off_converge(paper_k3, gate):
 
 
 def test_observation_model_options_nested_config_key():
-    from compare import harness
-    from compare.configs import coerce_config, parse_method_configs
+    from compare.core.methods import build_config
+    from compare.data.configs import coerce_config, parse_method_configs
     from hybrid.obsmodel import ObsModelOptions
     raw = parse_method_configs(["hybrid:discretisation.obs_model.geometry=block",
                                 "hybrid:discretisation.obs_model.heading_kernels=7"])
-    cfg = harness.build_config(HybridMapper, coerce_config(HybridMapper, raw["hybrid"]))
+    cfg = build_config(HybridMapper, coerce_config(HybridMapper, raw["hybrid"]))
     assert cfg.discretisation.obs_model == ObsModelOptions(geometry="block", heading_kernels=7)
     with pytest.raises(ValueError, match="discretisation.obs_model.geometry"):
         coerce_config(HybridMapper, {"discretisation.geometry": "block"})

@@ -59,7 +59,7 @@ def test_victoria_prefix_beats_dead_reckoning(victoria, cls):
 
 
 def test_victoria_more_anchors_help(victoria):
-    from compare.datasets import victoria_park
+    from compare.data.datasets import victoria_park
     ds, traj, ids, pos = victoria
     ds10 = victoria_park(n_anchors=10, anchor_separation=30.0).truncated(1000)
     r4, _ = _vs_reference(_run(HybridMapper(ds.info), ds)[1], ids, pos)
@@ -71,7 +71,7 @@ def test_victoria_more_anchors_help(victoria):
 def test_plaza1_localisation_beats_dead_reckoning(cls):
     """Measured: pose RMSE 1.56 m (dead reckoning 1.93 m); beacons 1.6-4.3 m off (raw ranges
     are 7% long); 0.89 m and 0.2-1.4 m with ``calibrate_ranges=True``."""
-    from compare.datasets import plaza
+    from compare.data.datasets import plaza
     ds = plaza(1)
     mapper = cls(ds.info)
     poses, est = _run(mapper, ds)

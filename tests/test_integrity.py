@@ -20,9 +20,9 @@ import warnings
 import numpy as np
 import pytest
 
-import compare.closedloop as CL
-from compare import policies as P
-from compare.closedloop import closed_loop_world, policy_rng, run_closed_loop
+import compare.run.closedloop as CL
+from compare.data import policies as P
+from compare.run.closedloop import closed_loop_world, policy_rng, run_closed_loop
 from hybrid.contract import Mapper
 from hybrid.data import Dataset
 
@@ -353,7 +353,7 @@ def _lm(ds: Dataset, **config: object) -> tuple[dict[str, float], list[warnings.
 
 def test_batch_defaults_to_the_isam2_start_and_warns_when_unconverged():
     from baselines.gtsam_smoothers import BatchConfig, BatchMapper, ConvergenceWarning
-    from compare.methods import COMPARISON_DEFAULTS
+    from compare.core.methods import COMPARISON_DEFAULTS
 
     assert BatchConfig().init == "isam2"
     assert BatchConfig(init="dead_reckoning").init == "dead_reckoning"  # still selectable
@@ -395,7 +395,7 @@ def test_default_batch_start_converges_on_plaza(which):
     On the first 2,000 steps (the whole files take 90 s per iSAM2 start; measured on the
     whole files: Plaza1 135.609 from either start in 3 / 6 iterations, Plaza2 149.717 in
     4 / 9)."""
-    from compare.datasets import plaza
+    from compare.data.datasets import plaza
 
     ds = plaza(which).truncated(2000)
     st, caught = _lm(ds)

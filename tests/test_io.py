@@ -14,8 +14,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from compare.io import SCHEMA_VERSION, load_dataset, save_dataset
-from compare.simulate import (
+from compare.data.io import SCHEMA_VERSION, load_dataset, save_dataset
+from compare.data.simulate import (
     PaperScenarioConfig,
     ScalingConfig,
     paper_scenario,

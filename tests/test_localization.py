@@ -158,7 +158,7 @@ def sparse_anchor_run():
     anchors are in view at ~3% of the steps, so the position sd reaches ~10 m (well
     beyond the 6 m range) before an anchor is re-sighted.
     """
-    from compare.simulate import ScalingConfig, scaling_scenario
+    from compare.data.simulate import ScalingConfig, scaling_scenario
     return scaling_scenario(ScalingConfig(n_landmarks=1000, side=100.0, n_anchors=9),
                             rng=np.random.default_rng(2))
 

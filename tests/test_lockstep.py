@@ -1,17 +1,19 @@
-"""``python -m compare.lockstep``: per-step CPU times of several methods in one process."""
+"""``python -m compare.cli.lockstep``: per-step CPU times of several methods in one process."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from compare.lockstep import lockstep, main
-from compare.specs import DatasetSpec
+from compare.cli.lockstep import lockstep, main
+from compare.core.specs import DatasetSpec
+from compare.data.scenarios import build_dataset
 
 
 def test_lockstep_times_every_method_on_the_same_steps():
-    ds = DatasetSpec.make("scaling", seed=0, family="coverage", size=30,
-                          anchors_known=False).build()
+    spec = DatasetSpec.make("scaling", seed=0, family="coverage", size=30,
+                            anchors_known=False)
+    ds = build_dataset(spec.source, spec.seed, spec.param_dict, spec.steps)
     res = lockstep(ds, ["dead_reckoning", "ekf_slam"], steps=40)
     assert set(res) == {"dead_reckoning", "ekf_slam"}
     for r in res.values():

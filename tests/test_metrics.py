@@ -1,4 +1,4 @@
-"""compare.metrics against hand-computed values, closed forms and Monte Carlo."""
+"""compare.core.metrics against hand-computed values, closed forms and Monte Carlo."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from compare import metrics as M
+from compare.core import metrics as M
 from hybrid.contract import CellDistribution, LandmarkEstimates
 from hybrid.data import Grid
 from tests._hyp import examples

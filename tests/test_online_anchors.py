@@ -9,7 +9,7 @@ import warnings
 import numpy as np
 import pytest
 
-from compare.simulate import scaling_family, scaling_scenario
+from compare.data.simulate import scaling_family, scaling_scenario
 from hybrid import localization
 from hybrid.data import Grid
 from hybrid.frontend import DiscretisationConfig
@@ -224,7 +224,7 @@ def _coverage(seed, known, n=100):
 def _component_errors(m, ds, align=False):
     """Errors (n, 2) and covariances of the components; with ``align`` the map is first
     fitted onto the truth by one rigid SE(2) transform (the frame is free)."""
-    from compare.metrics import align_se2, apply_se2
+    from compare.core.metrics import align_se2, apply_se2
     est = m.landmarks()
     comp = np.isin(est.ids, m.front.component_ids)
     truth = ds.true_landmarks[np.searchsorted(ds.landmark_ids, est.ids)]
@@ -241,7 +241,7 @@ def test_subcell_estimate_is_below_the_cell_floor_and_not_overconfident(known):
     (after one SE(2) alignment of the map with jointly estimated anchors), and
     its NEES against the truth is not above its expectation (2) beyond the spread
     measured over seeds (known 0.7-0.9, joint 1.8-2.0)."""
-    from compare.metrics import nees
+    from compare.core.metrics import nees
     rmse_sub, rmse_cell, ne = [], [], []
     for seed in (0, 1):
         ds = _coverage(seed, known)
@@ -341,7 +341,7 @@ def test_a_nested_override_keeps_the_variants_other_defaults():
     """``--method-config hybrid_online:discretisation.online_anchor_spacing=2`` changes the
     spacing and keeps hybrid_online's relative pose covariance (its default_factory), not
     DiscretisationConfig's own defaults (the dial's variants ran without it once)."""
-    from compare.specs import build_config
+    from compare.core.methods import build_config
     c = build_config(HybridOnlineMapper, {"discretisation": {"online_anchor_spacing": 2.0,
                                                              "localization": {"core": "isam2"}}})
     assert c.discretisation.relative_pose and c.discretisation.online_anchor_spacing == 2.0

@@ -1,4 +1,4 @@
-"""Tests of compare.plots: units, visible coinciding lines, titles, map limits, files."""
+"""Tests of compare.report.plots: units, visible coinciding lines, titles, map limits, files."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from matplotlib.collections import PolyCollection
 
-from compare import plots
+from compare.report import plots
 from hybrid.data import Grid
 
 

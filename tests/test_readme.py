@@ -1,7 +1,7 @@
 """Every command shown in README.md runs (design 8: every README example is an executable claim).
 
 The README's fenced code blocks are parsed; every line that runs ``splam`` (or
-``.venv/bin/splam``) is run through :func:`compare.cli.main` in a temporary folder
+``.venv/bin/splam``) is run through :func:`compare.cli.main.main` in a temporary folder
 at a tiny size, and every ``make TARGET`` line must name a target of the Makefile.
 A README edit therefore cannot silently break an example.
 
@@ -44,7 +44,7 @@ from pathlib import Path
 
 import pytest
 
-from compare.cli import main
+from compare.cli.main import main
 
 ROOT = Path(__file__).parents[1]
 README = ROOT / "README.md"
@@ -205,8 +205,8 @@ def test_readme_has_the_commands_it_promises():
 def test_readme_exit_status_table_and_limits_match_the_code():
     """The README's exit-status table lists the statuses the commands return, and the size
     limits it states are the ones the options enforce."""
-    from compare.cli_harness import EXIT_CODES, MAX_SEEDS
-    from compare.scenarios import MAX_SIZE, MAX_STEPS
+    from compare.cli.options import EXIT_CODES, MAX_SEEDS
+    from compare.data.scenarios import MAX_SIZE, MAX_STEPS
 
     text = README.read_text()
     assert [int(c) for c in re.findall(r"^\| (\d+) \|", text, flags=re.M)] == sorted(EXIT_CODES)
@@ -371,11 +371,11 @@ def test_readme_profile_command_runs(cmd):
 
 
 # ============================================================================ load script
-BURN_COMMANDS = fenced_commands(README.read_text(), lambda t: "compare.burn" in t)
+BURN_COMMANDS = fenced_commands(README.read_text(), lambda t: "compare.run.burn" in t)
 
 
 def test_readme_has_a_burn_command():
-    assert BURN_COMMANDS, "README shows no `python -m compare.burn` command"
+    assert BURN_COMMANDS, "README shows no `python -m compare.run.burn` command"
 
 
 @pytest.mark.parametrize("cmd", BURN_COMMANDS, ids=lambda c: f"line{c.line}")
@@ -384,8 +384,8 @@ def test_readme_burn_command_runs(cmd, tmp_path):
     tokens = list(cmd.tokens)
     inner = tokens[tokens.index("--") + 1:]
     assert inner[0].endswith("splam"), cmd.text
-    argv = [sys.executable, "-m", "compare.burn", "--procs", "1", "--", sys.executable, "-m",
-            "compare.cli", *tiny_argv(inner, tmp_path)]
+    argv = [sys.executable, "-m", "compare.run.burn", "--procs", "1", "--", sys.executable, "-m",
+            "compare.cli.main", *tiny_argv(inner, tmp_path)]
     proc = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=600)
     where = f"README line {cmd.line}: `{cmd.text}` as `{shlex.join(argv)}`"
     assert proc.returncode == 0, f"{where}:\n{proc.stdout}\n{proc.stderr}"

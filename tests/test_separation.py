@@ -8,17 +8,18 @@ import types
 import numpy as np
 import pytest
 
-from compare import policies as P
-from compare.closedloop import ClosedLoopRun, closed_loop_dataset, run_closed_loop
-from compare.harness import DatasetSpec, run_method
-from compare.metrics import prob_true_cell
-from compare.separation import (
+from compare.core.metrics import prob_true_cell
+from compare.core.specs import DatasetSpec
+from compare.data import policies as P
+from compare.data.simulate import arc_increment
+from compare.experiments.separation import (
     FACTORY,
     _per_sighting,
     separation_specs,
     sightings,
 )
-from compare.simulate import arc_increment
+from compare.run.closedloop import ClosedLoopRun, closed_loop_dataset, run_closed_loop
+from compare.run.runner import run_method
 from hybrid.contract import Mapper
 from hybrid.data import Dataset
 
@@ -100,7 +101,7 @@ def test_policy_cannot_reach_the_truth(monkeypatch):
 
 
 def _mapper_for(ds: Dataset) -> Mapper:
-    from compare.closedloop import build_mapper
+    from compare.run.closedloop import build_mapper
 
     return build_mapper("hybrid", ds.info, 0)
 
@@ -194,7 +195,7 @@ def test_specs_validate_policies_and_reserved_parameters():
 
 # ============================================================================ command
 def test_separation_command_tiny(tmp_path):
-    from compare.cli import main
+    from compare.cli.main import main
 
     out = tmp_path / "sep"
     argv = ["separation", "--seeds", "2", "--steps", "40", "--policies", "circle", "info",

@@ -16,7 +16,7 @@ import time
 import numpy as np
 import pytest
 
-from compare.simulate import (
+from compare.data.simulate import (
     PAPER_LANDMARKS,
     PAPER_THREE_ANCHORS,
     SCALING_FAMILIES,

@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from baselines.occupancy_grid import LogOddsGrid, PStarGrid
-from compare import stochastic as S
+from compare.experiments import stochastic as S
 from hybrid.data import Grid, Step
 from hybrid.errors import DataError
 from tests._hyp import examples
@@ -250,7 +250,7 @@ def test_bad_p_star_raises_naming_the_cell():
 
 
 def test_mapper_rejects_other_data_and_bad_symbols():
-    from compare.simulate import ScalingConfig, scaling_scenario
+    from compare.data.simulate import ScalingConfig, scaling_scenario
 
     plain = scaling_scenario(ScalingConfig(n_landmarks=4, n_anchors=4, side=20.0,
                                            n_steps=5), rng=np.random.default_rng(0))
@@ -287,7 +287,7 @@ def test_specs_validate_methods_and_reserved_parameters():
 
 
 def test_stochastic_command_tiny(tmp_path):
-    from compare.cli import main
+    from compare.cli.main import main
 
     out = tmp_path / "sto"
     argv = ["stochastic", "--seeds", "2", "--steps", "30", "--jobs", "0", "--quiet",
@@ -313,7 +313,7 @@ def test_stochastic_command_tiny(tmp_path):
 
 
 def test_readme_command_runs_tiny(tmp_path, monkeypatch):
-    from compare.cli import main
+    from compare.cli.main import main
     from tests.test_readme import README, readme_commands, tiny_argv
 
     cmds = [c for c in readme_commands(README.read_text()) if c.tokens[1:2] == ("stochastic",)]
@@ -327,7 +327,7 @@ def test_readme_command_runs_tiny(tmp_path, monkeypatch):
 @pytest.mark.slow
 def test_stochastic_command_through_dask(tmp_path):
     distributed = pytest.importorskip("distributed")
-    from compare.cli import main
+    from compare.cli.main import main
 
     out = tmp_path / "dask"
     with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False,

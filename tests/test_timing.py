@@ -28,11 +28,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from compare import evaluate as E
-from compare.record import Timings
-from compare.report import load_summary, time_columns, write_report
-from compare.runner import run_method
-from compare.simulate import PaperScenarioConfig, paper_scenario
+from compare.core import evaluate as E
+from compare.core.record import Timings
+from compare.data.simulate import PaperScenarioConfig, paper_scenario
+from compare.report.report import time_columns, write_report
+from compare.run.results import load_summary
+from compare.run.runner import run_method
 from hybrid import bivariate as bv
 from hybrid import obsmodel as om
 from hybrid.contract import LandmarkEstimates
@@ -272,7 +273,7 @@ def test_time_key_and_columns():
     assert E.time_key("step_median_full_us", "wall") == "step_median_full_us"
     with pytest.raises(ValueError, match="clock"):
         E.time_key("step_median_us", "tsc")
-    from compare.report import TABLE
+    from compare.report.report import TABLE
 
     cpu = {k: h for k, h, _ in time_columns(TABLE, "cpu")}
     wall = {k: h for k, h, _ in time_columns(TABLE, "wall")}
@@ -307,7 +308,7 @@ def test_load_is_recorded_and_reported(tmp_path):
 
 def test_clock_option_selects_the_report_clock(tmp_path, capsys):
     """``--clock wall`` reads the tables on wall time; a resume may change the clock."""
-    from compare.cli import main
+    from compare.cli.main import main
 
     out = tmp_path / "o"
     argv = ["compare", "--scenario", "paper", "--anchors", "3", "--seeds", "1", "--steps",
@@ -329,9 +330,9 @@ def test_clock_option_selects_the_report_clock(tmp_path, capsys):
 def test_workers_run_blas_single_threaded_unless_told(tmp_path, monkeypatch):
     """Pool workers start with one BLAS/OpenMP thread (a spinning BLAS thread makes CPU
     time depend on the machine's load); a setting in the environment is kept."""
-    from compare.runner import WORKER_THREADS, worker_environment
-    from compare.specs import DatasetSpec, RunSpec
-    from compare.sweep import run_sweep
+    from compare.core.specs import DatasetSpec, RunSpec
+    from compare.run.runner import WORKER_THREADS, worker_environment
+    from compare.run.sweep import run_sweep
 
     for k in WORKER_THREADS:
         monkeypatch.delenv(k, raising=False)

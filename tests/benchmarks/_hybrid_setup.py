@@ -6,7 +6,7 @@ import warnings
 
 import numpy as np
 
-from compare.simulate import ScalingConfig, scaling_scenario
+from compare.data.simulate import ScalingConfig, scaling_scenario
 from hybrid.mapper import HybridConfig, HybridMapper
 
 

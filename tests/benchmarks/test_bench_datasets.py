@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from compare.datasets import plaza, victoria_park
+from compare.data.datasets import plaza, victoria_park
 
 
 @pytest.mark.benchmark

@@ -54,7 +54,7 @@ def test_bench_ekf_update(benchmark, n_landmarks):
 
 @pytest.fixture(scope="module")
 def paper():
-    from compare.simulate import PaperScenarioConfig, paper_scenario
+    from compare.data.simulate import PaperScenarioConfig, paper_scenario
 
     return paper_scenario(PaperScenarioConfig(n_anchors=3), rng=np.random.default_rng(0))
 

@@ -26,8 +26,8 @@ from baselines.gtsam_smoothers import (
     ISAM2Mapper,
     pose_key,
 )
-from compare.datasets import victoria_park
-from compare.simulate import PaperScenarioConfig, paper_scenario
+from compare.data.datasets import victoria_park
+from compare.data.simulate import PaperScenarioConfig, paper_scenario
 
 #: (scenario, steps): the paper scenario (13 landmarks seen over and over: a loopy graph)
 #: and its odometry alone (a chain, where the update cost stays constant)

@@ -5,9 +5,9 @@ Run the timing pass with
 
 * ``dead_reckoning_paper``: the whole paper scenario (1,006 steps) through
   ``DeadReckoning`` (the per-step floor every other method is compared with).
-* ``landmark_accuracy_100k``: :func:`compare.metrics.landmark_accuracy` of 100,000
+* ``landmark_accuracy_100k``: :func:`compare.core.metrics.landmark_accuracy` of 100,000
   Gaussian estimates against the truth (what the harness does at the end of a run).
-* ``harness_overhead_paper``: :func:`compare.harness.run_method` with dead reckoning
+* ``harness_overhead_paper``: :func:`compare.run.runner.run_method` with dead reckoning
   on the paper scenario, checkpoints every 10 steps: the recording, metrics and arrays
   around the timed ``step`` calls.
 """
@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 
 from baselines.dead_reckoning import DeadReckoning
-from compare.harness import run_method
-from compare.metrics import landmark_accuracy
-from compare.simulate import paper_scenario
+from compare.core.metrics import landmark_accuracy
+from compare.data.simulate import paper_scenario
+from compare.run.runner import run_method
 from hybrid.contract import LandmarkEstimates
 
 

@@ -14,7 +14,7 @@ import warnings
 import numpy as np
 import pytest
 
-from compare.simulate import PaperScenarioConfig, paper_scenario
+from compare.data.simulate import PaperScenarioConfig, paper_scenario
 from hybrid.frontend import DiscretisationConfig
 from hybrid.mapper import HybridConfig, HybridMapper
 from hybrid.obsmodel import ObsModelOptions

@@ -26,7 +26,7 @@ import time
 import numpy as np
 import pytest
 
-from compare.simulate import scaling_family, scaling_scenario
+from compare.data.simulate import scaling_family, scaling_scenario
 from hybrid.data import Dataset
 from hybrid.isam_core import ISAM2Core
 from hybrid.localization import AnchorEKF, LocalizationConfig

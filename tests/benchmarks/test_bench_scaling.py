@@ -8,7 +8,7 @@ and 1,000).
 Each benchmark builds one member of the ``coverage`` family (M mapped landmarks at 0.1
 per m^2, anchors known a priori on the lane lattice, a lawnmower driven 1.25 times),
 feeds a mapper the steps up to the first step of the "map full" window (the steps after
-the last landmark entered the map, :func:`compare.evaluate.full_map_window`, the same
+the last landmark entered the map, :func:`compare.core.evaluate.full_map_window`, the same
 window as the harness's ``step_median_full_us``) without timing them, and then times
 one ``step`` per round over that window: the per-step cost with all M components in
 the map. The mapper is built as the harness builds it (comparison defaults, the
@@ -20,11 +20,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from compare.evaluate import full_map_window
-from compare.methods import COMPARISON_DEFAULTS
-from compare.runner import mapper_rng
-from compare.simulate import map_growth, scaling_family, scaling_scenario
-from compare.specs import build_config, resolve_method
+from compare.core.evaluate import full_map_window
+from compare.core.methods import COMPARISON_DEFAULTS, build_config, mapper_rng, resolve_method
+from compare.data.simulate import map_growth, scaling_family, scaling_scenario
 
 pytestmark = pytest.mark.benchmark(group="scaling-coverage-map-full")
 

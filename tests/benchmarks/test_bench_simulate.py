@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from compare.simulate import paper_scenario, scaling_family, scaling_scenario
+from compare.data.simulate import paper_scenario, scaling_family, scaling_scenario
 
 
 def _fresh_rng():
