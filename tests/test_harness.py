@@ -631,7 +631,8 @@ def test_kill_9_leaves_no_orphaned_worker(tmp_path):
     import time
 
     pidfile = tmp_path / "worker.pid"
-    code = ("from compare.harness import RunSpec, DatasetSpec, run_sweep\n"
+    code = ("from compare.core.specs import RunSpec, DatasetSpec\n"
+            "from compare.run.sweep import run_sweep\n"
             f"s = RunSpec('tests.failing_mapper:SlowMapper', DatasetSpec.make({TINY!r}, "
             "n_steps=2000))\n"
             f"run_sweep([s], {str(tmp_path / 'out')!r}, jobs=1, quiet=True)\n")

@@ -177,7 +177,8 @@ def cycles(edges: Mapping[str, Iterable[str]]) -> list[list[str]]:
 
 
 def levels(edges: Mapping[str, Iterable[str]]) -> dict[str, int]:
-    """Level of each module: 1 + the longest chain of imports below it (1 = imports nothing).
+    """Level of each module: the number of imports in the longest chain below it
+    (0 = imports nothing inside the graph).
 
     Cycles are collapsed (every module of a cycle gets the cycle's level).
     """
@@ -197,7 +198,7 @@ def levels(edges: Mapping[str, Iterable[str]]) -> dict[str, int]:
 
     def level(v: str) -> int:
         if v not in memo:
-            memo[v] = 1 + max((level(t) for t in cedges.get(v, ())), default=0)
+            memo[v] = 1 + max((level(t) for t in cedges.get(v, ())), default=-1)
         return memo[v]
 
     return {m: level(comp_of.get(m, m)) for m in edges}
@@ -210,7 +211,7 @@ def longest_chain(edges: Mapping[str, Iterable[str]]) -> list[str]:
         return []
     v = max(sorted(lv), key=lambda m: lv[m])
     chain = [v]
-    while lv[v] > 1:
+    while lv[v] > 0:
         v = next(t for t in sorted(edges[v]) if lv[t] == lv[v] - 1)
         chain.append(v)
     return chain
@@ -233,7 +234,7 @@ def diagram(edges: Mapping[str, set[str]], prefix: str = "compare") -> str:
     lv = levels(sub)
     strip = len(prefix) + 1
     lines = []
-    for level in range(max(lv.values(), default=0), 0, -1):
+    for level in range(max(lv.values(), default=0), -1, -1):
         lines.append(f"level {level}")
         for m in sorted(x for x in lv if lv[x] == level):
             name = m[strip:] or prefix
@@ -262,7 +263,8 @@ def main(argv: list[str] | None = None) -> int:
         if i.local and (i.source == args.package or i.source.startswith(args.package + "."))
     ]
     print(f"modules: {len(sub)}")
-    print(f"levels (module-level imports): {max(lv.values(), default=0)}")
+    print(f"levels (imports in the longest chain of module-level imports): "
+          f"{max(lv.values(), default=0)}")
     print(f"  longest chain: {' -> '.join(longest_chain(sub)) if not cyc else '(has cycles)'}")
     print(f"cycles (module-level imports): {len(cyc)}")
     for c in cyc:

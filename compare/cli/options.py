@@ -145,7 +145,7 @@ size_int = _int_type(1, f"an integer from 1 to {MAX_SIZE} (the limit of a scalin
                         f"compare.data.scenarios.MAX_SIZE)", MAX_SIZE)
 #: ``--seeds``: at most :data:`MAX_SEEDS`
 seeds_int = _int_type(1, f"an integer from 1 to {MAX_SEEDS} (the limit of seeds, "
-                         f"compare.cli.harness.MAX_SEEDS)", MAX_SEEDS)
+                         f"compare.cli.options.MAX_SEEDS)", MAX_SEEDS)
 positive_float = _float_type(0.0, True, "a finite number > 0")
 
 

@@ -10,7 +10,7 @@ future (non-anticipative, the condition of the paper's separation principle).
 A closed-loop dataset cannot be generated apart from its mapper, so
 :func:`closed_loop_dataset` runs the loop *with a mapper built exactly as the harness
 builds it* (:func:`build_mapper`: the method's :data:`compare.core.methods.COMPARISON_DEFAULTS`,
-:func:`compare.core.specs.build_config`, the harness's mapper generator for the seed) and
+:func:`compare.core.methods.build_config`, the harness's mapper generator for the seed) and
 records the commanded odometry and the measurements into a :class:`~hybrid.data.Dataset`.
 Mappers are deterministic per seed, so replaying that dataset through the same method
 with the same seed in the harness (:func:`compare.run.sweep.run_sweep`) reproduces the
@@ -45,7 +45,7 @@ enumerating seeds, as can the estimates a policy sees; a deterministic simulatio
 keep its seed secret from code that knows how it is made. What the closed loop
 guarantees is that nothing it hands a policy *leads* to the world.)
 
-The mapper in the loop gets ``compare.run.runner.mapper_rng(s)``
+The mapper in the loop gets ``compare.core.methods.mapper_rng(s)``
 with ``s = mapper_seed``, or, when ``mapper_seed`` is None, ``s`` = the integer seed of
 ``rng`` itself (its ``SeedSequence`` entropy): the same seed the harness gives the
 mapper of a :class:`~compare.core.specs.RunSpec` whose ``seed`` equals its dataset's seed
