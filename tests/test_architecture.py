@@ -150,8 +150,8 @@ def test_the_checks_catch_a_cycle_a_back_edge_a_local_import_and_depth(tmp_path)
     g = G.build(tmp_path)
     assert ("compare.data.a", "compare.core.b", 1) in back_edges(g.imports)
     assert ("compare.run.c", "compare.cli.d", 3) in back_edges(g.imports)
-    assert G.cycles(all_edges(g)) == [["compare.core.b", "compare.data.a"],
-                                      ["compare.cli.d", "compare.run.c"]]
+    assert G.cycles(all_edges(g)) == [["compare.cli.d", "compare.run.c"],
+                                      ["compare.core.b", "compare.data.a"]]
     assert local_imports(g.imports) == [("hybrid.core", "compare.data.a", 2)]
     assert compare_imports_from(g.imports) == [("hybrid.core", "compare.data.a", 2)]
     # the type-only import is no run-time edge: no cycle among module-level imports there
