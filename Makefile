@@ -20,7 +20,7 @@ main: $(STAMP)
 	$(BIN)/splam main
 
 lint: $(STAMP)
-	$(BIN)/ruff check hybrid baselines compare tests
+	$(BIN)/ruff check hybrid baselines compare tests tools
 	$(BIN)/mypy
 
 # pytest exit code 5 means "no tests collected": that is a failure here, never a silent pass.

@@ -39,7 +39,8 @@ from hybrid.bivariate import TAIL as BVN_TAIL
 from hybrid.cells import candidate_blocks, cell_coords
 from hybrid.data import DatasetInfo, Grid, SensorKind, Step
 from hybrid.errors import DataError
-from hybrid.localization import AnchorEKF, LocalizationConfig, make_core
+from hybrid.isam_core import ISAM2Core
+from hybrid.localization import AnchorEKF, LocalizationConfig
 from hybrid.models import inverse_range_bearing
 from hybrid.obsmodel import (
     ObservationModels,
@@ -116,6 +117,17 @@ def pose_lattice(domain: Grid, mean_xy: NDArray[np.float64], cov_xy: NDArray[np.
         return domain
     return Grid(domain.x_min - ax * wx, domain.y_min - ay * wy, domain.x_max + bx * wx,
                 domain.y_max + by * wy, domain.nx + ax + bx, domain.ny + ay + by)
+
+
+def make_core(info: DatasetInfo, config: LocalizationConfig | None = None
+              ) -> AnchorEKF | ISAM2Core:
+    """The Bayesian part ``config.core`` selects: :class:`AnchorEKF` (``"ekf"``, eq. 3 as
+    the paper) or :class:`hybrid.isam_core.ISAM2Core` (``"isam2"``: the pose chain and the
+    anchors in iSAM2, incremental and sparse, for many jointly estimated anchors)."""
+    config = config or LocalizationConfig()
+    if config.core == "isam2":
+        return ISAM2Core(info, config)
+    return AnchorEKF(info, config)
 
 
 @dataclass(frozen=True)

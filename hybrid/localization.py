@@ -30,7 +30,6 @@ import functools
 import math
 import warnings
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -42,10 +41,7 @@ from hybrid.errors import EstimationError
 from hybrid.ranging import RangingConfig, admit, fix_from_ranges, most_redundant, require_config
 from hybrid.validation import check_fields, param
 
-if TYPE_CHECKING:
-    from hybrid.isam_core import ISAM2Core
-
-__all__ = ["LocalizationConfig", "AnchorEKF", "CORES", "make_core", "ObservabilityWarning",
+__all__ = ["LocalizationConfig", "AnchorEKF", "CORES", "ObservabilityWarning",
            "ConsistencyWarning"]
 
 
@@ -59,7 +55,7 @@ class ConsistencyWarning(UserWarning):
 
 _TWO_PI = 2.0 * math.pi
 
-#: Bayesian parts :func:`make_core` builds.
+#: Bayesian parts :func:`hybrid.frontend.make_core` builds.
 CORES = ("ekf", "isam2")
 
 #: Largest state (pose plus 2 per jointly estimated anchor) updated as a whole; larger
@@ -117,9 +113,10 @@ class LocalizationConfig:
         data's own). For real data whose stated odometry noise is too optimistic
         (Victoria Park, see ``tests/test_hybrid_real.py``).
     core : {"ekf", "isam2"}
-        The Bayesian part (:func:`make_core`): the EKF of eq. 3 (default, the paper), or
-        the pose chain and the anchors in gtsam iSAM2 (:class:`hybrid.isam_core.ISAM2Core`;
-        per-step cost near constant in the number of anchors while exploring).
+        The Bayesian part (:func:`hybrid.frontend.make_core`): the EKF of eq. 3
+        (default, the paper), or the pose chain and the anchors in gtsam iSAM2
+        (:class:`hybrid.isam_core.ISAM2Core`; per-step cost near constant in the number of
+        anchors while exploring).
     step_tol : float
         The iterated update stops when a Gauss-Newton step is below ``step_tol (1 +
         max |x|)`` on every entry (default 1e-12: to round-off). Near convergence each
@@ -144,18 +141,6 @@ class LocalizationConfig:
     def __post_init__(self) -> None:
         check_fields(self)
         require_config(self.range_only)
-
-
-def make_core(info: DatasetInfo, config: LocalizationConfig | None = None
-              ) -> AnchorEKF | ISAM2Core:
-    """The Bayesian part ``config.core`` selects: :class:`AnchorEKF` (``"ekf"``, eq. 3 as
-    the paper) or :class:`hybrid.isam_core.ISAM2Core` (``"isam2"``: the pose chain and the
-    anchors in iSAM2, incremental and sparse, for many jointly estimated anchors)."""
-    config = config or LocalizationConfig()
-    if config.core == "isam2":
-        from hybrid.isam_core import ISAM2Core
-        return ISAM2Core(info, config)
-    return AnchorEKF(info, config)
 
 
 class AnchorBookkeeping:

@@ -10,7 +10,7 @@ import warnings
 import numpy as np
 import pytest
 
-from compare.simulate import scaling_family, scaling_scenario
+from compare.data.simulate import scaling_family, scaling_scenario
 from hybrid import localization
 from hybrid.frontend import DiscreteFrontEnd, DiscretisationConfig
 from hybrid.localization import AnchorEKF, LocalizationConfig

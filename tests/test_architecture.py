@@ -43,10 +43,8 @@ LAYERS: dict[str, int] = {
 }
 #: The most imports in a chain of module-level imports inside compare/.
 MAX_LEVELS = 6
-#: Function-local project imports that are known and left alone: hybrid.localization
-#: imports hybrid.isam_core inside a function because isam_core imports localization at
-#: module level (hybrid/ is outside this layering's remit).
-KNOWN_LOCAL = {("hybrid.localization", "hybrid.isam_core")}
+#: Function-local project imports that are known and left alone (none).
+KNOWN_LOCAL: set[tuple[str, str]] = set()
 
 
 def back_edges(imports, layers=LAYERS):
@@ -113,7 +111,7 @@ def test_e_no_function_local_project_import(graph):
 
 
 def test_the_known_local_import_is_still_there(graph):
-    """Drop it from KNOWN_LOCAL once hybrid no longer needs it."""
+    """Exactly the allowed function-local imports are there (none today)."""
     assert {(i.source, i.target) for i in graph.imports if i.local} == KNOWN_LOCAL
 
 

@@ -12,7 +12,7 @@ import pytest
 from compare.data.simulate import scaling_family, scaling_scenario
 from hybrid import localization
 from hybrid.data import Grid
-from hybrid.frontend import DiscretisationConfig
+from hybrid.frontend import DiscretisationConfig, make_core
 from hybrid.localization import AnchorEKF, LocalizationConfig
 from hybrid.mapper import (
     HybridMapper,
@@ -357,7 +357,7 @@ def test_inconsistent_anchor_measurements_are_counted_and_warned_about_once(core
     with a 1 cm noise fail it at every update; counted, one warning."""
     ds = circle_dataset(rng=np.random.default_rng(3), n_steps=40, n_anchors=3,
                         sigma_r=0.01, sigma_b=0.001)
-    c = localization.make_core(ds.info, LocalizationConfig(joint_anchors=False, core=core))
+    c = make_core(ds.info, LocalizationConfig(joint_anchors=False, core=core))
     anchors = np.asarray(ds.anchor_ids)
     with pytest.warns(localization.ConsistencyWarning, match="counted, not rejected") as rec:
         for st in ds.steps():
