@@ -305,7 +305,6 @@ def _merge_with_cells(a: LandmarkEstimates, b: LandmarkEstimates) -> LandmarkEst
 
 def _online_discretisation() -> DiscretisationConfig:
     return DiscretisationConfig(relative_pose=True, online_anchor_spacing=1.0,
-                                active_radius=3.0,
                                 localization=LocalizationConfig(step_tol=1e-8))
 
 
@@ -313,9 +312,13 @@ def _online_discretisation() -> DiscretisationConfig:
 class HybridOnlineConfig(HybridConfig):
     """:class:`HybridConfig` with the extensions of design 2.12 on (the comparison
     defaults of ``hybrid_online``): the relative pose covariance in the mapping step and
-    the gate, online anchors one sensor range apart, the EKF core's active window at 3
-    sensor ranges (:meth:`hybrid.localization.AnchorEKF.set_active_radius`) and its
-    Gauss-Newton stop at ``step_tol=1e-8``.
+    the gate, online anchors one sensor range apart, and the EKF core's Gauss-Newton
+    stop at ``step_tol=1e-8``. The active window
+    (``discretisation.active_radius``, :meth:`hybrid.localization.AnchorEKF.set_active_radius`)
+    is off: it trades accuracy for cost at scale (``coverage``, joint anchors, seed 0,
+    aligned landmark RMSE / CPU per step: M = 3,000 off 0.073 m / 11.2 ms, 8 R 0.103 m /
+    6.2 ms, 5 R 0.114 m / 4.6 ms, 3 R 0.13-0.16 m / 3.5-4.1 ms; M = 10,000 off 0.114 m,
+    3 R 0.31 m, 5 R 0.39 m).
 
     Attributes
     ----------

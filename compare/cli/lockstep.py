@@ -9,7 +9,8 @@ timing each method's ``step`` plus its pose query on the calling thread's CPU cl
 the map-full window (:func:`compare.core.evaluate.full_map_window`) and every method's ratio
 to the first one, with the load average and the thread settings: the measurement behind a
 claim such as "5x faster per step than iSAM2". Ratios measured this way survive a loaded
-machine far better than times taken in separate runs.
+machine far better than times taken in separate runs. As in the harness, the input checks
+are not timed: the dataset ran them on every step when it was built (``checked=True``).
 
 Accuracy is not computed here (the harness does that); use ``splam scale`` for it.
 """
@@ -76,7 +77,7 @@ def lockstep(dataset: Any, methods: Sequence[str],
     for t, st in enumerate(all_steps):
         for i, m in enumerate(mappers):
             c0, w0 = time.thread_time_ns(), time.perf_counter_ns()
-            m.step(st)
+            m.step(st, checked=True)  # the dataset checked every step (as the harness)
             m.pose()
             cpu[i, t] = time.thread_time_ns() - c0
             wall[i, t] = time.perf_counter_ns() - w0
