@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from compare.core import evaluate as E
+from compare.core import verdict as V
 from compare.core.record import (
     STATUS_FAILED,
     STATUS_OK,
@@ -40,6 +41,7 @@ from compare.report import plots
 from compare.report.plots import method_colours
 from compare.report.tables import fmt_value as _fmt
 from compare.report.tables import md_table
+from compare.report.verdict import verdict_lines
 from compare.run.machine import environment
 from compare.run.results import load_summary, report_clock, write_aggregates
 
@@ -509,6 +511,7 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
                  f"{counts[STATUS_TIMEOUT]} timed out, {counts[STATUS_SKIPPED]} skipped.")
     lines.append("")
     lines += list(preamble or [])
+    lines += verdict_lines(V.dataset_verdicts(results, clock), V.scaling_verdicts(results, clock))
     summary = E.summary_table(results)
     by_dm = E.by_dataset_method(results)
     for dkey, by_m in by_dm.items():
@@ -595,7 +598,7 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
                  _fmt(e["slope_step_median_full_us"], ".2f"),
                  _fmt(e["slope_step_median_full_us_vs_map"], ".2f"),
                  _fmt(e["slope_step_median_full_us_vs_seen"], ".2f"),
-                 _fmt(e["r2_step_median_full_us"], ".3f"),
+                 _fmt(e["r2_step_median_full_us"], ".3f") if len(e["sizes"]) >= 3 else "-",
                  _fmt(e["slope_wall_s"], ".2f"), _fmt(e["slope_lm_rmse"], ".2f"),
                  _fmt(e["slope_mapper_rss_mb"], ".2f"),
                  ", ".join(map(str, e["timeout_sizes"])) or "-",
