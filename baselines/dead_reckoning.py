@@ -298,14 +298,15 @@ def _refine(k: NDArray[np.int64], p: NDArray[np.float64], P: NDArray[np.float64]
     cov : ndarray, shape (L, 2, 2)
     """
     L = fix.shape[0]
-    ok = np.isfinite(fix).all(axis=1)
+    ok = np.asarray(np.isfinite(fix).all(axis=1))
     mean = np.full((L, 2), np.nan)
     cov = np.full((L, 2, 2), np.nan)
     keep = ok[k]
     if not keep.any():
         return ok, mean, cov
     order = np.argsort(k[keep], kind="stable")
-    k, p, P, c, r, var = (a[keep][order] for a in (k, p, P, c, r, var))
+    k, p, P, c, r = k[keep][order], p[keep][order], P[keep][order], c[keep][order], r[keep][order]
+    var = var[keep][order]
     sel = np.flatnonzero(ok)
     row = np.searchsorted(sel, k)                                # sightings -> placed row
     start = np.searchsorted(k, sel)

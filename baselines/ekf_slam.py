@@ -492,7 +492,7 @@ class EKFSLAM(Mapper):
             except ValueError as exc:
                 raise EstimationError(f"cannot linearise the measurement: {exc}", step=t,
                                       key=int(self.info.landmark_ids[keys[known[0]]])) from None
-            H = np.zeros((m, d, q))
+            H: Array = np.zeros((m, d, q))
             H[:, :, :3] = Hx
             cols = 3 + 2 * np.arange(m)[:, None] + np.arange(2)         # (m, 2)
             H[np.arange(m)[:, None, None], np.arange(d)[None, :, None], cols[:, None, :]] = Hl
@@ -560,12 +560,14 @@ class EKFSLAM(Mapper):
                                   blocks, remove, pending_ops)
 
         new = None
+        added = 0  # rows the new blocks add to the state
         if blocks:
             src = np.unique(np.concatenate([b.sources for b in blocks]))
             where = np.full(n, -1, dtype=np.int64)
             where[src] = np.arange(src.size)
             sizes = [b.A.shape[0] for b in blocks]
             B = int(sum(sizes))
+            added = B
             A = np.zeros((B, src.size))
             r0 = 0
             for b, s in zip(blocks, sizes, strict=True):
@@ -581,7 +583,7 @@ class EKFSLAM(Mapper):
                 raise EstimationError("non-finite landmark initialisation", step=t)
             new = dict(blocks=blocks, sizes=sizes, rows=new_rows, block=new_block,
                        mean=new_mean, B=B)
-        need = n + (new["B"] if new else 0)
+        need = n + added
         grown = self._grown(need) if need > self._cap else None
         return dict(t=t, xp=xp, Pxx=Pxx, Pxr=Pxr, upd=upd, new=new, grown=grown,
                     remove=remove, pending_ops=pending_ops)

@@ -70,7 +70,7 @@ import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Literal
+from typing import Literal, SupportsFloat, SupportsIndex, SupportsInt
 
 import gtsam
 import numpy as np
@@ -887,7 +887,8 @@ class BatchMapper(Mapper):
         params.setVerbosityLM("SILENT")
         last: list[tuple[float, float]] = []  # (error before, error after) of the last iteration
 
-        def hook(_iteration: int, before: float, after: float) -> None:
+        def hook(_iteration: SupportsInt | SupportsIndex, before: SupportsFloat | SupportsIndex,
+                 after: SupportsFloat | SupportsIndex) -> None:
             last[:] = [(float(before), float(after))]
 
         params.iterationHook = hook
@@ -956,11 +957,12 @@ class BatchMapper(Mapper):
         if self._result is None and self._isam is not None:
             return self._isam.landmarks()
         est = self.landmark_means()
-        if not self._has_marginals():
+        marginals = self._usable_marginals()
+        if marginals is None:
             return est
         if self._lm_cov is None:  # the optimum's marginals: computed once per finish()
             self._lm_cov = _joint_marginal_blocks(
-                self._marginals, [landmark_key(int(i)) for i in est.ids])
+                marginals, [landmark_key(int(i)) for i in est.ids])
         return LandmarkEstimates(est.ids, est.mean, self._lm_cov.copy())
 
     def anchors(self) -> LandmarkEstimates:
@@ -968,14 +970,17 @@ class BatchMapper(Mapper):
         if self._result is None and self._isam is not None:
             return self._isam.anchors()
         est = self._means(self._builder.reported_ids(anchors=True))
-        if not self._has_marginals():
+        marginals = self._usable_marginals()
+        if marginals is None:
             return est
         return LandmarkEstimates(est.ids, est.mean, _joint_marginal_blocks(
-            self._marginals, [landmark_key(int(i)) for i in est.ids]))
+            marginals, [landmark_key(int(i)) for i in est.ids]))
 
-    def _has_marginals(self) -> bool:
-        return (self._result is not None and self._marginals is not None
-                and self.config.landmark_covariance)
+    def _usable_marginals(self) -> gtsam.Marginals | None:
+        """The optimum's marginals if landmark covariances are wanted, else None."""
+        if self._result is not None and self.config.landmark_covariance:
+            return self._marginals
+        return None
 
     def landmark_means(self) -> LandmarkEstimates:
         """Every estimated landmark's mean but the anchors' (no marginals): as

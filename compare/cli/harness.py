@@ -543,7 +543,7 @@ def cmd_scale(args: argparse.Namespace) -> int:
                         fixed={"family": args.family, "size": min(args.sizes)})
     specs = scaling_specs(methods, args.family, args.sizes, _seeds(args), steps=args.steps,
                           overrides=overrides)
-    specs = [dataclasses.replace(s, config=mc.get(s.method, {})) for s in specs]
+    specs = [dataclasses.replace(s, config=tuple(mc.get(s.method, {}).items())) for s in specs]
     if args.dial:
         if "hybrid_online" not in methods:
             raise ValueError("--dial varies hybrid_online's online-anchor spacing: add "
@@ -615,7 +615,8 @@ def cmd_anchors(args: argparse.Namespace) -> int:
     base = DatasetSpec.make(args.scenario, seed=args.seed_base, steps=args.steps,
                                     **params)
     ref_specs = [reference_spec(base)]
-    validate_specs(ref_specs + [RunSpec(m, base, config=mc.get(m, {})) for m in methods])
+    validate_specs(ref_specs + [RunSpec(m, base, config=tuple(mc.get(m, {}).items()))
+                                for m in methods])
     _check_scheduler(args)
     out = out_dir(args, "anchors")
     config = _config(args, "anchors", methods=methods, method_config=mc, param=params)

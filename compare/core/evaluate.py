@@ -322,11 +322,12 @@ def evaluate(rec: RunRecord) -> dict[str, float]:
     steps_done = rec.diagnostics.steps_done
     if ds.n_in_map is not None and steps_done:
         out["n_in_map_final"] = float(ds.n_in_map[steps_done - 1])
-        out["n_seen_mean"] = float(np.mean(ds.n_seen[:steps_done]))
+        if ds.n_seen is not None:  # recorded with n_in_map (map_growth)
+            out["n_seen_mean"] = float(np.mean(ds.n_seen[:steps_done]))
     final = rec.final
     if final is not None:
         out["n_estimated"] = float(len(final))
-    if ds.truth_xy is not None and final is not None:
+    if ds.truth_ids is not None and ds.truth_xy is not None and final is not None:
         mapped = ~np.isin(ds.truth_ids, ds.anchor_ids)  # the map: every landmark but anchors
         acc = M.landmark_accuracy(final, ds.truth_ids[mapped], ds.truth_xy[mapped])
         acc.pop("per_landmark")
@@ -599,6 +600,8 @@ def add_reference_metrics(records: Sequence[RunRecord], reference: RunRecord | N
         if ref is None or ref.record is None or not r.ok or r.trajectory is None:
             continue
         rr = ref.record
+        if rr.trajectory is None:
+            raise ValueError(f"the reference run `{rr.spec.display}` has no trajectory")
         est, rt = r.trajectory.final, rr.trajectory.final
         if est.shape != rt.shape:
             continue

@@ -168,15 +168,15 @@ def landmark_accuracy(estimates: LandmarkEstimates, ref_ids: ArrayLike,
         ``p_true_cell_mean`` / ``p_true_cell_min``. Per-landmark arrays are
         under ``"per_landmark"`` (ids, error, argmax error, P(true cell), NEES).
     """
-    ref_ids = np.asarray(ref_ids, dtype=np.int64)
-    ref_xy = np.asarray(ref_xy, dtype=float)
-    keep = np.isfinite(ref_xy).all(1)
-    ref_ids, ref_xy = ref_ids[keep], ref_xy[keep]
-    i, j = match_ids(estimates.ids, ref_ids)
-    truth = ref_xy[j]
+    rid = np.asarray(ref_ids, dtype=np.int64)
+    rxy = np.asarray(ref_xy, dtype=float)
+    keep = np.isfinite(rxy).all(1)
+    rid, rxy = rid[keep], rxy[keep]
+    i, j = match_ids(estimates.ids, rid)
+    truth = rxy[j]
     err = landmark_errors(estimates.mean[i], truth)
     out: dict = summarize_errors(err).as_dict("lm_")
-    out["lm_coverage"] = float(len(i) / len(ref_ids)) if len(ref_ids) else float("nan")
+    out["lm_coverage"] = float(len(i) / len(rid)) if len(rid) else float("nan")
     per = {"ids": estimates.ids[i], "error": err}
     if estimates.cov is not None:
         ne = nees(estimates.mean[i] - truth, estimates.cov[i])
@@ -263,8 +263,9 @@ def apply_se2(theta: float, t: ArrayLike, points: ArrayLike) -> Array:
     p = np.array(points, dtype=float, copy=True)
     c, s = np.cos(theta), np.sin(theta)
     x, y = p[..., 0].copy(), p[..., 1].copy()
-    p[..., 0] = c * x - s * y + t[0]
-    p[..., 1] = s * x + c * y + t[1]
+    tv = np.asarray(t)
+    p[..., 0] = c * x - s * y + tv[0]
+    p[..., 1] = s * x + c * y + tv[1]
     if p.shape[-1] == 3:
         p[..., 2] = wrap_angle(p[..., 2] + theta)
     return p

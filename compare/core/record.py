@@ -500,7 +500,7 @@ def record_to_bytes(record: RunRecord) -> bytes:
     payload = {f"a{i}": np.asarray(v) for i, v in enumerate(arrays.values())}
     payload["record_json"] = np.frombuffer(json.dumps(doc, allow_nan=True).encode(),
                                            dtype=np.uint8)
-    np.savez_compressed(buf, **payload)
+    np.savez_compressed(buf, **payload)  # type: ignore[arg-type]  # numpy stub: **kwds meet allow_pickle: bool
     return buf.getvalue()
 
 

@@ -225,17 +225,17 @@ def coerce_config(cls: type, overrides: Mapping[str, Any], *, owner: str | None 
         keys and the nearest one), or a value that does not fit the field's type
         (naming the field, the expected type or allowed values, and the value).
     """
-    owner = owner or getattr(cls, "__name__", str(cls))
+    who = owner if owner else str(getattr(cls, "__name__", cls))
     dc = config_dataclass(cls)
     if dc is None:
         if not overrides:
             return {}
-        raise ValueError(f"{owner}: {getattr(cls, '__name__', cls)} declares no config "
+        raise ValueError(f"{who}: {getattr(cls, '__name__', cls)} declares no config "
                          f"dataclass (config_class), "
                          f"so it takes no config keys; got {sorted(overrides)}")
     out: dict[str, Any] = {}
     for key, value in overrides.items():
-        _set_dotted(dc, out, str(key), value, owner, root=dc)
+        _set_dotted(dc, out, str(key), value, who, root=dc)
     return out
 
 
@@ -375,20 +375,19 @@ def coerce_value(hint: Any, value: Any, *, where: str) -> Any:
         return _json_literal(value) if isinstance(value, str) else value
     if isinstance(hint, str):  # an unresolved forward reference: be permissive
         return _json_literal(value) if isinstance(value, str) else value
-    is_text = isinstance(value, str)
-    text = value.strip() if is_text else None
+    text = value.strip() if isinstance(value, str) else None
     origin, args = typing.get_origin(hint), typing.get_args(hint)
 
     if hint is bool:
         if isinstance(value, bool | np.bool_):
             return bool(value)
-        if is_text and text.lower() in ("true", "false"):
+        if text is not None and text.lower() in ("true", "false"):
             return text.lower() == "true"
         raise _fail(where, hint, value)
     if hint is int:
         if isinstance(value, int | np.integer) and not isinstance(value, bool | np.bool_):
             return int(value)
-        if is_text:
+        if text is not None:
             try:
                 return int(text)
             except ValueError:
@@ -398,26 +397,27 @@ def coerce_value(hint: Any, value: Any, *, where: str) -> Any:
         if isinstance(value, int | float | np.integer | np.floating) and \
                 not isinstance(value, bool | np.bool_):
             return float(value)
-        if is_text and text.lower() not in ("true", "false"):
+        if text is not None and text.lower() not in ("true", "false"):
             try:
                 return float(text)
             except ValueError:
                 pass
         raise _fail(where, hint, value)
     if hint is str:
-        if is_text:
+        if text is not None:
             return value
         raise _fail(where, hint, value)
     if origin is typing.Literal:
         for a in args:
-            if (is_text and not isinstance(a, str) and text == json.dumps(a)) or \
-                    (is_text and text == str(a) and isinstance(a, str)) or \
-                    (not is_text and value == a and type(value) is type(a)):
+            if (text is not None and not isinstance(a, str) and text == json.dumps(a)) or \
+                    (text is not None and text == str(a) and isinstance(a, str)) or \
+                    (text is None and value == a and type(value) is type(a)):
                 return a
         raise _fail(where, hint, value)
     if _is_union(hint):
         members = [a for a in args if a is not type(None)]
-        if type(None) in args and (value is None or (is_text and text.lower() in _NONE_WORDS)):
+        if type(None) in args and (value is None or
+                                   (text is not None and text.lower() in _NONE_WORDS)):
             return None
         for a in members:
             try:
@@ -443,7 +443,7 @@ def coerce_value(hint: Any, value: Any, *, where: str) -> Any:
         return [coerce_value(elem, v, where=f"{where}[{i}]") for i, v in enumerate(items)]
     if origin in (dict, Mapping) or hint is dict:
         obj = value
-        if is_text:
+        if text is not None:
             try:
                 obj = json.loads(text)
             except ValueError:
@@ -458,7 +458,8 @@ def coerce_value(hint: Any, value: Any, *, where: str) -> Any:
         if isinstance(value, hint):
             return value
         for m in hint:
-            if (is_text and text in (m.name, str(m.value))) or (not is_text and value == m.value):
+            if (text is not None and text in (m.name, str(m.value))) or \
+                    (text is None and value == m.value):
                 return m
         raise _fail(where, hint, value)
     if isinstance(hint, type) and dataclasses.is_dataclass(hint):
@@ -467,4 +468,4 @@ def coerce_value(hint: Any, value: Any, *, where: str) -> Any:
     # any other class: accept instances, otherwise a JSON literal or the text
     if isinstance(hint, type) and isinstance(value, hint):
         return value
-    return _json_literal(value) if is_text else value
+    return _json_literal(value) if text is not None else value

@@ -340,7 +340,7 @@ def _load2d_factors(path: Path, scan: _GraphScan) -> tuple[NDArray, NDArray, NDA
                                       "file has odometry lines", path=p)
             m = f.measured()
             odo[ie] = (m.x(), m.y(), m.theta())
-            odo_cov[ie] = f.noiseModel().covariance()
+            odo_cov[ie] = f.noiseModel().covariance()  # type: ignore[attr-defined]  # gtsam stub: noiseModel() is Base
             ks = f.keys()
             odo_keys[ie] = (ks[0], ks[1])
             ie += 1
@@ -348,9 +348,10 @@ def _load2d_factors(path: Path, scan: _GraphScan) -> tuple[NDArray, NDArray, NDA
             if js >= n_s:
                 raise FileFormatError("gtsam.load2D produced more bearing-range factors than "
                                       "the file has sighting lines", path=p)
-            m = f.measured()
-            z[js] = (m.range(), m.bearing().theta())
-            c = f.noiseModel().covariance()  # gtsam order: (bearing, range)
+            br = f.measured()
+            z[js] = (br.range(), br.bearing().theta())
+            # gtsam order: (bearing, range); gtsam stub: noiseModel() is Base
+            c = f.noiseModel().covariance()  # type: ignore[attr-defined]
             z_cov[js] = c[::-1, ::-1]
             ks = f.keys()
             sym = gtsam.Symbol(ks[1])

@@ -167,7 +167,7 @@ def save_dataset(dataset: Dataset, path: str | os.PathLike) -> Path:
             raise DataError(f"field {name!r} holds Python objects and cannot be stored without "
                             f"pickling")
     buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
+    np.savez_compressed(buf, **arrays)  # type: ignore[arg-type]  # numpy stub: **kwds meet allow_pickle: bool
     atomic_write_bytes(path, buf.getvalue())
     return path
 
@@ -258,7 +258,7 @@ def load_dataset(path: str | os.PathLike) -> Dataset:
         if not isinstance(ds_name, str):
             raise FileFormatError("corrupt: 'name_json' must hold a JSON string",
                                   path=str(path))
-        fields: dict[str, object] = {name: get(name) for name in _REQUIRED_ARRAYS}
+        fields: dict[str, np.ndarray | None] = {name: get(name) for name in _REQUIRED_ARRAYS}
         for name in _OPTIONAL_ARRAYS:
             flag = get(f"has_{name}")
             if flag.shape != () or flag.dtype != np.bool_:
@@ -274,10 +274,10 @@ def load_dataset(path: str | os.PathLike) -> Dataset:
     except ValueError as exc:
         raise FileFormatError(f"invalid contents: unknown sensor kind {strings['sensor']!r}",
                               path=str(path)) from exc
-    for name, a in fields.items():
-        if a is not None and a.dtype.kind not in "biuf":  # type: ignore[union-attr]
+    for name, arr in fields.items():
+        if arr is not None and arr.dtype.kind not in "biuf":
             raise FileFormatError(f"corrupt: '{name}' has non-numeric dtype "
-                                  f"{a.dtype}", path=str(path))  # type: ignore[union-attr]
+                                  f"{arr.dtype}", path=str(path))
     try:
         grid = Grid.from_array(domain)
         return Dataset(name=ds_name, sensor=sensor, domain=grid,

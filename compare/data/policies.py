@@ -55,10 +55,10 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass, fields, is_dataclass
 from types import MappingProxyType
-from typing import Any, ClassVar
+from typing import Any, ClassVar, overload
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from compare.data.simulate import ScalingConfig, coverage_lane_spacing
 from hybrid.contract import CellDistribution, Mapper
@@ -71,7 +71,11 @@ __all__ = ["VehicleLimits", "MapperView", "Policy", "CirclePolicy", "RandomWaypo
            "component_uncertainty", "steer", "detached", "read_only_info"]
 
 
-def _frozen(a: Any, dtype: Any = float) -> NDArray | None:
+@overload
+def _frozen(a: None, dtype: Any = ...) -> None: ...
+@overload
+def _frozen(a: ArrayLike, dtype: Any = ...) -> NDArray: ...
+def _frozen(a: ArrayLike | None, dtype: Any = float) -> NDArray | None:
     """A read-only copy of ``a`` (None stays None)."""
     if a is None:
         return None

@@ -507,7 +507,7 @@ def paper_scenario(config: PaperScenarioConfig | None = None, *,
         odometry=odo, odometry_cov=odo_cov,
         meas_offsets=offsets, meas_ids=mids, meas_z=z, meas_cov=zcov,
         landmark_ids=ids, anchor_ids=anchors, domain=PAPER_GRID,
-        max_range=float(cfg.max_range), times=np.arange(T + 1) * cfg.dt,
+        max_range=float(cfg.max_range), times=np.arange(T + 1, dtype=np.float64) * cfg.dt,
         true_poses=true_poses, true_landmarks=lm.copy(),
         anchor_positions=lm[anchors].copy() if cfg.anchors_known else None,
         meta=_meta_from_config(cfg, scenario="paper", n_steps_run=T),
@@ -702,7 +702,7 @@ class ScalingConfig:
         spacing = self.max_range if self.lane_spacing is None else self.lane_spacing
         inset = min(0.5 * spacing, 0.25 * L)
         n_lanes = int(math.floor((L - 2 * inset) / spacing + 1e-9)) + 1
-        return inset + spacing * np.arange(n_lanes)
+        return inset + spacing * np.arange(n_lanes, dtype=np.float64)
 
     def waypoints(self, rng: np.random.Generator | None = None) -> NDArray[np.float64]:
         """The trajectory's waypoints, shape (W, 2); ``rng`` only for random waypoints."""
@@ -1004,7 +1004,7 @@ def scaling_scenario(config: ScalingConfig | None = None, *,
         odometry=commanded, odometry_cov=np.tile(cfg.odometry_covariance, (T, 1, 1)),
         meas_offsets=offsets, meas_ids=mids, meas_z=z, meas_cov=zcov,
         landmark_ids=ids, anchor_ids=anchors, domain=cfg.grid,
-        max_range=float(cfg.max_range), times=np.arange(T + 1) * cfg.dt,
+        max_range=float(cfg.max_range), times=np.arange(T + 1, dtype=np.float64) * cfg.dt,
         true_poses=true_poses, true_landmarks=lm,
         anchor_positions=lm[anchors].copy() if cfg.anchors_known else None,
         meta=_meta_from_config(cfg, **extra),

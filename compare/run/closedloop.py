@@ -68,7 +68,7 @@ import hashlib
 import math
 import warnings
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -187,7 +187,9 @@ def closed_loop_world(rng: np.random.Generator, *, side: float, cell_size: float
                         trajectory="circle", n_steps=0, dt=float(dt), speed=float(speed),
                         min_turn_radius=float(min_turn_radius),
                         waypoint_tolerance=float(max(min_turn_radius, 1.0)),
-                        odometry_sigma=tuple(float(s) for s in odometry_sigma),
+                        # three floats: ScalingConfig checks the length
+                        odometry_sigma=cast(tuple[float, float, float],
+                                            tuple(float(s) for s in odometry_sigma)),
                         max_range=float(max_range), min_range=float(min_range),
                         sigma_range=float(sigma_range), sigma_bearing=float(sigma_bearing),
                         initial_sigma_xy=float(initial_sigma_xy),
@@ -199,6 +201,7 @@ def _measure_at(pose: NDArray[np.float64], world: Dataset, rng: np.random.Genera
                 *, min_range: float, sigma_range: float, sigma_bearing: float
                 ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
     """Range-bearing measurements at one true pose (the scalable generator's sensor)."""
+    assert world.true_landmarks is not None  # a simulated world carries its truth
     _, ids, z, cov = measure(pose[None, :], world.true_landmarks, world.landmark_ids,
                               sensor=SensorKind.RANGE_BEARING, max_range=world.max_range,
                               min_range=min_range, fov=2.0 * math.pi,
@@ -342,7 +345,7 @@ def run_closed_loop(rng: np.random.Generator, *, policy: str = "info",
     ids_l: list[NDArray[np.int64]] = []
     z_l: list[NDArray[np.float64]] = []
     c_l: list[NDArray[np.float64]] = []
-    times = np.arange(T + 1) * float(dt)
+    times = np.arange(T + 1, dtype=np.float64) * float(dt)
     with warnings.catch_warnings():
         # the mapper's diagnostics: the harness's replay raises and records the same ones
         warnings.simplefilter("ignore")

@@ -13,7 +13,7 @@ from typing import Any
 
 def environment() -> dict[str, Any]:
     """Versions (python, numpy, scipy, gtsam, matplotlib) and machine of this process."""
-    vers = {"python": platform.python_version()}
+    vers: dict[str, str | None] = {"python": platform.python_version()}
     for pkg in ("numpy", "scipy", "gtsam", "matplotlib", "dask", "distributed", "tqdm"):
         try:
             vers[pkg] = metadata.version(pkg)

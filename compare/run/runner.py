@@ -270,9 +270,11 @@ def _drive(cls, cfg, ds: Dataset, seed: int, tracker: E.CheckpointTracker | None
             any_cov = True
         cov_steps[c] = t_done
         c += 1
-        means = mapper.landmark_means() if tracker is not None else None
-        q_ns += clock() - a
-        if tracker is not None:
+        if tracker is None:
+            q_ns += clock() - a
+        else:
+            means = mapper.landmark_means()
+            q_ns += clock() - a
             tracker.record(t_done, means)
 
     if online:
@@ -404,7 +406,8 @@ def run_method(method: str, dataset: Dataset | DatasetSpec, *, seed: int = 0,
         cfg_items = dataclasses.asdict(config)  # recorded so that run ids tell configs apart
     else:
         cfg_items = {}
-    spec = RunSpec(method=method, dataset=spec_ds, seed=seed, config=cfg_items, label=label,
+    spec = RunSpec(method=method, dataset=spec_ds, seed=seed, config=tuple(cfg_items.items()),
+                   label=label,
                    record_every=record_every, error_threshold=error_threshold,
                    p_threshold=p_threshold)
     cfg = build_config(cls, config)
@@ -458,17 +461,18 @@ def run_method(method: str, dataset: Dataset | DatasetSpec, *, seed: int = 0,
     used = getattr(mapper, "config", None)
     used_cfg = dataclasses.asdict(used) if dataclasses.is_dataclass(used) and \
         not isinstance(used, type) else dict(cfg_items)
+    timings = Timings(step_ns=d["step_ns"], step_thread_ns=d["thread_ns"],
+                      step_process_ns=d["process_ns"], startup_s=startup_s,
+                      dataset_s=dataset_s, construct_s=d["construct_s"],
+                      warmup_s=d["warmup_s"], finish_s=d["finish_s"],
+                      construct_cpu_s=d["construct_cpu_s"], finish_cpu_s=d["finish_cpu_s"],
+                      query_s=d["query_s"], final_query_s=d["final_query_s"],
+                      load_start=load_start, load_end=_load(),
+                    cpu_count=int(os.cpu_count() or 0))
     rec = RunRecord(
         spec=spec, status=status, config=used_cfg,
         environment=env, dataset=summary,
-        timings=Timings(step_ns=d["step_ns"], step_thread_ns=d["thread_ns"],
-                        step_process_ns=d["process_ns"], startup_s=startup_s,
-                        dataset_s=dataset_s, construct_s=d["construct_s"],
-                        warmup_s=d["warmup_s"], finish_s=d["finish_s"],
-                        construct_cpu_s=d["construct_cpu_s"], finish_cpu_s=d["finish_cpu_s"],
-                        query_s=d["query_s"], final_query_s=d["final_query_s"],
-                        load_start=load_start, load_end=_load(),
-                        cpu_count=int(os.cpu_count() or 0)),
+        timings=timings,
         memory=mem,
         trajectory=TrajectoryRecord(online=d["poses"], smoothed=smoothed,
                                     cov_steps=d["cov_steps"], cov=d["covs"],
@@ -478,12 +482,12 @@ def run_method(method: str, dataset: Dataset | DatasetSpec, *, seed: int = 0,
         diagnostics=Diagnostics(warnings=list(seen_w)[:20], stats=stats,
                                 steps_done=d["done"], reason=reason))
     t_eval = time.perf_counter()
-    rec.timings.wall_s = t_eval - t_wall
+    timings.wall_s = t_eval - t_wall
     rec.metrics = E.evaluate(rec)
     done_s = time.perf_counter()
-    rec.timings.eval_s = done_s - t_eval
-    rec.timings.wall_s = done_s - t_wall  # evaluation included
-    rec.metrics.update(E.time_split(rec.timings))  # with the evaluation's time
+    timings.eval_s = done_s - t_eval
+    timings.wall_s = done_s - t_wall  # evaluation included
+    rec.metrics.update(E.time_split(timings))  # with the evaluation's time
     return rec
 
 

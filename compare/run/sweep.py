@@ -264,6 +264,13 @@ def _chain_key(spec: RunSpec) -> tuple | None:
     return (spec.display, short_hash(d))
 
 
+def _chain_size(spec: RunSpec) -> int:
+    """The size of a chained run (only runs with a size are chained: :func:`_chain_key`)."""
+    size = spec.dataset.size
+    assert size is not None, "a chained run has a size"
+    return size
+
+
 # ============================================================================ backends
 class _LocalBackend:
     """A spawn-context process pool with a fresh process per task."""
@@ -712,23 +719,23 @@ def run_sweep(specs: Sequence[RunSpec], out_dir: str | Path, *, jobs: int = 1,
         k = _chain_key(s)
         if k is None or budget_of(s) is None:
             return True
-        return all(o.run_id in done for o in chains[k] if o.dataset.size < s.dataset.size)
+        return all(o.run_id in done for o in chains[k] if _chain_size(o) < _chain_size(s))
 
     def skip_reason(s: RunSpec) -> str | None:
         k = _chain_key(s)
         budget = budget_of(s)
         if k is None or budget is None:
             return None
-        smaller = [done[o.run_id] for o in chains[k] if o.dataset.size < s.dataset.size]
-        stopped = sorted({r.spec.dataset.size for r in smaller
+        smaller = [done[o.run_id] for o in chains[k] if _chain_size(o) < _chain_size(s)]
+        stopped = sorted({_chain_size(r.spec) for r in smaller
                           if r.status in (STATUS_SKIPPED, STATUS_TIMEOUT)})
         if stopped:
             return (f"skipped: size {stopped[0]} of this method already exceeded the budget "
                     f"of {budget:g} s")
         ok = [r for r in smaller if r.status == STATUS_OK]
-        proj, slope, used = project_time([r.spec.dataset.size for r in ok],
+        proj, slope, used = project_time([_chain_size(r.spec) for r in ok],
                                          [r.metrics.get("budgeted_s", np.nan) for r in ok],
-                                         s.dataset.size)
+                                         _chain_size(s))
         if math.isfinite(proj) and proj > budget:
             return (f"skipped: projected method time {proj:.3g} s exceeds the budget of "
                     f"{budget:g} s (projected from sizes {used[0]:g}, {used[1]:g}, log-log "
