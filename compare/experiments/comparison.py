@@ -85,16 +85,17 @@ def compare_specs(scenario: str, methods: Sequence[str], seeds: Sequence[int], *
                          f"({', '.join(with_k)}), not {scenario!r}")
     datasets: list[DatasetSpec] = []
     for seed in seeds:
-        for k in (anchors or [None]):
+        counts: list[int | None] = list(anchors) if anchors else [None]
+        for k in counts:
             p = dict(params)
-            if k is not None:
+            if k is not None and sc.anchors_param is not None:  # checked above
                 p[sc.anchors_param] = int(k)
             cut = steps
             if steps is not None and sc.steps_param is not None:
                 p[sc.steps_param] = int(steps)
                 cut = None
             datasets.append(DatasetSpec.make(scenario, seed=seed, steps=cut, **p))
-    out = [RunSpec(method=m, dataset=d, seed=d.seed, config=dict(method_config.get(m, {})),
+    out = [RunSpec(method=m, dataset=d, seed=d.seed, config=tuple(method_config.get(m, {}).items()),
                    record_every=record_every)
            for d in datasets for m in methods]
     if not sc.ground_truth and REFERENCE_METHOD not in methods:
@@ -112,8 +113,8 @@ def reference_spec(dataset: DatasetSpec) -> RunSpec:
     :func:`compare.core.evaluate.choose_references`)."""
     return RunSpec(method=REFERENCE_METHOD, dataset=dataset, seed=dataset.seed,
                    label=REFERENCE_LABEL,
-                   config={"init": "isam2", "pose_covariance": False,
-                           "landmark_covariance": False})
+                   config=(("init", "isam2"), ("pose_covariance", False),
+                           ("landmark_covariance", False)))
 
 
 def paper_specs(seeds: Sequence[int], *, anchors: Sequence[int] = (1, 3),
@@ -147,7 +148,7 @@ def paper_specs(seeds: Sequence[int], *, anchors: Sequence[int] = (1, 3),
             ds = DatasetSpec.make("paper", seed=seed, **p)
             for gate in (False, True):
                 out.append(RunSpec("hybrid", ds, seed=seed, label=PAPER_LABELS[gate],
-                                   config={"estimator": {"gate": gate, "estimator": estimator}},
+                                   config=(("estimator", {"gate": gate, "estimator": estimator}),),
                                    record_every=record_every))
             out.extend(RunSpec(m, ds, seed=seed, record_every=record_every)
                        for m in baselines)
@@ -201,8 +202,8 @@ def dial_specs(base: Sequence[RunSpec], spacings: Sequence[float]) -> list[RunSp
             cfg = {**dict(r.config), "discretisation": {
                 **dict(dict(r.config).get("discretisation", {})),
                 "online_anchor_spacing": float(sp)}}
-            out.append(RunSpec(method=r.method, dataset=r.dataset, seed=r.seed, config=cfg,
-                               label=dial_label(sp)))
+            out.append(RunSpec(method=r.method, dataset=r.dataset, seed=r.seed,
+                               config=tuple(cfg.items()), label=dial_label(sp)))
     return out
 #: ``splam main --quick``: a much smaller configuration (smoke test).
 MAIN_QUICK: dict[str, Any] = {"compare_steps": 150, "anchors": [3], "seeds": 1,
@@ -404,7 +405,7 @@ def anchor_sweep_specs(sets: Sequence[AnchorSet], methods: Sequence[str], *,
                        ) -> list[RunSpec]:
     """Every method on every anchor set (the same anchors for every method)."""
     mc = method_config or {}
-    return [RunSpec(m, a.dataset, seed=a.dataset.seed, config=dict(mc.get(m, {})))
+    return [RunSpec(m, a.dataset, seed=a.dataset.seed, config=tuple(mc.get(m, {}).items()))
             for a in sets for m in methods]
 
 
@@ -412,7 +413,7 @@ def scaling_specs(methods: Sequence[str], family: str, sizes: Sequence[int],
                   seeds: Sequence[int], *, steps: int | None = None,
                   overrides: Mapping[str, Any] | None = None) -> list[RunSpec]:
     """Run specs of a scaling sweep: every method x size x seed (same data per size and seed)."""
-    out = []
+    out: list[RunSpec] = []
     for size in sorted(int(s) for s in sizes):
         for seed in seeds:
             p = dict(overrides or {})
@@ -461,6 +462,8 @@ def paper_sections(out_dir: str | Path, results: Sequence[RunRecord]) -> list[st
     for dkey, by_gate in groups.items():
         any_r = next(iter(by_gate.values()))
         ds = any_r.dataset
+        # a finished run records its dataset; the paper scenario is simulated (truth)
+        assert ds is not None and ds.truth_ids is not None and ds.truth_xy is not None
         label = any_r.spec.dataset.label()
         K = len(ds.anchor_ids)
         lines += [f"### {label}: K = {K} anchor(s), seed {any_r.spec.seed}", ""]
@@ -468,14 +471,15 @@ def paper_sections(out_dir: str | Path, results: Sequence[RunRecord]) -> list[st
         anchors = None if truth_xy is None else truth_xy[np.isin(ds.truth_ids, ds.anchor_ids)]
         rows: dict[int, list[str]] = {}
         for gate in (False, True):
-            r = by_gate.get(gate)
-            if r is None:
+            gr = by_gate.get(gate)
+            if gr is None:
                 continue
             fig_no = 2 if gate else 1
-            f, c = r.final, r.checkpoints
+            f, c = gr.final, gr.checkpoints
+            assert f is not None and gr.trajectory is not None  # a finished run's record
             fig, axes = plots.new_figure(1, 3, width=4.8, height=4.4)
             plots.plot_map(axes[0, 0], truth=truth_xy, true_path=ds.true_poses,
-                           path=r.trajectory.final, estimate=f.mean, argmax=f.argmax,
+                           path=gr.trajectory.final, estimate=f.mean, argmax=f.argmax,
                            anchors=anchors, grid=ds.grid, colour="C0", label="hybrid")
             axes[0, 0].legend(fontsize="x-small", loc="upper right")
             plots.set_title(axes[0, 0], "(a) map, trajectory, landmarks")
@@ -497,10 +501,10 @@ def paper_sections(out_dir: str | Path, results: Sequence[RunRecord]) -> list[st
             conv = c.conv_step if c is not None else np.full(len(ids), -1)
             convp = c.conv_p_step if c is not None and c.conv_p_step is not None \
                 else np.full(len(ids), -1)
-            st = r.stats
+            st = gr.stats
             acc, rej = st.get("updates_accepted", float("nan")), \
                 st.get("updates_rejected_gate", float("nan"))
-            m = r.metrics
+            m = gr.metrics
             lines += [f"**Fig. {fig_no} ({'with' if gate else 'without'} the gate), K = {K}.** "
                       f"Error below {m.get('error_threshold', c.error_threshold if c else 0):.3g}"
                       f" m for good: {_conv_text(conv, seen)}. P(true cell) above "
@@ -529,7 +533,7 @@ def paper_sections(out_dir: str | Path, results: Sequence[RunRecord]) -> list[st
                               str(int(convp[k])) if convp[k] >= 0 else "never")
                 row[3 + o] = fmt_value(fin.get(lid), ".3g")
                 row[4 + o] = fmt_value(finp.get(lid), ".2f")
-            tr = r.trajectory
+            tr = gr.trajectory
             if tr is not None and tr.cov is not None and gate:
                 std = np.sqrt(np.maximum(tr.cov[:, 0, 0] + tr.cov[:, 1, 1], 0.0))
                 obs_series[f"K = {K}"] = (tr.cov_steps, std)
@@ -539,10 +543,10 @@ def paper_sections(out_dir: str | Path, results: Sequence[RunRecord]) -> list[st
                  "no gate: error (m)", "no gate: P(true)", "gate: conv. step",
                  "gate: P-conv. step", "gate: error (m)", "gate: P(true)"],
                 [rows[k] for k in sorted(rows)]))
-        r = by_gate.get(True) or by_gate.get(False)
-        obs = {k[len("observability_"):]: v for k, v in r.stats.items()
+        rg = by_gate.get(True) or by_gate[False]  # the gated run if any
+        obs = {k[len("observability_"):]: v for k, v in rg.stats.items()
                if k.startswith("observability_")}
-        diag = r.diagnostics.warnings
+        diag = rg.diagnostics.warnings
         lines += [f"Observability, K = {K}: "
                   + (", ".join(f"{k} = {fmt_value(v, '.3g')}" for k, v in obs.items()) or
                      "no diagnostic reported") + "."
@@ -596,12 +600,13 @@ def anchor_sweep_section(out_dir: str | Path, results: Sequence[RunRecord], sets
     body = []
     for a in sets:
         for m in methods:
-            r = by.get((a.label, m))
-            if r is None:
+            rec = by.get((a.label, m))
+            if rec is None:
                 continue
-            mt = r.metrics
+            mt = rec.metrics
             body.append([a.label, fmt_value(a.min_spacing, ".0f"),
-                         fmt_value(a.n_anchors / n_ref if n_ref else math.nan, ".2f"), m, r.status,
+                         fmt_value(a.n_anchors / n_ref if n_ref else math.nan, ".2f"), m,
+                         rec.status,
                          fmt_value(mt.get("ref_lm_rmse"), ".3g"), fmt_value(mt.get("ref_lm_median"),
                                                                     ".3g"),
                          fmt_value(mt.get("ref_ate_rmse_se2"), ".3g"),

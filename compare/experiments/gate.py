@@ -112,7 +112,7 @@ def _settings_of(est: str, lead: str | None, settings: Sequence[float | None],
                  gated: Sequence[float], full_grid: bool) -> list[float | None]:
     if full_grid or est == lead:
         return list(settings)
-    low = [min(gated)] if gated else []
+    low: list[float | None] = [min(gated)] if gated else []
     if est == "E2_printed":
         return low or list(settings)
     return [e for e in settings if e is None] + low
@@ -187,7 +187,7 @@ def gate_specs(seeds: Sequence[int], *, variants: Sequence[str] = ("paper", "slo
                             cfg["gate_epsilon"] = e
                         out.append(RunSpec("hybrid", ds, seed=int(seed),
                                            label=f"{est}, {setting_label(e)}",
-                                           config={"estimator": cfg},
+                                           config=(("estimator", cfg),),
                                            record_every=int(record_every)))
     return out
 

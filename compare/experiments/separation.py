@@ -36,12 +36,12 @@ import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict
 
 import numpy as np
 from numpy.typing import NDArray
 
-from compare.core.record import STATUS_OK, RunRecord
+from compare.core.record import STATUS_OK, CheckpointSeries, RunRecord
 from compare.core.specs import DatasetSpec, RunSpec, distinct_choices
 from compare.data.policies import POLICIES
 from compare.data.simulate import measure
@@ -245,13 +245,15 @@ def policy_curves(policy: str, records: Sequence[RunRecord], *, K: int | None = 
     ValueError
         No usable record, or records with different checkpoint steps.
     """
-    recs = [r for r in records if r.status == STATUS_OK and r.checkpoints is not None
-            and r.checkpoints.p_true is not None]
+    used: list[tuple[RunRecord, CheckpointSeries]] = [
+        (r, r.checkpoints) for r in records if r.status == STATUS_OK
+        and r.checkpoints is not None and r.checkpoints.p_true is not None]
+    recs = [r for r, _ in used]
     if not recs:
         raise ValueError(f"policy {policy!r}: no successful run with P(true cell) curves")
-    steps = np.asarray(recs[0].checkpoints.steps, dtype=np.int64)
-    for r in recs[1:]:
-        if not np.array_equal(r.checkpoints.steps, steps):
+    steps = np.asarray(used[0][1].steps, dtype=np.int64)
+    for r, ck in used[1:]:
+        if not np.array_equal(ck.steps, steps):
             raise ValueError(f"policy {policy!r}: runs with different checkpoints "
                              f"({r.spec.run_id})")
     sights = [sightings(r) for r in recs]
@@ -263,8 +265,7 @@ def policy_curves(policy: str, records: Sequence[RunRecord], *, K: int | None = 
         ("frac_time", (n, C)), ("p_time", (n, C)), ("frac_sight", (n, K)),
         ("p_sight", (n, K)), ("sighted", n), ("well", n), ("frac_well", n), ("p_well", n),
         ("rate", n), ("gate", n))}
-    for i, (r, s) in enumerate(zip(recs, sights, strict=True)):
-        ck = r.checkpoints
+    for i, ((r, ck), s) in enumerate(zip(used, sights, strict=True)):
         p = np.asarray(ck.p_true, dtype=float)
         conv = np.asarray(ck.conv_p_step, dtype=np.int64)
         out["frac_time"][i] = np.mean((conv[None, :] >= 0) & (conv[None, :] <= steps[:, None]),
@@ -292,7 +293,7 @@ def policy_curves(policy: str, records: Sequence[RunRecord], *, K: int | None = 
         policy=policy, seeds=[r.spec.seed for r in recs], steps=steps,
         frac_time=out["frac_time"], p_time=out["p_time"], k=np.arange(1, K + 1),
         frac_sight=out["frac_sight"], p_sight=out["p_sight"],
-        n_mapped=int(recs[0].checkpoints.ids.size), sighted=out["sighted"],
+        n_mapped=int(used[0][1].ids.size), sighted=out["sighted"],
         well_sighted=out["well"], frac_well=out["frac_well"], p_well=out["p_well"],
         sight_rate=out["rate"], gate_rejected=out["gate"])
 
@@ -332,9 +333,29 @@ def _mean(a: NDArray) -> float:
     return float(np.nanmean(a)) if np.isfinite(a).any() else math.nan
 
 
-def summary_rows(curves: Mapping[str, PolicyCurves]) -> list[dict[str, float | str]]:
+class SummaryRow(TypedDict):
+    """One policy's row of :func:`summary_rows`."""
+
+    policy: str
+    runs: int
+    mapped: int
+    sighted: float
+    well_sighted: float
+    frac_well: float
+    p_well: float
+    frac_end: float
+    p_end: float
+    steps_p: float
+    steps_frac: float
+    sightings_p: float
+    sightings_frac: float
+    sight_rate: float
+    gate_rejected: float
+
+
+def summary_rows(curves: Mapping[str, PolicyCurves]) -> list[SummaryRow]:
     """One row of numbers per policy (means over its runs)."""
-    rows = []
+    rows: list[SummaryRow] = []
     for p, c in curves.items():
         rows.append({
             "policy": p, "runs": c.n_runs, "mapped": c.n_mapped,

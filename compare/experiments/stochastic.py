@@ -69,7 +69,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -305,12 +305,16 @@ class OccupancyDataset(Dataset):
     def step(self, t: int) -> OccupancyStep:
         """Step ``t`` with the occupancy symbols at pose ``t + 1``."""
         s = super().step(t)
+        assert self.occ_symbols is not None  # checked in __post_init__
         return OccupancyStep(**{f.name: getattr(s, f.name) for f in dataclasses.fields(Step)},
                              symbols=self.occ_symbols[t])
 
     def truncated(self, n_steps: int) -> OccupancyDataset:
         """The first ``n_steps`` steps, occupancy symbols included."""
         base = super().truncated(n_steps)
+        # all three checked in __post_init__
+        assert self.occ_grid is not None and self.occ_symbols is not None
+        assert self.p_star is not None
         return _with_occupancy(base, self.occ_grid, self.occ_sensor,
                                self.occ_symbols[:base.n_steps], self.p_star)
 
@@ -393,9 +397,12 @@ def stochastic_dataset(rng: np.random.Generator, *, n_steps: int = DEFAULT_STEPS
                         n_steps=int(n_steps), lane_spacing=float(lane_spacing),
                         speed=float(speed), max_range=float(max_range),
                         sigma_range=float(sigma_range), sigma_bearing=float(sigma_bearing),
-                        odometry_sigma=tuple(float(v) for v in odometry_sigma),
+                        # three floats: ScalingConfig checks the length
+                        odometry_sigma=cast(tuple[float, float, float],
+                                            tuple(float(v) for v in odometry_sigma)),
                         anchors_known=True, anchor_layout="lattice", min_range=0.0)
     base = scaling_scenario(cfg, rng=r_robot)
+    assert base.true_poses is not None  # a simulated dataset carries its truth
     occupied = draw_occupancy(p_true, base.n_steps, r_occ)
     symbols = sense(base.true_poses[1:, :2], grid.centres(np.arange(grid.n_cells)), occupied,
                     sensor, r_sense)
@@ -669,7 +676,8 @@ def stochastic_specs(seeds: Sequence[int], *, methods: Sequence[str] = METHODS,
     if "method" in mc:
         raise ValueError("the method is set by --methods, not by a config override")
     mc.setdefault("history_every", max(1, int(steps) // HISTORY_POINTS))
-    return [RunSpec(method=MAPPER, config={**mc, "method": m}, label=METHOD_LABELS[m],
+    return [RunSpec(method=MAPPER, config=tuple({**mc, "method": m}.items()),
+                    label=METHOD_LABELS[m],
                     dataset=DatasetSpec.make(FACTORY, seed=int(s), n_steps=int(steps),
                                              **params),
                     seed=int(s))
@@ -733,7 +741,10 @@ def _truth(rec: Any, cache: dict) -> tuple[NDArray[np.float64], Grid]:
     if key not in cache:
         d = rec.spec.dataset
         ds = build_dataset(d.source, d.seed, d.param_dict, d.steps)
-        cache[key] = (np.asarray(ds.p_star, dtype=float), ds.occ_grid)
+        if not isinstance(ds, OccupancyDataset):
+            raise TypeError(f"{d.source!r} did not build an occupancy dataset")
+        assert ds.p_star is not None and ds.occ_grid is not None  # __post_init__
+        cache[key] = (np.asarray(ds.p_star, dtype=np.float64), ds.occ_grid)
     return cache[key]
 
 
@@ -796,9 +807,9 @@ def _mean(a: ArrayLike) -> float:
 
 
 def _sd(a: ArrayLike) -> float:
-    a = np.asarray(a, dtype=float)
-    a = a[np.isfinite(a)]
-    return float(a.std(ddof=1)) if a.size > 1 else math.nan
+    v = np.asarray(a, dtype=float)
+    v = v[np.isfinite(v)]
+    return float(v.std(ddof=1)) if v.size > 1 else math.nan
 
 
 def summary_rows(curves: Mapping[str, MethodCurves]) -> list[dict[str, Any]]:
@@ -912,6 +923,7 @@ def stochastic_section(out_dir: str | Path, results: Sequence[Any], *,
             ax.set_xlabel("x (m)")
             ax.set_ylabel("y (m)")
             plots.set_title(ax, title)
+        assert im is not None  # panels holds the truth map at least
         fig.colorbar(im, ax=list(axes[0]), shrink=0.8, label="P(occupied)")
         plots.save_figure(fig, out / "figures" / "stochastic_maps")
         seed = min(curves[next(iter(curves))].seeds)

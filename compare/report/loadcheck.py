@@ -85,7 +85,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"  {key[0]:>9} {key[1]:<16} {_fmt(sa[key], '+.3f'):>7} "
                   f"{_fmt(sb[key], '+.3f'):>7}  diff {_fmt(d, '+.3f')}"
                   + ("  <-- beyond +/-" + f"{args.slope_tol:g}" if bad else ""))
-        ra, rb = ratios(a, *args.ratio, clock), ratios(b, *args.ratio, clock)
+        num, den = args.ratio  # nargs=2
+        ra, rb = ratios(a, num, den, clock), ratios(b, num, den, clock)
         print(f"{args.ratio[0]} / {args.ratio[1]} per-step time, map full, {clock} time:")
         for size in sorted(set(ra) & set(rb)):
             rel = rb[size] / ra[size] - 1.0

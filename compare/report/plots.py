@@ -40,7 +40,7 @@ import numpy as np  # noqa: E402
 from matplotlib.axes import Axes  # noqa: E402
 from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
 from matplotlib.collections import LineCollection  # noqa: E402
-from matplotlib.figure import Figure  # noqa: E402
+from matplotlib.figure import Figure, SubFigure  # noqa: E402
 from matplotlib.text import Text  # noqa: E402
 from numpy.typing import ArrayLike, NDArray  # noqa: E402
 
@@ -181,10 +181,11 @@ def wrap_title(text: str, width: int = 60) -> str:
                      or line for line in text.split("\n"))
 
 
-def _renderer(fig: Figure):
-    if not hasattr(fig.canvas, "get_renderer"):
-        FigureCanvasAgg(fig)
-    return fig.canvas.get_renderer()
+def _renderer(fig: Figure | SubFigure):
+    canvas = fig.canvas
+    if hasattr(canvas, "get_renderer"):
+        return canvas.get_renderer()
+    return FigureCanvasAgg(fig.figure).get_renderer()  # attaches itself to the figure
 
 
 def _fit_text(t: Text, max_width_px: float, renderer) -> None:
@@ -278,7 +279,8 @@ def save_figure(fig: Figure, stem: str | Path) -> list[Path]:
     stem = Path(stem)
     fit_titles(fig)
     out = []
-    for ext, kw in (("png", {"dpi": 120}), ("svg", {})):
+    formats: tuple[tuple[str, dict[str, Any]], ...] = (("png", {"dpi": 120}), ("svg", {}))
+    for ext, kw in formats:
         p = stem.parent / f"{stem.name}.{ext}"  # not with_suffix: stems may contain dots
         buf = io.BytesIO()
         fig.savefig(buf, format=ext, **kw)
@@ -468,7 +470,8 @@ def plot_map(ax: Axes, *, truth: ArrayLike | None = None, true_path: ArrayLike |
             c = np.asarray(cov)
             ok = np.isfinite(c).all((1, 2)) & np.isfinite(e).all(1)
             if ok.any():
-                ax.add_collection(LineCollection(covariance_ellipses(e[ok], c[ok], nsigma),
+                # matplotlib stub: an (N, k, 2) array is a valid sequence of segments
+                ax.add_collection(LineCollection(covariance_ellipses(e[ok], c[ok], nsigma),  # type: ignore[arg-type]
                                                  colors=[colour or "C0"], linewidths=0.8,
                                                  label=f"{nsigma:g}-sigma"), autolim=False)
     if argmax is not None and np.size(argmax):
@@ -555,7 +558,8 @@ def plot_series(ax: Axes, series: Mapping[str, tuple[ArrayLike, ArrayLike]], *,
         Label a series equal to an earlier one ``"<name> (identical to <earlier>)"``.
     """
     st = _styles_for(list(series), colours, styles)
-    ys, drawn = [], []
+    ys = []
+    drawn: list[tuple[str, tuple[NDArray, ...]]] = []
     for i, (name, (x, y)) in enumerate(series.items()):
         x = np.asarray(x, dtype=float)
         y = np.asarray(y, dtype=float)
@@ -670,8 +674,9 @@ def plot_convergence(ax: Axes, steps: ArrayLike, values: ArrayLike, *,
         v = _positive(v)
     s = np.asarray(steps)
     cmap = matplotlib.colormaps["tab20"]
+    idv = None if ids is None else np.asarray(ids)
     for k in range(v.shape[1]):
-        lab = f"lm {int(ids[k])}" if ids is not None and v.shape[1] <= 6 else None
+        lab = f"lm {int(idv[k])}" if idv is not None and v.shape[1] <= 6 else None
         ax.plot(s, v[:, k], lw=0.9, color=cmap(k % 20), label=lab,
                 linestyle=LINESTYLES[k % len(LINESTYLES)])
     if threshold is not None:
@@ -697,7 +702,7 @@ def plot_step_times(ax: Axes, times_us: Mapping[str, ArrayLike], *,
     colours : mapping of name to colour, optional
     ylabel : str
     """
-    names = [n for n, t in times_us.items() if len(t)]
+    names = [n for n, t in times_us.items() if len(np.asarray(t))]
     data = [np.maximum(np.asarray(times_us[n], dtype=float), 1e-3) for n in names]
     if data:
         bp = ax.boxplot(data, tick_labels=names, showfliers=True, whis=(5, 95),
@@ -765,7 +770,8 @@ def plot_scaling(ax: Axes, data: Mapping[str, tuple[ArrayLike, ArrayLike]], *,
     stopped = dict(stopped or {})
     data = {**data, **{n: ([], []) for n in stopped if n not in data}}
     st = _styles_for(list(data), colours, styles)
-    slopes, drawn = {}, []
+    slopes = {}
+    drawn: list[tuple[str, tuple[NDArray, ...]]] = []
     for name, (x, y) in data.items():
         x = np.asarray(x, dtype=float)
         y = np.asarray(y, dtype=float)

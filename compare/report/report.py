@@ -195,16 +195,16 @@ def _dataset_figures(out: Path, dkey: str, by_m: Mapping[str, list[RunRecord]], 
     ds = any_r.dataset
     has_truth = ds is not None and ds.has_truth
     ref_word = "truth" if has_truth else "reference"
-    if has_truth:
+    if ds is not None and ds.has_truth:
         ref_xy, ref_ids, ref_path = ds.truth_xy, ds.truth_ids, ds.true_poses
-    elif ref is not None and ref.record is not None and ref.record.final is not None:
-        ref_map = E.solution_map(ref.record)  # the reference's map and its anchors
+    elif ref is not None and ref.record is not None and ref.record.final is not None and \
+            (ref_map := E.solution_map(ref.record)) is not None:  # its map and its anchors
         ref_xy, ref_ids = ref_map.mean, ref_map.ids
         ref_path = ref.record.trajectory.final if ref.record.trajectory is not None else None
     else:
         ref_xy = ref_ids = ref_path = None
     anchor_xy = None
-    if ref_xy is not None and ds is not None:
+    if ref_xy is not None and ref_ids is not None and ds is not None:
         anchor_xy = np.asarray(ref_xy)[np.isin(ref_ids, ds.anchor_ids)]
     if ref_xy is not None and len(ref_xy) > E.CURVE_CAP * 25:
         ref_xy = None  # too many points to draw usefully
@@ -230,14 +230,14 @@ def _dataset_figures(out: Path, dkey: str, by_m: Mapping[str, list[RunRecord]], 
         plots.save_figure(fig, out / "figures" / f"map__{dkey}")
         figs.append((f"Map ({ref_word}, trajectories, final estimates with 2-sigma ellipses)",
                      f"figures/map__{dkey}.png"))
-    disc = {m: r for m, r in firsts.items() if r.final is not None and r.final.cells is not None
-            and len(r.final) <= E.CURVE_CAP}
+    disc = {m: r.final.cells for m, r in firsts.items() if r.final is not None
+            and r.final.cells is not None and len(r.final) <= E.CURVE_CAP}
     if disc and "cells" in kinds:
         fig, axes = plots.new_figure(1, len(disc), width=4.8, height=4.2)
-        for ax, (m, r) in zip(axes.ravel(), disc.items(), strict=True):
-            c = r.final.cells
-            plots.plot_cell_distribution(ax, c.grid, c.offsets, c.cells, c.probs,
-                                         truth=ds.truth_xy if has_truth else None)
+        for ax, (m, cd) in zip(axes.ravel(), disc.items(), strict=True):
+            plots.plot_cell_distribution(ax, cd.grid, cd.offsets, cd.cells, cd.probs,
+                                         truth=ds.truth_xy if ds is not None and ds.has_truth
+                                         else None)
             plots.set_title(ax, f"{m}: P(cell) per landmark")
         plots.save_figure(fig, out / "figures" / f"cells__{dkey}")
         figs.append(("Per-landmark distributions over map cells (discrete methods)",
@@ -270,22 +270,22 @@ def _dataset_figures(out: Path, dkey: str, by_m: Mapping[str, list[RunRecord]], 
     for m, r in firsts.items():
         c = r.checkpoints
         if c is not None and c.error is not None and c.error.size:
-            panels.append((m, c, "error"))
+            panels.append((m, c, "error", c.error))
             if c.p_true is not None:
-                panels.append((m, c, "p_true"))
+                panels.append((m, c, "p_true", c.p_true))
     if panels and "convergence" in kinds:
         ncols = min(3, len(panels))
         nrows = math.ceil(len(panels) / ncols)
         fig, axes = plots.new_figure(nrows, ncols, width=4.6, height=3.6)
         for ax in axes.ravel()[len(panels):]:
             ax.set_visible(False)
-        for ax, (m, c, key) in zip(axes.ravel(), panels, strict=False):
+        for ax, (m, c, key, curve) in zip(axes.ravel(), panels, strict=False):
             if key == "error":
-                plots.plot_convergence(ax, c.steps, c.error, threshold=c.error_threshold,
+                plots.plot_convergence(ax, c.steps, curve, threshold=c.error_threshold,
                                        ids=c.ids, logy=True, ylabel="landmark error (m)")
                 plots.set_title(ax, f"{m}: landmark error")
             else:
-                plots.plot_convergence(ax, c.steps, c.p_true, threshold=c.p_threshold,
+                plots.plot_convergence(ax, c.steps, curve, threshold=c.p_threshold,
                                        ids=c.ids, ylabel="P(true cell)")
                 plots.set_title(ax, f"{m}: P(true cell)")
         plots.save_figure(fig, out / "figures" / f"convergence__{dkey}")
@@ -364,7 +364,7 @@ def _budget_section(results: Sequence[RunRecord]) -> list[str]:
              "skips the method's larger sizes, as it does a size whose method time projected "
              "from two smaller sizes exceeds the budget (`skipped`).", ""]
     for fam in sorted({r.spec.dataset.family for r in stopped
-                       if r.spec.dataset.size is not None}):
+                       if r.spec.dataset.size is not None and r.spec.dataset.family is not None}):
         for m, e in budget_stops(results, fam).items():
             parts = [f"timed out at M = {', '.join(map(str, e['timeout']))}"
                      if e["timeout"] else "",
@@ -385,10 +385,18 @@ def _budget_section(results: Sequence[RunRecord]) -> list[str]:
     return lines
 
 
+def _size(r: RunRecord) -> int:
+    """A scaling run's size (every scaling recipe has one)."""
+    size = r.spec.dataset.size
+    assert size is not None, f"{r.run_id}: a scaling run without a size"
+    return size
+
+
 def _scaling_figures(out: Path, results: Sequence[RunRecord], colours, clock: str = "cpu"
                      ) -> list[tuple[str, str]]:
     figs = []
-    fams = sorted({r.spec.dataset.family for r in results if r.spec.dataset.size is not None})
+    fams = sorted({r.spec.dataset.family for r in results if r.spec.dataset.size is not None
+                   and r.spec.dataset.family is not None})
     for fam in fams:
         rs = [r for r in _ok(results) if r.spec.dataset.family == fam]
         stopped = budget_stops(results, fam)
@@ -405,7 +413,7 @@ def _scaling_figures(out: Path, results: Sequence[RunRecord], colours, clock: st
                               f"median {_CLOCK_NAMES[clock]} time per step, map full (us)"),
                              (axes[0, 1], acc_key, acc_lab),
                              (axes[0, 2], "mapper_rss_mb", "mapper peak RSS above baseline (MB)")):
-            data = {m: ([r.metrics.get("n_in_map_final", r.spec.dataset.size) for r in rs
+            data = {m: ([r.metrics.get("n_in_map_final", _size(r)) for r in rs
                          if r.spec.display == m],
                         [r.metrics.get(key, np.nan) for r in rs if r.spec.display == m])
                     for m in meths}
@@ -423,13 +431,13 @@ def _scaling_figures(out: Path, results: Sequence[RunRecord], colours, clock: st
         if not rs:
             continue
         fig, axes = plots.new_figure(1, 1, width=6.5, height=4.8)
-        data = {m: (np.array([r.metrics.get(step_key, np.nan) for r in rs
-                              if r.spec.display == m]),
-                    np.array([r.metrics.get(acc_key, np.nan) for r in rs
-                              if r.spec.display == m]),
-                    np.array([r.spec.dataset.size for r in rs if r.spec.display == m]))
-                for m in meths}
-        plots.plot_accuracy_vs_cost(axes[0, 0], data, colours=colours, ylabel=acc_lab,
+        cost_data = {m: (np.array([r.metrics.get(step_key, np.nan) for r in rs
+                                   if r.spec.display == m]),
+                         np.array([r.metrics.get(acc_key, np.nan) for r in rs
+                                   if r.spec.display == m]),
+                         np.array([r.spec.dataset.size for r in rs if r.spec.display == m]))
+                     for m in meths}
+        plots.plot_accuracy_vs_cost(axes[0, 0], cost_data, colours=colours, ylabel=acc_lab,
                                     xlabel=f"median {_CLOCK_NAMES[clock]} time per step, map "
                                            f"full (us)")
         plots.set_title(axes[0, 0], f"Accuracy against cost, family '{fam}'")
@@ -543,7 +551,7 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
         body = [[s["method"], f"{s['ok']}/{s['runs']}"] + [_cell(s, k, f) for k, _, f in cols]
                 for s in rows]
         lines.append(md_table(header, body))
-        res_ = {s.get("conv_resolution") for s in rows if s.get("conv_resolution")}
+        res_ = {v for s in rows if (v := s.get("conv_resolution"))}
         if res_ and max(res_) > 1:
             lines += [f"Convergence steps marked `<= N` are known to checkpoint resolution "
                       f"({max(res_):.0f} steps): the landmark converged after step "
@@ -580,7 +588,7 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
                                               clock):
                 lines += [f"**{cap}**", "", f"![{cap}]({path})", ""]
     fits = E.scaling_fits(results, clock)
-    for fam, by_m in fits.items():
+    for fam, fit_by_m in fits.items():
         lines += [f"## Scaling: family `{fam}`", "",
                   f"Least-squares slopes in log-log over every seed's run: per-step time "
                   f"({_CLOCK_NAMES[clock]} time) is the "
@@ -600,7 +608,7 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
                  _fmt(e["slope_mapper_rss_mb"], ".2f"),
                  ", ".join(map(str, e["timeout_sizes"])) or "-",
                  ", ".join(map(str, e["skipped_sizes"])) or "-",
-                 ", ".join(map(str, e["failed_sizes"])) or "-"] for m, e in by_m.items()]
+                 ", ".join(map(str, e["failed_sizes"])) or "-"] for m, e in fit_by_m.items()]
         lines.append(md_table(["method", "sizes run", "seeds", "slope: time/step vs M",
                                 "vs map size", "vs seen per step", "R^2", "slope: run wall",
                                 "slope: lm RMSE", "slope: memory", "budget: timed out at",
@@ -708,6 +716,6 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
               "end.",
               f"- Memory (MB): {mem or 'peak resident set size of the worker process'}."]
     text = "\n".join(lines) + "\n"
-    path = out / "report.md"
-    atomic_write_text(path, text)
-    return path
+    report_path = out / "report.md"
+    atomic_write_text(report_path, text)
+    return report_path
