@@ -33,9 +33,13 @@ def test_grid_sizes_labels_and_validation():
     paper = G.gate_specs([0], variants=["paper"], anchors=[3], estimators=["E1"], eps=[0.0])
     assert "sigma_range" not in paper[0].dataset.param_dict  # the paper's own defaults
     assert G.classify(paper[1]) == G.GateKey("paper", 3, "E1", 0.0)
-    for bad in ({"variants": ["noisy"]}, {"estimators": ["E3"]}, {"eps": [0.5]},
-                {"eps": [-0.1]}, {"eps": [0.1, 0.1]}, {"eps": [], "gate_off": False}):
-        with pytest.raises(ValueError):
+    for bad, match in (({"variants": ["noisy"]}, r"unknown variant 'noisy'; known: paper"),
+                       ({"estimators": ["E3"]}, r"unknown estimator 'E3'; known: E1"),
+                       ({"eps": [0.5]}, r"gate eps must be in \[0, 0\.5\), got 0\.5"),
+                       ({"eps": [-0.1]}, r"gate eps must be in \[0, 0\.5\), got -0\.1"),
+                       ({"eps": [0.1, 0.1]}, r"gate eps values given more than once"),
+                       ({"eps": [], "gate_off": False}, r"no gate setting: give eps values")):
+        with pytest.raises(ValueError, match=match):
             G.gate_specs([0], **bad)
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gc
+import math
 import types
 
 import numpy as np
@@ -12,6 +13,7 @@ from compare.core.metrics import prob_true_cell
 from compare.core.specs import DatasetSpec
 from compare.data import policies as P
 from compare.data.simulate import arc_increment
+from compare.experiments import separation as S
 from compare.experiments.separation import (
     FACTORY,
     _per_sighting,
@@ -164,11 +166,22 @@ def test_harness_replay_reproduces_the_loop_bit_for_bit():
     np.testing.assert_array_equal(s[-1], counts)
 
 
-@pytest.mark.parametrize("policy", ["info", "lawnmower"])
+@pytest.mark.parametrize("policy", list(P.POLICIES))
 def test_hybrid_converges_under_policy(policy):
+    """Under every policy the landmarks sighted at least ``MIN_SIGHTINGS`` times (the ones
+    the verdict asks about) converge; the coverage policies also see and converge nearly
+    all of them (the circle and random waypoints leave a few landmarks out of range)."""
+    assert set(P.POLICIES) == {"circle", "random", "lawnmower", "info"}
     run = run_closed_loop(np.random.default_rng(0), policy=policy, n_steps=250)
     p = _final_p_true(run)
-    assert p.mean() >= 0.9, (policy, p.round(2))
+    ds = run.dataset
+    mapped = ds.landmark_ids[~np.isin(ds.landmark_ids, ds.anchor_ids)]
+    counts = np.array([np.count_nonzero(ds.meas_ids == i) for i in mapped])
+    well = counts >= S.MIN_SIGHTINGS
+    assert well.sum() >= len(mapped) // 2, (policy, counts)
+    assert p[well].mean() >= 0.95 and p[well].min() >= 0.5, (policy, p.round(2))
+    if policy in ("info", "lawnmower"):
+        assert p.mean() >= 0.9, (policy, p.round(2))
 
 
 # ============================================================================ analysis
@@ -191,6 +204,62 @@ def test_specs_validate_policies_and_reserved_parameters():
         separation_specs(["info", "info"], [0])
     with pytest.raises(ValueError, match="set by the experiment"):
         separation_specs(["info"], [0], params={"mapper_seed": 2})
+
+
+def _policy_curves(policy, frac_time, p_sight, frac_well):
+    """Constructed curves of one policy over one run: checkpoints after 0, 10, 20, 30
+    steps, sighting numbers 1..4."""
+    row = lambda v: np.asarray([v], dtype=float)  # noqa: E731
+    return S.PolicyCurves(
+        policy=policy, seeds=[0], steps=np.array([0, 10, 20, 30], dtype=np.int64),
+        frac_time=row(frac_time), p_time=row(frac_time), k=np.arange(1, 5),
+        frac_sight=row(p_sight), p_sight=row(p_sight), n_mapped=6, sighted=row(6.0),
+        well_sighted=row(5.0), frac_well=row(frac_well), p_well=row(0.93),
+        sight_rate=row(0.1), gate_rejected=row(0.02))
+
+
+def test_separation_verdict_holds_and_names_the_fastest_policy():
+    curves = {"circle": _policy_curves("circle", [0, 0.3, 0.8, 0.95], [0.3, 0.6, 0.91, 0.95],
+                                       0.95),
+              "info": _policy_curves("info", [0, 0.5, 0.92, 1.0], [0.4, 0.95, 0.97, 0.99],
+                                     0.92)}
+    held, sentence = S.verdict(curves)
+    assert held is True
+    assert sentence.startswith("Separation principle held (1 run(s) per policy)")
+    assert f"sighted at least {S.MIN_SIGHTINGS} times" in sentence
+    assert "was circle 0.95, info 0.92 (needed >= 0.9 under every policy)" in sentence
+    assert "reached 0.9 after circle 3, info 2 sightings (spread 2-3)" in sentence
+    assert "per step info was fastest" in sentence and "circle 30, info 20" in sentence
+    assert "as expected, the information-driven policy" in sentence
+
+
+def test_separation_verdict_fails_when_one_policy_does_not_converge():
+    curves = {"circle": _policy_curves("circle", [0, 0.3, 0.5, 0.6], [0.3, 0.5, 0.6, 0.7],
+                                       0.8),
+              "info": _policy_curves("info", [0, 0.5, 0.92, 1.0], [0.4, 0.95, 0.97, 0.99],
+                                     math.nan)}
+    held, sentence = S.verdict(curves)
+    assert held is False
+    assert sentence.startswith("Separation principle did not hold")
+    assert (f"was circle 0.80, info - (none sighted {S.MIN_SIGHTINGS} times)" in sentence)
+    assert "after circle not reached, info 2 sightings" in sentence
+    assert "circle not reached, info 20" in sentence
+    # the fastest policy is not the information-driven one: said so
+    curves["circle"] = _policy_curves("circle", [0, 0.95, 1.0, 1.0], [0.95, 1, 1, 1], 0.95)
+    held, sentence = S.verdict(curves)
+    assert held is False and "per step circle was fastest" in sentence
+    assert "unlike the expectation, not the information-driven policy" in sentence
+
+
+def test_separation_verdict_when_nothing_converged_or_ran():
+    curves = {"random": _policy_curves("random", [0, 0.1, 0.2, 0.3], [0.1, 0.2, 0.3, 0.4],
+                                       0.2)}
+    held, sentence = S.verdict(curves)
+    assert held is False
+    assert "per step no policy reached 0.9 of all mapped components converged" in sentence
+    assert "(spread -)" in sentence
+    held, sentence = S.verdict({})
+    assert held is False and "not tested" in sentence
 
 
 # ============================================================================ command

@@ -339,3 +339,57 @@ def test_stochastic_command_through_dask(tmp_path):
     res = json.loads((out / "results.json").read_text())
     assert [r["status"] for r in res["runs"]] == ["ok", "ok"]
     assert "**Verdict.** Stationary random environment" in (out / "report.md").read_text()
+
+
+# ============================================================================ verdict
+def _curves(method, final_mae, saturated):
+    """Constructed results of one method over ``len(final_mae)`` runs (3 checkpoints)."""
+    n = len(final_mae)
+    fm = np.asarray(final_mae, dtype=float)
+    return S.MethodCurves(
+        method=method, seeds=list(range(n)), steps=np.array([0, 50, 100], dtype=np.int64),
+        mae=np.column_stack([np.full(n, 0.5), (0.5 + fm) / 2, fm]),
+        sat=np.tile(np.asarray(saturated, dtype=float)[:, None], (1, 3)),
+        final_mae=fm, final_rmse=1.5 * fm, saturated=np.asarray(saturated, dtype=float),
+        gate_rejected=np.full(n, 0.01), step_us=np.full(n, 40.0), p_hat=np.full(4, 0.5))
+
+
+def test_verdict_holds_when_e1_e2_recover_and_log_odds_saturates():
+    curves = {"E1": _curves("E1", [0.04, 0.06], [0.0, 0.0]),
+              "E2": _curves("E2", [0.05, 0.07], [0.0, 0.02]),
+              "logodds": _curves("logodds", [0.3, 0.32], [0.7, 0.8])}
+    held, sentence = S.verdict(curves)
+    assert held is True
+    assert sentence.startswith("Stationary random environment held (2 run(s) per method)")
+    assert "E1 mean absolute error of p* 0.050 (RMSE 0.075)" in sentence
+    assert "E2 mean absolute error of p* 0.060" in sentence
+    assert "log-odds mean absolute error of p* 0.310" in sentence
+    assert "E1 0.00, E2 0.01, log-odds 0.75" in sentence
+    assert f"E1/E2 error < {S.RECOVERY_MAE:g}" in sentence
+
+
+@pytest.mark.parametrize("case", ["e2_error", "no_saturation", "no_e1_e2"])
+def test_verdict_fails_when_a_part_of_the_claim_fails(case):
+    curves = {"E1": _curves("E1", [0.04, 0.06], [0.0, 0.0]),
+              "E2": _curves("E2", [0.05, 0.07], [0.0, 0.0]),
+              "logodds": _curves("logodds", [0.3, 0.32], [0.7, 0.8])}
+    if case == "e2_error":
+        curves["E2"] = _curves("E2", [0.08, 0.14], [0.0, 0.0])    # mean 0.11 >= 0.1
+    elif case == "no_saturation":
+        curves["logodds"] = _curves("logodds", [0.3, 0.3], [0.4, 0.5])  # 0.45 < 0.5
+    else:
+        curves = {"logodds": curves["logodds"], "bayes": _curves("bayes", [0.02], [0.0])}
+    held, sentence = S.verdict(curves)
+    assert held is False
+    assert sentence.startswith("Stationary random environment did not hold")
+    if case == "e2_error":
+        assert "E2 mean absolute error of p* 0.110" in sentence
+    elif case == "no_saturation":
+        assert "log-odds 0.45" in sentence
+    else:
+        assert "(1/2 run(s) per method)" in sentence and "Bayes p* mean absolute" in sentence
+
+
+def test_verdict_without_runs_says_not_tested():
+    assert S.verdict({}) == (False, "Stationary random environment: not tested (no "
+                                    "successful run).")
