@@ -153,7 +153,20 @@ def test_bench_update_one_odometry_factor(benchmark, kind, n_steps):
         g.isam.calculateEstimatePose2(pose_key(g.t))  # deltas fresh before the timed update
         return (), {}
 
+    t0 = g.t
     benchmark.pedantic(lambda: g.setup(), setup=setup, rounds=20, iterations=1)
+    # each timed update added one pose, tied to the one before by the odometry ``u`` only:
+    # the estimates of the new poses are finite and compose to ``u`` (to well within the
+    # noise, 0.01 m / 0.001 rad)
+    assert g.t > t0
+    prev = g.isam.calculateEstimatePose2(pose_key(t0))
+    for t in range(t0 + 1, g.t + 1):
+        p = g.isam.calculateEstimatePose2(pose_key(t))
+        assert np.all(np.isfinite([p.x(), p.y(), p.theta()]))
+        d = prev.between(p)
+        np.testing.assert_allclose([d.x(), d.y(), d.theta()], [g.u.x(), g.u.y(), g.u.theta()],
+                                   atol=1e-3)
+        prev = p
 
 
 @pytest.fixture(scope="module")

@@ -50,11 +50,23 @@ def test_bench_paper_step(benchmark, anchors, model):
         warnings.simplefilter("ignore")
         m = HybridMapper(ds.info, cfg)
     steps = iter(list(ds.steps()))
+    done = [0]
 
     def target():
         m.step(next(steps))
+        done[0] += 1
 
     benchmark.pedantic(target, rounds=min(300, ds.n_steps), iterations=1)
+    # the steps timed gave a right estimate: pose within 1 m of the truth (measured: at
+    # most 0.17 m over the 300 steps), every placed landmark within 2 m (at most 0.5 m)
+    k = done[0]
+    assert k >= 1
+    pose = m.pose()
+    assert np.all(np.isfinite(pose.mean)) and np.all(np.isfinite(pose.cov))
+    assert np.hypot(*(pose.mean[:2] - ds.true_poses[k, :2])) < 1.0
+    lm = m.landmarks()
+    assert len(lm.ids) >= 3 and np.all(np.isfinite(lm.mean))
+    assert np.hypot(*(lm.mean - ds.true_landmark(lm.ids)).T).max() < 2.0
 
 
 @pytest.mark.parametrize("anchors", [1, 3])
