@@ -6,7 +6,6 @@ the checks themselves shown to catch broken mappers.
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import warnings
 
 import numpy as np
@@ -23,10 +22,12 @@ N_STEPS = 60
 
 
 def _mapper_class(name):
-    module = METHODS[name].split(":")[0]
-    if importlib.util.find_spec(module) is None:
-        pytest.skip(f"{module} is not written yet")
-    return get_method(name)
+    """The registered class; a registered method whose module or class does not import
+    fails the test (it is never skipped: a broken registration must not pass quietly)."""
+    try:
+        return get_method(name)
+    except (ImportError, AttributeError) as exc:
+        pytest.fail(f"registered method {name!r} ({METHODS[name]}) does not import: {exc!r}")
 
 
 def _run(cls, ds, seed):
@@ -48,14 +49,26 @@ def _assert_psd(cov, what):
 
 
 def _registered():
+    """Class -> name for every registered method that imports; the ones that do not are
+    left out of the parametrized checks here but fail
+    :func:`test_every_registered_method_imports`."""
     out = {}
-    for name, target in METHODS.items():
-        if importlib.util.find_spec(target.split(":")[0]) is not None:
+    for name in METHODS:
+        try:
             out[get_method(name)] = name
+        except (ImportError, AttributeError):
+            continue
     return out
 
 
 REGISTERED = _registered()
+
+
+@pytest.mark.parametrize("name", sorted(METHODS))
+def test_every_registered_method_imports(name):
+    """A registered method whose module is missing or broken fails the contract suite."""
+    cls = _mapper_class(name)
+    assert cls in REGISTERED and REGISTERED[cls] == name
 
 
 @pytest.fixture(scope="module", params=["known_anchors", "estimated_anchors"])
