@@ -349,23 +349,28 @@ def scaling_verdicts(records: Sequence[RunRecord], clock: str = "cpu"
         fits, stops, curves = [], {}, {}
         for m, rs in sorted(by_m.items()):
             ok = [r for r in rs if r.ok]
-            fits.append(slope_fit(m, [r.spec.dataset.size for r in ok],
+            fits.append(slope_fit(m, [_size(r) for r in ok],
                                   [r.metrics.get(key, math.nan) for r in ok]))
-            stopped = [int(r.spec.dataset.size) for r in rs
-                       if r.status in (STATUS_TIMEOUT, STATUS_SKIPPED)]
+            stopped = [_size(r) for r in rs if r.status in (STATUS_TIMEOUT, STATUS_SKIPPED)]
             if stopped:
                 stops[m] = min(stopped)
             per: dict[int, list[float]] = defaultdict(list)
             for r in ok:
                 v = r.metrics.get(key, math.nan)
                 if math.isfinite(v):
-                    per[int(r.spec.dataset.size)].append(v)
+                    per[_size(r)].append(v)
             curves[m] = {s: float(np.mean(v)) for s, v in per.items()}
         xs = crossovers(curves)
         out.append(ScalingVerdict(fam, tuple(fits), stops, tuple(xs),
                                   tuple(_scaling_sentences(fam, fits, stops, xs,
                                                            hybrid_of(list(by_m))))))
     return out
+
+
+def _size(r: RunRecord) -> int:
+    size = r.spec.dataset.size
+    assert size is not None  # a scaling run (grouped by it)
+    return int(size)
 
 
 def _scaling_sentences(fam: str, fits: Sequence[SlopeFit], stops: Mapping[str, int],

@@ -29,19 +29,16 @@ def _ratio(v: float) -> str:
 
 
 def _dataset_table(dv: DatasetVerdict) -> str:
-    acc, pose, cost, mem = (dv.rankings + (None,) * 4)[:4]
-    rk: Ranking | None
-    methods = [s.method for s in (acc or cost).standings] if (acc or cost) else []
-    for rk in (cost, pose, mem):
-        for s in (rk.standings if rk else ()):
-            if s.method not in methods:
-                methods.append(s.method)
-    scale = {"us": 1e-3}
-    unit = {"us": "ms"}
-    header = ["method"]
-    for rk in (acc, pose, cost, mem):
-        if rk is not None:
-            header.append(f"{rk.criterion} ({unit.get(rk.unit, rk.unit)})")
+    rks: list[Ranking] = list(dv.rankings)
+    acc = rks[0] if rks else None
+    cost = next((rk for rk in rks if rk.unit == "us"), None)
+    methods: list[str] = []
+    for rk in rks:
+        for each in rk.standings:
+            if each.method not in methods:
+                methods.append(each.method)
+    header = ["method"] + [f"{rk.criterion} ({'ms' if rk.unit == 'us' else rk.unit})"
+                           for rk in rks]
     if acc is not None:
         header.append(f"{acc.criterion} / best")
     if cost is not None and dv.hybrid:
@@ -49,18 +46,16 @@ def _dataset_table(dv: DatasetVerdict) -> str:
     body = []
     for m in methods:
         row = [m]
-        for r in (acc, pose, cost, mem):
-            if r is None:
-                continue
-            s = r.of(m)
-            row.append(_num(s.mean, s.std, scale.get(r.unit, 1.0)) if s else "-")
+        for rk in rks:
+            st = rk.of(m)
+            row.append(_num(st.mean, st.std, 1e-3 if rk.unit == "us" else 1.0) if st else "-")
         if acc is not None:
-            s = acc.of(m)
-            mark = "" if s is None or s.separated is None else (" *" if s.separated else "")
-            row.append(_ratio(s.ratio_to_best) + mark if s else "-")
+            st = acc.of(m)
+            row.append("-" if st is None else _ratio(st.ratio_to_best) + (" *" if st.separated
+                                                                          else ""))
         if cost is not None and dv.hybrid:
-            s = cost.of(m)
-            row.append(_ratio(s.ratio_to_hybrid) if s else "-")
+            st = cost.of(m)
+            row.append(_ratio(st.ratio_to_hybrid) if st else "-")
         body.append(row)
     return md_table(header, body)
 
