@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from hybrid import ekf_kernel
 from hybrid.belief import gaussian_rect_prob, pose_belief
 from hybrid.bivariate import TAIL as BVN_TAIL
 from hybrid.cells import candidate_blocks, cell_coords
@@ -666,6 +667,8 @@ class DiscreteFrontEnd:
         R = np.diag([0.1 ** 2, math.radians(1.0) ** 2])[None]
         models = self._models(0, mu, P, cand, R)
         models.diagonal()
+        if isinstance(self.ekf, AnchorEKF) and self.ekf.kernel == "numba":
+            ekf_kernel.warm_up()  # the anchor update's compiled loop
         if self.config.near_field_margin:
             near_field_excess(self._block_distance(mu, cand),
                               np.sqrt(R[:, 0, 0]) / min(g.cell_size))

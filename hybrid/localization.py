@@ -35,7 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.special import chdtri
 
-from hybrid import models
+from hybrid import bivariate, ekf_kernel, models
 from hybrid.data import DatasetInfo, SensorKind, check_covariance, symmetric_part
 from hybrid.errors import EstimationError
 from hybrid.ranging import RangingConfig, admit, fix_from_ranges, most_redundant, require_config
@@ -270,6 +270,9 @@ class AnchorEKF(AnchorBookkeeping):
 
     def __init__(self, info: DatasetInfo, config: LocalizationConfig | None = None) -> None:
         self.config = config or LocalizationConfig()
+        #: "numba": the compiled Gauss-Newton loop (:mod:`hybrid.ekf_kernel`), else the
+        #: numpy one (the reference); the default follows :data:`hybrid.bivariate.KERNEL`
+        self.kernel = bivariate.KERNEL if ekf_kernel.available() else "numpy"
         self.sensor = SensorKind(info.sensor)
         self.anchor_ids = np.asarray(info.anchor_ids, dtype=np.int64)
         joint = self.config.joint_anchors
@@ -970,6 +973,17 @@ class AnchorEKF(AnchorBookkeeping):
             x1 = x0.copy()
             x1[:2] = lm - z[0, 0] * np.array([np.cos(a), np.sin(a)])
             return x1
+
+        if self.kernel == "numba":  # the same loop, compiled (hybrid.ekf_kernel)
+            rb = self.sensor is SensorKind.RANGE_BEARING
+
+            def gauss_newton(x):  # noqa: F811 - the compiled loop replaces the one above
+                x, res, H, J, K, has_K, status = ekf_kernel.gauss_newton(
+                    x, x0, P0, Pinv, Rb, Rinv, z, lm_known, slots, rb,
+                    self.config.max_iterations, step_tol)
+                if status != ekf_kernel.STATUS_OK:
+                    raise ValueError("landmark coincides with the sensor position")
+                return x, res, H, J, (K if has_K else None)
 
         q = _chi2_quantile(m * d, self.config.consistency_prob)
         best = None

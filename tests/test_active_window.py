@@ -165,6 +165,7 @@ def test_step_tol_stops_earlier_and_moves_the_result_little(coverage_joint, monk
     tight = AnchorEKF(coverage_joint.info, LocalizationConfig(joint_anchors=True))
     loose = AnchorEKF(coverage_joint.info, LocalizationConfig(joint_anchors=True,
                                                               step_tol=1e-8))
+    tight.kernel = loose.kernel = "numpy"  # the loop whose linearisations are counted
     n_tight = n_loose = 0
     dev = 0.0
     with warnings.catch_warnings():
