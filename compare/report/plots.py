@@ -278,6 +278,11 @@ def save_figure(fig: Figure, stem: str | Path) -> list[Path]:
     """
     stem = Path(stem)
     fit_titles(fig)
+    if fig.get_layout_engine() is not None:
+        # one more layout pass with the wrapped titles, then keep it: each savefig would
+        # otherwise run the (constrained) layout again, most of a figure's drawing time
+        fig.draw_without_rendering()
+        fig.set_layout_engine("none")
     out = []
     formats: tuple[tuple[str, dict[str, Any]], ...] = (("png", {"dpi": 120}), ("svg", {}))
     for ext, kw in formats:
