@@ -148,12 +148,28 @@ def test_dotted_keys_reach_nested_dataclasses():
         {"estimator": {"gate": False, "estimator": "E2"}}
 
 
-@pytest.mark.parametrize("value", ["maybe", "1", "yes", "", "False1"])
+@pytest.mark.parametrize("value", ["maybe", "1", "yes", "", "False1", "True", "FALSE", " true",
+                                   "false "])
 def test_boolean_fields_accept_true_false_only(value):
     with pytest.raises(ValueError) as exc:
         coerce_config(HybridMapper, {"estimator.gate": value}, owner="--method-config hybrid")
     msg = str(exc.value)
     assert "estimator.gate" in msg and "true or false" in msg and repr(value) in msg
+
+
+@pytest.mark.parametrize("value", ["True", "FALSE", " true"])
+def test_boolean_spellings_other_than_true_false_are_refused_on_the_command_line(value,
+                                                                                  capsys):
+    rc = main(["compare", "--scenario", "paper", "--methods", "hybrid", "--steps", "5",
+               "--method-config", f"hybrid:estimator.gate={value}"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert "estimator.gate expects true or false" in err and repr(value) in err
+    rc = main(["compare", "--scenario", "paper", "--methods", "hybrid", "--steps", "5",
+               "--param", f"anchors_known={value}"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert "anchors_known expects true or false" in err and repr(value) in err
 
 
 def test_unknown_key_lists_the_valid_dotted_keys():
@@ -169,7 +185,8 @@ def test_unknown_key_lists_the_valid_dotted_keys():
 @pytest.mark.parametrize("key, text, expected", [
     ("label", "a:b", "a:b"),
     ("weights", '{"x:y": 1.5}', {"x:y": 1.5}),
-    ("flag", "TRUE", True),
+    ("flag", "true", True),
+    ("flag", "false", False),
     ("pair", "[1, 2.5]", (1.0, 2.5)),
     ("pair", "1,2.5", (1.0, 2.5)),
     ("mode", "b", "b"),

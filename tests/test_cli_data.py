@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from compare.cli.data import format_info
 from compare.cli.main import main
 from compare.data import simulate as sim
 from compare.data.datasets import describe
@@ -110,6 +111,7 @@ def test_simulate_scaling_plain(tmp_path, capsys):
     (["--scenario", "paper", "--steps", 0], "--steps"),
     (["--scenario", "scaling", "--family", "density"], "needs --size"),
     (["--scenario", "scaling", "--size", 5, "--anchors", 9], "n_anchors"),
+    (["--scenario", "paper", "--seed", -1], "--seed must be an integer >= 0, got -1"),
 ])
 def test_simulate_bad_options(tmp_path, capsys, argv, match):
     out = tmp_path / "x.npz"
@@ -117,6 +119,30 @@ def test_simulate_bad_options(tmp_path, capsys, argv, match):
     assert rc == 2
     assert "splam simulate: error:" in err and match in err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("name", ["x.txt", "x", "x.npz.bak"])
+def test_simulate_refuses_an_output_that_is_not_npz(tmp_path, capsys, name):
+    out = tmp_path / name
+    rc, _, err = _run(["simulate", "--scenario", "paper", "--steps", 5, "-o", out], capsys)
+    assert rc == 2
+    assert "-o/--output must name a .npz file" in err and name in err
+    assert not out.exists() and not list(tmp_path.iterdir())
+
+
+def test_simulate_scaling_without_family_is_the_plain_config_and_help_says_so(tmp_path,
+                                                                              capsys):
+    plain, cov = tmp_path / "plain.npz", tmp_path / "cov.npz"
+    assert _run(["simulate", "--scenario", "scaling", "--size", 1000, "--steps", 5, "-o",
+                 plain], capsys)[0] == 0
+    assert _run(["simulate", "--scenario", "scaling", "--family", "coverage", "--size", 1000,
+                 "--steps", 5, "-o", cov], capsys)[0] == 0
+    assert len(load_dataset(plain).anchor_ids) == 9
+    assert len(load_dataset(cov).anchor_ids) == 180
+    with pytest.raises(SystemExit):
+        main(["simulate", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "without --family" in text and "K = 9" in text and "K = 180 at M = 1000" in text
 
 
 def test_unknown_scenario_is_a_usage_error(tmp_path, capsys):
@@ -177,6 +203,21 @@ def test_dataset_info_bad_file(tmp_path, capsys, make, match):
     assert err.startswith("splam dataset: error:") and match in err and str(p) in err
 
 
+def test_dataset_info_of_the_paper_scenario(capsys):
+    rc, text, err = _run(["dataset", "info", "paper"], capsys)
+    assert rc == 0 and "default configuration and seed 0" in err
+    info = _parse(text)
+    ds = sim.paper_scenario(sim.PaperScenarioConfig(), rng=np.random.default_rng(0))
+    assert info == _parse(format_info(describe(ds)))
+    assert (info["steps"], info["landmarks"]) == ("1006", "13")
+
+
+def test_dataset_info_of_the_scaling_scenario_says_how_to_inspect_one(capsys):
+    rc, text, err = _run(["dataset", "info", "scaling"], capsys)
+    assert rc == 2 and text == ""
+    assert "needs a family and a size" in err and "splam simulate --scenario scaling" in err
+
+
 def test_dataset_info_unknown_name(capsys):
     rc, _, err = _run(["dataset", "info", "atlantis"], capsys)
     assert rc == 2 and "unknown dataset 'atlantis'" in err
@@ -210,3 +251,18 @@ def test_console_script_real_names(name):
     got = _parse(r.stdout)
     for key, value in REAL[name].items():
         assert got[key] == value, (name, key)
+
+
+def test_version_prints_the_package_version_and_the_commit(capsys):
+    import importlib.metadata
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out.strip()
+    assert out.startswith(f"splam {importlib.metadata.version('hybrid-splam')}")
+    root = Path(__file__).parents[1]
+    head = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"],
+                          capture_output=True, text=True)
+    if (root / ".git").exists() and head.returncode == 0:
+        assert f"(commit {head.stdout.strip()}" in out

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -29,10 +30,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sim = subparsers.add_parser(
         "simulate", help="generate a simulated dataset and save it as .npz",
         description="Generate the paper's section 3 scenario or a scalable scenario and save "
-                    "it (compare.data.io.save_dataset). The same seed gives the same file.")
+                    "it (compare.data.io.save_dataset). The same seed gives the same file. "
+                    "--scenario scaling without --family is one plain ScalingConfig (the "
+                    "reference 100 m square, K = 9 anchors on a 3 x 3 lattice whatever "
+                    "--size is, M = --size landmarks); with --family the family's rule sets "
+                    "the domain and the anchors (coverage, the family of splam scale and "
+                    "splam main: a square growing with M and anchors at constant density, "
+                    "e.g. K = 180 at M = 1000).")
     sim.add_argument("--scenario", required=True, choices=scenario_names(simulated=True),
-                     help="paper: the paper's section 3 circle; scaling: the scalable generator")
-    sim.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+                     help="paper: the paper's section 3 circle; scaling: the scalable generator "
+                          "(without --family: no family, 100 m square, K = 9; give "
+                          "--family coverage for the datasets of splam scale)")
+    sim.add_argument("--seed", type=int, default=0,
+                     help="random seed, an integer >= 0 (default 0)")
     sim.add_argument("--steps", type=int, default=None,
                      help="number of steps (paper default: 4 laps = 1006; scaling default: "
                           "one pass of the trajectory)")
@@ -42,12 +52,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sim.add_argument("--anchors-unknown", action="store_true",
                      help="do not hand the anchor positions to the methods (estimate them)")
     sim.add_argument("--family", choices=SCALING_FAMILIES, default=None,
-                     help="scaling family of compare.data.simulate.scaling_family")
+                     help="scaling family of compare.data.simulate.scaling_family (default: "
+                          "none, a plain ScalingConfig with K = 9 anchors)")
     sim.add_argument("--size", type=int, default=None,
                      help="number of landmarks M of the scaling scenario (default 1000)")
     sim.add_argument("--trajectory", choices=TRAJECTORIES, default=None,
                      help="trajectory of the scaling scenario (default lawnmower)")
-    sim.add_argument("-o", "--output", required=True, type=Path, help="output .npz file")
+    sim.add_argument("-o", "--output", required=True, type=Path,
+                     help="output file; its name must end in .npz")
     sim.set_defaults(func=cmd_simulate)
 
     ds = subparsers.add_parser("dataset", help="inspect datasets",
@@ -57,7 +69,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "info", help="print poses, steps, landmarks, sightings per step, duration, ground truth",
         description="Print summary numbers of a dataset, one per line.")
     info.add_argument("name", metavar="NAME|FILE",
-                      help=f"one of {', '.join(DATASET_NAMES)} or a saved .npz file")
+                      help=f"one of {', '.join(DATASET_NAMES)}, the scenario paper (its "
+                           f"default configuration, seed 0) or a saved .npz file")
     info.set_defaults(func=cmd_dataset_info)
 
 
@@ -69,6 +82,8 @@ def simulate_from_args(args: argparse.Namespace) -> Dataset:
     ValueError
         Options that do not fit the scenario, or invalid values (from the configs).
     """
+    if args.seed < 0:
+        raise ValueError(f"--seed must be an integer >= 0, got {args.seed}")
     rng = np.random.default_rng(args.seed)
     if args.steps is not None and args.steps < 1:
         raise ValueError(f"--steps must be a positive integer, got {args.steps}")
@@ -112,6 +127,9 @@ def summary_line(ds: Dataset, path: Path | None = None) -> str:
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     """``splam simulate``: generate, save, print a summary line."""
+    if Path(args.output).suffix != ".npz":
+        raise ValueError(f"-o/--output must name a .npz file (the dataset is saved as a NumPy "
+                         f".npz archive), got {str(args.output)!r}")
     ds = simulate_from_args(args)
     path = save_dataset(ds, args.output)
     print(summary_line(ds, path))
@@ -134,6 +152,22 @@ def format_info(info: dict[str, Any]) -> str:
 
 
 def cmd_dataset_info(args: argparse.Namespace) -> int:
-    """``splam dataset info NAME|FILE``."""
-    print(format_info(describe(load_named(args.name))))
+    """``splam dataset info NAME|FILE``; a simulated scenario name (not a file of that
+    name) is the dataset ``splam simulate --scenario NAME --seed 0`` would write."""
+    name = str(args.name)
+    if name.lower() in scenario_names(simulated=True) and not Path(name).is_file():
+        print(format_info(describe(_scenario_dataset(name.lower()))))
+        return 0
+    print(format_info(describe(load_named(name))))
     return 0
+
+
+def _scenario_dataset(name: str) -> Dataset:
+    if name == "paper":
+        print("splam dataset: scenario paper with its default configuration and seed 0 (what "
+              "splam simulate --scenario paper writes)", file=sys.stderr)
+        return sim.paper_scenario(sim.PaperScenarioConfig(), rng=np.random.default_rng(0))
+    raise ValueError(f"scenario {name!r} has no default dataset (it needs a family and a "
+                     f"size): write one with splam simulate --scenario {name} --family "
+                     f"coverage --size 1000 -o {name}.npz, then run splam dataset info "
+                     f"{name}.npz")

@@ -10,7 +10,10 @@ the sweep's session rules).
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
+import subprocess
 import sys
+from pathlib import Path
 
 from compare.cli import data as cli_data
 from compare.cli import gate as cli_gate
@@ -31,11 +34,46 @@ from compare.cli.options import (
 )
 from compare.run.interrupts import catch_signals, exit_status_of
 
-__all__ = ["build_parser", "main", "EXIT_OK", "EXIT_RUNS_FAILED", "EXIT_USAGE",
+__all__ = ["build_parser", "main", "version_string", "EXIT_OK", "EXIT_RUNS_FAILED", "EXIT_USAGE",
            "EXIT_INTERRUPTED", "EXIT_TERMINATED"]
 
 #: modules that contribute sub-commands through ``register(subparsers)``
 COMMAND_MODULES = [cli_data, cli_harness, cli_separation, cli_gate, cli_stochastic]
+
+
+def version_string() -> str:
+    """``splam --version``: the installed package's version and, when the code runs from a
+    git checkout, its short commit (``+dirty`` with uncommitted changes)."""
+    try:
+        version = importlib.metadata.version("hybrid-splam")
+    except importlib.metadata.PackageNotFoundError:
+        version = "unknown (not installed)"
+    root = Path(__file__).resolve().parents[2]
+    commit = ""
+    if (root / ".git").exists():  # a directory in a clone, a file in a worktree
+        head: subprocess.CompletedProcess[str] | None
+        dirty: subprocess.CompletedProcess[str] | None
+        try:
+            head = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"],
+                                  capture_output=True, text=True, timeout=10)
+            dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain",
+                                    "--untracked-files=no"],
+                                   capture_output=True, text=True, timeout=10)
+        except (OSError, subprocess.SubprocessError):
+            head = dirty = None
+        if head is not None and head.returncode == 0 and head.stdout.strip():
+            commit = f" (commit {head.stdout.strip()}" + \
+                ("+dirty" if dirty is not None and dirty.stdout.strip() else "") + ")"
+    return f"splam {version}{commit}"
+
+
+class _VersionAction(argparse.Action):
+    """``--version``: print :func:`version_string` and exit 0 (computed only when asked)."""
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace,
+                 values: object, option_string: str | None = None) -> None:
+        print(version_string())
+        parser.exit(0)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -45,6 +83,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Hybrid Bayesian/frequentist SPLAM testbed: simulate data, inspect datasets, "
                     "run head-to-head comparisons and scaling sweeps.",
         epilog=EXIT_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action=_VersionAction, nargs=0,
+                        help="print the package version (and the git commit of a checkout)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for module in COMMAND_MODULES:
         module.register(sub)

@@ -15,7 +15,8 @@ they name, and rejects anything that does not fit *before* a run starts:
 Value rules (by the field's type hint)
 --------------------------------------
 ``bool``
-    ``true`` or ``false`` (any letter case) only; ``1``, ``yes``, ``maybe`` are errors.
+    ``true`` or ``false`` exactly (lower case, no surrounding spaces); ``True``,
+    ``FALSE``, `` true``, ``1``, ``yes``, ``maybe`` are errors.
 ``int``
     A decimal integer (``3``, ``-2``); ``3.0`` and ``true`` are errors.
 ``float``
@@ -87,7 +88,7 @@ def split_method_config(item: str) -> tuple[str, str, str]:
                          f"hybrid:estimator.gate=false), got {text!r}")
     if any(not part for part in key.strip().split(".")):
         raise ValueError(f"--method-config {text!r}: empty part in the key {key.strip()!r}")
-    return method.strip(), key.strip(), value.strip()
+    return method.strip(), key.strip(), value  # the value as given: its type parses it
 
 
 def parse_method_configs(items: Iterable[str] | None) -> dict[str, dict[str, str]]:
@@ -129,7 +130,7 @@ def parse_assignments(items: Iterable[str] | None, what: str) -> dict[str, str]:
         key, sep, val = str(item).partition("=")
         if not sep or not key.strip():
             raise ValueError(f"{what} expects KEY=VALUE, got {item!r}")
-        out[key.strip()] = val.strip()
+        out[key.strip()] = val  # the value as given: its type parses it
     return out
 
 
@@ -381,8 +382,8 @@ def coerce_value(hint: Any, value: Any, *, where: str) -> Any:
     if hint is bool:
         if isinstance(value, bool | np.bool_):
             return bool(value)
-        if text is not None and text.lower() in ("true", "false"):
-            return text.lower() == "true"
+        if isinstance(value, str) and value in ("true", "false"):  # exactly, as documented
+            return value == "true"
         raise _fail(where, hint, value)
     if hint is int:
         if isinstance(value, int | np.integer) and not isinstance(value, bool | np.bool_):
