@@ -288,6 +288,19 @@ def test_check_dataset_builds_no_data(monkeypatch):
     check_dataset("plaza2", {"calibrate_ranges": True})
 
 
+def test_check_dataset_refuses_more_steps_than_the_data_has(tmp_path):
+    from compare.data.io import save_dataset
+
+    path = save_dataset(build_dataset("paper", 0, {"n_steps": 20}), tmp_path / "p.npz")
+    check_dataset(str(path), {}, 20)
+    with pytest.raises(ValueError, match=r"--steps 21 is more than the 20 steps of dataset"):
+        check_dataset(str(path), {}, 21)
+    with pytest.raises(ValueError, match=r"--steps 5000 is more than the 4090 steps of "
+                                         r"dataset 'plaza2'"):
+        check_dataset("plaza2", {}, 5000)
+    check_dataset("plaza2", {}, 4090)
+
+
 def test_a_registered_scenario_is_usable_by_name(tmp_path, capsys, monkeypatch):
     """Adding a dataset touches one place: the registry entry."""
     from tests.harness_fixtures import tiny_dataset
@@ -408,6 +421,19 @@ def test_compare_validates_before_the_first_run(tmp_path, capsys, no_sweep, extr
     (["paper", "--anchors", "2"], r"PaperScenarioConfig.n_anchors must be one of \(1, 3\)"),
     (["paper", "--baselines", "nope"], "unknown method 'nope'"),
     (["main", "--methods", "nope"], "unknown method 'nope'"),
+    (["scale", "--family", "coverage", "--sizes", "100", "300", "100"],
+     "--sizes: 100 given more than once"),
+    (["scale", "--family", "coverage", "--sizes", "100", "--methods", "hybrid_online",
+      "--dial", "2", "2.0"], "--dial: 2 given more than once"),
+    (["compare", "--scenario", "paper", "--anchors", "3", "3"],
+     "--anchors: 3 given more than once"),
+    (["paper", "--anchors", "1", "1"], "--anchors: 1 given more than once"),
+    (["anchors", "--scenario", "victoria", "--counts", "4", "8", "4"],
+     "--counts: 4 given more than once"),
+    (["compare", "--scenario", "plaza2", "--steps", "100000"],
+     "--steps 100000 is more than the 4090 steps of dataset 'plaza2': give --steps 4090"),
+    (["anchors", "--scenario", "victoria", "--steps", "7000"],
+     "--steps 7000 is more than the 6968 steps of dataset 'victoria'"),
 ])
 def test_every_command_validates_before_the_first_run(tmp_path, capsys, no_sweep, argv, match):
     import re

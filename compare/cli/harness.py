@@ -42,6 +42,7 @@ from compare.cli.options import (
     _seeds,
     _subparser,
     _sweep_options,
+    distinct,
     method_budgets,
     method_configs,
     non_negative_int,
@@ -517,6 +518,7 @@ def run_planned(exp: Experiment, args: argparse.Namespace) -> int:
 def cmd_compare(args: argparse.Namespace) -> int:
     """``splam compare``: validate everything, run the sweep, write the report."""
     sc = resolve_source(args.scenario)
+    distinct(args.anchors, "--anchors")
     methods = _methods(args.methods)
     mc = method_configs(args.method_config, methods)
     reserved = {}
@@ -534,6 +536,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 def cmd_scale(args: argparse.Namespace) -> int:
     """``splam scale``: validate everything, run the sweep, write the report."""
+    distinct(args.sizes, "--sizes")
+    distinct(args.dial, "--dial")
     methods = _methods(args.methods)
     mc = method_configs(args.method_config, methods)
     reserved = {"family": "--family", "size": "--sizes", "n_landmarks": "--sizes"}
@@ -559,6 +563,7 @@ def cmd_scale(args: argparse.Namespace) -> int:
 def cmd_paper(args: argparse.Namespace) -> int:
     """``splam paper``: validate everything, run the sweep, write the report."""
     baselines = _methods(args.baselines) if args.baselines else []
+    distinct(args.anchors, "--anchors")
     specs = paper_specs(_seeds(args), anchors=args.anchors, steps=args.steps,
                         estimator=args.estimator, baselines=baselines,
                         record_every=args.record_every)
@@ -607,6 +612,7 @@ def cmd_anchors(args: argparse.Namespace) -> int:
     if "anchor_ids" not in (sc.parameters() or {}):
         raise ValueError(f"dataset {args.scenario!r} takes no anchor_ids: splam anchors needs "
                          f"a loader with anchor_ids and anchor_positions (victoria)")
+    distinct(args.counts, "--counts")
     methods = _methods(args.methods)
     mc = method_configs(args.method_config, methods)
     params = _params(args, args.scenario, reserved={"anchor_ids": "--counts",

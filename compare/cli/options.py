@@ -32,7 +32,7 @@ from compare.data.scenarios import (
 __all__ = ["Experiment", "EXIT_OK", "EXIT_RUNS_FAILED", "EXIT_USAGE", "EXIT_INTERRUPTED",
            "EXIT_TERMINATED", "EXIT_CODES", "EXIT_EPILOG", "MAX_SEEDS", "IDENTITY", "OUTPUTS",
            "SweepStopped", "SweepAborted", "run_options", "experiment_config", "out_dir",
-           "method_configs", "method_budgets", "validate_specs", "positive_int",
+           "method_configs", "method_budgets", "validate_specs", "distinct", "positive_int",
            "non_negative_int", "steps_int", "seeds_int", "size_int", "positive_float"]
 
 
@@ -229,6 +229,26 @@ def _methods(names: Sequence[str] | None) -> list[str]:
     for m in methods:
         _resolve(m)
     return methods
+
+
+def distinct(values: Sequence[Any] | None, option: str) -> None:
+    """Refuse a value given twice to a list option (``--sizes 100 100``), naming it.
+
+    Raises
+    ------
+    ValueError
+        ``"--sizes: 100 given more than once"``.
+    """
+    seen: list[Any] = []
+    repeated: list[Any] = []
+    for v in values or ():
+        if v in seen and v not in repeated:
+            repeated.append(v)
+        seen.append(v)
+    if repeated:
+        shown = ", ".join(f"{v:g}" if isinstance(v, float) else str(v) for v in repeated)
+        raise ValueError(f"{option}: {shown} given more than once (each value is one set of "
+                         f"runs)")
 
 
 def method_configs(items: Iterable[str] | None, methods: Sequence[str]

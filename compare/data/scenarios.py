@@ -376,7 +376,11 @@ def check_dataset(source: str, params: Mapping[str, Any] | None = None,
     takes and has a value of the right type, that required parameters are there,
     the scenario's own cheap checks (building its config dataclass), and that
     ``steps`` is None or from 1 to :data:`MAX_STEPS`. A saved ``.npz`` file is the data
-    itself: it is loaded and validated (once per process, :func:`check_file`).
+    itself: it is loaded and validated (once per process, :func:`check_file`). For a
+    dataset whose length is the data's (real data, a saved file: no ``steps_param``),
+    ``steps`` must not exceed the data's steps; such a dataset is loaded (once per
+    process and parameters) to count them. ``package.module:function`` sources are not
+    built here.
 
     Raises
     ------
@@ -395,6 +399,24 @@ def check_dataset(source: str, params: Mapping[str, Any] | None = None,
             raise ValueError(f"dataset {sc.name!r}: {exc}") from None
     if sc.path is not None:
         check_file(sc.path)
+    if steps is not None and sc.steps_param is None and not _is_factory(source):
+        available = _data_steps(sc, typed)
+        if steps > available:
+            raise ValueError(f"--steps {steps} is more than the {available} steps of dataset "
+                             f"{sc.name!r}: give --steps {available} or fewer (or leave "
+                             f"--steps out to use all of them)")
+
+
+#: steps of the real or saved datasets counted in this process: (name, params) -> steps
+_DATA_STEPS: dict[tuple[str, str], int] = {}
+
+
+def _data_steps(sc: Scenario, typed: Mapping[str, Any]) -> int:
+    stamp = os.stat(sc.path).st_mtime_ns if sc.path is not None else 0  # a rewritten file
+    key = (f"{sc.name}@{stamp}", repr(sorted(typed.items())))
+    if key not in _DATA_STEPS:
+        _DATA_STEPS[key] = int(sc.builder(np.random.default_rng(0), dict(typed)).n_steps)
+    return _DATA_STEPS[key]
 
 
 def build_dataset(source: str, seed: int, params: Mapping[str, Any] | None = None,
