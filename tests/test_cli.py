@@ -490,6 +490,37 @@ def test_method_config_reaches_the_specs(tmp_path, capsys, captured):
                                inner=Inner(on=False))
 
 
+def test_stochastic_method_config_takes_method_key_value(tmp_path, capsys, captured,
+                                                         monkeypatch):
+    from compare.experiments import stochastic as S
+
+    monkeypatch.setattr(S, "stochastic_section", lambda *a, **k: [])
+    rc, _, err = _run(["stochastic", "--seeds", 1, "--steps", 30, "--jobs", 0, "--quiet",
+                       "--no-figures", "--methods", "E1", "E2", "logodds",
+                       "--method-config", "E2:gate=false", "--method-config", "n_bins=11",
+                       "--method-config", "logodds:l_max=3.5", "--out", tmp_path / "s"],
+                      capsys)
+    assert rc == 0, err
+    by_label = {s.label: dict(s.config) for s in captured}
+    assert by_label["E1"]["n_bins"] == 11 and "gate" not in by_label["E1"]
+    assert by_label["E2"]["gate"] is False and by_label["E2"]["n_bins"] == 11
+    assert by_label["log-odds"]["l_max"] == 3.5 and by_label["log-odds"]["method"] == "logodds"
+
+
+@pytest.mark.parametrize("item, match", [
+    ("bayes:gate=false", r"method 'bayes' is not among the methods of this experiment "
+                         r"\(E1, E2\); the form is METHOD:KEY=VALUE"),
+    ("E2:gate=True", "gate expects true or false, got 'True'"),
+    ("E2:gaet=false", "did you mean 'gate'"),
+    ("E2:", "METHOD:KEY=VALUE"),
+])
+def test_stochastic_method_config_errors(tmp_path, capsys, no_sweep, item, match):
+    rc, _, err = _run(["stochastic", "--seeds", 1, "--steps", 30, "--methods", "E1", "E2",
+                       "--method-config", item, "--out", tmp_path / "s"], capsys)
+    assert rc == 2 and re.search(match, err), err
+    assert not (tmp_path / "s").exists()
+
+
 def test_scale_and_paper_specs(tmp_path, capsys, captured):
     rc, _, err = _run(["scale", "--family", "density", "--sizes", 30, 10, "--steps", 8,
                        "--param", "side=20", "--methods", "dead_reckoning", "--seeds", 2,

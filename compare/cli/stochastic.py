@@ -9,6 +9,7 @@ reported through :func:`compare.cli.harness.run_planned` (exit status, ``--out``
 from __future__ import annotations
 
 import argparse
+from typing import Any
 
 from compare.cli.options import (
     EXIT_EPILOG,
@@ -20,11 +21,11 @@ from compare.cli.options import (
     seeds_int,
     steps_int,
 )
-from compare.data.configs import coerce_config, parse_assignments
+from compare.data.configs import coerce_config, parse_assignments, split_method_config
 from compare.data.scenarios import coerce_dataset_params
 from compare.experiments import stochastic as S
 
-__all__ = ["register", "cmd_stochastic", "IDENTITY", "RUN_SECONDS"]
+__all__ = ["register", "cmd_stochastic", "method_configs", "IDENTITY", "RUN_SECONDS"]
 
 #: arguments that define the runs (``--resume`` refuses when one of them differs)
 IDENTITY = ("methods", "seeds", "seed_base", "steps", "param", "method_config")
@@ -68,9 +69,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="world parameter of compare.experiments.stochastic.stochastic_dataset "
                         "(side, cell_size, trajectory, sense_radius, p_near, p_far, sigma_range, "
                         "p_star, ...), parsed by its type")
-    p.add_argument("--method-config", action="append", default=None, metavar="KEY=VALUE",
-                   help="field of compare.experiments.stochastic.OccupancyMapperConfig for every "
-                        "method (gate, gate_epsilon, n_bins, l_max, pose_cell, history_every)")
+    p.add_argument("--method-config", action="append", default=None,
+                   metavar="METHOD:KEY=VALUE",
+                   help="field of compare.experiments.stochastic.OccupancyMapperConfig (gate, "
+                        "gate_epsilon, n_bins, l_max, pose_cell, history_every) for METHOD "
+                        f"({', '.join(S.METHODS)}), as in the other commands, e.g. "
+                        "E2:gate=false (repeatable); a bare KEY=VALUE sets it for every "
+                        "method")
     run_options(p, jobs=2, command="stochastic", clock=False)  # no per-step tables
     p.set_defaults(func=cmd_stochastic, _parser=p)
 
@@ -78,12 +83,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def cmd_stochastic(args: argparse.Namespace) -> Experiment:
     """``splam stochastic``: validate, run the sweep, write the report."""
     params = coerce_dataset_params(S.FACTORY, parse_assignments(args.param, "--param"))
-    raw_mc = parse_assignments(args.method_config, "--method-config")
-    mc = coerce_config(S.OccupancyMapperConfig, raw_mc, owner="--method-config") if raw_mc \
-        else {}
+    mc = method_configs(args.method_config, args.methods)
     seeds = list(range(args.seed_base, args.seed_base + args.seeds))
-    specs = S.stochastic_specs(seeds, methods=args.methods, steps=args.steps, params=params,
-                               method_config=mc)
+    S.stochastic_specs(seeds, methods=args.methods, steps=args.steps)  # checks the methods
+    specs = [spec for m in args.methods
+             for spec in S.stochastic_specs(seeds, methods=[m], steps=args.steps, params=params,
+                                            method_config=mc.get(m, {}))]
     if args.out is None:  # fixed now: the report section writes its figures there
         args.out = out_dir(args, "stochastic")
     out = args.out
@@ -95,3 +100,36 @@ def cmd_stochastic(args: argparse.Namespace) -> Experiment:
         f"{args.steps} steps)",
         preamble=lambda results: S.stochastic_section(out, results, figures=figures),
         figure_kinds=("step_times",))
+
+
+def method_configs(items: list[str] | None, methods: list[str]) -> dict[str, dict[str, Any]]:
+    """``--method-config`` items -> ``{method: typed OccupancyMapperConfig overrides}``.
+
+    ``METHOD:KEY=VALUE`` (as every command takes it) sets a field for METHOD, a bare
+    ``KEY=VALUE`` (no ``:`` before the ``=``) for every method of ``methods``; a method's
+    own item wins over a bare one.
+
+    Raises
+    ------
+    ValueError
+        A malformed item, a METHOD that is not among ``methods`` or a bad key or value.
+    """
+    shared: dict[str, str] = {}
+    own: dict[str, dict[str, str]] = {}
+    for item in items or ():
+        head = str(item).partition("=")[0]
+        if "=" in str(item) and ":" not in head:
+            shared.update(parse_assignments([item], "--method-config"))
+            continue
+        method, key, value = split_method_config(item)
+        if method not in methods:
+            raise ValueError(f"--method-config {item!r}: method {method!r} is not among the "
+                             f"methods of this experiment ({', '.join(methods)}); the form is "
+                             f"METHOD:KEY=VALUE, e.g. E2:gate=false")
+        own.setdefault(method, {})[key] = value
+    out: dict[str, dict[str, Any]] = {}
+    for m in methods:
+        raw = {**shared, **own.get(m, {})}
+        if raw:
+            out[m] = coerce_config(S.OccupancyMapperConfig, raw, owner=f"--method-config {m}")
+    return out
