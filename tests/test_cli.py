@@ -148,12 +148,28 @@ def test_dotted_keys_reach_nested_dataclasses():
         {"estimator": {"gate": False, "estimator": "E2"}}
 
 
-@pytest.mark.parametrize("value", ["maybe", "1", "yes", "", "False1"])
+@pytest.mark.parametrize("value", ["maybe", "1", "yes", "", "False1", "True", "FALSE", " true",
+                                   "false "])
 def test_boolean_fields_accept_true_false_only(value):
     with pytest.raises(ValueError) as exc:
         coerce_config(HybridMapper, {"estimator.gate": value}, owner="--method-config hybrid")
     msg = str(exc.value)
     assert "estimator.gate" in msg and "true or false" in msg and repr(value) in msg
+
+
+@pytest.mark.parametrize("value", ["True", "FALSE", " true"])
+def test_boolean_spellings_other_than_true_false_are_refused_on_the_command_line(value,
+                                                                                  capsys):
+    rc = main(["compare", "--scenario", "paper", "--methods", "hybrid", "--steps", "5",
+               "--method-config", f"hybrid:estimator.gate={value}"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert "estimator.gate expects true or false" in err and repr(value) in err
+    rc = main(["compare", "--scenario", "paper", "--methods", "hybrid", "--steps", "5",
+               "--param", f"anchors_known={value}"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert "anchors_known expects true or false" in err and repr(value) in err
 
 
 def test_unknown_key_lists_the_valid_dotted_keys():
@@ -169,7 +185,8 @@ def test_unknown_key_lists_the_valid_dotted_keys():
 @pytest.mark.parametrize("key, text, expected", [
     ("label", "a:b", "a:b"),
     ("weights", '{"x:y": 1.5}', {"x:y": 1.5}),
-    ("flag", "TRUE", True),
+    ("flag", "true", True),
+    ("flag", "false", False),
     ("pair", "[1, 2.5]", (1.0, 2.5)),
     ("pair", "1,2.5", (1.0, 2.5)),
     ("mode", "b", "b"),
@@ -269,6 +286,19 @@ def test_check_dataset_builds_no_data(monkeypatch):
     check_dataset("scaling", {"family": "density", "size": 100000, "n_steps": 10})
     check_dataset("victoria", {"n_anchors": 4})
     check_dataset("plaza2", {"calibrate_ranges": True})
+
+
+def test_check_dataset_refuses_more_steps_than_the_data_has(tmp_path):
+    from compare.data.io import save_dataset
+
+    path = save_dataset(build_dataset("paper", 0, {"n_steps": 20}), tmp_path / "p.npz")
+    check_dataset(str(path), {}, 20)
+    with pytest.raises(ValueError, match=r"--steps 21 is more than the 20 steps of dataset"):
+        check_dataset(str(path), {}, 21)
+    with pytest.raises(ValueError, match=r"--steps 5000 is more than the 4090 steps of "
+                                         r"dataset 'plaza2'"):
+        check_dataset("plaza2", {}, 5000)
+    check_dataset("plaza2", {}, 4090)
 
 
 def test_a_registered_scenario_is_usable_by_name(tmp_path, capsys, monkeypatch):
@@ -391,6 +421,19 @@ def test_compare_validates_before_the_first_run(tmp_path, capsys, no_sweep, extr
     (["paper", "--anchors", "2"], r"PaperScenarioConfig.n_anchors must be one of \(1, 3\)"),
     (["paper", "--baselines", "nope"], "unknown method 'nope'"),
     (["main", "--methods", "nope"], "unknown method 'nope'"),
+    (["scale", "--family", "coverage", "--sizes", "100", "300", "100"],
+     "--sizes: 100 given more than once"),
+    (["scale", "--family", "coverage", "--sizes", "100", "--methods", "hybrid_online",
+      "--dial", "2", "2.0"], "--dial: 2 given more than once"),
+    (["compare", "--scenario", "paper", "--anchors", "3", "3"],
+     "--anchors: 3 given more than once"),
+    (["paper", "--anchors", "1", "1"], "--anchors: 1 given more than once"),
+    (["anchors", "--scenario", "victoria", "--counts", "4", "8", "4"],
+     "--counts: 4 given more than once"),
+    (["compare", "--scenario", "plaza2", "--steps", "100000"],
+     "--steps 100000 is more than the 4090 steps of dataset 'plaza2': give --steps 4090"),
+    (["anchors", "--scenario", "victoria", "--steps", "7000"],
+     "--steps 7000 is more than the 6968 steps of dataset 'victoria'"),
 ])
 def test_every_command_validates_before_the_first_run(tmp_path, capsys, no_sweep, argv, match):
     import re
@@ -445,6 +488,37 @@ def test_method_config_reaches_the_specs(tmp_path, capsys, captured):
     built = build_config(ConfMapper, by_method[CONF])
     assert built == ConfConfig(label="a:b", weights={"x:y": 1.5}, pair=(1.0, 2.0),
                                inner=Inner(on=False))
+
+
+def test_stochastic_method_config_takes_method_key_value(tmp_path, capsys, captured,
+                                                         monkeypatch):
+    from compare.experiments import stochastic as S
+
+    monkeypatch.setattr(S, "stochastic_section", lambda *a, **k: [])
+    rc, _, err = _run(["stochastic", "--seeds", 1, "--steps", 30, "--jobs", 0, "--quiet",
+                       "--no-figures", "--methods", "E1", "E2", "logodds",
+                       "--method-config", "E2:gate=false", "--method-config", "n_bins=11",
+                       "--method-config", "logodds:l_max=3.5", "--out", tmp_path / "s"],
+                      capsys)
+    assert rc == 0, err
+    by_label = {s.label: dict(s.config) for s in captured}
+    assert by_label["E1"]["n_bins"] == 11 and "gate" not in by_label["E1"]
+    assert by_label["E2"]["gate"] is False and by_label["E2"]["n_bins"] == 11
+    assert by_label["log-odds"]["l_max"] == 3.5 and by_label["log-odds"]["method"] == "logodds"
+
+
+@pytest.mark.parametrize("item, match", [
+    ("bayes:gate=false", r"method 'bayes' is not among the methods of this experiment "
+                         r"\(E1, E2\); the form is METHOD:KEY=VALUE"),
+    ("E2:gate=True", "gate expects true or false, got 'True'"),
+    ("E2:gaet=false", "did you mean 'gate'"),
+    ("E2:", "METHOD:KEY=VALUE"),
+])
+def test_stochastic_method_config_errors(tmp_path, capsys, no_sweep, item, match):
+    rc, _, err = _run(["stochastic", "--seeds", 1, "--steps", 30, "--methods", "E1", "E2",
+                       "--method-config", item, "--out", tmp_path / "s"], capsys)
+    assert rc == 2 and re.search(match, err), err
+    assert not (tmp_path / "s").exists()
 
 
 def test_scale_and_paper_specs(tmp_path, capsys, captured):
