@@ -277,9 +277,9 @@ def test_time_key_and_columns():
 
     cpu = {k: h for k, h, _ in time_columns(TABLE, "cpu")}
     wall = {k: h for k, h, _ in time_columns(TABLE, "wall")}
-    assert cpu["cpu_step_median_us"] == "step median, CPU (us)"
-    assert cpu["step_median_us"] == "step median, wall (us)"
-    assert wall["step_median_us"] == "step median, wall (us)"
+    assert cpu["cpu_step_median_us"] == "step median, whole run, CPU (us)"
+    assert cpu["step_median_us"] == "step median, whole run, wall (us)"
+    assert wall["step_median_us"] == "step median, whole run, wall (us)"
     assert list(wall)[list(wall).index("step_median_us") + 1] == "cpu_step_median_us"
 
 
@@ -298,7 +298,7 @@ def test_load_is_recorded_and_reported(tmp_path):
         assert bool(load_summary([r])["overloaded_runs"]) is warned
         text = write_report(tmp_path / str(warned), [r], figures=False).read_text()
         assert ("**Machine load.**" in text) is warned
-        assert "step median, CPU (us)" in text
+        assert "step median, whole run, CPU (us)" in text
     head = text.split("## ")[0]
     assert "exceeded the 2 cores during 1 of 1 runs (at most 6.5)" in head
     wall = write_report(tmp_path / "wall", [dataclasses.replace(rec, timings=busy)],
@@ -317,11 +317,13 @@ def test_clock_option_selects_the_report_clock(tmp_path, capsys):
     assert main([*argv, "--clock", "wall"]) == 0
     assert "step median, wall (us)" in capsys.readouterr().out
     assert json.loads((out / "results.json").read_text())["clock"] == "wall"
-    assert "| step median, wall (us) | step median, CPU (us) |" in (out / "report.md").read_text()
+    assert ("| step median, whole run, wall (us) | step median, whole run, CPU (us) |"
+            in (out / "report.md").read_text())
     assert main([*argv, "--resume"]) == 0
     assert "step median, CPU (us)" in capsys.readouterr().out
     assert json.loads((out / "results.json").read_text())["clock"] == "cpu"
-    assert "| step median, CPU (us) | step median, wall (us) |" in (out / "report.md").read_text()
+    assert ("| step median, whole run, CPU (us) | step median, whole run, wall (us) |"
+            in (out / "report.md").read_text())
     with pytest.raises(SystemExit) as exc:
         main([*argv, "--clock", "tsc"])
     assert exc.value.code == 2

@@ -306,8 +306,15 @@ def evaluate(rec: RunRecord) -> dict[str, float]:
     t = rec.timings
     if t is not None:
         n = len(t.step_ns)
-        start = full_map_window(rec.dataset.n_in_map[:n] if rec.dataset is not None and
-                                rec.dataset.n_in_map is not None else None, n)
+        ds0 = rec.dataset
+        if ds0 is not None and ds0.n_steps >= n:
+            # the window of the whole dataset: a run stopped before it (a timeout) has no
+            # map-full median (NaN), never one over another window
+            nim = ds0.n_in_map
+            start = full_map_window(nim if nim is not None and len(nim) == ds0.n_steps
+                                    else None, ds0.n_steps)
+        else:
+            start = full_map_window(None, n)
         out.update(time_metrics(t, start))
     m = rec.memory
     out.update(peak_rss_mb=m.peak_rss_mb, baseline_rss_mb=m.baseline_rss_mb,

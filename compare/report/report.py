@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from compare.core import evaluate as E
+from compare.core import notes as N
 from compare.core import verdict as V
 from compare.core.record import (
     STATUS_FAILED,
@@ -38,6 +39,12 @@ from compare.core.record import (
 )
 from compare.data.io import atomic_write_text, to_tum
 from compare.report import plots
+from compare.report.notes import (
+    IDENTICAL_DATA_NOTE,
+    construction_lines,
+    floor_lines,
+    warning_lines,
+)
 from compare.report.plots import method_colours
 from compare.report.tables import fmt_value as _fmt
 from compare.report.tables import md_table
@@ -51,10 +58,10 @@ __all__ = ["write_report", "budget_stops", "ALIGNED_TABLE", "truth_table", "FREE
 #: Time columns of the head-to-head tables; ``{clock}`` keys and headers are set by
 #: :func:`time_columns` (the report's clock first, the other clock's median beside it).
 TIME_COLUMNS = [
-    ("{clock}step_median_us", "step median, {Clock} (us)", ".4g"),
-    ("{other}step_median_us", "step median, {Other} (us)", ".4g"),
-    ("{clock}step_p95_us", "step p95, {Clock} (us)", ".4g"),
-    ("{clock}step_total_s", "steps total, {Clock} (s)", ".3g"),
+    ("{clock}step_median_us", "step median, whole run, {Clock} (us)", ".4g"),
+    ("{other}step_median_us", "step median, whole run, {Other} (us)", ".4g"),
+    ("{clock}step_p95_us", "step p95, whole run, {Clock} (us)", ".4g"),
+    ("{clock}step_total_s", "steps total, whole run, {Clock} (s)", ".3g"),
     ("finish_s", "finish (s)", ".3g"), ("final_query_s", "final answer (s)", ".3g"),
     ("harness_frac", "harness / method time", ".2f"),
 ]
@@ -377,14 +384,36 @@ def _budget_section(results: Sequence[RunRecord]) -> list[str]:
     lines.append("")
     lines.append(md_table(
         ["method", "dataset", "seed", "status", "steps done",
-         "step median, steps done, CPU (us)", "why"],
+         "step median, steps done, CPU (us)", "step median, map full, CPU (us)",
+         "landmark error (m)", "why"],
         [[r.spec.display, r.spec.dataset.label(), str(r.spec.seed), r.status,
           (f"{r.diagnostics.steps_done}/{r.dataset.n_steps}"
            if r.status == STATUS_TIMEOUT and r.dataset is not None else "-"),
-          _fmt(r.metrics.get("cpu_step_median_us"), ".4g") if r.status == STATUS_TIMEOUT
-          else "-",
+          _partial(r, "cpu_step_median_us", ".4g"),
+          _partial(r, "cpu_step_median_full_us", ".4g", "- (stopped before the map was full)"),
+          _partial(r, _accuracy_key(r), ".3g"),
           _first_line(r.reason or r.error)] for r in stopped]))
+    lines += ["Every number of a timed-out run covers only the steps it did (`(partial)`; "
+              "`partial` = true in `runs.csv` and `results.json`): its map and trajectory are "
+              "those of the moment it stopped.", ""]
     return lines
+
+
+def _accuracy_key(r: RunRecord) -> str:
+    """The landmark-error metric of ``r``'s dataset (as the verdict's)."""
+    ds = r.dataset
+    has_truth = ds is not None and ds.has_truth
+    return N.accuracy_key(has_truth, has_truth and E.joint_anchors(ds))[0]
+
+
+def _partial(r: RunRecord, key: str, fmt: str, missing: str = "-") -> str:
+    """A timed-out run's metric, marked ``(partial)``; ``missing`` without one."""
+    if r.status != STATUS_TIMEOUT:
+        return "-"
+    v = r.metrics.get(key)
+    if v is None or not math.isfinite(v):
+        return missing
+    return f"{_fmt(v, fmt)} (partial)"
 
 
 def _size(r: RunRecord) -> int:
@@ -508,8 +537,11 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
     lines += _load_lines(results, clock)
     lines.append(f"Generated {datetime.now(UTC).isoformat(timespec='seconds')}"
                  + (f" by `{config['command']}`" if config.get("command") else "") + ".")
-    lines.append(f"Python {v['python']}, numpy {v['numpy']}, scipy {v['scipy']}, "
-                 f"gtsam {v['gtsam']}; {env['machine']['platform']}, "
+    pkg = env.get("package") or {}
+    lines.append(f"{pkg.get('name', 'hybrid-splam')} {pkg.get('version') or '(not installed)'}"
+                 + (f" (commit {pkg['commit']})" if pkg.get("commit") else " (no git commit)")
+                 + f"; Python {v['python']}, numpy {v['numpy']}, scipy {v['scipy']}, "
+                 f"gtsam {v['gtsam']}, numba {v.get('numba')}; {env['machine']['platform']}, "
                  f"{env['machine']['cpu_count']} CPUs"
                  + (f", threads {env['threads']}" if env.get("threads") else "")
                  + ". Every number is in `results.json` and `runs.csv`; per-run records in "
@@ -520,14 +552,19 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
     lines.append("")
     lines += list(preamble or [])
     lines += verdict_lines(V.dataset_verdicts(results, clock), V.scaling_verdicts(results, clock))
+    lines += warning_lines(N.run_warnings(results))
+    floors = N.cell_floors(results)
+    built = N.by_construction(results, refs)
     summary = E.summary_table(results)
     by_dm = E.by_dataset_method(results)
     for dkey, by_m in by_dm.items():
         rows = [s for s in summary if s["dataset_key"] == dkey]
         label = rows[0]["dataset"] if rows else dkey
         seeds = sorted({sd for s in rows for sd in s["seeds"]})
+        same = any(V.identical_data(rs) for rs in by_m.values())
         lines += [f"## {label}", "", f"Seeds: {', '.join(map(str, seeds))} (mean ± standard "
-                  f"deviation over seeds where more than one)."]
+                  f"deviation over seeds where more than one)."
+                  + (f" {IDENTICAL_DATA_NOTE}" if same else "")]
         has_truth = any(s.get("has_truth", 0) for s in rows)
         joint = has_truth and any(s.get("joint_anchors", False) for s in rows)
         table = time_columns(truth_table(joint) if has_truth else REF_TABLE, clock)
@@ -548,12 +585,14 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
                 lines.append(f"No ground truth and {why}: the 'vs reference' columns are "
                              f"empty.")
         lines.append("")
+        lines += construction_lines([b for b in built if b.dataset_key == dkey])
         cols = [c for c in table if (c[0] in _REF_KEYS and not has_truth) or
                 any(math.isfinite(s.get(c[0], float("nan"))) for s in rows)]
         header = ["method", "ok/runs"] + [h for _, h, _ in cols]
         body = [[s["method"], f"{s['ok']}/{s['runs']}"] + [_cell(s, k, f) for k, _, f in cols]
                 for s in rows]
         lines.append(md_table(header, body))
+        lines += floor_lines(floors.get(dkey, []))
         res_ = {v for s in rows if (v := s.get("conv_resolution"))}
         if res_ and max(res_) > 1:
             lines += [f"Convergence steps marked `<= N` are known to checkpoint resolution "
@@ -578,13 +617,6 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
             lines.append(md_table(["method", "pose ANEES (3 dof) [bounds]",
                                     "checkpoints inside bounds",
                                     "landmark ANEES (2 dof) [bounds]"], body))
-        diag = {m: sorted({d for r in _ok(rs) for d in r.diagnostics.warnings})
-                for m, rs in by_m.items()}
-        if any(diag.values()):
-            lines += ["Diagnostics the methods reported (warnings raised during the runs):", ""]
-            for m, ds_ in diag.items():
-                lines += [f"- {m}: {d}" for d in ds_]
-            lines.append("")
         if figures:
             ref = dref[0] if dref else None
             for cap, path in _dataset_figures(out, dkey, by_m, colours, figure_kinds, ref,

@@ -37,12 +37,12 @@ def _dataset_table(dv: DatasetVerdict) -> str:
         for each in rk.standings:
             if each.method not in methods:
                 methods.append(each.method)
-    header = ["method"] + [f"{rk.criterion} ({'ms' if rk.unit == 'us' else rk.unit})"
-                           for rk in rks]
+    header = ["method"] + [f"{rk.criterion}, map full (ms)" if rk.unit == "us" else
+                           f"{rk.criterion} ({rk.unit})" for rk in rks]
     if acc is not None:
         header.append(f"{acc.criterion} / best")
     if cost is not None and dv.hybrid:
-        header.append(f"per-step time / {dv.hybrid}")
+        header.append(f"per-step time, map full / {dv.hybrid}")
     body = []
     for m in methods:
         row = [m]

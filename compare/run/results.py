@@ -22,23 +22,27 @@ from typing import Any
 import numpy as np
 
 from compare.core import evaluate as E
-from compare.core.record import CLOCKS, SCHEMA_VERSION, STATUSES, RunRecord
+from compare.core.record import CLOCKS, SCHEMA_VERSION, STATUS_TIMEOUT, STATUSES, RunRecord
 from compare.data.io import atomic_write_text
 from compare.run.machine import environment
 
 __all__ = ["flat_row", "write_aggregates", "load_summary", "report_clock", "LEAD_COLUMNS"]
 
 LEAD_COLUMNS = ["run_id", "method", "dataset", "dataset_key", "family", "size", "seed",
-                "status", "error", "reason"]
+                "status", "partial", "error", "reason"]
 
 
 def flat_row(res: RunRecord) -> dict[str, Any]:
-    """One CSV row: identification columns, every scalar metric, ``stat_*`` counters."""
+    """One CSV row: identification columns, every scalar metric, ``stat_*`` counters.
+
+    ``partial`` is true for a timed-out run: every metric of it covers only the steps it
+    did (its map and trajectory are those of the moment it stopped)."""
     ds = res.spec.dataset
     row: dict[str, Any] = {
         "run_id": res.run_id, "method": res.spec.display, "dataset": ds.label(),
         "dataset_key": E.dataset_group(res), "family": ds.family, "size": ds.size,
         "seed": res.spec.seed, "status": res.status,
+        "partial": res.status == STATUS_TIMEOUT,
         "error": (res.error or "").splitlines()[0] if res.error else None,
         "reason": res.reason,
     }
