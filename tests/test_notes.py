@@ -260,3 +260,27 @@ def test_git_commit_is_none_outside_a_checkout_or_without_git(tmp_path, monkeypa
         assert machine.environment()["package"]["commit"] is None
     finally:
         machine.git_commit.cache_clear()
+
+
+def test_without_truth_the_verdict_and_the_section_say_by_construction(sweep, tmp_path):
+    """On data without ground truth iSAM2's near-zero error against the reference (the
+    batch run started from its solution) is said to be by construction, in the verdict and
+    in the dataset's section."""
+    from compare.core import verdict as V
+
+    _, results, _ = sweep
+    blind = [dataclasses.replace(r, dataset=dataclasses.replace(r.dataset, has_truth=False),
+                                 metrics=dict(r.metrics)) for r in results]
+    text = write_report(tmp_path, blind, figures=False).read_text()
+    isam = [r for r in blind if r.spec.method == "isam2"]
+    assert all(math.isfinite(r.metrics["ref_lm_rmse"]) for r in isam)
+    (dv,) = V.dataset_verdicts(blind)
+    assert dv.rankings[0].key == "ref_lm_rmse"
+    sentence = ("isam2's error against the reference is small by construction: the "
+                "reference `batch` is the batch optimisation started from isam2's solution.")
+    assert sentence in dv.sentences and sentence in text
+    lm = np.mean([r.metrics["ref_lm_rmse"] for r in isam])
+    assert f"(landmarks {lm:.3g} m" in _section(text, "## tests.harness_fixtures")
+    # the floor of the cell-based methods is then against the reference
+    floors = {f.method: f for fs in N.cell_floors(blind).values() for f in fs}
+    assert floors["hybrid"].key == "ref_lm_rmse"

@@ -43,7 +43,7 @@ from hybrid.data import Grid
 __all__ = [
     "CURVE_CAP", "TAIL_FRACTION", "CheckpointTracker", "checkpoint_interval",
     "evaluate", "time_metrics", "time_split", "time_key", "is_timing_key", "Reference",
-    "choose_references", "add_reference_metrics", "consistency",
+    "choose_references", "add_reference_metrics", "consistency", "batch_init",
     "summary_table", "scaling_fits", "per_size_table", "by_dataset_method", "dataset_group",
     "pose_errors", "pose_nees", "REFERENCE_METHOD", "full_map_window", "solution_map",
     "aligned_map_metrics", "joint_anchors", "within_radius", "MIN_ALIGN_POINTS",
@@ -518,9 +518,13 @@ class Reference:
         return self.record is not None
 
 
-def _batch_init(rec: RunRecord) -> str:
+def batch_init(rec: RunRecord) -> str:
+    """What a batch run was initialised from (its ``init``, e.g. ``"isam2"``)."""
     init = rec.config.get("init", dict(rec.spec.config).get("init"))
     return str(init) if init is not None else "unknown initial values"
+
+
+_batch_init = batch_init
 
 
 def choose_references(records: Sequence[RunRecord]) -> dict[tuple[str, int], Reference]:

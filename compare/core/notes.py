@@ -184,7 +184,7 @@ def by_construction(records: Sequence[RunRecord],
         rr = ref.record
         if rr is None:
             continue
-        init = E._batch_init(rr)
+        init = E.batch_init(rr)
         runs = [r for r in records if r.ok and E.dataset_group(r) == dkey
                 and r.spec.dataset.seed == dseed and r.run_id != rr.run_id
                 and (r.spec.method == init or r.spec.display == init)]

@@ -246,7 +246,8 @@ def dataset_verdicts(records: Sequence[RunRecord], clock: str = "cpu"
                      ) -> list[DatasetVerdict]:
     """One :class:`DatasetVerdict` per non-scaling dataset recipe in ``records``."""
     out = []
-    for by_m in E.by_dataset_method(records).values():
+    refs = E.choose_references(records)
+    for dkey, by_m in E.by_dataset_method(records).items():
         ok = {m: [r for r in rs if r.ok] for m, rs in by_m.items()}
         ok = {m: rs for m, rs in ok.items() if rs}
         if not ok:
@@ -265,9 +266,31 @@ def dataset_verdicts(records: Sequence[RunRecord], clock: str = "cpu"
         same = any(identical_data(rs) for rs in ok.values())
         n_seeds = max(len({r.spec.seed for r in rs}) for rs in ok.values())
         label = runs[0].spec.dataset.label()
+        sentences = _dataset_sentences(label, hyb, rankings, same, n_seeds)
+        if not has_truth:
+            sentences += _construction_sentences(
+                [ref for (k, _), ref in sorted(refs.items()) if k == dkey], ok)
         out.append(DatasetVerdict(label, hyb, tuple(rankings), same, n_seeds,
-                                  tuple(_dataset_sentences(label, hyb, rankings, same,
-                                                           n_seeds))))
+                                  tuple(sentences)))
+    return out
+
+
+def _construction_sentences(refs: Sequence[E.Reference],
+                            ok: Mapping[str, Sequence[RunRecord]]) -> list[str]:
+    """A method the reference started from: its error against it is small by construction."""
+    out = []
+    for ref in refs:
+        if ref.record is None:
+            continue
+        init = E.batch_init(ref.record)
+        for m, rs in ok.items():
+            if rs and (rs[0].spec.method == init or m == init) and \
+                    m != ref.record.spec.display:
+                s = (f"{m}'s error against the reference is small by construction: the "
+                     f"reference `{ref.record.spec.display}` is the batch optimisation started "
+                     f"from {m}'s solution.")
+                if s not in out:
+                    out.append(s)
     return out
 
 
