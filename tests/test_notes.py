@@ -164,13 +164,25 @@ def test_fewer_estimated_and_no_warnings():
     assert none[0] == "## Warnings" and none[2].startswith("None")
 
 
-def test_scale_report_has_a_warnings_section(tmp_path):
-    specs = [RunSpec("dead_reckoning", DatasetSpec.make(TINY, seed=0, n_steps=12, size=s,
-                                                        family="fake"), seed=0)
-             for s in (3, 6)]
+def test_scale_report_has_warnings_and_the_floor_per_size(tmp_path):
+    specs = [RunSpec(m, DatasetSpec.make(TINY, seed=0, n_steps=12, size=s, family="fake"),
+                     seed=0) for s in (3, 6) for m in ("dead_reckoning", "hybrid")]
     results = run_sweep(specs, tmp_path, jobs=0, quiet=True)
     text = write_report(tmp_path, results, figures=False).read_text()
     assert "## Warnings" in text and "## Scaling: family `fake`" in text
+    sec = _section(text, "## Warnings\n")
+    for r in results:
+        for w in r.diagnostics.warnings:  # scaling runs' warnings are listed too
+            assert f"- {r.spec.display}: {w}" in sec
+    floors = N.size_floors(results, "fake")
+    assert set(floors) == {("hybrid", 3), ("hybrid", 6)}
+    for (_, size), (floor, src) in floors.items():
+        r = next(r for r in results if r.spec.method == "hybrid" and r.spec.dataset.size == size)
+        w, h = r.final.cells.grid.cell_size
+        assert floor == pytest.approx(N.cell_floor_rms(w, h)) and src == N.SOURCE_CELLS
+        row = next(ln for ln in text.splitlines() if ln.startswith(f"| hybrid | {size} |"))
+        assert f"| {floor:.3g} |" in row
+    assert "| discretisation floor (m) |" in text
 
 
 # ----------------------------------------------------------------------------- partial runs

@@ -27,7 +27,7 @@ from compare.core import evaluate as E
 from compare.core.record import STATUS_FAILED, STATUS_TIMEOUT, RunRecord
 
 __all__ = ["CellFloor", "ByConstruction", "RunWarning", "cell_floor_rms", "run_cell",
-           "truth_centre_rms",
+           "truth_centre_rms", "size_floors",
            "accuracy_key", "cell_floors", "by_construction", "run_warnings",
            "DEAD_RECKONING", "AT_FLOOR"]
 
@@ -157,6 +157,25 @@ def cell_floors(records: Sequence[RunRecord]) -> dict[str, list[CellFloor]]:
                                   _mean([truth_centre_rms(r) for r, _ in got])))
         if rows:
             out[dkey] = rows
+    return out
+
+
+def size_floors(records: Sequence[RunRecord], family: str
+                ) -> dict[tuple[str, int], tuple[float, str]]:
+    """The discretisation floor (m, mean over the ok runs) and where the cell was read, per
+    (method, size) of a scaling family's cell-based runs."""
+    got: dict[tuple[str, int], list[tuple[float, str]]] = defaultdict(list)
+    for r in records:
+        size = r.spec.dataset.size
+        if not r.ok or r.spec.dataset.family != family or size is None:
+            continue
+        c = run_cell(r)
+        if c is not None:
+            got[(r.spec.display, int(size))].append((cell_floor_rms(c[0], c[1]), c[2]))
+    out = {}
+    for k, v in got.items():
+        sources = [s for _, s in v]
+        out[k] = (_mean([f for f, _ in v]), max(set(sources), key=sources.count))
     return out
 
 

@@ -650,6 +650,7 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
                                 "budget: skipped at", "failed sizes"], body))
         rows = E.per_size_table(results, fam, clock)
         window = _full_windows(results, fam)
+        sfloors = N.size_floors(results, fam)
         joint = any(r["joint_anchors"] for r in rows)
         if joint:
             lines += [FREE_FRAME_NOTE, ""]
@@ -660,6 +661,8 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
                  *([_fmt(r["lm_rmse_aligned"], ".3g", r["lm_rmse_aligned_std"]),
                     _fmt(r["lm_within_aligned_frac"], ".2f")] if joint else []),
                  _fmt(r["lm_rmse"], ".3g", r["lm_rmse_std"]),
+                 *([_fmt(sfloors[(r["method"], r["size"])][0], ".3g")
+                    if (r["method"], r["size"]) in sfloors else "-"] if sfloors else []),
                  _fmt(r["p_true_cell_mean"], ".2f"), _fmt(r["ate_rmse"], ".3g"),
                  _fmt(r["peak_rss_mb"], ".4g"), _fmt(r["wall_s"], ".3g"),
                  _fmt(r["harness_frac"], ".2f"),
@@ -670,9 +673,19 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
                                 f"step median, map full, {_CLOCK_NAMES[clock]} (us)",
                                 *(["lm RMSE, aligned map (m)",
                                    "within half a cell, aligned (fraction)"] if joint else []),
-                                "lm RMSE (m)", "P(true cell)", "ATE (m)", "peak RSS (MB)",
+                                "lm RMSE (m)",
+                                *(["discretisation floor (m)"] if sfloors else []),
+                                "P(true cell)", "ATE (m)", "peak RSS (MB)",
                                 "run wall (s)",
                                 "harness / method time", "other statuses"], body))
+        if sfloors:
+            srcs = sorted({src for _, src in sfloors.values()})
+            lines += ["`discretisation floor`: for a method whose point estimate is a "
+                      "probability-weighted mean of cell centres, the RMS distance of a "
+                      "landmark uniformly placed in a map cell to the cell's centre, where a "
+                      "converged estimate sits (c/sqrt(6) = 0.408 c for square cells of side "
+                      f"c; cells from {' or '.join(srcs)}): its landmark RMSE does not go "
+                      "much below it.", ""]
         lines += ["(`run wall` includes building the dataset, the warm-up, construction, "
                   "`finish()`, the method's answers to the harness's queries and the "
                   "evaluation; for the batch smoother the optimisation happens in `finish()`. "
