@@ -183,6 +183,7 @@ def test_scale_report_has_warnings_and_the_floor_per_size(tmp_path):
         row = next(ln for ln in text.splitlines() if ln.startswith(f"| hybrid | {size} |"))
         assert f"| {floor:.3g} |" in row
     assert "| discretisation floor (m) |" in text
+    assert "slope: time/step (map full) vs M" in text
 
 
 # ----------------------------------------------------------------------------- partial runs

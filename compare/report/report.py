@@ -306,8 +306,8 @@ def _dataset_figures(out: Path, dkey: str, by_m: Mapping[str, list[RunRecord]], 
     if any(len(t) for t in times.values()) and "step_times" in kinds:
         fig, axes = plots.new_figure(1, 1, width=max(5.0, 1.2 * len(times)), height=4.0)
         plots.plot_step_times(axes[0, 0], times, colours=colours)
-        plots.set_title(axes[0, 0], f"{_CLOCK_NAMES[clock]} time per step call (5-95 % "
-                        f"whiskers, all seeds)")
+        plots.set_title(axes[0, 0], f"{_CLOCK_NAMES[clock]} time per step call, whole run "
+                        f"(5-95 % whiskers, all seeds)")
         plots.save_figure(fig, out / "figures" / f"step_times__{dkey}")
         figs.append(("Per-step time distributions", f"figures/step_times__{dkey}.png"))
     return figs
@@ -644,8 +644,9 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
                  ", ".join(map(str, e["timeout_sizes"])) or "-",
                  ", ".join(map(str, e["skipped_sizes"])) or "-",
                  ", ".join(map(str, e["failed_sizes"])) or "-"] for m, e in fit_by_m.items()]
-        lines.append(md_table(["method", "sizes run", "seeds", "slope: time/step vs M",
-                                "vs map size", "vs seen per step", "R^2", "slope: run wall",
+        lines.append(md_table(["method", "sizes run", "seeds",
+                                "slope: time/step (map full) vs M", "vs map size",
+                                "vs seen per step", "R^2", "slope: run wall",
                                 "slope: lm RMSE", "slope: memory", "budget: timed out at",
                                 "budget: skipped at", "failed sizes"], body))
         rows = E.per_size_table(results, fam, clock)

@@ -83,6 +83,6 @@ def verdict_lines(datasets: Sequence[DatasetVerdict], scaling: Sequence[ScalingV
                  f"{f.r2:.3f}" if math.isfinite(f.r2) else "-",
                  f"{sv.budget_stops[f.method]:,}" if f.method in sv.budget_stops else "-"]
                 for f in sv.fits]
-        lines.append(md_table(["method", "sizes", "slope: time/step vs M", "95 % interval",
-                               "R^2", "stops fitting the budget at M"], body))
+        lines.append(md_table(["method", "sizes", "slope: time/step (map full) vs M",
+                               "95 % interval", "R^2", "stops fitting the budget at M"], body))
     return lines
