@@ -291,9 +291,10 @@ def test_without_truth_the_verdict_and_the_section_say_by_construction(sweep, tm
     assert dv.rankings[0].key == "ref_lm_rmse"
     sentence = ("isam2's error against the reference is small by construction: the "
                 "reference `batch` is the batch optimisation started from isam2's solution.")
-    assert sentence in dv.sentences and sentence in text
+    assert dv.sentences[1] == sentence and sentence in text  # after the accuracy one
     lm = np.mean([r.metrics["ref_lm_rmse"] for r in isam])
     assert f"(landmarks {lm:.3g} m" in _section(text, "## tests.harness_fixtures")
     # the floor of the cell-based methods is then against the reference
     floors = {f.method: f for fs in N.cell_floors(blind).values() for f in fs}
     assert floors["hybrid"].key == "ref_lm_rmse"
+    assert math.isnan(floors["hybrid"].truth_floor)  # no truth: no true positions

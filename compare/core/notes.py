@@ -53,7 +53,8 @@ def truth_centre_rms(rec: RunRecord) -> float:
     its map grid (the floor for these very landmarks); NaN without truth or cell grid."""
     ds, final = rec.dataset, rec.final
     cells = final.cells if final is not None else None
-    if ds is None or cells is None or ds.truth_ids is None or ds.truth_xy is None:
+    if ds is None or cells is None or not ds.has_truth or ds.truth_ids is None or \
+            ds.truth_xy is None:
         return math.nan
     xy = np.asarray(ds.truth_xy, dtype=float)[~np.isin(ds.truth_ids, ds.anchor_ids)]
     flat = cells.grid.cell_index(xy)

@@ -267,8 +267,8 @@ def dataset_verdicts(records: Sequence[RunRecord], clock: str = "cpu"
         n_seeds = max(len({r.spec.seed for r in rs}) for rs in ok.values())
         label = runs[0].spec.dataset.label()
         sentences = _dataset_sentences(label, hyb, rankings, same, n_seeds)
-        if not has_truth:
-            sentences += _construction_sentences(
+        if not has_truth:  # right after the accuracy sentence it qualifies
+            sentences[1:1] = _construction_sentences(
                 [ref for (k, _), ref in sorted(refs.items()) if k == dkey], ok)
         out.append(DatasetVerdict(label, hyb, tuple(rankings), same, n_seeds,
                                   tuple(sentences)))
