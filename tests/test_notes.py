@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import json
 import math
 import shutil
@@ -17,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from compare.cli.harness import print_summary
 from compare.core import evaluate as E
 from compare.core import notes as N
 from compare.core.record import STATUS_TIMEOUT
@@ -230,6 +232,15 @@ def test_timed_out_run_is_partial_and_has_no_map_full_median(sweep, tmp_path):
     assert rows["timeout"]["partial"] == "true" and rows["ok"]["partial"] == "false"
     res = json.loads((out / "results.json").read_text())
     assert sorted(x["partial"] for x in res["runs"]) == [False, True]
+    # the console summary marks the timed-out run's numbers too
+    buf = io.StringIO()
+    print_summary([r, stopped], out, stream=buf)
+    lines = buf.getvalue().splitlines()
+    assert "step median, whole run, CPU (us)" in lines[0]
+    (timed_out,) = [ln for ln in lines if " timeout " in ln]
+    assert timed_out.count("(partial)") == 3
+    (ok_line,) = [ln for ln in lines if " ok " in ln]
+    assert "(partial)" not in ok_line
 
 
 def test_step_time_headers_name_their_window(sweep):

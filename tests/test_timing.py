@@ -315,12 +315,12 @@ def test_clock_option_selects_the_report_clock(tmp_path, capsys):
             "12", "--methods", "dead_reckoning", "--out", str(out), "--jobs", "0",
             "--quiet", "--no-figures"]
     assert main([*argv, "--clock", "wall"]) == 0
-    assert "step median, wall (us)" in capsys.readouterr().out
+    assert "step median, whole run, wall (us)" in capsys.readouterr().out
     assert json.loads((out / "results.json").read_text())["clock"] == "wall"
     assert ("| step median, whole run, wall (us) | step median, whole run, CPU (us) |"
             in (out / "report.md").read_text())
     assert main([*argv, "--resume"]) == 0
-    assert "step median, CPU (us)" in capsys.readouterr().out
+    assert "step median, whole run, CPU (us)" in capsys.readouterr().out
     assert json.loads((out / "results.json").read_text())["clock"] == "cpu"
     assert ("| step median, whole run, CPU (us) | step median, whole run, wall (us) |"
             in (out / "report.md").read_text())

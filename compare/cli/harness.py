@@ -57,6 +57,7 @@ from compare.cli.options import (
 )
 from compare.core.evaluate import choose_references, time_key
 from compare.core.record import SCHEMA_VERSION as RECORD_SCHEMA
+from compare.core.record import STATUS_TIMEOUT
 from compare.core.specs import DatasetSpec, RunSpec
 from compare.data.scenarios import (
     MAX_SIZE,
@@ -339,10 +340,13 @@ def print_summary(results, out: Path, *, stream=None, budget_stops_ok: bool = Fa
         truth = bool(m.get("has_truth", 1.0))
         lm = f(m, "lm_rmse") if truth else f(m, "ref_lm_rmse") + " (ref)"
         ate = f(m, "ate_rmse") if truth else f(m, "ref_ate_rmse_se2") + " (ref)"
+        step = f(m, time_key("step_median_us", clock))
+        if r.status == STATUS_TIMEOUT:  # the steps it did only, as in the report and CSV
+            lm, ate, step = (c if c == "-" else c + " (partial)" for c in (lm, ate, step))
         rows.append([r.spec.display, r.spec.dataset.label(), str(r.spec.seed), r.status, lm,
-                     ate, f(m, time_key("step_median_us", clock))])
+                     ate, step])
     head = ["method", "dataset", "seed", "status", "lm RMSE (m)", "ATE (m)",
-            f"step median, {'CPU' if clock == 'cpu' else 'wall'} (us)"]
+            f"step median, whole run, {'CPU' if clock == 'cpu' else 'wall'} (us)"]
     widths = [max(len(h), *(len(row[i]) for row in rows)) if rows else len(h)
               for i, h in enumerate(head)]
     right = {2, 4, 5, 6}
