@@ -149,3 +149,23 @@ def test_scaling_verdict_slopes_and_report(tmp_path):
                                       "dead_reckoning ")
     text = (tmp_path / "report.md").read_text()
     assert "**Scaling, family `fake`**" in text and "95 % interval" in text
+
+
+def test_main_tables_are_short_and_the_appendix_has_every_column(sweep):
+    out, _ = sweep
+    text = (out / "report.md").read_text()
+    body, appendix = text.split("## Appendix: every column")
+    dataset = body.split("## Warnings")[1]
+    heads = [ln for ln in dataset.splitlines() if ln.startswith("| method | ok/runs")]
+    assert heads and all(h.count(" | ") + 1 <= 8 for h in heads)
+    assert "per-step time, map full, CPU (ms)" in heads[0]
+    full = [ln for ln in appendix.splitlines() if ln.startswith("| method | ok/runs")]
+    assert len(full) == len(heads) and full[0].count(" | ") > heads[0].count(" | ")
+    assert "step p95, whole run, CPU (us)" in full[0] and "step p95" not in heads[0]
+    assert "appendix table A1" in dataset
+    # 3 significant digits and a 2-digit spread in the main table
+    row = next(ln for ln in dataset.splitlines() if ln.startswith("| ekf_slam |"))
+    cell = row.split(" | ")[2]
+    mean, std = cell.split(" ± ")
+    assert len(mean.replace("0.", "").replace(".", "").lstrip("0")) <= 3
+    assert len(std.replace("0.", "").replace(".", "").lstrip("0").split("e")[0]) <= 2

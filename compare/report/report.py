@@ -510,6 +510,48 @@ def _reference_lines(refs: Mapping[tuple[str, int], E.Reference]) -> list[str]:
     return lines
 
 
+def _main_cell(row: Mapping[str, Any], key: str, fmt: str) -> str:
+    """A main-table cell: 3 significant digits, the spread to 2; ``"ms"``: microseconds
+    shown in milliseconds."""
+    v, sd = row.get(key), row.get(f"{key}_std")
+    if fmt == "ms":
+        v = v / 1e3 if isinstance(v, float) else v
+        sd = sd / 1e3 if isinstance(sd, float) else sd
+        fmt = ".3g"
+    return _fmt(v, fmt, sd, std_fmt=".2g")
+
+
+#: At most this many columns in a dataset's main table (method and ok/runs included).
+MAIN_TABLE_MAX = 8
+
+
+def main_columns(has_truth: bool, joint: bool, clock: str) -> list[tuple[str, str, str]]:
+    """The main table's columns of a dataset: the verdict's criteria (landmark error,
+    aligned where the anchors are joint or against the reference without truth; pose
+    error; per-step time once the map is full; memory) and, with ground truth, the share
+    of the map it stands for; 3 significant digits, units in the headers."""
+    Clock = _CLOCK_NAMES[clock]
+    step = (E.time_key("step_median_full_us", clock), f"per-step time, map full, {Clock} (ms)",
+            "ms")
+    mem = ("peak_rss_mb", "peak RSS (MB)", ".3g")
+    if joint:
+        cols = [("lm_rmse_aligned", "lm RMSE, aligned map (m)", ".3g"),
+                ("lm_within_aligned_frac", "within half a cell, aligned (fraction)", ".3g"),
+                ("ate_rmse_se2", "ATE SE(2)-aligned (m)", ".3g"),
+                ("p_true_cell_mean", "P(true cell)", ".3g"), step, mem]
+    elif has_truth:
+        cols = [("lm_rmse", "lm RMSE (m)", ".3g"), ("lm_coverage", "mapped (fraction)", ".3g"),
+                ("ate_rmse", "ATE RMSE (m)", ".3g"), ("p_true_cell_mean", "P(true cell)", ".3g"),
+                step, mem]
+    else:
+        cols = [("ref_lm_rmse", "lm RMSE vs reference (m)", ".3g"),
+                ("ref_lm_coverage", "mapped (fraction)", ".3g"),
+                ("ref_ate_rmse_se2", "ATE vs reference, SE(2) (m)", ".3g"),
+                ("gate_rejected_frac", "gate rejected (fraction)", ".3g"), step, mem]
+    assert len(cols) + 2 <= MAIN_TABLE_MAX
+    return cols
+
+
 def write_report(out_dir: str | Path, results: Sequence[RunRecord],
                  config: Mapping[str, Any] | None = None, *, title: str | None = None,
                  figures: bool = True, preamble: Sequence[str] | Callable[[], Sequence[str]]
@@ -557,6 +599,7 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
     built = N.by_construction(results, refs)
     summary = E.summary_table(results)
     by_dm = E.by_dataset_method(results)
+    appendix: list[tuple[str, str]] = []  # (dataset label, its table of every column)
     for dkey, by_m in by_dm.items():
         rows = [s for s in summary if s["dataset_key"] == dkey]
         label = rows[0]["dataset"] if rows else dkey
@@ -588,10 +631,21 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
         lines += construction_lines([b for b in built if b.dataset_key == dkey])
         cols = [c for c in table if (c[0] in _REF_KEYS and not has_truth) or
                 any(math.isfinite(s.get(c[0], float("nan"))) for s in rows)]
-        header = ["method", "ok/runs"] + [h for _, h, _ in cols]
-        body = [[s["method"], f"{s['ok']}/{s['runs']}"] + [_cell(s, k, f) for k, _, f in cols]
+        main = [c for c in main_columns(has_truth, joint, clock)
+                if (c[0] in _REF_KEYS and not has_truth)
+                or any(math.isfinite(s.get(c[0], float("nan"))) for s in rows)]
+        header = ["method", "ok/runs"] + [h for _, h, _ in main]
+        body = [[s["method"], f"{s['ok']}/{s['runs']}"]
+                + [_main_cell(s, k, f) for k, _, f in main]
                 for s in rows]
         lines.append(md_table(header, body))
+        n_app = len(appendix) + 1
+        lines += [f"The columns the verdict uses; every column is in appendix table A{n_app} "
+                  "(end of the report) and in `runs.csv`.", ""]
+        appendix.append((label, md_table(
+            ["method", "ok/runs"] + [h for _, h, _ in cols],
+            [[s["method"], f"{s['ok']}/{s['runs']}"] + [_cell(s, k, f) for k, _, f in cols]
+             for s in rows])))
         lines += floor_lines(floors.get(dkey, []))
         res_ = {v for s in rows if (v := s.get("conv_resolution"))}
         if res_ and max(res_) > 1:
@@ -723,6 +777,10 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
     against = " or ".join(w for w, on in (("its simulated position", any_truth),
                                           ("the reference's estimate", any_ref)) if on) \
         or "its reference position"
+    if appendix:
+        lines += ["## Appendix: every column", ""]
+        for i, (label, table_md) in enumerate(appendix, 1):
+            lines += [f"**A{i}. {label}**", "", table_md]
     lines += ["## Definitions", "",
               "- Landmark error (m): Euclidean distance of each mapped landmark's point "
               "estimate (posterior mean; probability-weighted mean of cell centres for "
