@@ -255,6 +255,8 @@ def test_scale_slopes_and_files(tmp_path):
         == [3.0, 7.0]
     report = (out / "report.md").read_text()
     assert "Scaling: family `fake`" in report and "vs map size" in report
+    # the memory the scaling figure plots (above the worker's baseline) is in the table too
+    assert "| mapper peak RSS above baseline (MB) |" in report
 
 
 def test_budget_stops_a_run_and_skips_larger_sizes(tmp_path):

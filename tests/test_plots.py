@@ -271,6 +271,16 @@ def test_band_median_and_quantiles(strict):
     assert "10-90 % of 41 runs" in band.get_label()
 
 
+def test_band_from_one_run_draws_and_lists_no_band(strict):
+    """One run has no spread: the median line only, and no legend entry for a band."""
+    fig, axes = plots.new_figure(1, 1)
+    ax = axes[0, 0]
+    plots.plot_band(ax, np.arange(6), np.linspace(1, 2, 6)[None], "hybrid")
+    assert not [c for c in ax.collections if isinstance(c, PolyCollection)]
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert labels == ["hybrid (median)"]
+
+
 def test_band_rejects_bad_shape():
     fig, axes = plots.new_figure(1, 1)
     with pytest.raises(ValueError, match="shape"):

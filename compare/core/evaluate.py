@@ -791,7 +791,8 @@ def per_size_table(records: Sequence[RunRecord], family: str, clock: str = "cpu"
                                "statuses": sorted({r.status for r in rs})}
         row["joint_anchors"] = any(joint_anchors(r.dataset) for r in rs)
         for k in ("step_median_full_us", "step_median_us", "lm_rmse", "p_true_cell_mean",
-                  "ate_rmse", "peak_rss_mb", "wall_s", "harness_frac", "n_in_map_final",
+                  "ate_rmse", "peak_rss_mb", "mapper_rss_mb", "wall_s", "harness_frac",
+                  "n_in_map_final",
                   "n_seen_mean", "method_s", "lm_rmse_aligned", "lm_within_aligned_frac"):
             row[k], row[f"{k}_std"], _ = _mean_std([_metric(r, k, clock) for r in ok])
         rows.append(row)

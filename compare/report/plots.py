@@ -606,7 +606,7 @@ def plot_band(ax: Axes, x: ArrayLike, y_runs: ArrayLike, label: str, *,
         One row per run (seed); NaN entries are ignored per column.
     label : str
         Legend name of the median line; the band is labelled with the quantiles
-        and the number of runs.
+        and the number of runs (no band from a single run).
     colour : colour, optional
         Overrides the style's colour.
     quantiles : (float, float)
@@ -636,8 +636,10 @@ def plot_band(ax: Axes, x: ArrayLike, y_runs: ArrayLike, label: str, *,
         st["color"] = colour
     (line,) = ax.plot(xs, med, label=f"{label} (median)", lw=1.3, markersize=4,
                       markevery=_markevery(len(xs), len(ax.get_lines())), **st)
-    ax.fill_between(xs, lo, hi, color=line.get_color(), alpha=alpha, lw=0,
-                    label=f"{label}: {100 * q0:g}-{100 * q1:g} % of {y.shape[0]} runs")
+    n_runs = int(np.isfinite(y).any(axis=1).sum())
+    if n_runs > 1:  # one run has no spread: no band, and no legend entry for one
+        ax.fill_between(xs, lo, hi, color=line.get_color(), alpha=alpha, lw=0,
+                        label=f"{label}: {100 * q0:g}-{100 * q1:g} % of {n_runs} runs")
     if logy:
         prev = [ln.get_ydata() for ln in ax.get_lines()]
         _limit_log_axis(ax, prev + [lo, hi])

@@ -719,8 +719,8 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
                  *([_fmt(sfloors[(r["method"], r["size"])][0], ".3g")
                     if (r["method"], r["size"]) in sfloors else "-"] if sfloors else []),
                  _fmt(r["p_true_cell_mean"], ".2f"), _fmt(r["ate_rmse"], ".3g"),
-                 _fmt(r["peak_rss_mb"], ".4g"), _fmt(r["wall_s"], ".3g"),
-                 _fmt(r["harness_frac"], ".2f"),
+                 _fmt(r["peak_rss_mb"], ".4g"), _fmt(r["mapper_rss_mb"], ".3g"),
+                 _fmt(r["wall_s"], ".3g"), _fmt(r["harness_frac"], ".2f"),
                  ", ".join(_BUDGET_NOTE.get(s, s) for s in r["statuses"] if s != STATUS_OK)
                  or "-"] for r in rows]
         lines.append(md_table(["method", "M", "ok/runs", "in map (end)", "seen per step",
@@ -731,7 +731,7 @@ def write_report(out_dir: str | Path, results: Sequence[RunRecord],
                                 "lm RMSE (m)",
                                 *(["discretisation floor (m)"] if sfloors else []),
                                 "P(true cell)", "ATE (m)", "peak RSS (MB)",
-                                "run wall (s)",
+                                "mapper peak RSS above baseline (MB)", "run wall (s)",
                                 "harness / method time", "other statuses"], body))
         if sfloors:
             srcs = sorted({src for _, src in sfloors.values()})
