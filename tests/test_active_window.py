@@ -36,6 +36,18 @@ def _filter(ds, radius):
     return ekf
 
 
+def _windowed(ds, radius=4.0):
+    """A windowed filter run over ``ds``: yields (step, filter) after each step."""
+    win = _filter(ds, radius)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for st, a in _steps(ds):
+            win.predict(st.odometry, st.odometry_cov)
+            if a.any():
+                win.update(st.index, st.landmark_ids[a], st.z[a], st.z_cov[a])
+            yield st, win
+
+
 def test_window_update_is_the_full_update_with_the_frozen_block_kept(coverage_joint,
                                                                    monkeypatch):
     """Step by step, the windowed filter equals the plain EKF whose frozen-frozen
@@ -72,18 +84,12 @@ def test_window_update_is_the_full_update_with_the_frozen_block_kept(coverage_jo
 
 def test_window_covariance_stays_symmetric_psd(coverage_joint, monkeypatch):
     monkeypatch.setattr(localization, "DENSE_MAX", 3)
-    win = _filter(coverage_joint, 4.0)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        for st, a in _steps(coverage_joint):
-            win.predict(st.odometry, st.odometry_cov)
-            if a.any():
-                win.update(st.index, st.landmark_ids[a], st.z[a], st.z_cov[a])
-            if st.index % 20 == 0 and len(win.slot) > 2:
-                P = win.covariance()
-                np.testing.assert_array_equal(P, P.T)
-                ev = np.linalg.eigvalsh(P)
-                assert ev[0] > -1e-10 * ev[-1]
+    for st, win in _windowed(coverage_joint):
+        if st.index % 20 == 0 and len(win.slot) > 2:
+            P = win.covariance()
+            np.testing.assert_array_equal(P, P.T)
+            ev = np.linalg.eigvalsh(P)
+            assert ev[0] > -1e-10 * ev[-1]
     assert win.n_active_anchors < len(win.slot)
 
 
@@ -191,20 +197,14 @@ def test_relative_pose_cov_is_the_same_with_the_window(coverage_joint, monkeypat
     """The conditional over the nearby anchors, searched among the active ones only,
     against the same search over every anchor, at every step."""
     monkeypatch.setattr(localization, "DENSE_MAX", 3)
-    win = _filter(coverage_joint, 4.0)
     n = 0
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        for st, a in _steps(coverage_joint):
-            win.predict(st.odometry, st.odometry_cov)
-            if a.any():
-                win.update(st.index, st.landmark_ids[a], st.z[a], st.z_cov[a])
-            if len(win.slot) < 3:
-                continue
-            got = win.relative_pose_cov(3.6, 6)
-            r, win._active_r = win._active_r, None  # the search over every anchor
-            want = win.relative_pose_cov(3.6, 6)
-            win._active_r = r
-            np.testing.assert_array_equal(got, want)
-            n += not np.array_equal(got, win.pose_cov)
+    for _, win in _windowed(coverage_joint):
+        if len(win.slot) < 3:
+            continue
+        got = win.relative_pose_cov(3.6, 6)
+        r, win._active_r = win._active_r, None  # the search over every anchor
+        want = win.relative_pose_cov(3.6, 6)
+        win._active_r = r
+        np.testing.assert_array_equal(got, want)
+        n += not np.array_equal(got, win.pose_cov)
     assert n > 50
