@@ -62,6 +62,13 @@ def test_crossover_hand_values():
     assert (c.faster, c.slower, c.below, c.above) == ("b", "a", 1000, 10000)
     assert c.at == pytest.approx(2000.0)
     assert V.crossovers({"a": {1: 1.0, 2: 2.0}, "b": {1: 3.0, 2: 4.0}}) == []
+    # the sentences leave out crossovers between two variants of the hybrid (the dial)
+    fits = [V.slope_fit(m, [1, 2], [1, 2]) for m in ("hybrid", "hybrid_online 2R", "ekf")]
+    xs = [V.Crossover("hybrid", "hybrid_online 2R", 100, 1000, 300.0),
+          V.Crossover("hybrid", "ekf", 100, 1000, 500.0)]
+    text = " ".join(V._scaling_sentences("f", fits, {}, xs, "hybrid"))
+    assert "cheaper per step than ekf between M = 100 and 1,000 (about 500)" in text
+    assert "than hybrid_online 2R" not in text
 
 
 def test_hybrid_of():

@@ -411,6 +411,8 @@ def _scaling_sentences(fam: str, fits: Sequence[SlopeFit], stops: Mapping[str, i
     for m, s in sorted(stops.items()):
         out.append(f"{m} stops fitting the budget at M = {s:,}.")
     for c in xs:
+        if c.faster.startswith("hybrid") and c.slower.startswith("hybrid"):
+            continue  # variants of one method (the dial): in the table, not the sentences
         out.append(f"{c.faster} becomes cheaper per step than {c.slower} between M = "
                    f"{c.below:,} and {c.above:,} (about {c.at:,.0f}).")
     return out
