@@ -44,6 +44,7 @@ validation : declarative rules for configuration fields
 checks : the Mapper contract as runnable checks
 ranging : range-only initialisation of a landmark from ranges (shared by every method)
 localization : the anchor EKF (eq. 3)
+ekf_kernel : the anchor EKF update's Gauss-Newton loop, compiled (numba)
 isam_core : the same Bayesian part in gtsam iSAM2 (sparse, incremental; for many joint anchors)
 belief : the pose belief on the grid
 bivariate : the bivariate normal CDF and the ``Psi`` cell-probability lattice
