@@ -298,6 +298,8 @@ def test_titles_wrapped_to_fit(strict, tmp_path):
         ax.set_title(long)
     fig.suptitle("Map: truth and final estimates, 2-sigma ellipses " * 4)
     plots.save_figure(fig, tmp_path / "titles")
+    assert fig.get_layout_engine() is None or \
+        type(fig.get_layout_engine()).__name__ == "PlaceHolderLayoutEngine"  # kept
     r = fig.canvas.get_renderer()
     fig_box = fig.bbox
     for ax in axes.ravel():
@@ -313,7 +315,7 @@ def test_titles_wrapped_to_fit(strict, tmp_path):
 def test_short_title_untouched_and_wrap_title():
     fig, axes = plots.new_figure(1, 1)
     axes[0, 0].set_title("Accuracy")
-    plots.fit_titles(fig)
+    assert plots.fit_titles(fig) is False  # nothing re-wrapped: no second layout pass
     assert axes[0, 0].get_title() == "Accuracy"
     assert plots.wrap_title("aaa bbb ccc", 7) == "aaa bbb\nccc"
     t = plots.set_title(axes[0, 0], "word " * 60)

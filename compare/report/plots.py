@@ -188,21 +188,23 @@ def _renderer(fig: Figure | SubFigure):
     return FigureCanvasAgg(fig.figure).get_renderer()  # attaches itself to the figure
 
 
-def _fit_text(t: Text, max_width_px: float, renderer) -> None:
-    """Re-wrap ``t`` until its rendered width is at most ``max_width_px``."""
+def _fit_text(t: Text, max_width_px: float, renderer) -> bool:
+    """Re-wrap ``t`` until its rendered width is at most ``max_width_px``; whether it
+    changed."""
     text = t.get_text()
     if not text or max_width_px <= 0:
-        return
+        return False
     w = t.get_window_extent(renderer).width
     if w <= max_width_px:
-        return
+        return False
     flat = " ".join(text.split())
     n = max(8, int(len(flat) * max_width_px / w))
     for _ in range(200):
         t.set_text(wrap_title(flat, n))
         if t.get_window_extent(renderer).width <= max_width_px or n <= 8:
-            return
+            break
         n -= max(1, n // 20)
+    return t.get_text() != text
 
 
 def set_title(ax: Axes, text: str, **kw) -> Text:
@@ -213,22 +215,25 @@ def set_title(ax: Axes, text: str, **kw) -> Text:
     return t
 
 
-def fit_titles(fig: Figure) -> None:
+def fit_titles(fig: Figure) -> bool:
     """Wrap every visible axes title to its axes' width and the figure title
     (``suptitle``) to the figure width, after a layout pass, so that no title is
-    clipped or runs into a neighbouring panel. Called by :func:`save_figure`."""
+    clipped or runs into a neighbouring panel; whether any title changed. Called by
+    :func:`save_figure`."""
     renderer = _renderer(fig)
     fig.draw_without_rendering()       # run the layout engine: final axes sizes
+    changed = False
     for ax in fig.axes:
         if not ax.get_visible():
             continue
         width = ax.get_window_extent(renderer).width
         for t in (ax.title, getattr(ax, "_left_title", None), getattr(ax, "_right_title", None)):
             if t is not None:
-                _fit_text(t, width, renderer)
+                changed |= _fit_text(t, width, renderer)
     sup = getattr(fig, "_suptitle", None)
     if sup is not None:
-        _fit_text(sup, 0.98 * fig.bbox.width, renderer)
+        changed |= _fit_text(sup, 0.98 * fig.bbox.width, renderer)
+    return changed
 
 
 # --------------------------------------------------------------------------- figures
@@ -277,11 +282,13 @@ def save_figure(fig: Figure, stem: str | Path) -> list[Path]:
         Naming the file that could not be written.
     """
     stem = Path(stem)
-    fit_titles(fig)
+    changed = fit_titles(fig)
     if fig.get_layout_engine() is not None:
-        # one more layout pass with the wrapped titles, then keep it: each savefig would
-        # otherwise run the (constrained) layout again, most of a figure's drawing time
-        fig.draw_without_rendering()
+        # the layout of fit_titles' pass (one more if a title was re-wrapped), then keep it:
+        # each savefig would otherwise run the (constrained) layout again, most of a
+        # figure's drawing time
+        if changed:
+            fig.draw_without_rendering()
         fig.set_layout_engine("none")
     out = []
     formats: tuple[tuple[str, dict[str, Any]], ...] = (("png", {"dpi": 120}), ("svg", {}))
