@@ -60,8 +60,7 @@ def _linearise(x: NDArray[np.float64], lm_known: NDArray[np.float64],
         r = math.sqrt(q)
         if rb:
             res[2 * i] = z[i, 0] - r
-            b = _PI - (_PI - (math.atan2(dy, dx) - x[2])) % _TWO_PI
-            res[2 * i + 1] = _wrap(z[i, 1] - b)
+            res[2 * i + 1] = _wrap(z[i, 1] - _wrap(math.atan2(dy, dx) - x[2]))
             h00, h01, h10, h11 = dx / r, dy / r, -dy / q, dx / q
             H[2 * i, 0] = -h00
             H[2 * i, 1] = -h01

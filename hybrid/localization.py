@@ -272,7 +272,7 @@ class AnchorEKF(AnchorBookkeeping):
         self.config = config or LocalizationConfig()
         #: "numba": the compiled Gauss-Newton loop (:mod:`hybrid.ekf_kernel`), else the
         #: numpy one (the reference); the default follows :data:`hybrid.bivariate.KERNEL`
-        self.kernel = bivariate.KERNEL if ekf_kernel.available() else "numpy"
+        self.kernel = bivariate.KERNEL  # "numpy" when numba is missing
         self.sensor = SensorKind(info.sensor)
         self.anchor_ids = np.asarray(info.anchor_ids, dtype=np.int64)
         joint = self.config.joint_anchors
@@ -566,12 +566,12 @@ class AnchorEKF(AnchorBookkeeping):
         assert self._act is not None and self._active_r is not None
         act = self._act
         r = self._active_r
+        ms = np.fromiter((self.slot.get(int(a), -1) for a in measured), dtype=np.int64,
+                         count=len(measured))
+        ms = ms[ms >= 0]  # state offsets of the measured anchors in the state
         moved = self._refreshed_at is None or float(np.hypot(
             *(self.x[:2] - self._refreshed_at))) > 0.1 * r
         if not moved:  # the window as it was: only the measured anchors, if frozen
-            ms = np.fromiter((self.slot.get(int(a), -1) for a in measured), dtype=np.int64,
-                             count=len(measured))
-            ms = ms[ms >= 0]
             if not len(ms) or act[ms].all():
                 return
             slots = np.unique(ms)
@@ -585,10 +585,7 @@ class AnchorEKF(AnchorBookkeeping):
             # frozen beyond 1.25 r, thawed within r; the pose moves < 0.1 r between
             # refreshes, so every anchor within 1.15 r of it stays active meanwhile
             want = np.where(cur, d2 <= 1.5625 * r * r, d2 <= r * r)
-            if len(measured):
-                ms = np.fromiter((self.slot.get(int(a), -1) for a in measured),
-                                 dtype=np.int64, count=len(measured))
-                want[np.isin(slots, ms[ms >= 0])] = True
+            want[np.isin(slots, ms)] = True
             self._refreshed_at = self.x[:2].copy()
         off = slots[cur & ~want]
         if len(off):  # frozen from now on: their columns in the frozen rows become current
@@ -611,9 +608,11 @@ class AnchorEKF(AnchorBookkeeping):
         (the pose, plus the anchors in joint mode), independent of the anchors measured
         so far (their last-seen steps are restored from an undo log).
 
-        Only :meth:`predict` writes into the covariance matrix in place, and only its pose
-        rows and columns; every update and every new anchor makes a new matrix. So the
-        snapshot holds the matrix itself with a copy of its pose rows."""
+        Without an active window only :meth:`predict` writes into the covariance matrix in
+        place, and only its pose rows and columns; every update and every new anchor makes
+        a new matrix. So the snapshot holds the matrix itself with a copy of its pose rows.
+        With a window the updates write in place too, into logged entries that
+        :meth:`restore` puts back (:meth:`_roll_back`)."""
         self._n_snapshots += 1
         self._undo, self._snap_live = [], self._act is not None
         act = None if self._act is None else self._act.copy()
@@ -834,7 +833,7 @@ class AnchorEKF(AnchorBookkeeping):
         dxs = xs - x0s
         dxs[2] = _wrap_scalar(float(xs[2]) - float(x0s[2]))
         if self._act is not None:
-            self._schmidt_shift(sub, xs, Pss, dxs)
+            self._schmidt_shift(sub, P0ss, xs, Pss, dxs)
             return
         G = np.linalg.solve(P0ss, P0[sub]).T                       # (n, |s|)
         x = x0 + G @ dxs
@@ -848,8 +847,9 @@ class AnchorEKF(AnchorBookkeeping):
         P[np.ix_(sub, sub)] = Pss
         self.x, self.P = x, P
 
-    def _schmidt_shift(self, sub: NDArray[np.intp], xs: NDArray[np.float64],
-                       Pss: NDArray[np.float64], dxs: NDArray[np.float64]) -> None:
+    def _schmidt_shift(self, sub: NDArray[np.intp], P0ss: NDArray[np.float64],
+                       xs: NDArray[np.float64], Pss: NDArray[np.float64],
+                       dxs: NDArray[np.float64]) -> None:
         """Carry the update of the measured part ``sub`` to the rest, in place
         (:meth:`set_active_radius`): ``x += Y^T dxs`` (every mean, as the full update),
         ``P_a: -= G_a D Y`` (the active rows) with ``Y = P0_ss^-1 P0_s:``, ``G_a = Y_:a^T``,
@@ -857,13 +857,13 @@ class AnchorEKF(AnchorBookkeeping):
         assert self._act is not None
         P = self.P
         act = np.flatnonzero(self._act)
-        Y = np.linalg.solve(P[np.ix_(sub, sub)], P[sub])           # (|s|, n), current rows
+        Y = np.linalg.solve(P0ss, P[sub])                          # (|s|, n), current rows
         Ga = Y[:, act].T                                           # (n_a, |s|)
         x = self.x + Y.T @ dxs  # every mean as the full update moves it: O(n |s|)
         x[sub] = xs
         old = P[act]  # a copy (fancy index): kept for restore
         self._undo.append((act, None, old))
-        rows = old - (Ga @ (P[np.ix_(sub, sub)] - Pss)) @ Y
+        rows = old - (Ga @ (P0ss - Pss)) @ Y
         rows[:, act] = symmetric_part(rows[:, act])
         P[act] = rows
         P[np.ix_(sub, sub)] = Pss

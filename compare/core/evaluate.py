@@ -46,7 +46,8 @@ __all__ = [
     "choose_references", "add_reference_metrics", "consistency", "batch_init",
     "summary_table", "scaling_fits", "per_size_table", "by_dataset_method", "dataset_group",
     "pose_errors", "pose_nees", "REFERENCE_METHOD", "full_map_window", "solution_map",
-    "aligned_map_metrics", "joint_anchors", "within_radius", "MIN_ALIGN_POINTS",
+    "aligned_map_metrics", "joint_anchors", "truth_and_frame", "accuracy_key",
+    "within_radius", "MIN_ALIGN_POINTS",
 ]
 
 #: Per-landmark curves are kept for at most this many landmarks.
@@ -379,6 +380,19 @@ def joint_anchors(ds: DatasetSummary | None) -> bool:
     """Whether the dataset's anchors are estimated jointly: it has anchors and none is known
     a priori, so no anchor fixes the frame (every method's map may drift rigidly)."""
     return ds is not None and not ds.anchors_known and len(ds.anchor_ids) > 0
+
+
+def truth_and_frame(runs: Sequence[RunRecord]) -> tuple[bool, bool]:
+    """``(has_truth, joint)`` of the runs' dataset: some run has ground truth, and (with
+    truth) its anchors are estimated jointly (:func:`joint_anchors`)."""
+    has_truth = any(r.dataset is not None and r.dataset.has_truth for r in runs)
+    return has_truth, has_truth and any(joint_anchors(r.dataset) for r in runs)
+
+
+def accuracy_key(has_truth: bool, joint: bool) -> str:
+    """The landmark-error metric a dataset is judged on: the aligned map's where the
+    anchors are joint, against the truth, else against the reference."""
+    return "lm_rmse_aligned" if joint else "lm_rmse" if has_truth else "ref_lm_rmse"
 
 
 def within_radius(grid: Grid) -> float:

@@ -28,7 +28,7 @@ from compare.core.record import STATUS_FAILED, STATUS_TIMEOUT, RunRecord
 
 __all__ = ["CellFloor", "ByConstruction", "RunWarning", "cell_floor_rms", "run_cell",
            "truth_centre_rms", "size_floors",
-           "accuracy_key", "cell_floors", "by_construction", "run_warnings",
+           "ACCURACY_NAMES", "cell_floors", "by_construction", "run_warnings",
            "DEAD_RECKONING", "AT_FLOOR"]
 
 #: The method whose landmark error a run's is compared with (:func:`run_warnings`).
@@ -82,19 +82,16 @@ def run_cell(rec: RunRecord) -> tuple[float, float, str] | None:
     return None
 
 
-def accuracy_key(has_truth: bool, joint: bool) -> tuple[str, str]:
-    """The landmark-error metric a dataset is judged on (as the verdict's) and its name."""
-    if joint:
-        return "lm_rmse_aligned", "landmark RMSE of the aligned map"
-    if has_truth:
-        return "lm_rmse", "landmark RMSE"
-    return "ref_lm_rmse", "landmark RMSE against the reference"
+#: How the notes name each landmark-error metric (:func:`compare.core.evaluate.accuracy_key`).
+ACCURACY_NAMES = {"lm_rmse_aligned": "landmark RMSE of the aligned map",
+                  "lm_rmse": "landmark RMSE",
+                  "ref_lm_rmse": "landmark RMSE against the reference"}
 
 
 def _acc_key(runs: Sequence[RunRecord]) -> tuple[str, str]:
-    has_truth = any(r.dataset is not None and r.dataset.has_truth for r in runs)
-    joint = has_truth and any(E.joint_anchors(r.dataset) for r in runs)
-    return accuracy_key(has_truth, joint)
+    """The landmark-error metric of the runs' dataset (the verdict's) and its name."""
+    key = E.accuracy_key(*E.truth_and_frame(runs))
+    return key, ACCURACY_NAMES[key]
 
 
 @dataclass(frozen=True)

@@ -231,10 +231,14 @@ def identical_data(runs: Sequence[RunRecord]) -> bool:
     return len(seeds) > 1 and len(keys) == 1
 
 
+#: The verdict's name of each landmark-error metric (:func:`compare.core.evaluate.accuracy_key`).
+_ACCURACY_NAMES = {"lm_rmse_aligned": "landmark error, aligned map",
+                   "lm_rmse": "landmark error", "ref_lm_rmse": "landmark error vs reference"}
+
+
 def _criteria(has_truth: bool, joint: bool, clock: str) -> list[tuple[str, str, str]]:
-    acc = (("lm_rmse_aligned", "landmark error, aligned map", "m") if joint else
-           ("lm_rmse", "landmark error", "m") if has_truth else
-           ("ref_lm_rmse", "landmark error vs reference", "m"))
+    key = E.accuracy_key(has_truth, joint)
+    acc = (key, _ACCURACY_NAMES[key], "m")
     pose = (("ate_rmse_se2", "pose error, SE(2)-aligned", "m") if joint else
             ("ate_rmse", "pose error", "m") if has_truth else
             ("ref_ate_rmse_se2", "pose error vs reference", "m"))
@@ -253,8 +257,7 @@ def dataset_verdicts(records: Sequence[RunRecord], clock: str = "cpu"
         if not ok:
             continue
         runs = [r for rs in ok.values() for r in rs]
-        has_truth = any(r.dataset is not None and r.dataset.has_truth for r in runs)
-        joint = has_truth and any(E.joint_anchors(r.dataset) for r in runs)
+        has_truth, joint = E.truth_and_frame(runs)
         hyb = hybrid_of(list(ok))
         rankings = []
         for key, name, unit in _criteria(has_truth, joint, clock):

@@ -401,9 +401,7 @@ def _budget_section(results: Sequence[RunRecord]) -> list[str]:
 
 def _accuracy_key(r: RunRecord) -> str:
     """The landmark-error metric of ``r``'s dataset (as the verdict's)."""
-    ds = r.dataset
-    has_truth = ds is not None and ds.has_truth
-    return N.accuracy_key(has_truth, has_truth and E.joint_anchors(ds))[0]
+    return E.accuracy_key(*E.truth_and_frame([r]))
 
 
 def _partial(r: RunRecord, key: str, fmt: str, missing: str = "-") -> str:
